@@ -1,0 +1,57 @@
+"""User-facing errors.
+
+Every error a user can cause with bad input is an :class:`Any2PolicyError`. The CLI prints it as one
+line (no traceback) and exits non-zero. Conversion errors name the file, the topic/feature and the
+timestamp, so a user can find the offending message in Foxglove or `ros2 bag info`.
+"""
+
+from __future__ import annotations
+
+
+class Any2PolicyError(Exception):
+    """Base class: an error caused by the user's input or configuration, printed as one line."""
+
+    exit_code = 2
+
+
+class ConfigError(Any2PolicyError):
+    """A config/recipe key is missing or has a bad value. Name the key and the file."""
+
+
+class DataError(Any2PolicyError):
+    """Bad recording content: names file, topic (stream) and timestamp where known.
+
+    >>> str(DataError("image size changed from 640x480 to 320x240", file="a.mcap", topic="/cam", t_ns=1_500_000_000))
+    'a.mcap: /cam @ 1.500000000 s: image size changed from 640x480 to 320x240'
+    """
+
+    def __init__(self, message: str, *, file: str | None = None, topic: str | None = None,
+                 t_ns: int | None = None):
+        self.message, self.file, self.topic, self.t_ns = message, file, topic, t_ns
+        super().__init__(self.__str__())
+
+    def __str__(self) -> str:
+        where = []
+        if self.file:
+            where.append(str(self.file))
+        if self.topic:
+            where.append(self.topic + (f" @ {self.t_ns / 1e9:.9f} s" if self.t_ns is not None else ""))
+        elif self.t_ns is not None:
+            where.append(f"@ {self.t_ns / 1e9:.9f} s")
+        return ": ".join(where + [self.message])
+
+    def at(self, *, file: str | None = None, topic: str | None = None, t_ns: int | None = None) -> "DataError":
+        """Fill in location fields that the raiser did not know (the caller often knows the file)."""
+        self.file = self.file or file
+        self.topic = self.topic or topic
+        self.t_ns = self.t_ns if self.t_ns is not None else t_ns
+        self.args = (self.__str__(),)
+        return self
+
+
+class TruncatedRecording(DataError):
+    """The recording ends early (missing footer, cut chunk). Readers raise it after salvaging the prefix."""
+
+
+class MissingCheckpoint(ConfigError):
+    """A model/encoder checkpoint path does not exist; never triggers a download."""

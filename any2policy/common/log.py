@@ -1,0 +1,40 @@
+"""Logging in words a user understands: `any2policy: converting 3 recordings with 2 workers`."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+_CONFIGURED = False
+
+
+def setup_logging(verbosity: int = 0) -> None:
+    """0 = info, 1+ = debug, -1 = warnings only. Third-party chatter is kept at warning level."""
+    global _CONFIGURED
+    level = logging.DEBUG if verbosity > 0 else logging.WARNING if verbosity < 0 else logging.INFO
+    root = logging.getLogger("any2policy")
+    if not _CONFIGURED:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+        root.addHandler(handler)
+        root.propagate = False
+        _CONFIGURED = True
+    root.setLevel(level)
+    for noisy in ("datasets", "huggingface_hub", "urllib3", "PIL", "matplotlib", "absl"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def get_logger(name: str) -> logging.Logger:
+    """Loggers live under the `any2policy` namespace; pass `__name__`."""
+    return logging.getLogger(name if name.startswith("any2policy") else f"any2policy.{name}")
+
+
+def progress(iterable=None, **kwargs):
+    """A tqdm progress bar on stderr that stays quiet when stderr is not a terminal and CI is set."""
+    from tqdm.auto import tqdm
+
+    kwargs.setdefault("dynamic_ncols", True)
+    kwargs.setdefault("disable", None if not os.environ.get("ANY2POLICY_NO_PROGRESS") else True)
+    return tqdm(iterable, **kwargs)

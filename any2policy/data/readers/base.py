@@ -1,0 +1,73 @@
+"""The reader interface every recording format implements.
+
+    rec = open_recording("run_01.mcap")
+    rec.streams()            # [StreamInfo], from the file's summary/index when it has one (no scan)
+    rec.metadata()           # {"episode": {...}} e.g. MCAP metadata records; {} if none
+    for stream, log_time_ns, msg in rec.messages(streams={"/camera/image_raw"}):
+        ...                  # msg is one of any2policy.data.messages.*, lazily decoded, in log-time order
+
+``messages`` never loads the whole recording. A damaged file yields every readable message and then
+raises :class:`~any2policy.common.errors.TruncatedRecording` naming the file and the last good time,
+so the caller can salvage the prefix (default) or fail (``--on-error fail``).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from any2policy.data.messages import Message
+
+
+@dataclass
+class StreamInfo:
+    """One topic (stream) of a recording."""
+
+    name: str                # topic, e.g. "/camera/scene/image_raw"
+    type_name: str           # e.g. "sensor_msgs/msg/Image", "foxglove.CompressedImage"
+    encoding: str            # message encoding: "cdr", "ros1", "protobuf", "json", "folder"
+    count: int               # number of messages (0 if unknown without a scan)
+    start_ns: int | None = None
+    end_ns: int | None = None
+    extra: dict = field(default_factory=dict)  # format specifics (schema encoding, channel ids, ...)
+
+    @property
+    def rate_hz(self) -> float | None:
+        if self.count > 1 and self.start_ns is not None and self.end_ns and self.end_ns > self.start_ns:
+            return (self.count - 1) / ((self.end_ns - self.start_ns) / 1e9)
+        return None
+
+
+class Recording(ABC):
+    """An opened recording. Cheap to construct; work happens in :meth:`messages`."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    @abstractmethod
+    def streams(self) -> list[StreamInfo]: ...
+
+    def metadata(self) -> dict:
+        return {}
+
+    @abstractmethod
+    def messages(self, streams: Iterable[str] | None = None) -> Iterator[tuple[str, int, Message]]:
+        """Yield ``(stream, log_time_ns, message)`` in log-time order for the chosen streams (all if None)."""
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def open_recording(path: str | Path) -> Recording:
+    """Pick the reader by what `path` is. Raises DataError for something that is no recording."""
+    from any2policy.data.readers.registry import open_recording as _open
+
+    return _open(Path(path))

@@ -1,0 +1,1 @@
+"""LeRobot plugin for the Any2Policy policy (see any2policy.policy)."""

@@ -1,0 +1,28 @@
+"""Shared test setup: offline, headless, real recordings from ../shared/data/real."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+os.environ.setdefault("ANY2POLICY_NO_PROGRESS", "1")
+
+from any2policy.common.mujoco_setup import setup_mujoco  # noqa: E402
+
+setup_mujoco()  # torch._dynamo before any mujoco import (segfault otherwise)
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "data" / "real"
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    """The real public recordings (read-only). Tests skip only if the shared folder is absent."""
+    if not REAL.is_dir():
+        pytest.skip(f"real recordings not found at {REAL}")
+    return REAL

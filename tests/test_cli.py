@@ -1,0 +1,29 @@
+import importlib
+import subprocess
+import sys
+
+import pytest
+
+from any2policy.cli import COMMANDS
+
+
+def test_top_level_help_lists_every_command():
+    out = subprocess.run([sys.executable, "-m", "any2policy.cli", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    for name in COMMANDS:
+        assert name in out.stdout
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_every_subcommand_has_help(name):
+    module, _ = COMMANDS[name]
+    if importlib.util.find_spec(module) is None:
+        pytest.fail(f"command {name!r} points at missing module {module}")
+    out = subprocess.run([sys.executable, "-m", "any2policy.cli", name, "--help"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert f"any2policy {name}" in out.stdout
+
+
+def test_unknown_command_is_a_clear_error():
+    out = subprocess.run([sys.executable, "-m", "any2policy.cli", "frobnicate"], capture_output=True, text=True)
+    assert out.returncode == 2 and "unknown command" in out.stderr
