@@ -1,0 +1,79 @@
+"""The per-episode log: one JSON line per rollout. Every reported number is recomputed from it.
+
+Lines are appended and flushed one by one, so a killed evaluation keeps every finished episode and a
+rerun skips them (`done_keys`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+from any2policy.common.errors import DataError
+
+
+@dataclass
+class EpisodeRecord:
+    """One rollout's outcome."""
+
+    policy: str  # policy label, e.g. "any2policy", "blind", "expert"
+    task: str  # suite task name, e.g. "drawer-open" or "reach-goal-red"
+    family: str  # multi-goal scene family ("" for a stock single-scene task)
+    pairing: str  # Pairing.name, e.g. "text:image"
+    seed: int  # environment seed (test-split initial state)
+    success: bool  # the task's success flag was raised at some step
+    steps: int  # control steps taken (success ends the episode early)
+    ret: float  # sum of the environment reward (0 where the env exposes none)
+    wall_s: float = 0.0  # seconds for this rollout (rendering + policy)
+    video: str = ""  # rollout mp4 relative to the eval folder, "" when not saved
+    extra: dict = field(default_factory=dict)  # anything else worth keeping (instruction used, ...)
+
+    @property
+    def key(self) -> tuple[str, str, str, int]:
+        return (self.policy, self.task, self.pairing, self.seed)
+
+    @property
+    def group(self) -> str:
+        """`multi-goal` for a family task (only the instruction tells the goal), else `stock`."""
+        return "multi-goal" if self.family else "stock"
+
+
+def append_record(path: str | os.PathLike, rec: EpisodeRecord) -> None:
+    """Append one line and fsync: a kill loses at most the episode in flight."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    d = asdict(rec)
+    d["return"] = d.pop("ret")
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(d, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_records(paths: Iterable[str | os.PathLike]) -> list[EpisodeRecord]:
+    """Read JSONL logs; a torn last line of a killed run is ignored, any other bad line is an error."""
+    out: list[EpisodeRecord] = []
+    for path in paths:
+        path = Path(path)
+        if not path.exists():
+            continue
+        lines = path.read_text(encoding="utf-8").splitlines()
+        for i, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                d = json.loads(line)
+                d["ret"] = d.pop("return")
+                out.append(EpisodeRecord(**d))
+            except (json.JSONDecodeError, KeyError, TypeError) as e:
+                if i == len(lines) - 1:
+                    break  # the line a kill cut short
+                raise DataError(f"line {i + 1}: not an episode record ({e})", file=str(path)) from None
+    return out
+
+
+def done_keys(path: str | os.PathLike) -> set[tuple[str, str, str, int]]:
+    return {r.key for r in read_records([path])}

@@ -1,0 +1,306 @@
+"""Reports recomputed from the per-episode log only: results.csv, results.md, heatmap, bar chart.
+
+Layouts follow the paper (`/work/shared/seeds/any2policy.txt`): Table 1/2 put the 12 instruction ->
+observation pairings in two rows of six (Text/Audio, then Image/Video instructions), one line per
+policy; Table 4 lists modality combinations against the Text -> Image baseline. Every cell is a
+success rate in percent with its 95 % Wilson interval, and - when control policies were evaluated -
+the margin over the blind and instruction-blind controls, because in Meta-World a policy that sees
+only its hand position already succeeds on part of the episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from any2policy.common.io import atomic_path, atomic_write_text
+from any2policy.eval.pairings import INSTRUCTIONS, OBSERVATIONS, Pairing, table4_pairings
+from any2policy.eval.records import EpisodeRecord
+from any2policy.eval.stats import wilson_interval
+
+CONTROLS = ("blind", "instruction-blind")  # policy labels that serve as controls, not as results
+SCOPES = ("all", "stock", "multi-goal")  # task groups reported separately
+
+
+@dataclass(frozen=True)
+class Cell:
+    """Success statistics of one policy on one pairing over one scope of tasks."""
+
+    policy: str  # policy label
+    pairing: str  # Pairing.name
+    scope: str  # "all" | "stock" | "multi-goal" | "task:<name>"
+    n: int  # episodes
+    successes: int  # episodes with success
+    mean_steps: float  # mean control steps per episode
+    mean_return: float  # mean episode return
+    wall_s: float  # summed rollout seconds
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.n if self.n else 0.0
+
+    @property
+    def ci(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.n)
+
+
+def _in_scope(r: EpisodeRecord, scope: str) -> bool:
+    if scope == "all":
+        return True
+    if scope.startswith("task:"):
+        return r.task == scope[5:]
+    return r.group == scope
+
+
+def summarise(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str, str], Cell]:
+    """(policy, pairing, scope) -> Cell, for the scopes all / stock / multi-goal / every task."""
+    groups: dict[tuple[str, str, str], list[EpisodeRecord]] = defaultdict(list)
+    for r in records:
+        for scope in (*SCOPES, f"task:{r.task}"):
+            if _in_scope(r, scope):
+                groups[(r.policy, r.pairing, scope)].append(r)
+    return {k: Cell(*k, n=len(rs), successes=sum(r.success for r in rs),
+                    mean_steps=sum(r.steps for r in rs) / len(rs), mean_return=sum(r.ret for r in rs) / len(rs),
+                    wall_s=sum(r.wall_s for r in rs))
+            for k, rs in sorted(groups.items())}
+
+
+def control_rates(cells: dict[tuple[str, str, str], Cell]) -> dict[tuple[str, str], float]:
+    """(control policy, scope) -> success rate over all the pairings it was run on.
+
+    A blind policy ignores instruction and observation, so its pairing is immaterial; an
+    instruction-blind one ignores the instruction. Pooling their episodes over pairings is exact.
+    """
+    pooled: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
+    for (policy, _pairing, scope), c in cells.items():
+        if policy in CONTROLS:
+            pooled[(policy, scope)][0] += c.successes
+            pooled[(policy, scope)][1] += c.n
+    return {k: s / n for k, (s, n) in pooled.items() if n}
+
+
+def policies_in(records: Iterable[EpisodeRecord]) -> list[str]:
+    """Policy labels in first-seen order, controls last."""
+    seen: list[str] = []
+    for r in records:
+        if r.policy not in seen:
+            seen.append(r.policy)
+    return [p for p in seen if p not in CONTROLS] + [p for p in seen if p in CONTROLS]
+
+
+def fmt_cell(c: Cell | None, controls: dict[tuple[str, str], float] | None = None) -> str:
+    """`57 [38-74]` (percent, 95 % Wilson) and ` (+23 blind / +10 ins-blind)` margins when known."""
+    if c is None or c.n == 0:
+        return "-"
+    lo, hi = c.ci
+    s = f"{100 * c.rate:.0f} [{100 * lo:.0f}-{100 * hi:.0f}]"
+    if controls and c.policy not in CONTROLS:
+        margins = [f"{100 * (c.rate - controls[(ctl, c.scope)]):+.0f} {short}"
+                   for ctl, short in (("blind", "vs blind"), ("instruction-blind", "vs ins-blind"))
+                   if (ctl, c.scope) in controls]
+        if margins:
+            s += " (" + ", ".join(margins) + ")"
+    return s
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def pairing_table(cells, controls, policies: Sequence[str], scope: str, title: str) -> str:
+    """Table 1/2 layout: two blocks of six single pairings, one row per policy."""
+    blocks = [[Pairing((i,), (o,)) for i in INSTRUCTIONS[:2] for o in OBSERVATIONS],
+              [Pairing((i,), (o,)) for i in INSTRUCTIONS[2:] for o in OBSERVATIONS]]
+    out = [f"### {title}", ""]
+    for block in blocks:
+        present = [p for p in block if any((pol, p.name, scope) in cells for pol in policies)]
+        if not present:
+            continue
+        rows = [[pol] + [fmt_cell(cells.get((pol, p.name, scope)), controls) for p in present]
+                for pol in policies]
+        out += [_md_table(["Instruction -> Observation"] + [p.label for p in present], rows), ""]
+    return "\n".join(out) if len(out) > 2 else ""
+
+
+def combination_table(cells, controls, policies: Sequence[str], scope: str, title: str) -> str:
+    """Table 4 layout: the Text -> Image baseline, then each combination, one column per policy."""
+    combos = [Pairing.parse("text:image")] + table4_pairings()
+    present = [p for p in combos if any((pol, p.name, scope) in cells for pol in policies)]
+    if not any(not p.is_single for p in present):
+        return ""
+    rows = [["+".join(p.instructions), "+".join(p.observations)]
+            + [fmt_cell(cells.get((pol, p.name, scope)), controls) for pol in policies] for p in present]
+    return "\n".join([f"### {title}", "", _md_table(["Instruction", "Observation", *policies], rows), ""])
+
+
+def controls_table(cells, scopes: Sequence[str]) -> str:
+    ctl = sorted({p for (p, _, _) in cells if p in CONTROLS})
+    if not ctl:
+        return ""
+    rows = []
+    for p in ctl:
+        for scope in scopes:
+            n = sum(c.n for (pp, _, s), c in cells.items() if pp == p and s == scope)
+            k = sum(c.successes for (pp, _, s), c in cells.items() if pp == p and s == scope)
+            if n:
+                lo, hi = wilson_interval(k, n)
+                rows.append([p, scope, f"{k}/{n}", f"{100 * k / n:.0f} [{100 * lo:.0f}-{100 * hi:.0f}]"])
+    return "\n".join(["### Controls (what a policy scores without the instruction / without seeing)", "",
+                      _md_table(["Control", "Tasks", "Successes", "Success % [95 % CI]"], rows), ""])
+
+
+def per_task_table(cells, policies: Sequence[str]) -> str:
+    tasks = sorted({s[5:] for (_, _, s) in cells if s.startswith("task:")})
+    pairings = sorted({p for (_, p, _) in cells})
+    rows = []
+    for pol in policies:
+        for t in tasks:
+            row = [pol, t] + [fmt_cell(cells.get((pol, p, f"task:{t}"))) for p in pairings]
+            if any(x != "-" for x in row[2:]):
+                rows.append(row)
+    return "\n".join(["### Per task", "", _md_table(["Policy", "Task", *pairings], rows), ""])
+
+
+def cells_to_csv(cells, controls) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["policy", "pairing", "scope", "n", "successes", "success_rate", "ci_low", "ci_high",
+                "margin_vs_blind", "margin_vs_instruction_blind", "mean_steps", "mean_return", "wall_s"])
+    for c in cells.values():
+        lo, hi = c.ci
+        m = [f"{c.rate - controls[(ctl, c.scope)]:.4f}" if (ctl, c.scope) in controls else ""
+             for ctl in CONTROLS]
+        w.writerow([c.policy, c.pairing, c.scope, c.n, c.successes, f"{c.rate:.4f}", f"{lo:.4f}", f"{hi:.4f}",
+                    *m, f"{c.mean_steps:.1f}", f"{c.mean_return:.3f}", f"{c.wall_s:.1f}"])
+    return buf.getvalue()
+
+
+def render_markdown(records: Sequence[EpisodeRecord], title: str = "Evaluation", notes: str = "") -> str:
+    cells = summarise(records)
+    controls = control_rates(cells)
+    policies = policies_in(records)
+    mains = [p for p in policies if p not in CONTROLS] or policies
+    scopes = [s for s in SCOPES if any(k[2] == s for k in cells)]
+    n_per = sorted({c.n for (p, _, s), c in cells.items() if s == "all"})
+    parts = [f"# {title}", "",
+             f"{len(records)} episodes; episodes per policy x pairing: {', '.join(map(str, n_per))}. "
+             "Cells: success % [95 % Wilson interval]" + (" (margin over controls, points)" if controls else "")
+             + ". Recomputed from `episodes.jsonl`.", ""]
+    if notes:
+        parts += [notes, ""]
+    for scope in scopes:
+        if scope != "all" and len(scopes) <= 2:
+            continue  # only one task group: `all` already is it
+        label = {"all": "all tasks", "stock": "stock single-scene tasks",
+                 "multi-goal": "multi-goal families (only the instruction tells the goal)"}[scope]
+        parts.append(pairing_table(cells, controls, mains, scope, f"Table 1 layout - {label}"))
+        parts.append(combination_table(cells, controls, mains, scope, f"Table 4 layout - {label}"))
+    parts += [controls_table(cells, scopes), per_task_table(cells, policies)]
+    return "\n".join(p for p in parts if p is not None) + "\n"
+
+
+def plot_heatmap(cells, policy: str, scope: str, path: Path) -> bool:
+    """Instruction x observation success heatmap (4 x 3) for one policy; False if no single pairing ran."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    grid = np.full((len(INSTRUCTIONS), len(OBSERVATIONS)), np.nan)
+    text = [["" for _ in OBSERVATIONS] for _ in INSTRUCTIONS]
+    for i, ins in enumerate(INSTRUCTIONS):
+        for j, obs in enumerate(OBSERVATIONS):
+            c = cells.get((policy, f"{ins}:{obs}", scope))
+            if c and c.n:
+                grid[i, j] = 100 * c.rate
+                lo, hi = c.ci
+                text[i][j] = f"{100 * c.rate:.0f}%\n[{100 * lo:.0f}-{100 * hi:.0f}]\nn={c.n}"
+    if np.isnan(grid).all():
+        return False
+    fig, ax = plt.subplots(figsize=(5.2, 4.6))
+    im = ax.imshow(grid, vmin=0, vmax=100, cmap="viridis")
+    for i in range(len(INSTRUCTIONS)):
+        for j in range(len(OBSERVATIONS)):
+            if text[i][j]:
+                ax.text(j, i, text[i][j], ha="center", va="center", fontsize=8,
+                        color="white" if grid[i, j] < 60 else "black")
+    ax.set_xticks(range(len(OBSERVATIONS)), [o.replace("pointcloud", "point cloud") for o in OBSERVATIONS])
+    ax.set_yticks(range(len(INSTRUCTIONS)), [i.replace("_", " ") for i in INSTRUCTIONS])
+    ax.set_xlabel("observation")
+    ax.set_ylabel("instruction")
+    ax.set_title(f"{policy}: success % ({scope})", fontsize=10)
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+    return True
+
+
+def plot_combinations(cells, controls, policy: str, scope: str, path: Path) -> bool:
+    """Bar chart of Table 4's combinations (with 95 % CI whiskers and control lines)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    combos = [p for p in [Pairing.parse("text:image")] + table4_pairings() if (policy, p.name, scope) in cells]
+    if not any(not p.is_single for p in combos):
+        return False
+    rates = [100 * cells[(policy, p.name, scope)].rate for p in combos]
+    cis = [cells[(policy, p.name, scope)].ci for p in combos]
+    err = [[r - 100 * lo for r, (lo, _) in zip(rates, cis)], [100 * hi - r for r, (_, hi) in zip(rates, cis)]]
+    fig, ax = plt.subplots(figsize=(7, 0.5 * len(combos) + 1.5))
+    ax.barh(range(len(combos)), rates, xerr=err, color="tab:blue", alpha=0.8, capsize=3)
+    ax.set_yticks(range(len(combos)), [p.name.replace(":", " -> ") for p in combos], fontsize=8)
+    ax.invert_yaxis()
+    for ctl, style in (("blind", "--"), ("instruction-blind", ":")):
+        if (ctl, scope) in controls:
+            ax.axvline(100 * controls[(ctl, scope)], color="tab:red", linestyle=style, label=ctl)
+    if any((c, scope) in controls for c in CONTROLS):
+        ax.legend(fontsize=8)
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("success % (95 % Wilson interval)")
+    ax.set_title(f"{policy}: modality combinations ({scope})", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+    return True
+
+
+def summary_lines(records: Sequence[EpisodeRecord]) -> list[str]:
+    """One terminal line per policy x pairing: successes, rate, CI, margin over controls."""
+    cells = summarise(records)
+    controls = control_rates(cells)
+    return [f"{c.policy:<18} {c.pairing:<40} {c.successes:>3}/{c.n:<3} {fmt_cell(c, controls)}"
+            for (p, _, s), c in cells.items() if s == "all"]
+
+
+def write_report(records: Sequence[EpisodeRecord], out: Path, title: str = "Evaluation",
+                 notes: str = "") -> dict[str, Path]:
+    """Write results.md, results.csv and the plots into `out`; returns the paths written."""
+    out = Path(out)
+    cells = summarise(records)
+    controls = control_rates(cells)
+    paths = {"md": out / "results.md", "csv": out / "results.csv"}
+    atomic_write_text(paths["md"], render_markdown(records, title, notes))
+    atomic_write_text(paths["csv"], cells_to_csv(cells, controls))
+    for pol in [p for p in policies_in(records) if p not in CONTROLS]:
+        for scope in [s for s in SCOPES if any(k[0] == pol and k[2] == s for k in cells)]:
+            slug = f"{pol}_{scope}".replace("/", "-")
+            if plot_heatmap(cells, pol, scope, out / f"heatmap_{slug}.png"):
+                paths[f"heatmap_{slug}"] = out / f"heatmap_{slug}.png"
+            if plot_combinations(cells, controls, pol, scope, out / f"combinations_{slug}.png"):
+                paths[f"combinations_{slug}"] = out / f"combinations_{slug}.png"
+    return paths
+
+
+def cells_as_dicts(records: Sequence[EpisodeRecord]) -> list[dict]:
+    """The summary as plain dicts (for tests and JSON output)."""
+    return [{**asdict(c), "rate": c.rate, "ci": c.ci} for c in summarise(records).values()]

@@ -1,0 +1,80 @@
+"""The report is a pure function of the per-episode log: its numbers are recomputed from the JSONL."""
+
+from __future__ import annotations
+
+import csv
+import random
+
+import pytest
+
+from any2policy.eval.pairings import parse_pairings
+from any2policy.eval.records import EpisodeRecord, append_record, read_records
+from any2policy.eval.report import summary_lines, write_report
+from any2policy.eval.stats import wilson_interval
+
+
+def _synthetic_log(path, seed=0):
+    """A log with known outcomes: 3 policies x 19 pairings x 2 tasks (one stock, one family) x 5 seeds."""
+    rng = random.Random(seed)
+    truth = {}
+    for policy, p_success in (("any2policy", 0.7), ("blind", 0.2), ("instruction-blind", 0.35)):
+        pairings = parse_pairings("all") if policy == "any2policy" else parse_pairings("text:image")
+        for pairing in pairings:
+            for task, family in (("drawer-open", ""), ("reach-goal-red", "reach-goal")):
+                for s in range(5):
+                    ok = rng.random() < p_success
+                    truth.setdefault((policy, pairing.name), []).append(ok)
+                    append_record(path, EpisodeRecord(policy, task, family, pairing.name, 1000 + s, ok,
+                                                      steps=rng.randint(20, 100), ret=rng.random()))
+    return truth
+
+
+def test_report_recomputed_from_log(tmp_path):
+    log = tmp_path / "episodes.jsonl"
+    truth = _synthetic_log(log)
+    recs = read_records([log])
+    paths = write_report(recs, tmp_path)
+    rows = {(r["policy"], r["pairing"], r["scope"]): r for r in csv.DictReader(open(paths["csv"]))}
+    blind = sum(truth[("blind", "text:image")]) / len(truth[("blind", "text:image")])
+    for (policy, pairing), oks in truth.items():
+        row = rows[(policy, pairing, "all")]
+        assert int(row["n"]) == len(oks) and int(row["successes"]) == sum(oks)
+        lo, hi = wilson_interval(sum(oks), len(oks))
+        assert float(row["ci_low"]) == pytest.approx(lo, abs=1e-4)
+        assert float(row["ci_high"]) == pytest.approx(hi, abs=1e-4)
+        if policy == "any2policy":
+            assert float(row["margin_vs_blind"]) == pytest.approx(sum(oks) / len(oks) - blind, abs=1e-4)
+    # Stock and multi-goal tasks are reported separately and add up to `all`.
+    for pairing in ("text:image", "audio:pointcloud"):
+        n = sum(int(rows[("any2policy", pairing, s)]["successes"]) for s in ("stock", "multi-goal"))
+        assert n == int(rows[("any2policy", pairing, "all")]["successes"])
+    md = paths["md"].read_text()
+    for title in ("Table 1 layout", "Table 4 layout", "multi-goal families", "Controls", "Text -> Image",
+                  "Audio -> Point Cloud", "Video -> Video"):
+        assert title in md
+    assert paths["heatmap_any2policy_all"].stat().st_size > 1000
+    assert paths["combinations_any2policy_all"].stat().st_size > 1000
+    assert len(summary_lines(recs)) == 19 + 2
+
+
+def test_report_follows_the_log(tmp_path):
+    """Flip one episode in the log: the report changes by exactly that episode."""
+    log = tmp_path / "episodes.jsonl"
+    _synthetic_log(log, seed=1)
+    recs = read_records([log])
+    before = {(r["policy"], r["pairing"], r["scope"]): int(r["successes"])
+              for r in csv.DictReader(open(write_report(recs, tmp_path / "a")["csv"]))}
+    target = next(r for r in recs if r.policy == "any2policy" and r.pairing == "text:image" and not r.success)
+    target.success = True
+    after = {(r["policy"], r["pairing"], r["scope"]): int(r["successes"])
+             for r in csv.DictReader(open(write_report(recs, tmp_path / "b")["csv"]))}
+    changed = {k for k in before if before[k] != after[k]}
+    assert changed == {("any2policy", "text:image", s) for s in ("all", target.group, f"task:{target.task}")}
+
+
+def test_torn_last_line_is_ignored(tmp_path):
+    log = tmp_path / "episodes.jsonl"
+    append_record(log, EpisodeRecord("p", "t", "", "text:image", 1, True, 10, 1.0))
+    with open(log, "a") as f:
+        f.write('{"policy": "p", "task"')  # a kill mid-write
+    assert len(read_records([log])) == 1
