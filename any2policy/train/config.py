@@ -1,0 +1,186 @@
+"""Typed training configs, saved as YAML with every run, and the hash that ties a checkpoint to them.
+
+Every run directory holds `config.yaml` (everything needed to re-run it). A checkpoint stores the hash
+of the config fields that change the math (:func:`config_hash`); resuming with different ones is a
+:class:`~any2policy.common.errors.ConfigError`, never a silent mix of two runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from any2policy.common.errors import ConfigError
+from any2policy.common.io import atomic_write_text
+
+T = TypeVar("T")
+
+# Fields that only change *how often we look*, not what is computed; a resumed run may change them.
+# `steps` is here too: `--steps` is the total, and extending a finished run is a normal request.
+NON_HASHED_FIELDS = frozenset({"steps", "log_every", "ckpt_every", "keep_last", "num_workers", "device",
+                               "progress"})
+
+
+@dataclass
+class OptimConfig:
+    """Optimiser + learning-rate schedule. Defaults: the paper's real-robot recipe (Any2Policy Sec. 4)."""
+
+    name: str = "adamw"  # adamw | adam
+    lr: float = 3e-5  # peak learning rate, reached at the end of warm-up
+    weight_decay: float = 1e-6  # decoupled (AdamW) or L2 (Adam) decay on >= 2-D weights only
+    betas: tuple[float, float] = (0.9, 0.999)  # Adam moment coefficients
+    eps: float = 1e-8  # Adam denominator epsilon
+    schedule: str = "linear"  # linear | cosine | constant: decay after warm-up, down to lr * final_lr_frac
+    warmup_frac: float = 0.02  # fraction of total steps spent ramping linearly from 0 to lr
+    final_lr_frac: float = 0.0  # lr at the last step, as a fraction of the peak
+    grad_clip: float = 1.0  # max global grad L2 norm per optimiser (0 = off)
+
+    def __post_init__(self) -> None:
+        self.betas = tuple(float(b) for b in self.betas)  # YAML gives a list
+        if self.name not in ("adamw", "adam"):
+            raise ConfigError(f"optim.name: {self.name!r} is not one of adamw, adam")
+        if self.schedule not in ("linear", "cosine", "constant"):
+            raise ConfigError(f"optim.schedule: {self.schedule!r} is not one of linear, cosine, constant")
+        if not (self.lr > 0 and 0 <= self.warmup_frac < 1 and 0 <= self.final_lr_frac <= 1 and self.grad_clip >= 0):
+            raise ConfigError(f"optim: lr > 0, 0 <= warmup_frac < 1, 0 <= final_lr_frac <= 1, grad_clip >= 0 "
+                              f"(got lr={self.lr}, warmup_frac={self.warmup_frac}, "
+                              f"final_lr_frac={self.final_lr_frac}, grad_clip={self.grad_clip})")
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "OptimConfig":
+        """`paper`: AdamW 3e-5, wd 1e-6, linear decay, 2 % warm-up, clip 1.0 (real robot).
+        `sim`: Adam 1e-3, wd 1e-6, cosine, 2 % warm-up, clip 1.0 (the paper's Franka-Kitchen setting;
+        it used 3e-4 for ManiSkill-2: pass `lr=3e-4`)."""
+        presets = {
+            "paper": dict(name="adamw", lr=3e-5, weight_decay=1e-6, schedule="linear"),
+            "sim": dict(name="adam", lr=1e-3, weight_decay=1e-6, schedule="cosine"),
+        }
+        if name not in presets:
+            raise ConfigError(f"--preset: {name!r} is not one of {', '.join(presets)}")
+        return cls(**{**presets[name], **overrides})
+
+
+@dataclass
+class TrainConfig:
+    """The loop itself: how long, how big, how often to log and checkpoint."""
+
+    steps: int = 10_000  # total optimiser steps (a resumed run continues up to this)
+    batch_size: int = 64  # GLOBAL batch per step, split evenly over data-parallel processes
+    seed: int = 0  # seeds python, numpy, torch and the data order
+    log_every: int = 10  # steps between CSV/TensorBoard rows
+    ckpt_every: int = 500  # steps between checkpoints (and one at the end)
+    keep_last: int = 3  # checkpoints kept on disk (older ones are deleted)
+    max_nonfinite_steps: int = 20  # a NaN/inf loss or gradient skips the step; this many in total stops the run
+    num_workers: int = 0  # DataLoader worker processes (0 = load in the training process)
+    device: str = "auto"  # auto (cuda if available) | cpu | cuda | cuda:N
+    progress: bool = True  # tqdm bar with loss and samples/s
+    optim: OptimConfig = field(default_factory=OptimConfig)  # optimiser + schedule
+
+    def __post_init__(self) -> None:
+        if isinstance(self.optim, dict):
+            self.optim = from_dict(OptimConfig, self.optim, where="train.optim")
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_last"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"train.{name} must be >= 1 (got {getattr(self, name)})")
+
+
+# ---------------------------------------------------------------------------------------------------
+# dataclass <-> dict / YAML, with errors that name the bad key
+
+
+def to_dict(obj: Any) -> Any:
+    """A dataclass (nested) as plain YAML/JSON types; tuples become lists."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        return from_dict(tp, value, where=where)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(args[0], value, where) if len(args) == 1 else value
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        args = typing.get_args(tp)
+        inner = args[0] if args else Any
+        out = [_coerce(inner, v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(out) if origin is tuple else out
+    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if tp is float and isinstance(value, str):  # YAML 1.1 reads "3e-5" as a string
+        try:
+            return float(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if tp is int and isinstance(value, float) and value.is_integer():
+        return int(value)
+    if tp in (int, float, str, bool) and not isinstance(value, tp):
+        raise ConfigError(f"{where}: expected {tp.__name__}, got {value!r}")
+    return value
+
+
+def from_dict(cls: type[T], data: dict[str, Any], *, where: str = "config") -> T:
+    """Build dataclass `cls` from a mapping; an unknown key or a wrong type is a ConfigError naming it."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(sorted(names))})")
+    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def save_yaml(path: str | Path, obj: Any) -> None:
+    """Write a dataclass (or dict of them) as YAML, atomically."""
+    atomic_write_text(path, yaml.safe_dump(to_dict(obj), sort_keys=False))
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    return data
+
+
+def config_hash(config: Any) -> str:
+    """sha256 (16 hex) of the fields that change the math; see :data:`NON_HASHED_FIELDS`."""
+
+    def strip(d: Any) -> Any:
+        if isinstance(d, dict):
+            return {k: strip(v) for k, v in d.items() if k not in NON_HASHED_FIELDS}
+        if isinstance(d, list):
+            return [strip(v) for v in d]
+        return d
+
+    blob = json.dumps(strip(to_dict(config)), sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
