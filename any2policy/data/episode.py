@@ -6,6 +6,7 @@ resample; they only encode.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +24,10 @@ class AlignedEpisode:
         ``observation.pointcloud`` [T, N, 6] float32, ``observation.pointcloud_mask`` [T, N] bool,
         ``observation.state`` [T, S] float32, ``action`` [T, A] float32.
     texts: string feature -> list of T strings (e.g. ``instruction.text``).
+
+    Large per-frame features (images, depth, point clouds) may be a :class:`SpillArray` instead of an
+    in-memory array: it has ``shape``, ``dtype``, ``len`` and ``[k]`` like an array but keeps the frames
+    in a file, so a long episode never sits in RAM. Writers index frames one at a time.
     """
 
     source: Path                      # the recording this episode came from
@@ -47,3 +52,77 @@ class AlignedEpisode:
     def timestamps_s(self) -> np.ndarray:
         """Regenerated timestamps ``frame_index / fps`` (what lerobot stores and checks to 1e-4 s)."""
         return np.arange(self.num_frames, dtype=np.float64) / self.fps
+
+
+class SpillArray:
+    """An append-only ``[T, *frame_shape]`` array kept in a raw file (one frame = one fixed-size record).
+
+    Reads use ``os.pread`` of one record, not ``mmap``: the page cache holds the data, so the
+    process's resident memory does not grow with the episode length (an mmap'd read would count
+    every touched page in RSS).
+    """
+
+    def __init__(self, path: str | Path, frame_shape: tuple[int, ...], dtype: np.dtype | str):
+        self.path = Path(path)
+        self.frame_shape = tuple(int(x) for x in frame_shape)
+        self.dtype = np.dtype(dtype)
+        self._frame_bytes = int(np.prod(self.frame_shape, dtype=np.int64)) * self.dtype.itemsize
+        self._len = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (self._len, *self.frame_shape)
+
+    @property
+    def ndim(self) -> int:
+        return 1 + len(self.frame_shape)
+
+    def __len__(self) -> int:
+        return self._len
+
+    def append(self, frame: np.ndarray) -> None:
+        frame = np.ascontiguousarray(frame, dtype=self.dtype)
+        if frame.shape != self.frame_shape:
+            raise ValueError(f"{self.path.name}: frame shape {frame.shape} != {self.frame_shape}")
+        os.pwrite(self._fd, frame.tobytes(), self._len * self._frame_bytes)
+        self._len += 1
+
+    def truncate(self, n: int) -> None:
+        """Keep the first `n` frames (used when the last frames have no derived action)."""
+        self._len = min(self._len, n)
+        os.ftruncate(self._fd, self._len * self._frame_bytes)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if isinstance(k, (int, np.integer)):
+            k = int(k) + self._len if k < 0 else int(k)
+            if not 0 <= k < self._len:
+                raise IndexError(f"frame {k} out of range [0, {self._len})")
+            raw = os.pread(self._fd, self._frame_bytes, k * self._frame_bytes)
+            return np.frombuffer(raw, dtype=self.dtype).reshape(self.frame_shape).copy()
+        if isinstance(k, slice):
+            return np.stack([self[i] for i in range(*k.indices(self._len))]) if self._len else \
+                np.zeros((0, *self.frame_shape), self.dtype)
+        raise TypeError(f"SpillArray index must be an int or a slice, not {type(k).__name__}")
+
+    def __iter__(self):
+        for k in range(self._len):
+            yield self[k]
+
+    def __array__(self, dtype=None, copy=None):
+        out = self[:]
+        return out.astype(dtype) if dtype is not None else out
+
+    def close(self, delete: bool = False) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+        if delete:
+            self.path.unlink(missing_ok=True)
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass

@@ -1,0 +1,145 @@
+"""Synthetic inputs for the converter tests: message streams for the aligner, small recordings on disk.
+
+Recordings are written with the readers engineer's :class:`Ros2McapWriter` (ROS 2 CDR MCAP, exactly
+what `ros2 bag record -s mcap` writes), so the converter tests go through the real readers.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from any2policy.data.messages import DepthMsg, ImageMsg, JointStateMsg, TextMsg, VectorMsg
+
+S = 1_000_000_000  # ns per second
+K_TINY = np.array([[40.0, 0, 16.0], [0, 40.0, 12.0], [0, 0, 1]])
+
+
+def ticks(rate_hz: float, t0_s: float, t1_s: float, jitter_s: float = 0.0, seed: int = 0) -> list[int]:
+    """Sample times in ns at `rate_hz` over [t0, t1), with optional uniform jitter."""
+    rng = np.random.default_rng(seed)
+    n = int(round((t1_s - t0_s) * rate_hz))
+    t = t0_s + np.arange(n) / rate_hz + (rng.uniform(-jitter_s, jitter_s, n) if jitter_s else 0.0)
+    return [int(round(x * S)) for x in t]
+
+
+def scene_rgb(k: int, h: int = 24, w: int = 32) -> np.ndarray:
+    """A textured moving scene: a gradient background and a square that moves one pixel per frame."""
+    y, x = np.mgrid[0:h, 0:w]
+    img = np.stack([(x * 255 // w), (y * 255 // h), np.full_like(x, 80)], axis=-1).astype(np.uint8)
+    c = k % (w - 6)
+    img[8:14, c:c + 6] = (250, 40, 40)
+    return img
+
+
+def scene_depth_mm(k: int, h: int = 24, w: int = 32) -> np.ndarray:
+    d = np.full((h, w), 800, np.uint16)
+    c = k % (w - 6)
+    d[8:14, c:c + 6] = 500
+    return d
+
+
+def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, joint_hz: float = 100,
+                   cmd_hz: float = 30, text: str | None = "pick up the red cube", audio: bool = True,
+                   depth: bool = True, camera_info: bool = True, h: int = 24, w: int = 32, seed: int = 0,
+                   metadata: dict | None = None, faults: dict | None = None) -> Path:
+    """A small rig recording: RGB + depth + CameraInfo @ cam_hz, joint states @ joint_hz, commands @ cmd_hz,
+    an instruction string and its audio. `faults` injects problems: {"nan_joint_at": k,
+    "resize_at": k, "reencode_at": k, "dup_joint_at": k}."""
+    from any2policy.data.writers.ros2_mcap import Ros2McapWriter
+
+    faults = faults or {}
+    rng = np.random.default_rng(seed)
+    names = [f"j{i}" for i in range(3)]
+    events: list[tuple[int, int, str, object]] = []  # (t_ns, order, kind, payload)
+    for k, t in enumerate(ticks(cam_hz, 0.0, seconds)):
+        events.append((t, 0, "rgb", k))
+        if depth:
+            events.append((t, 1, "depth", k))
+        if camera_info:
+            events.append((t, 2, "info", k))
+    for k, t in enumerate(ticks(joint_hz, 0.0, seconds)):
+        events.append((t, 3, "joint", k))
+    for k, t in enumerate(ticks(cmd_hz, 0.0, seconds)):
+        events.append((t + 1_000_000, 4, "cmd", k))  # commands 1 ms after the camera tick
+    events.sort(key=lambda e: (e[0], e[1]))
+    with Ros2McapWriter(path) as wr:
+        if metadata:
+            wr.metadata("episode", {k: str(v) for k, v in metadata.items()})
+        if text is not None:
+            wr.string("/instruction", 0, text)
+        if audio:
+            wr.audio_info("/instruction_audio", 0, sample_rate=16000, channels=1)
+            wr.audio("/instruction_audio", 0, (rng.standard_normal(1600) * 1000).astype(np.int16))
+        for t, _, kind, k in events:
+            if kind == "rgb":
+                img = scene_rgb(k, h, w)
+                if faults.get("resize_at") is not None and k >= faults["resize_at"]:
+                    img = scene_rgb(k, h // 2, w // 2)
+                enc = "bgr8" if faults.get("reencode_at") is not None and k >= faults["reencode_at"] else None
+                if enc == "bgr8":
+                    img = img[..., ::-1].copy()
+                wr.image("/camera/scene/image_raw", t, img, **({"encoding": enc} if enc else {}))
+            elif kind == "depth":
+                wr.image("/camera/scene/depth", t, scene_depth_mm(k, h, w))
+            elif kind == "info":
+                wr.camera_info("/camera/scene/camera_info", t, K_TINY, width=w, height=h)
+            elif kind == "joint":
+                pos = np.sin(np.arange(3) + t / S)
+                if faults.get("nan_joint_at") == k:
+                    pos[1] = np.nan
+                wr.joint_state("/joint_states", t, names, pos)
+                if faults.get("dup_joint_at") == k:
+                    wr.joint_state("/joint_states", t, names, pos)
+            elif kind == "cmd":
+                wr.float_array("/cmd", t, np.cos(np.arange(4) + k * 0.1))
+    return path
+
+
+def rig_recipe(name: str = "rig", **over) -> dict:
+    """The recipe for :func:`write_rig_mcap` recordings (tiny fps keeps tests fast)."""
+    r = {
+        "name": name, "fps": 10, "robot_type": "synthetic", "time_base": "header",
+        "streams": {
+            "/camera/scene/image_raw": {"feature": "observation.images.scene", "sync": "nearest",
+                                        "tolerance_s": 0.02},
+            "/camera/scene/depth": {"feature": "observation.images.scene_depth", "sync": "nearest",
+                                    "tolerance_s": 0.02, "camera_info": "/camera/scene/camera_info"},
+            "/joint_states": {"feature": "observation.state", "sync": "interpolate"},
+            "/cmd": {"feature": "action", "sync": "hold", "max_age_s": 0.2},
+            "/instruction": {"feature": "instruction.text", "sync": "hold"},
+            "/instruction_audio": {"feature": "instruction.audio"},
+        },
+    }
+    r.update(over)
+    return r
+
+
+# ---- in-memory message streams for aligner unit tests ------------------------------------------
+def vec(values, stamp=None) -> VectorMsg:
+    return VectorMsg(np.asarray(values, float), stamp_ns=stamp)
+
+
+def joint(values, stamp=None) -> JointStateMsg:
+    v = np.asarray(values, float)
+    return JointStateMsg([f"j{i}" for i in range(len(v))], v, np.zeros(0), np.zeros(0), stamp_ns=stamp)
+
+
+def image(k: int, stamp=None) -> ImageMsg:
+    return ImageMsg(scene_rgb(k, 4, 4), "rgb8", stamp_ns=stamp)
+
+
+def text(s: str, stamp=None) -> TextMsg:
+    return TextMsg(s, stamp_ns=stamp)
+
+
+def depth(k: int, stamp=None) -> DepthMsg:
+    return DepthMsg(scene_depth_mm(k, 4, 4).astype(np.float32) / 1000, "16UC1", stamp_ns=stamp)
+
+
+def merge(*streams: list[tuple[str, int, object]]) -> list[tuple[str, int, object]]:
+    """Interleave per-topic lists into one log-time-ordered message list (stable)."""
+    out = [m for s in streams for m in s]
+    out.sort(key=lambda m: m[1])
+    return out
