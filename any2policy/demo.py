@@ -1,0 +1,183 @@
+"""`any2policy demo` (what `make demo` runs): the main job end to end on the embedded simulated suite.
+
+    record the `small` Meta-World suite (ROS 2 MCAP)  ->  convert (LeRobot v3 + sidecar)  ->
+    cache frozen features  ->  train Any2Policy  ->  train the blind / instruction-blind controls  ->
+    evaluate every pairing (+ the controls)  ->  print the Table-1 layout and where everything is.
+
+Each stage runs the public command a user would type (so the demo exercises the real CLI), in its
+own process, and writes `OUT/stages/<stage>.json` when it finished. A rerun skips finished stages and
+passes `--resume` to the ones that can continue half-done work, so an interrupted demo picks up where
+it stopped. Budget on 2 CPU cores: <= 30 minutes in total (see `docs/evaluation.md` for measured times).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from any2policy.common.errors import Any2PolicyError, ConfigError
+from any2policy.common.io import atomic_write_json
+from any2policy.common.log import get_logger
+
+log = get_logger(__name__)
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class DemoConfig:
+    """Sizes of the demo run; the defaults fit the 30-minute budget on 2 cores."""
+
+    out: str = "runs/demo"  # everything goes under here
+    size: str = "small"  # simulated suite size (record-sim --size)
+    workers: int = 2  # processes for record / convert / cache / eval
+    train_steps: int = 3000  # Any2Policy optimiser steps
+    batch_size: int = 64  # training batch
+    control_steps: int = 3000  # steps for each control MLP
+    episodes: int = 5  # test episodes per task x pairing for Any2Policy
+    control_episodes: int = 5  # test episodes per task for each control (on text:image)
+    pairs: str = "all"  # pairings evaluated
+    seed: int = 0  # one seed for recording, training and evaluation
+    eval_seed: int = 10_000  # first test seed (episode i uses eval_seed + i)
+
+
+@dataclass
+class Stage:
+    name: str  # short stage name (also the marker file name)
+    describe: str  # one line shown in the progress report
+    run: Callable[[], None]  # does the work; raises on failure
+    outputs: list[Path] = field(default_factory=list)  # must exist for a finished stage to be skipped
+
+
+def _cli(*args: str) -> None:
+    """Run `any2policy ARGS` in a fresh process (own GL contexts, memory returned after each stage)."""
+    cmd = [sys.executable, "-m", "any2policy.cli", *args]
+    log.info("$ any2policy %s", " ".join(shlex.quote(a) for a in args))
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
+    rc = subprocess.run(cmd, env=env).returncode
+    if rc != 0:
+        raise Any2PolicyError(f"stage command failed (exit {rc}): any2policy {' '.join(args)}")
+
+
+def build_stages(cfg: DemoConfig) -> list[Stage]:
+    out = Path(cfg.out)
+    rec, ds, run, ev, ctl = out / "recordings", out / "dataset", out / "run", out / "eval", out / "controls"
+    recipe = REPO / "datasets" / "metaworld-any" / "recipe.yaml"
+    w = str(cfg.workers)
+
+    def train_controls() -> None:
+        from any2policy.eval.controls import ControlConfig, train_control
+
+        for kind in ("blind", "instruction-blind"):
+            if not (ctl / kind / "control.json").exists():
+                train_control(ds, ctl / kind, ControlConfig(kind=kind, steps=cfg.control_steps, seed=cfg.seed))
+
+    def evaluate() -> None:
+        common = ["--suite", "metaworld-any", "--dataset", str(ds), "--workers", w, "--out", str(ev),
+                  "--seed", str(cfg.eval_seed), "--no-report"]
+        for kind in ("blind", "instruction-blind"):
+            _cli("eval", "--policy", str(ctl / kind), "--pairs", "text:image", "--episodes",
+                 str(cfg.control_episodes), *common)
+        _cli("eval", "--policy", str(run), "--pairs", cfg.pairs, "--episodes", str(cfg.episodes),
+             "--label", "any2policy", *common[:-1])
+
+    return [
+        Stage("record", f"record the {cfg.size} simulated suite (ROS 2 MCAP, scripted teleop)",
+              lambda: _cli("record-sim", "--suite", "metaworld-any", "--size", cfg.size, "--out", str(rec),
+                           "--workers", w, "--seed", str(cfg.seed)), [rec]),
+        Stage("convert", "convert the recordings into a LeRobot v3 dataset + instruction assets",
+              lambda: _cli("convert", str(rec), "--out", str(ds), "--recipe", str(recipe), "--workers", w,
+                           "--resume"), [ds / "meta" / "info.json"]),
+        Stage("cache", "encode every frame and instruction asset with the frozen builtin encoders",
+              lambda: _cli("cache", str(ds), "--encoders", "builtin", "--workers", w), [ds / "cache"]),
+        Stage("train", "train Any2Policy on all modalities (behaviour cloning)",
+              lambda: _cli("train", "--dataset", str(ds), "--out", str(run), "--steps", str(cfg.train_steps),
+                           "--batch-size", str(cfg.batch_size), "--preset", "sim", "--resume"), [run]),
+        Stage("controls", "train the blind (state) and instruction-blind (image + state) controls",
+              train_controls, [ctl / "blind" / "control.json", ctl / "instruction-blind" / "control.json"]),
+        Stage("eval", "evaluate every instruction x observation pairing in MuJoCo (+ controls)", evaluate,
+              [ev / "episodes.jsonl"]),
+    ]
+
+
+def _fmt_s(s: float) -> str:
+    return f"{int(s // 60)}m{int(s % 60):02d}s"
+
+
+def run_demo(cfg: DemoConfig) -> int:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    marks = out / "stages"
+    atomic_write_json(out / "demo_config.json", asdict(cfg))
+    stages = build_stages(cfg)
+    t_all = time.perf_counter()
+    for i, st in enumerate(stages, 1):
+        mark = marks / f"{st.name}.json"
+        head = f"[{i}/{len(stages)}] {st.name:<8} {st.describe}"
+        if mark.exists() and all(p.exists() for p in st.outputs):
+            prev = json.loads(mark.read_text())
+            print(f"{head}: done earlier ({_fmt_s(prev['seconds'])}), skipped", flush=True)
+            continue
+        print(f"{head} ...", flush=True)
+        t0 = time.perf_counter()
+        st.run()
+        dt = time.perf_counter() - t0
+        atomic_write_json(mark, {"stage": st.name, "seconds": round(dt, 1), "finished": time.time()})
+        print(f"{head}: done in {_fmt_s(dt)} (total {_fmt_s(time.perf_counter() - t_all)})", flush=True)
+    return _final_report(cfg, time.perf_counter() - t_all)
+
+
+def _final_report(cfg: DemoConfig, seconds: float) -> int:
+    from any2policy.eval.records import read_records
+    from any2policy.eval.report import render_markdown, summary_lines, write_report
+
+    out = Path(cfg.out)
+    ev = out / "eval"
+    records = read_records([ev / "episodes.jsonl"])
+    paths = write_report(records, ev, title="any2policy demo: evaluation of the small simulated suite")
+    md = render_markdown(records)
+    table1 = md.split("### Table 4")[0].split("### Table 1", 1)[-1]
+    print("\nTable 1 layout (success % [95 % Wilson CI] (margin over the controls)):\n### Table 1" + table1)
+    print("\n".join(summary_lines(records)))
+    print("\nWhere things are:")
+    for label, p in [("dataset (LeRobot v3)", out / "dataset"), ("dataset card", out / "dataset" / "README.md"),
+                     ("training run", out / "run"), ("model card", out / "run" / "README.md"),
+                     ("checkpoints", out / "run" / "checkpoints"), ("exported policy", out / "run" / "pretrained_model"),
+                     ("per-episode log", ev / "episodes.jsonl"), *[(k, v) for k, v in paths.items()],
+                     ("rollout videos", ev / "videos")]:
+        print(f"  {label:<34} {p}{'' if Path(p).exists() else '   (missing)'}")
+    print(f"\ndemo finished in {_fmt_s(seconds)} (this invocation; finished stages were skipped)")
+    return 0
+
+
+def add_arguments(p) -> None:
+    d = DemoConfig()
+    p.add_argument("--out", default=d.out, help="output folder (default: %(default)s)")
+    p.add_argument("--size", default=d.size, help="simulated suite size: tiny | small | paper (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default: %(default)s)")
+    p.add_argument("--train-steps", type=int, default=d.train_steps, help="Any2Policy steps (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="training batch (default: %(default)s)")
+    p.add_argument("--control-steps", type=int, default=d.control_steps, help="steps per control (default: %(default)s)")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="test episodes per task x pairing (default: %(default)s)")
+    p.add_argument("--control-episodes", type=int, default=d.control_episodes,
+                   help="test episodes per task for each control (default: %(default)s)")
+    p.add_argument("--pairs", default=d.pairs, help="pairings to evaluate (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed for recording and training (default: %(default)s)")
+
+
+def run(args) -> int:
+    cfg = DemoConfig(out=args.out, size=args.size, workers=args.workers, train_steps=args.train_steps,
+                     batch_size=args.batch_size, control_steps=args.control_steps, episodes=args.episodes,
+                     control_episodes=args.control_episodes, pairs=args.pairs, seed=args.seed)
+    if cfg.workers < 1 or cfg.train_steps < 1 or cfg.episodes < 1:
+        raise ConfigError("--workers, --train-steps and --episodes must be >= 1")
+    return run_demo(cfg)
+
+
+COMMANDS = {"demo": (add_arguments, run)}

@@ -1,0 +1,53 @@
+"""`any2policy eval`: roll a policy out per pairing, log every episode, write the report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from any2policy.eval.harness import EvalConfig, evaluate
+from any2policy.eval.pairings import parse_pairings
+
+
+def add_arguments(p) -> None:
+    d = EvalConfig(policy="", out="")
+    p.add_argument("--policy", required=True,
+                   help="a training run folder, a LeRobot pretrained_model folder, a control folder, "
+                        "or `expert` / `random`")
+    p.add_argument("--out", required=True, help="output folder (episodes.jsonl, results.md/.csv, plots, videos)")
+    p.add_argument("--suite", default=d.suite, help="simulated suite (default: %(default)s)")
+    p.add_argument("--tasks", default="", help="comma-separated task names (default: the dataset's tasks)")
+    p.add_argument("--size", default=d.size, help="suite size for the task list when no dataset names it")
+    p.add_argument("--pairs", default="text:image",
+                   help="all | table1 | table4 | comma-separated INSTRUCTIONS:OBSERVATIONS, e.g. "
+                        "text:image,audio:pointcloud,text+audio:image+video (default: %(default)s)")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="test episodes per task x pairing (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="episode i uses test seed SEED + i (default: %(default)s)")
+    p.add_argument("--max-steps", type=int, default=d.max_steps, help="step limit per episode (0 = the suite's)")
+    p.add_argument("--videos", type=int, default=d.videos_per_pairing, help="rollout mp4s per pairing (default: %(default)s)")
+    p.add_argument("--dataset", default="", help="dataset root with the instruction assets (default: the run's)")
+    p.add_argument("--label", default="", help="policy label in the log and report (default: from the policy)")
+    p.add_argument("--device", default=d.device, help="torch device (default: %(default)s)")
+    p.add_argument("--no-report", action="store_true", help="only append to episodes.jsonl (several policies, one report)")
+
+
+def run(args) -> int:
+    from any2policy.eval.records import read_records
+    from any2policy.eval.report import summary_lines, write_report
+
+    cfg = EvalConfig(policy=args.policy, out=args.out, suite=args.suite,
+                     tasks=[t.strip() for t in args.tasks.split(",") if t.strip()], size=args.size,
+                     pairings=[p.name for p in parse_pairings(args.pairs)], episodes=args.episodes, seed=args.seed,
+                     workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
+                     dataset=args.dataset, label=args.label, device=args.device)
+    mine = evaluate(cfg)
+    for line in summary_lines(mine):
+        print(line)
+    if not args.no_report:
+        records = read_records([Path(cfg.out) / "episodes.jsonl"])  # every policy in this folder, with controls
+        paths = write_report(records, Path(cfg.out))
+        print("report:", ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+COMMANDS = {"eval": (add_arguments, run)}

@@ -1,0 +1,161 @@
+"""Evaluate one policy over tasks x pairings x test seeds, in worker processes, into a JSONL log.
+
+    any2policy eval --policy RUN --suite metaworld-any --pairs all --episodes 10 --workers 2 --out DIR
+
+Episode `i` of every task uses seed `seed + i` for every pairing, so pairings are compared on the same
+unseen initial states (a paired design: differences between pairings are not placement luck). The
+environment draws its object/goal placement from the task's *test* split (`any2policy.envs`), disjoint
+from the positions recorded for training. Finished episodes are appended to `episodes.jsonl` one by
+one; a rerun of the same command skips them, so a killed evaluation resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from any2policy.common.errors import ConfigError
+from any2policy.common.io import atomic_write_json
+from any2policy.common.log import get_logger, progress
+from any2policy.eval.pairings import Pairing
+from any2policy.eval.records import EpisodeRecord, append_record, done_keys, read_records
+
+log = get_logger(__name__)
+
+
+@dataclass
+class EvalConfig:
+    """Everything that decides which episodes run and how; saved as `DIR/eval_config.json`."""
+
+    policy: str  # "expert" | "random" | a training run folder | a LeRobot `pretrained_model` folder
+    out: str  # output folder (episodes.jsonl, results.*, plots, videos)
+    suite: str = "metaworld-any"  # simulated suite name (any2policy.envs)
+    tasks: list[str] = field(default_factory=list)  # task names; [] = the dataset's tasks (or the suite size's)
+    size: str = "small"  # suite size used when neither --tasks nor a dataset names the tasks
+    pairings: list[str] = field(default_factory=lambda: ["text:image"])  # Pairing names
+    episodes: int = 10  # test episodes per task x pairing (paper: 10 trials)
+    seed: int = 0  # episode i uses seed + i (test-split placement)
+    workers: int = 1  # worker processes (each owns its envs and its copy of the policy)
+    max_steps: int = 0  # control steps before an episode counts as failed (0 = the suite's horizon)
+    videos_per_pairing: int = 2  # rollout mp4s kept per pairing (the first episodes of the first task)
+    dataset: str = ""  # dataset root for instruction assets + recipe ("" = the one the run trained on)
+    label: str = ""  # policy label in the log/report ("" = derived from the policy)
+    device: str = "cpu"  # torch device for learned policies
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str  # suite task
+    pairing: str  # Pairing.name
+    seed: int  # env seed
+    video: str  # relative mp4 path to write, "" = none
+
+
+# ------------------------------------------------------------------------------------------------
+# worker side: one policy, one instruction source, one observation builder per process
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg_dict: dict) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from any2policy.common.mujoco_setup import setup_mujoco
+
+    setup_mujoco()
+    import torch
+
+    torch.set_num_threads(1)  # the workers are the parallelism; one BLAS thread each
+    from any2policy.eval.loading import build_context
+
+    _WORKER.clear()
+    _WORKER.update(build_context(EvalConfig(**cfg_dict)))
+
+
+def _run_job(job: Job) -> EpisodeRecord:
+    from any2policy.eval.rollout import run_episode, write_video
+
+    ctx = _WORKER
+    cfg: EvalConfig = ctx["cfg"]
+    pairing = Pairing.parse(job.pairing)
+    env = ctx["make_env"](job.task, job.seed)
+    try:
+        instruction, used = ctx["instructions"](job.task, pairing, job.seed)
+        out = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], job.seed,
+                          ctx["max_steps"], record_video=bool(job.video))
+    finally:
+        if hasattr(env, "close"):
+            env.close()
+    if job.video and out.frames:
+        write_video(Path(cfg.out) / job.video, out.frames, fps=ctx["fps"])
+    return EpisodeRecord(policy=ctx["label"], task=job.task, family=ctx["family_of"](job.task),
+                         pairing=job.pairing, seed=job.seed, success=out.success, steps=out.steps, ret=out.ret,
+                         wall_s=round(out.wall_s, 3), video=job.video if out.frames else "", extra=used)
+
+
+# ------------------------------------------------------------------------------------------------
+# driver side
+
+def plan_jobs(cfg: EvalConfig, tasks: list[str], label: str) -> list[Job]:
+    """Every (task, pairing, seed); the first episodes of the first task of each pairing keep a video."""
+    jobs = []
+    for p in cfg.pairings:
+        for ti, task in enumerate(tasks):
+            for i in range(cfg.episodes):
+                video = ""
+                if ti == 0 and i < cfg.videos_per_pairing:
+                    video = f"videos/{label}/{p.replace(':', '__')}/{task}_seed{cfg.seed + i}.mp4"
+                jobs.append(Job(task, p, cfg.seed + i, video))
+    return jobs
+
+
+def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
+    """Run every missing episode of `cfg` and return all records of this policy label in `cfg.out`."""
+    from any2policy.eval.loading import resolve_label, resolve_tasks
+
+    for p in cfg.pairings:
+        Pairing.parse(p)  # fail on a bad name before any worker starts
+    if cfg.episodes < 1 or cfg.workers < 1:
+        raise ConfigError(f"--episodes and --workers must be >= 1 (got {cfg.episodes}, {cfg.workers})")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    label = cfg.label or resolve_label(cfg.policy)
+    cfg.label = label
+    tasks = resolve_tasks(cfg)
+    cfg.tasks = tasks
+    atomic_write_json(out / f"eval_config_{label}.json", asdict(cfg))
+    log_path = out / "episodes.jsonl"
+    done = done_keys(log_path)
+    todo = [j for j in plan_jobs(cfg, tasks, label) if (label, j.task, j.pairing, j.seed) not in done]
+    total = len(tasks) * len(cfg.pairings) * cfg.episodes
+    if len(todo) < total:
+        log.info("%s: %d of %d episodes already in %s, running the other %d", label, total - len(todo), total,
+                 log_path, len(todo))
+    log.info("evaluating %s on %d tasks x %d pairings x %d episodes with %d worker(s)", label, len(tasks),
+             len(cfg.pairings), cfg.episodes, cfg.workers)
+    bar = progress(total=len(todo), desc=f"eval {label}", unit="ep")
+    wins = 0
+
+    def record(rec: EpisodeRecord) -> None:
+        nonlocal wins
+        append_record(log_path, rec)
+        wins += rec.success
+        bar.update(1)
+        bar.set_postfix(success=f"{wins}/{bar.n}")
+
+    cfg_dict = asdict(cfg)
+    if cfg.workers == 1:
+        _init_worker(cfg_dict)
+        for job in todo:
+            record(_run_job(job))
+    else:
+        # spawn, not fork: every worker gets a fresh GL context and its own torch/mujoco state.
+        with cf.ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                    initargs=(cfg_dict,)) as pool:
+            for fut in cf.as_completed([pool.submit(_run_job, j) for j in todo]):
+                record(fut.result())
+    bar.close()
+    return [r for r in read_records([log_path]) if r.policy == label]

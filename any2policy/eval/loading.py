@@ -1,0 +1,184 @@
+"""Resolve what an evaluation needs: the policy, its dataset (instruction assets + recipe), the tasks,
+the environment factory and the observation builder. One place, used by every worker process.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from any2policy.common.errors import ConfigError, MissingCheckpoint
+from any2policy.eval.pairings import Pairing
+
+# Where a policy run records the dataset it was trained on (first key found wins).
+_RUN_DATASET_KEYS = ("dataset", "dataset_root", "data.dataset", "data.root")
+
+
+def _run_config(path: Path) -> dict:
+    import yaml
+
+    for name in ("config.yaml", "config.json"):
+        if (path / name).exists():
+            return yaml.safe_load((path / name).read_text()) or {}
+    return {}
+
+
+def policy_kind(spec: str) -> str:
+    """`expert` | `random` | `control` | `lerobot` | `any2policy` for a --policy value."""
+    if spec in ("expert", "random"):
+        return spec
+    path = Path(spec)
+    if not path.exists():
+        raise MissingCheckpoint(f"--policy {spec}: no such folder (and not `expert` / `random`)")
+    if (path / "control.json").exists():
+        return "control"
+    from any2policy.eval.lerobot_policy import is_lerobot_checkpoint
+
+    if is_lerobot_checkpoint(path):
+        return "lerobot"
+    return "any2policy"
+
+
+def resolve_label(spec: str) -> str:
+    kind = policy_kind(spec)
+    if kind == "control":
+        return json.loads((Path(spec) / "control.json").read_text())["kind"]
+    if kind == "lerobot":
+        from any2policy.eval.lerobot_policy import find_pretrained
+
+        return "lerobot-" + json.loads((find_pretrained(spec) / "config.json").read_text())["type"]
+    return kind if kind != "any2policy" else Path(spec).name
+
+
+def resolve_dataset(cfg) -> Path | None:
+    """The dataset root: --dataset, else the one the policy was trained on, else None."""
+    if cfg.dataset:
+        root = Path(cfg.dataset)
+    else:
+        root = None
+        kind = policy_kind(cfg.policy)
+        if kind == "control":
+            root = Path(json.loads((Path(cfg.policy) / "control.json").read_text())["dataset"])
+        elif kind == "any2policy":
+            conf = _run_config(Path(cfg.policy))
+            for key in _RUN_DATASET_KEYS:
+                node: Any = conf
+                for part in key.split("."):
+                    node = node.get(part) if isinstance(node, dict) else None
+                if isinstance(node, str):
+                    root = Path(node)
+                    break
+        if root is None:
+            return None
+    if not (root / "meta" / "info.json").exists():
+        raise ConfigError(f"--dataset {root}: not a converted dataset (no meta/info.json)")
+    return root
+
+
+def dataset_tasks(root: Path) -> dict[str, int]:
+    """Task name -> task_index from the dataset's `meta/any2policy/instructions.json`."""
+    path = root / "meta" / "any2policy" / "instructions.json"
+    if not path.exists():
+        raise ConfigError(f"{root}: no meta/any2policy/instructions.json (convert with instruction assets)")
+    data = json.loads(path.read_text())
+    items = data.items() if isinstance(data, dict) else enumerate(data)
+    return {entry["name"]: int(idx) for idx, entry in items}
+
+
+def resolve_tasks(cfg) -> list[str]:
+    from any2policy.envs import get_task, suite_tasks
+
+    if cfg.tasks:
+        names = list(cfg.tasks)
+    else:
+        root = resolve_dataset(cfg)
+        names = sorted(dataset_tasks(root)) if root is not None else list(suite_tasks(cfg.size))
+    for n in names:
+        get_task(n)  # one clear error for an unknown name
+    return names
+
+
+class InstructionProvider:
+    """The held-out instruction of a task for one episode: a paraphrase, a voice, a goal image, a demo.
+
+    With a dataset, assets come from its test split (`InstructionAssets(root).for_task(i, split="test")`);
+    which one of several is used is drawn from the episode seed, so every pairing of the same seed gets
+    the same paraphrase / voice. Without a dataset (the scripted expert, a random policy) only text and
+    speech exist: the task's held-out paraphrase from tasks.yaml, spoken by espeak-ng.
+    """
+
+    KEYS = {"text": "texts", "audio": "audio", "image_goal": "goal_images", "video_demo": "demo_videos"}
+
+    def __init__(self, dataset: Path | None):
+        self.dataset = dataset
+        self._assets = None
+        self._index: dict[str, int] = {}
+        self._cache: dict[int, dict] = {}
+        if dataset is not None:
+            from any2policy.data.instructions import InstructionAssets
+
+            self._assets = InstructionAssets(dataset)
+            self._index = dataset_tasks(dataset)
+
+    def _for_task(self, task: str) -> dict[str, list]:
+        if self._assets is not None:
+            if task not in self._index:
+                raise ConfigError(f"task {task!r} is not in dataset {self.dataset} "
+                                  f"(it has {', '.join(sorted(self._index))})")
+            i = self._index[task]
+            if i not in self._cache:
+                self._cache[i] = self._assets.for_task(i, split="test")
+            return self._cache[i]
+        from any2policy.data.tts import speak
+        from any2policy.envs.tasks import load_task_texts
+
+        texts, voices = load_task_texts()
+        if task not in texts:
+            raise ConfigError(f"task {task!r} has no paraphrases in tasks.yaml")
+        held = texts[task].for_split("test")
+        return {"texts": held, "audio": [speak(held[0], voices[-1])]}
+
+    def __call__(self, task: str, pairing: Pairing, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
+        """({modality: raw asset}, {modality: which asset index}) for this episode."""
+        from any2policy.envs.positions import stable_hash
+
+        assets = self._for_task(task)
+        rng = np.random.default_rng([stable_hash(task), int(seed)])
+        out, used = {}, {}
+        for m in pairing.instructions:
+            pool = assets.get(self.KEYS[m]) or []
+            if len(pool) == 0:
+                raise ConfigError(f"task {task!r} has no held-out {m} instruction "
+                                  f"({'dataset ' + str(self.dataset) if self.dataset else 'no dataset given'})")
+            k = int(rng.integers(len(pool)))
+            out[m] = pool[k]
+            used[m] = k
+        if "text" in out:
+            used["text_value"] = out["text"]
+        return out, used
+
+
+def load_policy(cfg) -> Any:
+    kind = policy_kind(cfg.policy)
+    if kind == "expert":
+        from any2policy.eval.policies import ExpertPolicy
+
+        return ExpertPolicy(cfg.label or "expert")
+    if kind == "random":
+        from any2policy.eval.policies import RandomPolicy
+
+        return RandomPolicy(name=cfg.label or "random")
+    if kind == "control":
+        from any2policy.eval.controls import ControlPolicy
+
+        return ControlPolicy(cfg.policy, name=cfg.label or None)
+    if kind == "lerobot":
+        from any2policy.eval.lerobot_policy import LeRobotPolicy
+
+        return LeRobotPolicy(cfg.policy, name=cfg.label or None, device=cfg.device)
+    from any2policy.eval.agent_policy import Any2PolicyPolicy
+
+    return Any2PolicyPolicy(cfg.policy, name=cfg.label or None, device=cfg.device)

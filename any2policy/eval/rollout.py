@@ -1,0 +1,108 @@
+"""One evaluation episode: env observation -> policy observation -> action, until success or timeout.
+
+The policy observation is built by :class:`ObservationBuilder` with the dataset's own functions
+(`any2policy.data.pointcloud.depth_to_points` with the recipe's point-cloud settings; images as the
+recorder wrote them), so a policy sees at test time exactly what the converter gave it in training.
+Only the modalities of the pairing are passed; `state` always is (the robot's proprioception).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from any2policy.eval.pairings import Pairing
+from any2policy.eval.policies import Policy
+
+
+@dataclass
+class ObservationBuilder:
+    """Turns a simulator observation into the raw policy observation of contract §6.
+
+    `image` / `video` come from the scene camera (a video policy keeps its own window of past frames,
+    contract §6); `pointcloud` is the scene depth unprojected with the recipe's `PointCloudConfig`.
+    """
+
+    camera: str = "scene"  # camera whose RGB is the `image` modality (recipe: observation.images.<camera>)
+    pointcloud_cfg: Any = None  # any2policy.data.pointcloud.PointCloudConfig from the recipe (None = defaults)
+
+    def __call__(self, env_obs, pairing: Pairing) -> dict[str, Any]:
+        obs: dict[str, Any] = {"state": np.asarray(env_obs.state, dtype=np.float32)}
+        rgb = env_obs.images[self.camera]
+        if "image" in pairing.observations or "video" in pairing.observations:
+            obs["image"] = rgb
+        # Every camera, under its dataset feature name, for policies trained on several (LeRobot ACT).
+        obs["images"] = {f"observation.images.{cam}": img for cam, img in env_obs.images.items()}
+        if "pointcloud" in pairing.observations:
+            from any2policy.data.pointcloud import depth_to_points
+
+            points, mask = depth_to_points(env_obs.depth, env_obs.K, rgb, self.pointcloud_cfg)
+            obs["pointcloud"], obs["pointcloud_mask"] = points, mask
+        obs["modalities"] = pairing.observations
+        return obs
+
+
+@dataclass
+class EpisodeOutcome:
+    success: bool  # success flag raised at some step
+    steps: int  # control steps taken
+    ret: float  # summed reward
+    wall_s: float  # seconds
+    frames: list[np.ndarray] = field(default_factory=list)  # scene RGB per step when recording a video
+    first_observation: dict[str, Any] | None = None  # the policy observation at t = 0 (for skew tests)
+
+
+def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairing, builder: ObservationBuilder,
+                seed: int, max_steps: int, record_video: bool = False, keep_first: bool = False) -> EpisodeOutcome:
+    """Roll `policy` out in `env` (already made for this seed) for at most `max_steps` control steps."""
+    t0 = time.perf_counter()
+    env_obs = env.reset()
+    if hasattr(policy, "seed"):
+        policy.seed(seed)
+    policy.reset(instruction)
+    success, ret, steps = False, 0.0, 0
+    frames: list[np.ndarray] = []
+    first = None
+    for steps in range(1, max_steps + 1):
+        obs = builder(env_obs, pairing)
+        if keep_first and first is None:
+            first = obs
+        if record_video:
+            frames.append(env_obs.images[builder.camera])
+        if hasattr(policy, "privileged"):
+            policy.privileged(env, env_obs)
+        action = np.asarray(policy.act(obs), dtype=np.float32)
+        env_obs, ok, done = env.step(action)
+        ret += float(getattr(env_obs, "reward", 0.0) or 0.0)
+        if ok:
+            success = True
+            break
+        if done:
+            break
+    if record_video:
+        frames.append(env_obs.images[builder.camera])
+    return EpisodeOutcome(success, steps, ret, time.perf_counter() - t0, frames, first)
+
+
+def write_video(path, frames: list[np.ndarray], fps: int = 20) -> None:
+    """An mp4 (h264, yuv420p) of uint8 [H, W, 3] frames, written atomically."""
+    import av
+
+    from any2policy.common.io import atomic_path
+
+    h, w = frames[0].shape[:2]
+    with atomic_path(path) as tmp:
+        with av.open(str(tmp), mode="w", format="mp4") as container:
+            stream = container.add_stream("libx264", rate=fps)
+            stream.width, stream.height = w + (w % 2), h + (h % 2)  # yuv420p needs even sizes
+            stream.pix_fmt = "yuv420p"
+            for f in frames:
+                if f.shape[0] != stream.height or f.shape[1] != stream.width:
+                    f = np.pad(f, ((0, stream.height - h), (0, stream.width - w), (0, 0)), mode="edge")
+                for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+                    container.mux(packet)
+            for packet in stream.encode():
+                container.mux(packet)
