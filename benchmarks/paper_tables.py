@@ -1,0 +1,234 @@
+"""The paper's tables on the simulated suite: Any2Policy vs modality-specific models (Table 1), vs the
+no-alignment ablation (Table 2), the alignment readings, LeRobot ACT on the same dataset, modality
+combinations (Table 4), and the controls that say what a success rate is worth.
+
+    .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, ~15 min
+    .venv/bin/python benchmarks/paper_tables.py --size small --out runs/paper_tables_small   # hours on 2 cores
+    .venv/bin/python benchmarks/paper_tables.py --size paper --out runs/paper_tables         # a day on 2 cores
+
+Every model is multi-task (one policy for every task of the suite), trained on the same converted
+dataset with the same steps, batch, optimiser preset and seed, and evaluated through the same harness
+on the same test seeds. Each trained model and each evaluation is a resumable stage (markers under
+OUT/stages): rerun the same command after an interruption. The result is OUT/paper_tables.md (+ .csv,
+plots), with the wall time of every run and a plain statement of where the numbers agree with the
+paper's three claims and where they do not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from any2policy.common.io import atomic_write_json, atomic_write_text  # noqa: E402
+from any2policy.demo import Stage, _cli  # noqa: E402
+from any2policy.eval.pairings import INSTRUCTIONS, OBSERVATIONS, Pairing, parse_pairings  # noqa: E402
+
+
+@dataclass
+class Size:
+    """One point on the cost knob."""
+
+    suite: str  # record-sim --size
+    steps: int  # optimiser steps of EVERY model (same for all: the paper fixes training steps)
+    episodes: int  # test episodes per task x pairing
+    control_steps: int  # steps of each control MLP
+    act_steps: int  # lerobot-train steps for ACT (same sample budget as ours at its batch size)
+
+
+SIZES = {
+    "tiny": Size("tiny", steps=300, episodes=2, control_steps=500, act_steps=300),
+    "small": Size("small", steps=3000, episodes=5, control_steps=3000, act_steps=3000),
+    "paper": Size("paper", steps=20000, episodes=10, control_steps=5000, act_steps=20000),
+}
+ALIGNMENTS = ("a", "b", "c")  # the readings of the paper's alignment sentence (docs/policy.md)
+BATCH = 64
+
+
+def _train(ds: Path, out: Path, steps: int, *extra: str) -> None:
+    _cli("train", "--dataset", str(ds), "--out", str(out), "--steps", str(steps), "--batch-size", str(BATCH),
+         "--preset", "sim", "--resume", *extra)
+
+
+def _lerobot_train(ds: Path, out: Path, policy: str, steps: int) -> None:
+    """LeRobot's own trainer on the same converted dataset (offline: no pretrained backbone)."""
+    repo_id = json.loads((ds / "meta" / "info.json").read_text()).get("repo_id", f"local/{ds.name}")
+    cmd = [str(Path(sys.executable).parent / "lerobot-train"), f"--dataset.repo_id={repo_id}",
+           f"--dataset.root={ds}", f"--policy.type={policy}", "--policy.device=cpu", "--policy.push_to_hub=false",
+           "--wandb.enable=false", f"--steps={steps}", f"--batch_size={BATCH if policy == 'act' else 32}",
+           f"--save_freq={steps}", f"--output_dir={out}", "--num_workers=0"]
+    if policy == "act":
+        cmd.append("--policy.pretrained_backbone_weights=null")
+    if out.exists() and not (out / "checkpoints").exists():
+        import shutil
+
+        shutil.rmtree(out)  # lerobot-train refuses an existing output dir without resume
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    print("$", " ".join(cmd), flush=True)
+    if subprocess.run(cmd, env=env).returncode != 0:
+        raise RuntimeError(f"lerobot-train --policy.type={policy} failed")
+
+
+def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[Stage], dict]:
+    from any2policy.demo import DemoConfig, build_stages as demo_stages
+
+    demo = DemoConfig(out=str(out), size=size.suite, workers=workers, train_steps=size.steps, batch_size=BATCH,
+                      control_steps=size.control_steps, seed=seed)
+    base = {s.name: s for s in demo_stages(demo)}
+    stages = [base["record"], base["convert"], base["cache"]]
+    ds, models, ev = out / "dataset", out / "models", out / "eval"
+    evals: dict[str, tuple[Path, str]] = {}  # label -> (policy folder, pairings)
+    single = [p.name for p in parse_pairings("table1")]
+
+    def add_train(label: str, folder: Path, fn, pairs: str) -> None:
+        stages.append(Stage(f"train-{label}", f"train {label}", fn, [folder]))
+        evals[label] = (folder, pairs)
+
+    add_train("any2policy", models / "any2policy", lambda: _train(ds, models / "any2policy", size.steps), "all")
+    for pname in single:
+        p = Pairing.parse(pname)
+        folder = models / f"specific-{pname.replace(':', '__')}"
+        add_train(f"modality-specific[{pname}]", folder,
+                  lambda f=folder, p=p: _train(ds, f, size.steps, "--instructions", ",".join(p.instructions),
+                                               "--observations", ",".join(p.observations)), pname)
+    for reading in ("none", *ALIGNMENTS):
+        cfg_path = out / "configs" / f"alignment-{reading}.yaml"
+        folder = models / f"alignment-{reading}"
+
+        def fn(cfg_path=cfg_path, folder=folder, reading=reading) -> None:
+            atomic_write_text(cfg_path, f"policy:\n  alignment: {reading}\n")
+            _train(ds, folder, size.steps, "--config", str(cfg_path))
+        add_train("no-alignment" if reading == "none" else f"alignment-{reading}", folder, fn,
+                  "table1" if reading == "none" else "text:image,audio:image,image_goal:image,video_demo:image")
+    add_train("lerobot-act", models / "lerobot-act",
+              lambda: _lerobot_train(ds, models / "lerobot-act", "act", size.act_steps), "text:image")
+    add_train("lerobot-diffusion", models / "lerobot-diffusion",
+              lambda: _lerobot_train(ds, models / "lerobot-diffusion", "diffusion", size.act_steps), "text:image")
+    stages.append(base["controls"])
+    for kind in ("blind", "instruction-blind"):
+        evals[kind] = (out / "controls" / kind, "text:image")
+
+    for label, (folder, pairs) in evals.items():
+        log_label = "modality-specific" if label.startswith("modality-specific") else label
+
+        def run_eval(folder=folder, pairs=pairs, log_label=log_label) -> None:
+            _cli("eval", "--policy", str(folder), "--pairs", pairs, "--episodes", str(size.episodes),
+                 "--workers", str(workers), "--out", str(ev), "--seed", "10000", "--dataset", str(ds),
+                 "--label", log_label, "--no-report")
+        stages.append(Stage(f"eval-{label}", f"evaluate {label} on {pairs}", run_eval, [ev / "episodes.jsonl"]))
+    return stages, evals
+
+
+def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, dict]:
+    """Run unfinished stages; a failing model (e.g. Diffusion not training) is reported, not fatal."""
+    marks, status = out / "stages", {}
+    for i, st in enumerate(stages, 1):
+        mark = marks / f"{st.name}.json"
+        if mark.exists() and all(p.exists() for p in st.outputs):
+            status[st.name] = json.loads(mark.read_text())
+            print(f"[{i}/{len(stages)}] {st.name}: done earlier ({status[st.name]['seconds']:.0f} s)", flush=True)
+            continue
+        print(f"[{i}/{len(stages)}] {st.describe} ...", flush=True)
+        t0 = time.perf_counter()
+        try:
+            st.run()
+            status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": True}
+            atomic_write_json(mark, status[st.name])
+        except Exception as e:  # noqa: BLE001  (a model that does not train is a result to report)
+            status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": False,
+                               "error": str(e).splitlines()[0] if str(e) else type(e).__name__}
+            print(f"    FAILED: {status[st.name]['error']}", flush=True)
+            if not keep_going and st.name in ("record", "convert", "cache", "train-any2policy"):
+                raise
+    return status
+
+
+def claims(records) -> str:
+    """Where the numbers agree with the paper's three claims, computed, not asserted."""
+    from any2policy.eval.report import summarise
+
+    cells = summarise(records)
+    lines = ["## The paper's three claims, checked on this run", ""]
+
+    def rate(pol, pairing, scope="all"):
+        c = cells.get((pol, pairing, scope))
+        return (c.rate, c.ci, c.n) if c else None
+
+    def compare(a: str, b: str, pairings: list[str], what: str, scope: str = "all") -> str:
+        wins = sep = n = 0
+        for p in pairings:
+            ra, rb = rate(a, p, scope), rate(b, p, scope)
+            if ra and rb:
+                n += 1
+                wins += ra[0] > rb[0]
+                sep += ra[1][0] > rb[1][1]  # a's CI entirely above b's
+        if not n:
+            return f"- {what}: not measured (a model did not train or was not evaluated)."
+        verdict = "agrees" if wins > n / 2 else "disagrees"
+        return (f"- {what}: {a} is higher on {wins}/{n} pairings ({sep} with non-overlapping 95 % CIs) "
+                f"-> {verdict} with the paper.")
+
+    single = [p.name for p in parse_pairings("table1")]
+    for scope in ("all", "multi-goal"):
+        lines.append(f"**Tasks: {scope}**")
+        lines.append(compare("any2policy", "no-alignment", single, "Claim 2 (embodied alignment helps)", scope))
+        lines.append(compare("any2policy", "modality-specific", single,
+                             "Claim 1 (multi-modal training beats modality-specific)", scope))
+        base = rate("any2policy", "text:image", scope)
+        combos = [p.name for p in parse_pairings("table4")]
+        if base:
+            better = [p for p in combos if (r := rate("any2policy", p, scope)) and r[0] > base[0]]
+            measured = [p for p in combos if rate("any2policy", p, scope)]
+            lines.append(f"- Claim 3 (more modalities at inference help): {len(better)}/{len(measured)} "
+                         f"combinations beat text -> image ({100 * base[0]:.0f} %) -> "
+                         f"{'agrees' if len(better) > len(measured) / 2 else 'disagrees'} with the paper.")
+        lines.append("")
+    lines.append("A disagreement is a finding about this suite and these frozen builtin encoders (geometry, "
+                 "no web-scale semantics), not a bug hidden by tuning.")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--size", choices=list(SIZES), default="tiny", help="cost knob (default: %(default)s)")
+    ap.add_argument("--out", default="", help="output folder (default: runs/paper_tables_<size>)")
+    ap.add_argument("--workers", type=int, default=2, help="processes per stage (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="recording/training seed (default: %(default)s)")
+    ap.add_argument("--keep-going", action="store_true", help="continue past a failing data stage")
+    args = ap.parse_args(argv)
+    from any2policy.common.log import setup_logging
+    from any2policy.eval.records import read_records
+    from any2policy.eval.report import CONTROLS, render_markdown, write_report
+
+    setup_logging(0)
+    size = SIZES[args.size]
+    out = Path(args.out or f"runs/paper_tables_{args.size}")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    stages, _ = build_stages(size, out, args.workers, args.seed)
+    status = run_stages(stages, out, args.keep_going)
+    records = read_records([out / "eval" / "episodes.jsonl"])
+    notes = "\n".join([f"Size `{args.size}`: suite `{size.suite}`, {size.steps} steps per model (batch {BATCH}, "
+                       f"preset sim, seed {args.seed}), {size.episodes} test episodes per task x pairing.", "",
+                       "| run | status | wall time (s) |", "|---|---|---|"]
+                      + [f"| {k} | {'ok' if v.get('ok', True) else 'FAILED: ' + v.get('error', '')} | "
+                         f"{v['seconds']:.0f} |" for k, v in status.items()])
+    paths = write_report(records, out / "eval", title=f"Paper tables ({args.size})", notes=notes)
+    md = render_markdown(records, title=f"Paper tables on metaworld-any ({args.size})", notes=notes)
+    atomic_write_text(out / "paper_tables.md", md + "\n" + claims(records))
+    print(claims(records))
+    print(f"wrote {out / 'paper_tables.md'} and {', '.join(map(str, paths.values()))} "
+          f"in {time.perf_counter() - t0:.0f} s; controls: {', '.join(CONTROLS)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
