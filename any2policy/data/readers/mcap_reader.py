@@ -1,0 +1,320 @@
+"""MCAP files of any profile: ``ros2msg``/CDR, ``ros1msg``/ros1, protobuf (Foxglove schemas) and JSON.
+
+An intact file is read through its summary and chunk indexes (``mcap.reader.make_reader``): ``streams()``
+costs a footer read plus the message indexes, and ``messages()`` decompresses one chunk at a time in
+log-time order (the library's index-driven merge). A file without a usable footer/summary (recording
+killed, copy cut short) is read linearly with ``StreamReader``, through a bounded reorder buffer
+(:mod:`.ordering`), yielding every message before the damage and then raising
+:class:`TruncatedRecording` with the last good log time.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+import zstandard
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from any2policy.common.errors import DataError, TruncatedRecording
+from any2policy.data.messages import UnknownMsg
+from any2policy.data.readers.base import Recording, StreamInfo
+from any2policy.data.readers.normalize import Normalizer, audio_namespace, canonical_type
+from any2policy.data.readers.ordering import ReorderBuffer, ReorderConfig
+
+log = logging.getLogger(__name__)
+
+MESSAGE_INDEX_OPCODE = int(Opcode.MESSAGE_INDEX)
+
+# What a damaged file raises while being read: the library's errors and those of its decompressors
+# (zstd raises ZstdError, lz4 RuntimeError, a cut record struct.error / EOF).
+_READ_ERRORS = (McapError, EOFError, ValueError, OSError, KeyError, IndexError, RuntimeError, struct.error,
+                zstandard.ZstdError)
+
+
+def _decoder_factories():
+    from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
+    from mcap_ros1.decoder import DecoderFactory as Ros1Factory
+    from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+    return [Ros2Factory(), Ros1Factory(), ProtobufFactory()]
+
+
+@dataclass
+class _Channel:
+    """What a pass needs per channel: its topic, type and decoder (None = unknown encoding)."""
+
+    topic: str
+    type_name: str
+    encoding: str
+    decode: Callable[[bytes], Any] | None
+
+
+def _message_index_times(blob: bytes) -> Iterator[tuple[int, np.ndarray]]:
+    """Parse the MessageIndex records after a chunk: opcode u8, length u64, channel u16, then a u32-prefixed
+    array of (log_time u64, offset u64). Yields (channel id, [n] log times)."""
+    pos = 0
+    while pos + 9 <= len(blob):
+        opcode, length = struct.unpack_from("<BQ", blob, pos)
+        body = pos + 9
+        if opcode == MESSAGE_INDEX_OPCODE and length >= 6:
+            channel_id, n_bytes = struct.unpack_from("<HI", blob, body)
+            pairs = np.frombuffer(blob, "<u8", count=n_bytes // 8, offset=body + 6).reshape(-1, 2)
+            if len(pairs):
+                yield channel_id, pairs[:, 0]
+        pos = body + length
+
+
+class McapRecording(Recording):
+    """One ``.mcap`` file. ``reorder`` bounds the buffer used when the file has no index."""
+
+    def __init__(self, path: str | Path, reorder: ReorderConfig | None = None):
+        super().__init__(path)
+        self.reorder = reorder or ReorderConfig()
+        self._summary = None
+        self._damaged: str | None = None  # why the summary could not be used
+        self._streams: list[StreamInfo] | None = None
+        self._metadata: dict | None = None
+        self._factories = None
+        self._probe()
+
+    # -- opening ---------------------------------------------------------------------------------
+    def _probe(self) -> None:
+        try:
+            with open(self.path, "rb") as f:
+                reader = make_reader(f)
+                self._header = reader.get_header()
+                self._summary = reader.get_summary()
+        except _READ_ERRORS as e:
+            # No footer (cut file) or a broken summary: fall back to a linear read.
+            self._damaged = f"{type(e).__name__}: {e}"
+            self._summary = None
+            try:
+                with open(self.path, "rb") as f:
+                    self._header = next(iter(StreamReader(f, skip_magic=False).records))
+            except _READ_ERRORS as e2:
+                raise DataError(f"not a readable MCAP file ({type(e2).__name__}: {e2})", file=str(self.path)) from None
+        # Without chunk indexes the library would sort the whole file in memory: read those linearly.
+        self._indexed = self._summary is not None and bool(self._summary.chunk_indexes)
+
+    @property
+    def damaged(self) -> str | None:
+        """Why the file's index could not be used (None for an intact file)."""
+        return self._damaged
+
+    @property
+    def profile(self) -> str:
+        return getattr(self._header, "profile", "")
+
+    def _channel(self, schema: Schema | None, channel: Channel) -> _Channel:
+        type_name = schema.name if schema is not None else ""
+        enc = channel.message_encoding
+        decode = None
+        if enc == "json":
+            decode = lambda data: json.loads(data)  # noqa: E731
+        elif schema is not None:
+            if self._factories is None:
+                self._factories = _decoder_factories()
+            for factory in self._factories:
+                try:
+                    decode = factory.decoder_for(enc, schema)
+                except Exception as e:  # a schema the decoder cannot parse: treat as undecodable
+                    log.debug("%s: %s: %s decoder failed on schema %s: %s", self.path, channel.topic,
+                              type(factory).__module__, type_name, e)
+                    decode = None
+                if decode is not None:
+                    break
+        return _Channel(channel.topic, type_name, enc, decode)
+
+    # -- streams ---------------------------------------------------------------------------------
+    def streams(self) -> list[StreamInfo]:
+        if self._streams is None:
+            self._streams = self._streams_from_summary() if self._indexed else self._streams_by_scan()
+        return self._streams
+
+    def _stream_info(self, schema, channel, count, start, end) -> StreamInfo:
+        ch = self._channel(schema, channel)
+        return StreamInfo(name=channel.topic, type_name=ch.type_name, encoding=ch.encoding, count=count,
+                          start_ns=start, end_ns=end,
+                          extra={"channel_id": channel.id, "schema_encoding": schema.encoding if schema else "",
+                                 "decodable": ch.decode is not None,
+                                 "known_type": Normalizer(str(self.path)).knows(ch.type_name)})
+
+    def _streams_from_summary(self) -> list[StreamInfo]:
+        s = self._summary
+        counts = s.statistics.channel_message_counts if s.statistics else {}
+        spans = self._channel_spans()
+        out = []
+        for cid, channel in sorted(s.channels.items()):
+            schema = s.schemas.get(channel.schema_id)
+            start, end = spans.get(cid, (None, None))
+            out.append(self._stream_info(schema, channel, int(counts.get(cid, 0)), start, end))
+        return out
+
+    def _channel_spans(self) -> dict[int, tuple[int, int]]:
+        """Exact first/last log time per channel from the message indexes (no chunk is decompressed)."""
+        spans: dict[int, tuple[int, int]] = {}
+        with open(self.path, "rb") as f:
+            for ci in self._summary.chunk_indexes:
+                if not ci.message_index_offsets:
+                    continue
+                f.seek(ci.chunk_start_offset + ci.chunk_length)
+                blob = f.read(ci.message_index_length)
+                for channel_id, times in _message_index_times(blob):
+                    lo, hi = int(times.min()), int(times.max())
+                    old = spans.get(channel_id)
+                    spans[channel_id] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
+        return spans
+
+    def _streams_by_scan(self) -> list[StreamInfo]:
+        """Count messages by a linear pass over the readable part (no decoding)."""
+        stats: dict[int, list] = {}
+        chans: dict[int, tuple] = {}
+        for kind, a, b in self._records():
+            if kind == "channel":
+                chans[b.id] = (a, b)
+            elif kind == "message":
+                st = stats.setdefault(b.channel_id, [0, None, None])
+                st[0] += 1
+                st[1] = b.log_time if st[1] is None else min(st[1], b.log_time)
+                st[2] = b.log_time if st[2] is None else max(st[2], b.log_time)
+        return [self._stream_info(schema, ch, *stats.get(cid, [0, None, None])) for cid, (schema, ch) in sorted(chans.items())]
+
+    def metadata(self) -> dict:
+        if self._metadata is None:
+            self._metadata = {}
+            if self._summary is not None:
+                with open(self.path, "rb") as f:
+                    for m in make_reader(f).iter_metadata():
+                        self._metadata[m.name] = dict(m.metadata)
+            else:
+                for kind, a, _ in self._records():
+                    if kind == "metadata":
+                        self._metadata[a.name] = dict(a.metadata)
+        return self._metadata
+
+    # -- linear reading (damaged or unindexed files) ---------------------------------------------
+    def _records(self) -> Iterator[tuple[str, Any, Any]]:
+        """Yield ("channel", schema, channel) | ("message", channel, message) | ("metadata", m, None)
+        | ("chunk_end", None, None) from a linear read; stops quietly at the first damaged record."""
+        schemas: dict[int, Schema] = {}
+        with open(self.path, "rb") as f:
+            reader = StreamReader(f, skip_magic=False, emit_chunks=True)
+            try:
+                for rec in reader.records:
+                    if isinstance(rec, Chunk):
+                        for inner in breakup_chunk(rec):
+                            yield from self._record(inner, schemas)
+                        yield "chunk_end", None, None
+                    else:
+                        yield from self._record(rec, schemas)
+            except _READ_ERRORS as e:
+                self._damaged = self._damaged or f"{type(e).__name__}: {e}"
+
+    @staticmethod
+    def _record(rec, schemas):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            yield "channel", schemas.get(rec.schema_id), rec
+        elif isinstance(rec, Message):
+            yield "message", rec.channel_id, rec
+        elif isinstance(rec, Metadata):
+            yield "metadata", rec, None
+
+    def _raw_linear(self, wanted: Callable[[str], bool]) -> Iterator[tuple[Any, Any, Message]]:
+        chans: dict[int, tuple] = {}
+        buf = ReorderBuffer(self.reorder, what=str(self.path))
+        for kind, a, b in self._records():
+            if kind == "channel":
+                chans[b.id] = (a, b)
+            elif kind == "message":
+                schema, ch = chans.get(a, (None, None))
+                if ch is None or not wanted(ch.topic):
+                    continue
+                buf.push(b.log_time, len(b.data), (schema, ch, b))
+                for _, item in buf.ready():
+                    yield item
+        for _, item in buf.drain():
+            yield item
+
+    # -- messages --------------------------------------------------------------------------------
+    def messages(self, streams: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
+        """Yield (topic, log_time_ns, message) in log-time order.
+
+        ``streams=None`` reads every topic and yields :class:`UnknownMsg` for messages whose encoding has
+        no decoder; naming such a topic explicitly raises a :class:`DataError` instead. Asking for an
+        AudioData topic also reads its namespace's AudioInfo (for the sample rate) without yielding it.
+        """
+        infos = self.streams()
+        requested = None if streams is None else set(streams)
+        known = {s.name for s in infos}
+        if requested is not None:
+            missing = requested - known
+            if missing:
+                raise DataError(f"no such topic(s): {', '.join(sorted(missing))} (topics: {', '.join(sorted(known))})",
+                                file=str(self.path))
+            for s in infos:
+                if s.name in requested and not s.extra.get("decodable"):
+                    raise DataError(f"cannot decode message encoding {s.encoding!r} with schema {s.type_name!r} "
+                                    f"(schema encoding {s.extra.get('schema_encoding')!r})", file=str(self.path),
+                                    topic=s.name)
+        companions = set()
+        if requested is not None:
+            audio_ns = {audio_namespace(s.name) for s in infos if s.name in requested
+                        and canonical_type(s.type_name).startswith("audio_common_msgs/AudioData")}
+            companions = {s.name for s in infos if canonical_type(s.type_name) == "audio_common_msgs/AudioInfo"
+                          and audio_namespace(s.name) in audio_ns} - requested
+        wanted = (lambda t: True) if requested is None else (lambda t: t in requested or t in companions)
+        norm = Normalizer(str(self.path))
+        chan_cache: dict[int, _Channel] = {}
+        last_t: int | None = None
+        if self._indexed:
+            raw = self._raw_indexed(None if requested is None else sorted(requested | companions))
+        else:
+            raw = self._raw_linear(wanted)
+        try:
+            for schema, channel, message in raw:
+                ch = chan_cache.get(channel.id)
+                if ch is None:
+                    ch = chan_cache[channel.id] = self._channel(schema, channel)
+                t = message.log_time
+                if ch.decode is None or not norm.knows(ch.type_name):
+                    # Unknown encoding (only reached when reading all topics) or a type without a mapping
+                    # (e.g. ouster_ros/PacketMsg): carried as UnknownMsg, not decoded at all.
+                    if ch.topic not in companions:
+                        last_t = t
+                        yield ch.topic, t, UnknownMsg(type_name=ch.type_name or ch.encoding)
+                    continue
+                try:
+                    obj = ch.decode(message.data)
+                except Exception as e:
+                    raise DataError(f"cannot decode {ch.type_name} ({ch.encoding}): {type(e).__name__}: {e}",
+                                    file=str(self.path), topic=ch.topic, t_ns=t) from None
+                for msg in norm.convert(ch.topic, ch.type_name, obj, t):
+                    if ch.topic in companions:
+                        continue
+                    last_t = t
+                    yield ch.topic, t, msg
+        except DataError:
+            raise
+        except _READ_ERRORS as e:  # a corrupt chunk inside an indexed file
+            self._damaged = self._damaged or f"{type(e).__name__}: {e}"
+        for topic, msg in norm.flush():
+            yield topic, last_t if last_t is not None else 0, msg
+        if self._damaged:
+            raise TruncatedRecording(f"recording is damaged ({self._damaged}); every message up to the last "
+                                     "good one was read", file=str(self.path), t_ns=last_t)
+
+    def _raw_indexed(self, topics: list[str] | None) -> Iterator[tuple[Any, Any, Message]]:
+        with open(self.path, "rb") as f:
+            yield from make_reader(f).iter_messages(topics=topics, log_time_order=True)

@@ -1,0 +1,80 @@
+"""Pick the reader for a path: MCAP file, ROS 1 bag, ROS 2 bag folder, or plain episode folder.
+
+Files are recognised by their magic bytes (extensions are only a hint), folders by what they hold:
+``metadata.yaml`` makes a ROS 2 bag, the layout of ``docs/formats.md`` a plain episode folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from any2policy.common.errors import DataError
+from any2policy.data.readers.base import Recording
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+ROSBAG1_MAGIC = b"#ROSBAG V2.0\n"
+
+
+def kind_of(path: Path) -> str | None:
+    """"mcap" | "rosbag1" | "rosbag2" | "folder" | None (not a recording)."""
+    path = Path(path)
+    if path.is_file():
+        with open(path, "rb") as f:
+            head = f.read(16)
+        if head.startswith(MCAP_MAGIC):
+            return "mcap"
+        if head.startswith(ROSBAG1_MAGIC):
+            return "rosbag1"
+        if path.suffix == ".db3" and (path.parent / "metadata.yaml").is_file():
+            return "rosbag2"
+        return None
+    if path.is_dir():
+        if (path / "metadata.yaml").is_file():
+            return "rosbag2"
+        from any2policy.data.readers.folder_reader import is_episode_folder
+
+        if is_episode_folder(path):
+            return "folder"
+    return None
+
+
+def open_recording(path: Path) -> Recording:
+    """Open `path` with the matching reader; a :class:`DataError` for anything that is no recording."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError("no such file or folder", file=str(path))
+    kind = kind_of(path)
+    if kind == "mcap":
+        from any2policy.data.readers.mcap_reader import McapRecording
+
+        return McapRecording(path)
+    if kind in ("rosbag1", "rosbag2"):
+        from any2policy.data.readers.rosbag_reader import RosbagRecording
+
+        return RosbagRecording(path.parent if path.suffix == ".db3" else path)
+    if kind == "folder":
+        from any2policy.data.readers.folder_reader import FolderRecording
+
+        return FolderRecording(path)
+    what = "file" if path.is_file() else "folder"
+    raise DataError(f"not a recording: this {what} is neither an MCAP file, a ROS 1 bag, a ROS 2 bag folder "
+                    "(metadata.yaml) nor an episode folder (docs/formats.md)", file=str(path))
+
+
+def discover_recordings(path: Path) -> list[Path]:
+    """Every recording at or under `path`, sorted: the path itself if it is one, else its descendants
+    (a ROS 2 bag folder or episode folder counts as one recording; its files are not searched)."""
+    path = Path(path)
+    if kind_of(path) is not None:
+        return [path]
+    if not path.is_dir():
+        raise DataError("no such file or folder" if not path.exists() else "not a recording", file=str(path))
+    found: list[Path] = []
+    for child in sorted(path.iterdir()):
+        if child.name.startswith("."):
+            continue
+        if kind_of(child) is not None:
+            found.append(child)
+        elif child.is_dir():
+            found.extend(discover_recordings(child))
+    return found

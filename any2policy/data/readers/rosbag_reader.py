@@ -1,0 +1,160 @@
+"""ROS 1 ``.bag`` files (uncompressed, bz2, lz4 chunks) and ROS 2 bag folders (sqlite3 or mcap storage).
+
+Both go through ``rosbags.highlevel.AnyReader``, which merges connections in log-time order from the
+bag's index and deserialises without a ROS install (ROS 1 messages are converted to ROS 2 field
+names). Connections that share a topic and type (e.g. ``/rosout`` from several publishers) form one
+stream. Spans come from the ROS 1 index; for ROS 2 bags, whose metadata has only per-topic counts,
+``streams()`` scans the raw message times once (no deserialisation).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+from any2policy.common.errors import DataError, TruncatedRecording
+from any2policy.data.messages import UnknownMsg
+from any2policy.data.readers.base import Recording, StreamInfo
+from any2policy.data.readers.normalize import Normalizer, audio_namespace, canonical_type
+from any2policy.data.writers.ros2_mcap import ros2_typestore
+
+log = logging.getLogger(__name__)
+
+
+class RosbagRecording(Recording):
+    """A ROS 1 bag file or a ROS 2 bag folder (the folder holding ``metadata.yaml``)."""
+
+    def __init__(self, path: str | Path):
+        super().__init__(path)
+        self._streams: list[StreamInfo] | None = None
+        self._reader = self._open()
+        self.is_ros1 = self.path.is_file()
+
+    def _open(self):
+        reader = self._any_reader([self.path])
+        if self.path.is_dir() and sum(c.msgcount for c in reader.connections) > 0 \
+                and next(iter(reader.messages()), None) is None:
+            # rosbags matches metadata.yaml connections to the storage's by QoS too; bags whose
+            # metadata.yaml QoS differs from the storage's (e.g. ros2/rosbag2's own test bags) then
+            # read as empty. The storage files themselves carry topics, types and messages: read those.
+            files = [self.path / f for f in self._relative_files()]
+            reader.close()
+            if not files:
+                raise DataError("bag folder lists no storage files in metadata.yaml", file=str(self.path))
+            log.debug("%s: reading storage files %s directly", self.path, [f.name for f in files])
+            reader = self._any_reader(files)
+        return reader
+
+    def _any_reader(self, paths):
+        from rosbags.highlevel import AnyReader
+
+        reader = AnyReader(paths, default_typestore=ros2_typestore())
+        try:
+            reader.open()
+        except Exception as e:  # rosbags raises several unrelated classes for a damaged bag
+            raise DataError(f"cannot open bag: {type(e).__name__}: {e}", file=str(self.path)) from None
+        return reader
+
+    def _relative_files(self) -> list[str]:
+        import yaml
+
+        info = yaml.safe_load((self.path / "metadata.yaml").read_text()) or {}
+        info = info.get("rosbag2_bagfile_information", {})
+        if info.get("compression_mode"):
+            raise DataError("compressed bag whose metadata.yaml does not match its storage; "
+                            "run `ros2 bag reindex` on it", file=str(self.path))
+        return list(info.get("relative_file_paths", []))
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+
+    def _groups(self) -> dict[tuple[str, str], list]:
+        groups: dict[tuple[str, str], list] = {}
+        for c in self._reader.connections:
+            groups.setdefault((c.topic, c.msgtype), []).append(c)
+        return groups
+
+    def streams(self) -> list[StreamInfo]:
+        if self._streams is not None:
+            return self._streams
+        spans = self._spans()
+        out = []
+        for (topic, msgtype), conns in sorted(self._groups().items()):
+            ext = conns[0].ext
+            encoding = "ros1" if self.is_ros1 else getattr(ext, "serialization_format", "cdr")
+            lo = [spans[id(c)][0] for c in conns if id(c) in spans]
+            hi = [spans[id(c)][1] for c in conns if id(c) in spans]
+            out.append(StreamInfo(name=topic, type_name=msgtype, encoding=encoding,
+                                  count=sum(int(c.msgcount) for c in conns),
+                                  start_ns=min(lo) if lo else None, end_ns=max(hi) if hi else None,
+                                  extra={"connections": len(conns), "decodable": True,
+                                         "known_type": Normalizer(str(self.path)).knows(msgtype)}))
+        self._streams = out
+        return out
+
+    def _spans(self) -> dict[int, tuple[int, int]]:
+        """id(connection) -> (first, last) log time."""
+        spans: dict[int, tuple[int, int]] = {}
+        inner = self._reader.readers[0]
+        indexes = getattr(inner, "indexes", None)
+        if indexes is not None:  # ROS 1: the bag index has every message time
+            by_key = {(c.topic, c.msgtype, c.ext.callerid if hasattr(c.ext, "callerid") else None): c
+                      for c in self._reader.connections}
+            for c in inner.connections:
+                idx = indexes.get(c.id) or []
+                outer = by_key.get((c.topic, c.msgtype, getattr(c.ext, "callerid", None)))
+                if idx and outer is not None:
+                    spans[id(outer)] = (min(i.time for i in idx), max(i.time for i in idx))
+            return spans
+        for conn, t, _ in self._reader.messages():
+            old = spans.get(id(conn))
+            spans[id(conn)] = (t, t) if old is None else (min(old[0], t), max(old[1], t))
+        return spans
+
+    def metadata(self) -> dict:
+        return {}
+
+    def messages(self, streams: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
+        """Yield (topic, log_time_ns, message) in log-time order; AudioData pulls in its AudioInfo topic."""
+        groups = self._groups()
+        topics = {t for t, _ in groups}
+        requested = None if streams is None else set(streams)
+        if requested is not None and requested - topics:
+            raise DataError(f"no such topic(s): {', '.join(sorted(requested - topics))} "
+                            f"(topics: {', '.join(sorted(topics))})", file=str(self.path))
+        companions: set[str] = set()
+        if requested is not None:
+            audio_ns = {audio_namespace(t) for (t, ty) in groups if t in requested
+                        and canonical_type(ty).startswith("audio_common_msgs/AudioData")}
+            companions = {t for (t, ty) in groups if canonical_type(ty) == "audio_common_msgs/AudioInfo"
+                          and audio_namespace(t) in audio_ns} - requested
+        conns = [c for (t, _), cs in groups.items() for c in cs
+                 if requested is None or t in requested or t in companions]
+        norm = Normalizer(str(self.path))
+        last_t = None
+        try:
+            for conn, t, raw in self._reader.messages(connections=conns):
+                if not norm.knows(conn.msgtype):
+                    if conn.topic not in companions:
+                        last_t = t
+                        yield conn.topic, t, UnknownMsg(type_name=conn.msgtype)
+                    continue
+                try:
+                    obj = self._reader.deserialize(raw, conn.msgtype)
+                except Exception as e:
+                    raise DataError(f"cannot deserialise {conn.msgtype}: {type(e).__name__}: {e}",
+                                    file=str(self.path), topic=conn.topic, t_ns=t) from None
+                for msg in norm.convert(conn.topic, conn.msgtype, obj, t):
+                    if conn.topic not in companions:
+                        last_t = t
+                        yield conn.topic, t, msg
+        except DataError:
+            raise
+        except Exception as e:  # a chunk that fails to decompress or parse mid-file
+            raise TruncatedRecording(f"bag is damaged after the last good message ({type(e).__name__}: {e})",
+                                     file=str(self.path), t_ns=last_t) from None
+        for topic, msg in norm.flush():
+            yield topic, last_t or 0, msg
