@@ -1,0 +1,52 @@
+"""Tiny LeRobot v3 datasets written through the real lerobot API, for the instruction and card tests.
+
+Frames carry their own identity (episode index and frame index painted as intensities) so a test can
+check that an asset really came from the designated episode and frame, through video compression.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+CAMERA = "observation.images.scene"
+H, W = 32, 48
+
+
+def frame_pixels(episode: int, frame: int) -> np.ndarray:
+    """``[H, W, 3]`` uint8: red = 40 * episode + 20, green = 8 * frame, blue a gradient (for h264)."""
+    img = np.zeros((H, W, 3), np.uint8)
+    img[..., 0] = 40 * episode + 20
+    img[..., 1] = min(8 * frame, 255)
+    img[..., 2] = np.linspace(0, 200, W, dtype=np.uint8)[None, :]
+    return img
+
+
+def identify(img: np.ndarray) -> tuple[int, int]:
+    """Invert :func:`frame_pixels` on a decoded frame: (episode, frame)."""
+    red, green = float(img[..., 0].mean()), float(img[..., 1].mean())
+    return round((red - 20) / 40), round(green / 8)
+
+
+def make_dataset(root: Path, episodes: list[tuple[str, int]], fps: int = 10) -> Path:
+    """Write a LeRobot dataset at `root`: one episode per (task text, number of frames)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        CAMERA: {"dtype": "video", "shape": (H, W, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["j1", "j2"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["j1", "j2"]},
+        "instruction.text": {"dtype": "string", "shape": (1,), "names": None},
+    }
+    ds = LeRobotDataset.create(f"local/{root.name}", fps, features, root=root, robot_type="sawyer",
+                               use_videos=True)
+    for e, (task, n) in enumerate(episodes):
+        for k in range(n):
+            ds.add_frame({CAMERA: frame_pixels(e, k),
+                          "observation.state": np.array([e, k], np.float32),
+                          "action": np.array([k, -k], np.float32),
+                          "instruction.text": task, "task": task})
+        ds.save_episode()
+    ds.finalize()
+    return root
