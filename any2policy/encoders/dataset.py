@@ -1,0 +1,202 @@
+"""`CachedBCDataset`: behaviour-cloning samples (docs/contracts.md §5) read from the feature cache.
+
+Per frame t of episode e it returns tensors that view the cache's memory maps (no copy for single
+frames; video windows and chunks are gathered):
+
+```
+obs.image [81, D_img]   obs.video [t, 81, D_img] + obs.video_mask [t]   (oldest first, current last;
+                                                                          frames before the episode start are zeros, mask False)
+obs.pointcloud [256, D_pc] + obs.pointcloud_mask [256]      obs.state [S]
+ins.text [1, D_txt]  ins.audio [1, D_aud]  ins.image_goal [81, D_img]  ins.video_demo [t_d, 81, D_img] + mask [t_d]
+ins.<m>_present bool                        False when the episode's task has no asset of that modality (zeros)
+prev_action [A] + prev_action_valid        (False at t = 0, zeros)
+action [A], or [H, A] with chunk_size H > 1; action_is_pad [H]   (past the episode end: last action repeated, pad True)
+task_index, episode_index, frame_index     int64 scalars
+```
+
+Instruction assets are drawn per sample from the task's assets of `instruction_split` (train:
+paraphrases / voices / goals / demos seen in training; test: the held-out ones), with a generator
+seeded by (seed, epoch, index), so a run is reproducible and `set_epoch` varies the draw.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from any2policy.common.errors import ConfigError
+from any2policy.common.log import get_logger
+from any2policy.encoders.assets import MODALITIES
+from any2policy.encoders.cache import POINTCLOUD, CacheIndex
+from any2policy.encoders.dataset_io import load_meta, read_columns
+
+log = get_logger(__name__)
+OBSERVATIONS = ("image", "video", "pointcloud", "state")
+
+
+@dataclass
+class SampleConfig:
+    camera: str | None = None  # image feature for obs.image / obs.video; None -> ...images.scene, else the first camera
+    observations: tuple[str, ...] = OBSERVATIONS  # obs.* keys to emit (those the dataset lacks are skipped)
+    instructions: tuple[str, ...] = MODALITIES  # ins.* keys to emit (those no task has are skipped)
+    video_frames: int = 4  # t: frames in obs.video, current one included
+    video_stride: int = 1  # frames between consecutive video frames
+    demo_frames: int = 8  # t_d: demo frames, sampled uniformly over the demo
+    chunk_size: int = 1  # H: future actions per target (1 = no chunking, action is [A])
+    split: str | None = "train"  # episodes of this split (meta/any2policy/episodes.json); None = all
+    instruction_split: str = "train"  # which instruction assets to draw: train | test (held out)
+    seed: int = 0  # instruction draw seed
+
+    def __post_init__(self):
+        self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
+        bad = [m for m in self.observations if m not in OBSERVATIONS] + [m for m in self.instructions if m not in MODALITIES]
+        if bad:
+            raise ConfigError(f"unknown modality {bad[0]!r} (observations: {OBSERVATIONS}, instructions: {MODALITIES})")
+        if self.video_frames < 1 or self.demo_frames < 1 or self.chunk_size < 1 or self.video_stride < 1:
+            raise ConfigError("video_frames, video_stride, demo_frames and chunk_size must be >= 1")
+
+
+def episode_splits(root: Path) -> dict[int, str]:
+    """episode_index -> split from meta/any2policy/episodes.json ({} when the dataset has none)."""
+    p = Path(root) / "meta" / "any2policy" / "episodes.json"
+    if not p.is_file():
+        return {}
+    data = json.loads(p.read_text())
+    rows = data.values() if isinstance(data, dict) else data
+    return {int(r["episode_index"]): str(r.get("split", "train")) for r in rows}
+
+
+def subsample_demo(tokens: np.ndarray, t_d: int) -> tuple[np.ndarray, np.ndarray]:
+    """A demo's per-frame tokens `[L, 81, D]` -> `[t_d, 81, D]` uniformly over time + mask `[t_d]`.
+
+    Shorter demos keep every frame and are zero-padded at the end (mask False). Shared by the cache
+    dataset and :class:`~any2policy.encoders.online.OnlineEncoder`, so training and evaluation agree.
+    """
+    n = len(tokens)
+    if n >= t_d:
+        idx = np.round(np.linspace(0, n - 1, t_d)).astype(int)
+        return tokens[idx], np.ones(t_d, bool)
+    out = np.zeros((t_d, *tokens.shape[1:]), tokens.dtype)
+    out[:n] = tokens
+    mask = np.zeros(t_d, bool)
+    mask[:n] = True
+    return out, mask
+
+
+class CachedBCDataset(torch.utils.data.Dataset):
+    """§5 samples over (LeRobot dataset at `dataset_root`, its :class:`CacheIndex` `cache`)."""
+
+    def __init__(self, dataset_root: str | Path, cache: CacheIndex, cfg: SampleConfig | None = None):
+        self.root, self.cfg = Path(dataset_root), cfg or SampleConfig()
+        self.cache = cache.check(self.root)  # refuse tokens of another dataset version
+        meta = load_meta(self.root)
+        self.fps = meta.fps
+        cams = cache.cameras
+        cam = self.cfg.camera or ("observation.images.scene" if "observation.images.scene" in cams else (cams[0] if cams else None))
+        if self.cfg.camera and self.cfg.camera not in cams:
+            raise ConfigError(f"camera {self.cfg.camera!r} is not in the cache (cached cameras: {', '.join(cams) or 'none'})")
+        self.camera = cam
+        have = {"image": cam is not None, "video": cam is not None, "pointcloud": cache.has_pointcloud,
+                "state": "observation.state" in meta.features}
+        self.observations = tuple(m for m in self.cfg.observations if have[m])
+        tasks = [int(t) for t in cache.manifest["tasks"]]
+        self.instructions = tuple(m for m in self.cfg.instructions if any(cache.items(t, m) for t in tasks))
+
+        splits = episode_splits(self.root)
+        eps = [int(r["episode_index"]) for r in meta.episodes]
+        if self.cfg.split is not None:
+            eps = [e for e in eps if splits.get(e, "train") == self.cfg.split]
+            if not eps:
+                raise ConfigError(f"{self.root}: no episodes in split {self.cfg.split!r}")
+        # Per-frame arrays in memory (small): state, action, task, episode/frame index.
+        cols = ["action", "task_index"] + (["observation.state"] if "observation.state" in meta.features else [])
+        per_ep = {e: read_columns(meta, e, cols) for e in eps}
+        self.episodes = eps
+        self.lengths = {e: len(per_ep[e]["action"]) for e in eps}
+        self.actions = {e: per_ep[e]["action"].astype(np.float32) for e in eps}
+        self.states = {e: per_ep[e]["observation.state"].astype(np.float32) for e in eps} if have["state"] else {}
+        self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
+        self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
+        self._choices = {(t, m): self._split_items(t, m) for t in set(self.task_of.values()) for m in self.instructions}
+        self.epoch = 0
+
+    def _split_items(self, task: int, modality: str) -> list[dict]:
+        items = self.cache.items(task, modality)
+        chosen = [i for i in items if i["split"] == self.cfg.instruction_split]
+        if items and not chosen:
+            log.warning("task %d has no %s assets in split %r; using all %d", task, modality,
+                        self.cfg.instruction_split, len(items))
+            return items
+        return chosen
+
+    def set_epoch(self, epoch: int) -> None:
+        """Vary the instruction draw per epoch (call from the training loop)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        ep, t = (int(x) for x in self.frames[index])
+        cfg, cache = self.cfg, self.cache
+        s: dict[str, torch.Tensor] = {}
+        if "image" in self.observations:
+            s["obs.image"] = torch.from_numpy(cache.obs(self.camera, ep)[t])
+        if "video" in self.observations:
+            s["obs.video"], s["obs.video_mask"] = self._video(cache.obs(self.camera, ep), t)
+        if "pointcloud" in self.observations:
+            s["obs.pointcloud"] = torch.from_numpy(cache.obs(POINTCLOUD, ep)[t])
+            s["obs.pointcloud_mask"] = torch.from_numpy(cache.obs_mask(ep)[t])
+        if "state" in self.observations:
+            s["obs.state"] = torch.from_numpy(self.states[ep][t])
+
+        task = self.task_of[ep]
+        rng = np.random.default_rng([cfg.seed, self.epoch, index])
+        for m in self.instructions:
+            s.update(self._instruction(task, m, rng))
+
+        acts = self.actions[ep]
+        s["prev_action"] = torch.from_numpy(acts[t - 1] if t > 0 else np.zeros_like(acts[0]))
+        s["prev_action_valid"] = torch.tensor(t > 0)
+        h = cfg.chunk_size
+        idx = np.arange(t, t + h)
+        s["action_is_pad"] = torch.from_numpy(idx >= len(acts))
+        chunk = acts[np.minimum(idx, len(acts) - 1)]
+        s["action"] = torch.from_numpy(chunk[0].copy() if h == 1 else chunk)
+        s["task_index"], s["episode_index"], s["frame_index"] = (torch.tensor(v, dtype=torch.int64) for v in (task, ep, t))
+        if cache.manifest["dtype"] != "float32":  # float16 storage: the policy always sees float32
+            s = {k: v.float() if v.dtype == torch.float16 else v for k, v in s.items()}
+        return s
+
+    def _video(self, tokens: np.ndarray, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        n, stride = self.cfg.video_frames, self.cfg.video_stride
+        idx = t - stride * np.arange(n - 1, -1, -1)  # oldest first, current last
+        valid = idx >= 0
+        if valid.all() and stride == 1:
+            return torch.from_numpy(tokens[idx[0]:t + 1]), torch.from_numpy(valid)
+        out = np.zeros((n, *tokens.shape[1:]), tokens.dtype)
+        out[valid] = tokens[idx[valid]]
+        return torch.from_numpy(out), torch.from_numpy(valid)
+
+    def _instruction(self, task: int, m: str, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        items = self._choices.get((task, m), [])
+        key = f"ins.{m}"
+        d = self.cache.dims["text" if m == "text" else "audio" if m == "audio" else "image"]
+        if not items:  # this task lacks the modality: fixed-shape zeros, flagged absent
+            shape = {"text": (1, d), "audio": (1, d), "image_goal": (81, d), "video_demo": (self.cfg.demo_frames, 81, d)}[m]
+            out = {key: torch.zeros(shape), f"{key}_present": torch.tensor(False)}
+            if m == "video_demo":
+                out["ins.video_demo_mask"] = torch.zeros(self.cfg.demo_frames, dtype=torch.bool)
+            return out
+        it = items[int(rng.integers(len(items)))]
+        arr = self.cache.ins(task, m)
+        if m == "video_demo":
+            tok, mask = subsample_demo(arr[it["offset"]:it["offset"] + it["length"]], self.cfg.demo_frames)
+            return {key: torch.from_numpy(tok), "ins.video_demo_mask": torch.from_numpy(mask),
+                    f"{key}_present": torch.tensor(True)}
+        tok = arr[it["offset"]]
+        return {key: torch.from_numpy(tok if m == "image_goal" else tok.reshape(1, -1)), f"{key}_present": torch.tensor(True)}
