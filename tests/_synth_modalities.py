@@ -50,3 +50,34 @@ def make_dataset(root: Path, episodes: list[tuple[str, int]], fps: int = 10) -> 
         ds.save_episode()
     ds.finalize()
     return root
+
+
+OUSTER = Path("ouster_os1_mcap") / "ouster_os1_64.mcap"
+
+
+def read_ouster(real_data: Path) -> dict:
+    """The real Ouster OS1-64 recording decoded with mcap_ros1 (independent of the project's readers):
+    ``{"clouds": [(t_ns, xyz [M, 3])], "range": [(t_ns, uint8 [64, 2048])], "tf": [dict]}``."""
+    from mcap.reader import make_reader
+    from mcap_ros1.decoder import DecoderFactory
+
+    out: dict = {"clouds": [], "range": [], "tf": []}
+    with open(real_data / OUSTER, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        topics = ["/os1_cloud_node/points", "/img_node/range_image", "/tf_static"]
+        for _, channel, message, msg in reader.iter_decoded_messages(topics=topics):
+            if channel.topic == "/os1_cloud_node/points":
+                off = {fld.name: fld.offset for fld in msg.fields}
+                dt = np.dtype({"names": ["x", "y", "z"], "formats": ["<f4"] * 3,
+                               "offsets": [off["x"], off["y"], off["z"]], "itemsize": msg.point_step})
+                p = np.frombuffer(msg.data, dtype=dt)
+                out["clouds"].append((message.log_time, np.stack([p["x"], p["y"], p["z"]], 1)))
+            elif channel.topic == "/img_node/range_image":
+                img = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)[:, :msg.width]
+                out["range"].append((message.log_time, img.copy()))
+            else:
+                for tf in msg.transforms:
+                    tr, q = tf.transform.translation, tf.transform.rotation
+                    out["tf"].append({"parent": tf.header.frame_id, "child": tf.child_frame_id,
+                                      "translation": [tr.x, tr.y, tr.z], "rotation_xyzw": [q.x, q.y, q.z, q.w]})
+    return out
