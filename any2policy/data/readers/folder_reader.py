@@ -293,6 +293,10 @@ class FolderRecording(Recording):
         if missing:
             raise DataError(f"no such stream(s): {', '.join(missing)} (streams: {', '.join(sorted(self._streams))})",
                             file=str(self.path))
-        iters = [((t, i, name, m) for t, m in self._streams[name].read()) for i, name in enumerate(names)]
+        def tagged(i: int, name: str):
+            for t, m in self._streams[name].read():
+                yield t, i, name, m
+
+        iters = [tagged(i, name) for i, name in enumerate(names)]
         for t, _, name, msg in heapq.merge(*iters, key=lambda x: (x[0], x[1])):
             yield name, t, msg

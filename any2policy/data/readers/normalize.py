@@ -260,8 +260,10 @@ def _xyz(v: Any) -> np.ndarray:
 
 
 def _xyzw(q: Any) -> np.ndarray:
-    return np.array([float(_get(q, "x", default=0.0)), float(_get(q, "y", default=0.0)),
-                     float(_get(q, "z", default=0.0)), float(_get(q, "w", default=1.0))])
+    """A quaternion (x, y, z, w). An unset protobuf Quaternion reads all zeros: that means identity."""
+    v = np.array([float(_get(q, "x", default=0.0)), float(_get(q, "y", default=0.0)),
+                  float(_get(q, "z", default=0.0)), float(_get(q, "w", default=1.0))])
+    return v if v.any() else np.array([0.0, 0.0, 0.0, 1.0])
 
 
 POSE_NAMES = ["x", "y", "z", "qx", "qy", "qz", "qw"]
