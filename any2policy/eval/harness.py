@@ -75,20 +75,31 @@ def _init_worker(cfg_dict: dict) -> None:
     _WORKER.update(build_context(EvalConfig(**cfg_dict)))
 
 
+def _env_for(ctx: dict, task: str, seed: int):
+    """The worker's environment of `task`, re-seeded for this episode.
+
+    Building a Meta-World scene costs ~1 s, more than a short episode, so each worker keeps one
+    environment per task and moves it to the next seed; `reset()` then draws that seed's test layout,
+    exactly as a freshly made environment would (tested: first frames are identical).
+    """
+    envs = ctx.setdefault("envs", {})
+    if task not in envs:
+        envs[task] = ctx["make_env"](task, seed)
+    env = envs[task]
+    env.seed = int(seed)
+    return env
+
+
 def _run_job(job: Job) -> EpisodeRecord:
     from any2policy.eval.rollout import run_episode, write_video
 
     ctx = _WORKER
     cfg: EvalConfig = ctx["cfg"]
     pairing = Pairing.parse(job.pairing)
-    env = ctx["make_env"](job.task, job.seed)
-    try:
-        instruction, used = ctx["instructions"](job.task, pairing, job.seed)
-        out = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], job.seed,
-                          ctx["max_steps"], record_video=bool(job.video))
-    finally:
-        if hasattr(env, "close"):
-            env.close()
+    env = _env_for(ctx, job.task, job.seed)
+    instruction, used = ctx["instructions"](job.task, pairing, job.seed)
+    out = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], job.seed, ctx["max_steps"],
+                      record_video=bool(job.video))
     if job.video and out.frames:
         write_video(Path(cfg.out) / job.video, out.frames, fps=ctx["fps"])
     return EpisodeRecord(policy=ctx["label"], task=job.task, family=ctx["family_of"](job.task),

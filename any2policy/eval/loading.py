@@ -89,13 +89,15 @@ def dataset_tasks(root: Path) -> dict[str, int]:
 
 
 def resolve_tasks(cfg) -> list[str]:
-    from any2policy.envs import get_task, suite_tasks
+    from any2policy.envs.tasks import get_task
 
     if cfg.tasks:
         names = list(cfg.tasks)
     else:
         root = resolve_dataset(cfg)
-        names = sorted(dataset_tasks(root)) if root is not None else list(suite_tasks(cfg.size))
+        if root is None:
+            raise ConfigError(f"--policy {cfg.policy}: name the tasks (--tasks a,b) or the dataset (--dataset DIR)")
+        names = sorted(dataset_tasks(root))
     for n in names:
         get_task(n)  # one clear error for an unknown name
     return names
@@ -182,3 +184,56 @@ def load_policy(cfg) -> Any:
     from any2policy.eval.agent_policy import Any2PolicyPolicy
 
     return Any2PolicyPolicy(cfg.policy, name=cfg.label or None, device=cfg.device)
+
+
+def pointcloud_config(dataset: Path | None):
+    """The recipe's point-cloud settings as the converter applied them (defaults without a dataset)."""
+    from any2policy.data.pointcloud import PointCloudConfig
+
+    recipe = _dataset_recipe(dataset)
+    spec = recipe.pointcloud if recipe is not None else None
+    if spec is None:
+        return PointCloudConfig()
+    from any2policy.data.convert import pointcloud_config_from_spec
+
+    return pointcloud_config_from_spec(spec)
+
+
+def _dataset_recipe(dataset: Path | None):
+    """The recipe a dataset was converted with (kept beside it), else the suite's own recipe."""
+    from any2policy.data.recipe import Recipe
+
+    for cand in ([dataset / "meta" / "any2policy" / "recipe.yaml"] if dataset is not None else []) + \
+            [Path(__file__).resolve().parents[2] / "datasets" / "metaworld-any" / "recipe.yaml"]:
+        if cand.exists():
+            return Recipe.load(cand)
+    return None
+
+
+def build_context(cfg) -> dict[str, Any]:
+    """Everything a worker needs to run episodes of `cfg` (policy, envs, instructions, observations)."""
+    from any2policy.envs.suite import SimConfig, make_env
+    from any2policy.envs.tasks import get_task
+    from any2policy.eval.rollout import ObservationBuilder
+
+    dataset = resolve_dataset(cfg)
+    sim = SimConfig()
+    max_steps = cfg.max_steps or sim.max_steps
+    if cfg.max_steps:
+        sim = SimConfig(max_steps=cfg.max_steps)
+
+    def family_of(task: str) -> str:
+        fam = get_task(task).family
+        return "" if fam == "mt10" else fam
+
+    return {
+        "cfg": cfg,
+        "label": cfg.label,
+        "policy": load_policy(cfg),
+        "instructions": InstructionProvider(dataset),
+        "builder": ObservationBuilder(camera=sim.cameras[0], pointcloud_cfg=pointcloud_config(dataset)),
+        "make_env": lambda task, seed: make_env(task, seed, sim, split="test"),
+        "max_steps": max_steps,
+        "fps": int(round(sim.control_hz)),
+        "family_of": family_of,
+    }

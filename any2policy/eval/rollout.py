@@ -39,7 +39,8 @@ class ObservationBuilder:
         if "pointcloud" in pairing.observations:
             from any2policy.data.pointcloud import depth_to_points
 
-            points, mask = depth_to_points(env_obs.depth, env_obs.K, rgb, self.pointcloud_cfg)
+            points, mask = depth_to_points(env_obs.depth[self.camera], env_obs.K[self.camera], rgb,
+                                           self.pointcloud_cfg)
             obs["pointcloud"], obs["pointcloud_mask"] = points, mask
         obs["modalities"] = pairing.observations
         return obs

@@ -1,0 +1,63 @@
+"""The harness checked with policies whose score is known, through exactly the code path of a learned one."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from any2policy.eval.harness import EvalConfig, evaluate
+from any2policy.eval.pairings import Pairing
+from any2policy.eval.records import read_records
+
+pytestmark = pytest.mark.xdist_group("eval_mujoco")
+
+# Tasks whose scripted expert is reliable within 60 control steps (3 s): a drawer and a button scene.
+TASKS = ["drawer-open", "button-press-topdown"]
+
+
+def test_expert_scores_at_least_90_percent(tmp_path):
+    cfg = EvalConfig(policy="expert", out=str(tmp_path), tasks=TASKS, pairings=["text:image", "audio:pointcloud"],
+                     episodes=3, max_steps=60, videos_per_pairing=1, seed=100)
+    recs = evaluate(cfg)
+    assert len(recs) == 2 * 2 * 3
+    assert sum(r.success for r in recs) / len(recs) >= 0.9
+    assert {r.pairing for r in recs} == {"text:image", "audio:pointcloud"}
+    # The held-out paraphrase was used, and one rollout video per pairing was written.
+    assert all(r.extra.get("text_value") for r in recs if r.pairing == "text:image")
+    videos = sorted(tmp_path.glob("videos/expert/*/*.mp4"))
+    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)
+
+
+def test_random_policy_near_zero_and_workers_deterministic(tmp_path):
+    cfg = EvalConfig(policy="random", out=str(tmp_path / "w2"), tasks=TASKS, pairings=["text:image"], episodes=3,
+                     max_steps=40, workers=2, videos_per_pairing=0, seed=200)
+    two = evaluate(cfg)
+    assert len(two) == 6 and sum(r.success for r in two) <= 1
+    # Rerunning the same command resumes: nothing left to run, the log is unchanged.
+    again = evaluate(dataclasses.replace(cfg))
+    assert len(again) == 6 == len(read_records([tmp_path / "w2" / "episodes.jsonl"]))
+    # One worker gives the same episodes as two (seeds are per episode, not per worker).
+    one = evaluate(dataclasses.replace(cfg, out=str(tmp_path / "w1"), workers=1))
+    key = lambda r: (r.task, r.seed)  # noqa: E731
+    assert [(r.success, r.steps, round(r.ret, 6)) for r in sorted(one, key=key)] == \
+           [(r.success, r.steps, round(r.ret, 6)) for r in sorted(two, key=key)]
+
+
+def test_observation_has_only_the_pairing_modalities():
+    from any2policy.envs.suite import SimConfig, make_env
+    from any2policy.eval.rollout import ObservationBuilder
+
+    env = make_env("drawer-open", 3, SimConfig(), split="test")
+    try:
+        env_obs = env.reset()
+        build = ObservationBuilder()
+        o = build(env_obs, Pairing.parse("text:pointcloud"))
+        assert "image" not in o and o["pointcloud"].shape == (1024, 6) and o["pointcloud_mask"].dtype == bool
+        assert o["pointcloud_mask"].sum() > 100 and o["state"].shape == (16,)
+        o = build(env_obs, Pairing.parse("text:image"))
+        assert "pointcloud" not in o and o["image"].shape == (128, 128, 3) and o["image"].dtype == np.uint8
+        assert o["modalities"] == ("image",)
+    finally:
+        env.close()
