@@ -72,51 +72,34 @@ class ControlNet(nn.Module):
 # ------------------------------------------------------------------------------------------------
 # data
 
-def _train_episodes(root: Path) -> set[int] | None:
-    """Episode indices of the train split from `meta/any2policy/episodes.json` (None = no split file)."""
-    path = root / "meta" / "any2policy" / "episodes.json"
-    if not path.exists():
-        return None
-    data = json.loads(path.read_text())
-    rows = data.values() if isinstance(data, dict) else data
-    out = set()
-    for i, row in enumerate(rows):
-        idx = int(row.get("episode_index", i)) if isinstance(row, dict) else i
-        if not isinstance(row, dict) or row.get("split", "train") == "train":
-            out.add(idx)
-    if isinstance(data, dict):  # keyed by episode index
-        out = {int(k) for k, row in data.items() if row.get("split", "train") == "train"}
-    return out
-
-
-def load_state_actions(root: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(state [F, S], action [F, A], episode_index [F]) of the train split, from the dataset parquet."""
+def load_state_actions(root: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(state [F, S], action [F, A]) of the train-split frames, from the dataset's parquet files."""
     import pyarrow.parquet as pq
+
+    from any2policy.encoders.dataset import episode_splits
 
     files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     if not files:
         raise DataError("no data/chunk-*/file-*.parquet: not a LeRobot v3 dataset", file=str(root))
-    cols = ["observation.state", "action", "episode_index"]
-    tables = [pq.read_table(f, columns=cols) for f in files]
+    tables = [pq.read_table(f, columns=["observation.state", "action", "episode_index"]) for f in files]
     state = np.concatenate([np.stack(t.column("observation.state").to_numpy(zero_copy_only=False)) for t in tables])
     action = np.concatenate([np.stack(t.column("action").to_numpy(zero_copy_only=False)) for t in tables])
     ep = np.concatenate([t.column("episode_index").to_numpy() for t in tables])
-    train = _train_episodes(root)
-    keep = np.isin(ep, sorted(train)) if train is not None else np.ones(len(ep), bool)
-    return state[keep].astype(np.float32), action[keep].astype(np.float32), ep[keep]
+    splits = episode_splits(root)
+    keep = np.array([splits.get(int(e), "train") == "train" for e in ep])
+    return state[keep].astype(np.float32), action[keep].astype(np.float32)
 
 
-def _image_tokens(root: Path, cfg: ControlConfig, encoder_spec: Any, episodes: np.ndarray) -> np.ndarray:
-    """Frozen image tokens [F, 81, D] of the train frames, from the feature cache (built if missing)."""
-    from any2policy.encoders import CachedBCDataset, ensure_cache
+def load_image_state_actions(root: Path, cfg: ControlConfig, encoder_spec: Any):
+    """(image tokens [F, 81, D], state [F, S], action [F, A]) of the train frames, from the feature cache
+    (built if missing) - the frozen tokens every policy of the comparison gets."""
+    from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
 
-    cache = ensure_cache(root, encoder_spec)
-    ds = CachedBCDataset(root, cache, split="train")
-    key = "obs.image"
-    toks = np.stack([ds[i][key].numpy() for i in range(len(ds))])
-    if len(toks) != len(episodes):
-        raise DataError(f"feature cache has {len(toks)} train frames, parquet {len(episodes)}", file=str(root))
-    return toks
+    ds = CachedBCDataset(root, ensure_cache(root, encoder_spec),
+                         SampleConfig(camera=f"observation.images.{cfg.camera}", observations=("image", "state"),
+                                      instructions=(), split="train"))
+    samples = [ds[i] for i in progress(range(len(ds)), desc="control features", leave=False)]
+    return tuple(np.stack([x[k].numpy() for x in samples]) for k in ("obs.image", "obs.state", "action"))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -128,8 +111,10 @@ def train_control(dataset: str | Path, out: str | Path, cfg: ControlConfig, enco
 
     root, out = Path(dataset), Path(out)
     t0 = time.perf_counter()
-    state, action, episodes = load_state_actions(root)
-    image = _image_tokens(root, cfg, encoder_spec, episodes) if cfg.kind == "instruction-blind" else None
+    if cfg.kind == "instruction-blind":
+        image, state, action = load_image_state_actions(root, cfg, encoder_spec)
+    else:
+        (state, action), image = load_state_actions(root), None
     stats = {k: {"mean": v.mean(0).tolist(), "std": (v.std(0) + 1e-6).tolist()}
              for k, v in (("state", state), ("action", action))}
     g = torch.Generator().manual_seed(cfg.seed)
@@ -188,7 +173,7 @@ class ControlPolicy:
         if self.meta["kind"] == "instruction-blind":
             from any2policy.encoders import create_encoders
 
-            self._encoder = create_encoders(self.meta["encoders"]).image
+            self._encoder = create_encoders(self.meta["encoders"])
 
     def reset(self, instruction: dict[str, Any]) -> None:
         pass
@@ -198,6 +183,7 @@ class ControlPolicy:
         s = torch.from_numpy((np.asarray(observation["state"], np.float32) - self._s_mean) / self._s_std)[None]
         image = None
         if self._encoder is not None:
-            image = self._encoder(observation["images"][f"observation.images.{self.meta['config']['camera']}"][None])
+            rgb = observation["images"][f"observation.images.{self.meta['config']['camera']}"]
+            image = self._encoder.encode_image(np.asarray(rgb)[None])  # [1, 81, D], as cached
         a = self.net(s, image)[0].numpy()
         return a * self._a_std + self._a_mean

@@ -1,0 +1,68 @@
+"""No train/test skew: an evaluation's first observation equals the recorded episode's first frame.
+
+Several MuJoCo environments live in one process here (the evaluator keeps one per task and re-seeds
+it), which renders through the wrong OSMesa context unless each makes its own current: the test
+interleaves two environments and a re-seeded one before comparing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from any2policy.eval.pairings import Pairing
+
+pytestmark = pytest.mark.xdist_group("eval_mujoco")
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    from any2policy.envs.record import RecordConfig, plan, record_suite
+
+    out = tmp_path_factory.mktemp("rec")
+    record_suite(out, ["drawer-open"], 2, RecordConfig(audio=False), seed=0)
+    job = next(j for j in plan(["drawer-open"], 2, 0) if j.split == "test")
+    return out / job.file, job
+
+
+def _first(path, topic):
+    from any2policy.data.readers.base import open_recording
+
+    with open_recording(path) as rec:
+        for _stream, _t, msg in rec.messages([topic]):
+            return msg
+    raise AssertionError(f"{topic} not in {path}")
+
+
+def test_first_frame_equals_recording(recording):
+    from any2policy.data.pointcloud import PointCloudConfig, depth_to_points
+    from any2policy.envs.suite import SimConfig, make_env
+    from any2policy.eval.harness import _env_for
+    from any2policy.eval.rollout import ObservationBuilder, run_episode
+    from any2policy.eval.policies import RandomPolicy
+
+    path, job = recording
+    sim = SimConfig()
+    ctx = {"make_env": lambda task, seed: make_env(task, seed, sim, split=job.split)}
+    build = ObservationBuilder(pointcloud_cfg=PointCloudConfig())
+    pairing = Pairing.parse("text:image+pointcloud")
+    # Another scene made after... and used between the evaluator's renders (the GL-context trap).
+    other = make_env("reach-blue", 5, sim, split="test")
+    other.reset()
+    env = _env_for(ctx, job.task, job.seed + 7)  # first made for another seed, then re-seeded
+    run_episode(env, RandomPolicy(), {}, pairing, build, seed=0, max_steps=3)
+    other.step(np.zeros(4, np.float32))
+    env = _env_for(ctx, job.task, job.seed)
+    out = run_episode(env, RandomPolicy(), {}, pairing, build, seed=0, max_steps=1, keep_first=True)
+    first = out.first_observation
+    other.close()
+    env.close()
+
+    rec_rgb = _first(path, "/camera/scene/image_raw").pixels
+    assert rec_rgb.shape == first["image"].shape
+    assert np.array_equal(rec_rgb, first["image"]), "evaluation frame differs from the recorded frame"
+    rec_depth = _first(path, "/camera/scene/depth").depth_m
+    info = _first(path, "/camera/scene/camera_info")
+    points, mask = depth_to_points(rec_depth, np.asarray(info.K).reshape(3, 3), rec_rgb, PointCloudConfig())
+    assert np.array_equal(mask, first["pointcloud_mask"])
+    np.testing.assert_allclose(points, first["pointcloud"], atol=1e-5)
