@@ -211,3 +211,27 @@ def test_missing_files_and_tasks_are_clear_errors(tmp_path):
         InstructionAssets(tmp_path).for_task(7)
     with pytest.raises(ConfigError, match="split"):
         InstructionAssets(tmp_path).for_task(0, split="val")
+
+
+def test_recorded_speech_is_found_through_the_converters_episodes_json(tmp_path):
+    import soundfile as sf
+
+    from any2policy.common.io import atomic_write_json
+
+    speech = tts.speak("wave hello", voice="en-us+m3")
+    wav = tmp_path / "meta/any2policy/audio/episode_000001.audio.wav"
+    wav.parent.mkdir(parents=True)
+    sf.write(wav, tts.resample(speech, 16000, 44100), 44100, subtype="PCM_16")
+    atomic_write_json(tmp_path / "meta/any2policy/episodes.json",
+                      {"1": {"task": "wave hello", "audio": {"instruction.audio": {
+                          "file": "meta/any2policy/audio/episode_000001.audio.wav", "sample_rate": 44100}}}})
+    rows = [{"episode_index": 0, "task_index": 0, "task": "wave hello"},
+            {"episode_index": 1, "task_index": 0, "task": "wave hello", "split": "val"}]
+    e = build_instruction_assets(tmp_path, None, rows)["0"]
+    recorded = [a for a in e["audio"] if a["voice"] == "recorded"]
+    assert [(a["episode_index"], a["text_index"], a["split"]) for a in recorded] == [(1, 0, "train")]
+    pcm, sr = tts.read_wav(tmp_path / recorded[0]["path"])
+    assert sr == 16000 and abs(len(pcm) - len(speech)) <= 2
+    # the round trip 16k -> 44.1k -> 16k keeps the waveform (correlation, not bit-exactness)
+    n = min(len(pcm), len(speech))
+    assert np.corrcoef(pcm[:n].astype(float), speech[:n].astype(float))[0, 1] > 0.99

@@ -303,13 +303,25 @@ def _episode_frames(row: dict, root: Path, meta) -> FrameSource:
     return LeRobotFrames(root, int(row["episode_index"]), meta)
 
 
-def _recorded_audio(row: dict) -> np.ndarray | None:
-    """The episode's own spoken instruction (an AudioMsg or {samples, sample_rate}) as 16 kHz mono."""
+def _recorded_audio(row: dict, root: Path, sidecar: dict) -> np.ndarray | None:
+    """The episode's own spoken instruction as 16 kHz mono int16 ``[S]``, or None.
+
+    From the row's ``audio`` (an AudioMsg, ``{samples, sample_rate}`` or a wav path), else from the
+    converter's ``meta/any2policy/episodes.json`` entry (``audio: {feature: {file}}``, file relative
+    to the dataset root).
+    """
     audio = row.get("audio")
     if audio is None:
-        return None
-    samples = np.asarray(getattr(audio, "samples", None) if not isinstance(audio, dict) else audio["samples"])
-    sr = int(getattr(audio, "sample_rate", 0) or (audio.get("sample_rate", 0) if isinstance(audio, dict) else 0))
+        files = (sidecar.get(str(row["episode_index"])) or {}).get("audio") or {}
+        if not files:
+            return None
+        audio = root / files[sorted(files)[0]]["file"]
+    if isinstance(audio, (str, Path)):
+        samples, sr = tts.read_wav(audio)
+    elif isinstance(audio, dict):
+        samples, sr = np.asarray(audio["samples"]), int(audio["sample_rate"])
+    else:
+        samples, sr = np.asarray(audio.samples), int(audio.sample_rate)
     if samples.ndim == 2:  # [S, C] -> mono by averaging channels
         samples = samples.astype(np.int32).mean(axis=1).round().astype(np.int16)
     if samples.size == 0 or sr <= 0:
@@ -345,7 +357,8 @@ def build_instruction_assets(root: Path, tasks: TasksSpec | str | Path | None, e
 
     episodes: one row per converted episode, ``{episode_index, task_index, task, task_name, split}``
     (``split`` train|val|test), optionally ``frames_reader`` (a :class:`FrameSource`; default: read the
-    finished LeRobot dataset at `root`) and ``audio`` (the episode's recorded spoken instruction).
+    finished LeRobot dataset at `root`) and ``audio`` (the episode's recorded spoken instruction; default:
+    the wav that ``meta/any2policy/episodes.json`` lists for the episode, if any).
     Tasks without a tasks.yaml entry get their recorded text and its speech.
     The assets folder is written as a whole (atomic), then the index; a kill leaves the old set.
     """
@@ -367,6 +380,8 @@ def build_instruction_assets(root: Path, tasks: TasksSpec | str | Path | None, e
 
         meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
 
+    sidecar_path = root / ASSETS_DIR.parent / "episodes.json"
+    sidecar = json.loads(sidecar_path.read_text()) if sidecar_path.is_file() else {}
     index: dict[str, dict] = {}
     clean_stale_tmp(root / ASSETS_DIR.parent)
     with atomic_dir(root / ASSETS_DIR) as tmp_dir:
@@ -376,7 +391,7 @@ def build_instruction_assets(root: Path, tasks: TasksSpec | str | Path | None, e
             if len(names) > 1:
                 log.warning("task_index %d has episodes of several task names %s; using %s's assets",
                             task_index, sorted(names), name)
-            entry = _build_task(tmp_dir, task_index, name, task_rows, spec, root, meta, rate_wpm)
+            entry = _build_task(tmp_dir, task_index, name, task_rows, spec, root, meta, rate_wpm, sidecar)
             index[str(task_index)] = entry
     atomic_write_json(root / INDEX_FILE, index)
     return index
@@ -387,7 +402,7 @@ def split_of(held_out: bool) -> str:
 
 
 def _build_task(tmp_dir: Path, task_index: int, name: str | None, task_rows: list[dict], spec: TasksSpec,
-                root: Path, meta, rate_wpm: int) -> dict:
+                root: Path, meta, rate_wpm: int, sidecar: dict) -> dict:
     ts = spec.tasks.get(name) if name else None
     recorded = task_rows[0].get("task") or ""
     texts = ts.texts if ts else [recorded]
@@ -406,7 +421,7 @@ def _build_task(tmp_dir: Path, task_index: int, name: str | None, task_rows: lis
             entry["audio"].append({"path": str(rel / fname), "voice": voice, "text_index": k,
                                    "split": split_of(k in held.texts or voice in held.voices)})
     for r in task_rows:  # speech recorded with the episode itself (e.g. an /instruction_audio topic)
-        pcm = _recorded_audio(r)
+        pcm = _recorded_audio(r, root, sidecar)
         if pcm is not None:
             e = int(r["episode_index"])
             fname = f"audio/recorded_ep{e:06d}.wav"
