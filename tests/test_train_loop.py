@@ -14,6 +14,8 @@ from any2policy.train import OfflineData, OptimConfig, TrainConfig, Trainer, Tra
 from any2policy.train.checkpoint import read_checkpoint
 from any2policy.train.optim import lr_factor
 
+torch.set_num_threads(1)  # tiny tensors: threads only add contention on the shared 2-core runner
+
 
 class Toy(torch.utils.data.Dataset):
     def __init__(self, n=40):

@@ -1,0 +1,45 @@
+"""Behaviour cloning: MSE between predicted and demonstrated actions, per-dimension normalised.
+
+    L_BC = mean_{b, h, j} [ (pi(o_b, s_b)_{h,j} - (a_{b,h,j} - mu_j) / sigma_j)^2 ]   over real (unpadded) h
+
+mu, sigma are the dataset's action statistics (meta/stats.json), stored in the policy as buffers, so
+every action dimension weighs the same whatever its units (metres, radians, gripper 0..1).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import torch
+
+from any2policy.policy.modeling_any2policy import Any2Policy
+
+
+def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """`batch["action"]` `[B, A]` or `[B, H, A]` (+ `action_is_pad [B, H]`) -> (loss, metrics)."""
+    pred = policy(batch)  # [B, H, A], normalised
+    target = batch["action"]
+    if target.dim() == 2:
+        target = target[:, None]
+    target = policy.normalize_action(target)
+    if target.shape != pred.shape:
+        raise ValueError(f"action target {tuple(target.shape)} does not match the prediction {tuple(pred.shape)} "
+                         f"(policy.chunk_size = {policy.cfg.chunk_size})")
+    err = (pred - target).pow(2).mean(-1)  # [B, H]
+    real = ~batch["action_is_pad"].bool() if "action_is_pad" in batch else torch.ones_like(err, dtype=torch.bool)
+    real = real.reshape(err.shape)
+    loss = (err * real).sum() / real.sum().clamp_min(1)
+    with torch.no_grad():
+        first = (pred[:, 0] - target[:, 0]).abs().mean()  # L1 of the action executed next, normalised units
+    return loss, {"loss": loss.detach(), "l1_next_action": first}
+
+
+def bc_update(policy: Any2Policy):
+    """The trainer's update function for BC: one loss, one optimiser."""
+
+    def update(batch, ctx):
+        loss, metrics = bc_loss(policy, batch)
+        ctx.optimize(loss)
+        return metrics
+
+    return update

@@ -1,0 +1,92 @@
+"""`Any2PolicyConfig`: every architectural choice of the Any2Policy policy, paper defaults first.
+
+The paper (Any2Policy, Sec. 3.1-3.2) fixes the token budgets (TokenLearner: image -> 8, video -> 8,
+point cloud -> 16; at most 8+8+16+2 = 34 fused observation tokens), one fusion transformer block,
+16 learnable alignment queries, and an L-block policy transformer with a history-action token. What
+it leaves open (docs/policy.md, "Choices") is a field here with the reading we chose as the default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from any2policy.common.errors import ConfigError
+
+OBSERVATIONS = ("image", "video", "pointcloud", "state")
+INSTRUCTIONS = ("text", "audio", "image_goal", "video_demo")
+# Which frozen encoder (contract §5) produces each modality's tokens.
+ENCODER_OF = {"image": "image", "video": "image", "pointcloud": "pointcloud", "text": "text", "audio": "audio",
+              "image_goal": "image", "video_demo": "image"}
+ALIGNMENTS = ("a", "b", "c", "none")
+
+
+@dataclass
+class Any2PolicyConfig:
+    """Architecture of one Any2Policy model. Shapes: B batch, t video frames, d = `d_model`."""
+
+    # -- inputs -----------------------------------------------------------------------------------
+    observations: tuple[str, ...] = ("image", "pointcloud", "state")  # observation modalities the policy reads
+    instructions: tuple[str, ...] = ("text", "audio", "image_goal", "video_demo")  # instruction modalities it reads
+    feature_dims: dict[str, int] = field(default_factory=lambda: {"image": 128, "pointcloud": 128, "text": 256,
+                                                                  "audio": 256})  # frozen-encoder token widths
+    state_dim: int = 4  # robot state (proprioception) size S
+    action_dim: int = 4  # action size A
+    video_frames: int = 4  # t: observation video window (current frame and t-1 past frames)
+    demo_frames: int = 8  # t_d: frames of an instruction demo video
+    # -- model size -------------------------------------------------------------------------------
+    d_model: int = 256  # width of every token after the learnable projections
+    n_head: int = 8  # attention heads everywhere
+    n_layer: int = 4  # L: policy transformer blocks
+    mlp_ratio: int = 4  # FFN hidden = mlp_ratio * d_model
+    dropout: float = 0.1  # attention / FFN / embedding dropout
+    # -- TokenLearner v1.1 (RT-1) -----------------------------------------------------------------
+    image_tokens: int = 8  # TokenLearner outputs per image (paper: 8)
+    video_tokens: int = 8  # TokenLearner outputs per video frame or per clip (paper: 8)
+    pointcloud_tokens: int = 16  # TokenLearner outputs per point cloud (paper: 16)
+    video_tokens_per: str = "frame"  # frame: 8 per frame, time folded into batch (RT-1) | clip: 8 per whole clip
+    tokenlearner_hidden: int = 64  # hidden width of TokenLearner's attention MLP
+    use_tokenlearner: bool = True  # False feeds all 81 / 256 tokens to fusion (cost comparison only)
+    # -- embodied alignment -----------------------------------------------------------------------
+    alignment: str = "a"  # a: queries attend instruction then observation | b: one attention over [ins; obs]
+    #                       with type embeddings | c: keys = obs, values = obs FiLM-modulated by pooled ins
+    #                       | none: Table 2 ablation, concatenation + MLP alignment
+    n_queries: int = 16  # learnable alignment queries (paper: 16)
+    # -- policy -----------------------------------------------------------------------------------
+    history_action: bool = True  # one history-action token from the previous action (VIMA)
+    chunk_size: int = 1  # H future actions predicted per step (1 = the paper's single action)
+    # -- training ---------------------------------------------------------------------------------
+    modality_dropout: dict[str, float] = field(default_factory=lambda: {
+        "image": 0.2, "video": 0.2, "pointcloud": 0.2, "state": 0.0,
+        "text": 0.3, "audio": 0.3, "image_goal": 0.3, "video_demo": 0.3})  # per-sample drop probability
+    #                       in training; at least one instruction and one non-state observation stay
+
+    def __post_init__(self) -> None:
+        self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
+        for name, got, allowed in (("observations", self.observations, OBSERVATIONS),
+                                   ("instructions", self.instructions, INSTRUCTIONS)):
+            bad = [m for m in got if m not in allowed]
+            if bad or len(set(got)) != len(got):
+                raise ConfigError(f"policy.{name}: {list(got)} must be distinct names from {', '.join(allowed)}")
+        if not any(m != "state" for m in self.observations):
+            raise ConfigError("policy.observations: needs at least one of image, video, pointcloud")
+        if self.alignment not in ALIGNMENTS:
+            raise ConfigError(f"policy.alignment: {self.alignment!r} is not one of {', '.join(ALIGNMENTS)}")
+        if self.video_tokens_per not in ("frame", "clip"):
+            raise ConfigError(f"policy.video_tokens_per: {self.video_tokens_per!r} is not frame or clip")
+        if self.d_model % self.n_head:
+            raise ConfigError(f"policy.d_model {self.d_model} must be divisible by policy.n_head {self.n_head}")
+        for m in self.observations + self.instructions:
+            enc = ENCODER_OF.get(m)
+            if enc is not None and int(self.feature_dims.get(enc, 0)) < 1:
+                raise ConfigError(f"policy.feature_dims: no token width for encoder {enc!r} (needed by {m})")
+        for k, p in self.modality_dropout.items():
+            if k not in OBSERVATIONS + INSTRUCTIONS or not 0.0 <= float(p) < 1.0:
+                raise ConfigError(f"policy.modality_dropout.{k}: must be a modality with 0 <= p < 1 (got {p})")
+        for k in ("state_dim", "action_dim", "video_frames", "demo_frames", "n_layer", "chunk_size",
+                  "image_tokens", "video_tokens", "pointcloud_tokens", "n_queries"):
+            if int(getattr(self, k)) < 1:
+                raise ConfigError(f"policy.{k} must be >= 1 (got {getattr(self, k)})")
+
+    @property
+    def uses_instruction(self) -> bool:
+        return bool(self.instructions)

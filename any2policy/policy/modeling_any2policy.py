@@ -1,0 +1,492 @@
+"""The Any2Policy model (Any2Policy, Sec. 3.1-3.2), written to be read beside the paper.
+
+    frozen tokens ──proj──> TokenLearner ──> observation fusion (1 block) ──┐
+      (contract §5)        (8 / 8 / 16)      [null, sep_m, tokens_m, ...]    ├─> embodied alignment ─> policy ─> actions
+    instruction tokens ──proj──> TokenLearner (goal / demo) ────────────────┘   (16 queries)          (L blocks)
+
+Shapes: B batch, t video frames, d `d_model`, No / Ns observation / instruction tokens, H action chunk.
+Every modality owns fixed token slots (so a missing one never shifts the others' positions) and a
+per-sample presence flag; attention masks are built from those flags. One learned *null* token is
+always present in the observation and in the instruction set, so no softmax ever sees only masked keys
+(an instruction-blind or all-dropped sample still attends somewhere, and learns what "nothing" means).
+
+Input batch keys (contract §5): `obs.image [B, 81, D_img]`, `obs.video [B, t, 81, D_img]` +
+`obs.video_mask [B, t]`, `obs.pointcloud [B, 256, D_pc]` + `obs.pointcloud_mask [B, 256]`,
+`obs.state [B, S]`, `ins.text [B, 1, D_txt]`, `ins.audio [B, 1, D_aud]`, `ins.image_goal [B, 81, D_img]`,
+`ins.video_demo [B, t_d, 81, D_img]` + `ins.video_demo_mask [B, t_d]`, `prev_action [B, A]`,
+`prev_action_valid [B]`. A modality absent from the batch is simply not there; an optional
+`present.<modality> [B]` bool marks it absent for some samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from any2policy.policy.configuration_any2policy import ENCODER_OF, Any2PolicyConfig
+
+MASK_KEY = {"video": "obs.video_mask", "pointcloud": "obs.pointcloud_mask", "video_demo": "ins.video_demo_mask"}
+
+
+def batch_key(m: str) -> str:
+    return f"{'ins' if m in ('text', 'audio', 'image_goal', 'video_demo') else 'obs'}.{m}"
+
+
+# ---------------------------------------------------------------------------------------------------
+# building blocks (pre-LayerNorm transformer parts, nanoGPT style)
+
+
+class MLP(nn.Module):
+    def __init__(self, d_in: int, d_hidden: int, d_out: int, dropout: float = 0.0):
+        super().__init__()
+        self.fc, self.proj, self.drop = nn.Linear(d_in, d_hidden), nn.Linear(d_hidden, d_out), nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.proj(F.gelu(self.fc(x))))
+
+
+class Attention(nn.Module):
+    """Multi-head attention of queries `x [B, Nq, d]` over `context [B, Nk, d]`.
+
+    `mask [B, Nk]` bool, True = a real key. `values` (default `context`) lets reading (c) of the
+    alignment use keys and values from different tensors of the same length.
+    """
+
+    def __init__(self, d: int, n_head: int, dropout: float):
+        super().__init__()
+        self.n_head, self.dropout = n_head, dropout
+        self.q, self.k, self.v, self.proj = (nn.Linear(d, d) for _ in range(4))
+        self.resid_drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor, mask: torch.Tensor | None = None,
+                values: torch.Tensor | None = None) -> torch.Tensor:
+        B, Nq, d = x.shape
+        Nk, h = context.shape[1], self.n_head
+        q = self.q(x).view(B, Nq, h, d // h).transpose(1, 2)  # [B, h, Nq, d/h]
+        k = self.k(context).view(B, Nk, h, d // h).transpose(1, 2)  # [B, h, Nk, d/h]
+        v = self.v(context if values is None else values).view(B, Nk, h, d // h).transpose(1, 2)
+        attn_mask = None if mask is None else mask[:, None, None, :]  # [B, 1, 1, Nk]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, Nq, d)))
+
+
+class SelfBlock(nn.Module):
+    """Self-attention + FFN: the observation fusion block (paper: one Transformer block)."""
+
+    def __init__(self, cfg: Any2PolicyConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.attn, self.mlp = Attention(d, cfg.n_head, cfg.dropout), MLP(d, cfg.mlp_ratio * d, d, cfg.dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        h = self.ln1(x)
+        x = x + self.attn(h, h, mask)
+        return x + self.mlp(self.ln2(x))
+
+
+class CrossBlock(nn.Module):
+    """Queries attend to a context, then FFN: one alignment stage."""
+
+    def __init__(self, cfg: Any2PolicyConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.ln_q, self.ln_kv, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.attn, self.mlp = Attention(d, cfg.n_head, cfg.dropout), MLP(d, cfg.mlp_ratio * d, d, cfg.dropout)
+
+    def forward(self, q: torch.Tensor, context: torch.Tensor, mask: torch.Tensor,
+                values: torch.Tensor | None = None) -> torch.Tensor:
+        kv = self.ln_kv(context)
+        q = q + self.attn(self.ln_q(q), kv, mask, None if values is None else self.ln_kv(values))
+        return q + self.mlp(self.ln2(q))
+
+
+class PolicyBlock(nn.Module):
+    """Self-attention over the rollout tokens + cross-attention to the aligned tokens + FFN (paper Sec. 3.2)."""
+
+    def __init__(self, cfg: Any2PolicyConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.ln1, self.ln2, self.ln_mem, self.ln3 = (nn.LayerNorm(d) for _ in range(4))
+        self.self_attn = Attention(d, cfg.n_head, cfg.dropout)
+        self.cross_attn = Attention(d, cfg.n_head, cfg.dropout)
+        self.mlp = MLP(d, cfg.mlp_ratio * d, d, cfg.dropout)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor) -> torch.Tensor:
+        h = self.ln1(x)
+        x = x + self.self_attn(h, h)
+        x = x + self.cross_attn(self.ln2(x), self.ln_mem(memory), memory_mask)
+        return x + self.mlp(self.ln3(x))
+
+
+class TokenLearner(nn.Module):
+    """TokenLearner v1.1 (RT-1 / scenic): `[B, N, C]` (+ mask `[B, N]`) -> `[B, S, C]`.
+
+    A small MLP scores every input position for each of the S outputs; the softmax runs over the N
+    input POSITIONS, and the weights average the un-normalised inputs. Padded positions get -inf
+    logits, hence exactly zero weight.
+    """
+
+    def __init__(self, dim: int, num_tokens: int, hidden: int = 64):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.score = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, num_tokens))
+
+    def weights(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        logits = self.score(self.norm(x)).transpose(1, 2)  # [B, S, N]
+        if mask is not None:
+            logits = logits.masked_fill(~mask[:, None, :], float("-inf"))
+            # An input with no real position at all (a cloud with no points) would be a 0/0 softmax; give
+            # it finite weights — the caller marks that modality absent, so its tokens are never attended.
+            logits = torch.where(mask.any(-1)[:, None, None], logits, torch.zeros_like(logits))
+        return logits.softmax(dim=-1)  # [B, S, N], sums to 1 over positions
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.weights(x, mask) @ x  # [B, S, C]
+
+
+# ---------------------------------------------------------------------------------------------------
+# modality tokenisers: frozen tokens -> d-wide tokens in fixed slots
+
+
+class ModalityTokens(nn.Module):
+    """Projection (+ TokenLearner for visual modalities) of one modality into `n_tokens` d-wide tokens.
+
+    `forward(x, mask) -> (tokens [B, n, d], valid [B, n])`; `x` is `[B, N, D]` (image, point cloud, text,
+    audio), `[B, t, 81, D]` (video; `mask [B, t]` marks real frames) or `[B, S]` (state).
+    """
+
+    def __init__(self, modality: str, cfg: Any2PolicyConfig):
+        super().__init__()
+        self.modality, d = modality, cfg.d_model
+        self.frames = {"video": cfg.video_frames, "video_demo": cfg.demo_frames}.get(modality, 0)
+        in_dim = cfg.state_dim if modality == "state" else int(cfg.feature_dims[ENCODER_OF[modality]])
+        self.proj = nn.Linear(in_dim, d)  # the paper's learnable projection
+        per_input = {"image": cfg.image_tokens, "image_goal": cfg.image_tokens, "pointcloud": cfg.pointcloud_tokens,
+                     "video": cfg.video_tokens, "video_demo": cfg.video_tokens}.get(modality)
+        self.per_clip = self.frames > 0 and cfg.video_tokens_per == "clip"
+        self.learner = TokenLearner(d, per_input, cfg.tokenlearner_hidden) if per_input and cfg.use_tokenlearner \
+            else None
+        if self.frames:
+            self.time_emb = nn.Parameter(torch.zeros(self.frames, 1, d))  # which frame a token came from
+        raw = {"image": 81, "image_goal": 81, "pointcloud": 256, "video": 81, "video_demo": 81}.get(modality, 1)
+        per = per_input if self.learner is not None else raw
+        self.n_tokens = per if self.per_clip else per * max(1, self.frames)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        B = x.shape[0]
+        if self.modality == "state":
+            t = self.proj(x)[:, None]  # [B, 1, d]
+            return t, torch.ones(B, 1, dtype=torch.bool, device=x.device)
+        t = self.proj(x)
+        if not self.frames:  # image / point cloud / text / audio: [B, N, d]
+            if self.learner is not None:
+                t = self.learner(t, mask)  # [B, S, d]
+            return t, torch.ones(B, t.shape[1], dtype=torch.bool, device=x.device)
+        T = t.shape[1]
+        if T != self.frames:
+            raise ValueError(f"{self.modality}: got {T} frames, the policy was built for {self.frames}")
+        frame_mask = torch.ones(B, T, dtype=torch.bool, device=x.device) if mask is None else mask.bool()
+        t = t + self.time_emb  # [B, t, 81, d]
+        n = t.shape[2]
+        if self.per_clip:  # one TokenLearner over all frames' tokens: [B, t*81, d] -> [B, S, d]
+            pos_mask = frame_mask[:, :, None].expand(B, T, n).reshape(B, T * n)
+            flat = t.reshape(B, T * n, -1)
+            t = self.learner(flat, pos_mask) if self.learner is not None else flat
+            valid = pos_mask if self.learner is None else torch.ones(B, t.shape[1], dtype=torch.bool, device=x.device)
+            return t, valid
+        # per frame (RT-1): time folded into the batch, S tokens per frame -> [B, t*S, d]
+        if self.learner is not None:
+            t = self.learner(t.reshape(B * T, n, -1)).reshape(B, T, -1, t.shape[-1])
+        S = t.shape[2]
+        return t.reshape(B, T * S, -1), frame_mask[:, :, None].expand(B, T, S).reshape(B, T * S)
+
+
+class SlotSequence(nn.Module):
+    """Fixed slots `[null, (sep_m, tokens_m) for m in modalities]` with absolute position embeddings.
+
+    `forward(parts) -> (x [B, N, d], mask [B, N])` where `parts[m] = (tokens, valid, present [B])` for
+    the modalities in the batch. Missing modalities are left out; the others keep their positions.
+    """
+
+    def __init__(self, modalities: tuple[str, ...], n_tokens: Mapping[str, int], d: int, separators: bool):
+        super().__init__()
+        self.modalities, self.separators = modalities, separators
+        self.null = nn.Parameter(torch.zeros(1, 1, d))
+        self.sep = nn.ParameterDict({m: nn.Parameter(torch.zeros(1, 1, d)) for m in modalities}) if separators else None
+        self.offset, pos = {}, 1
+        for m in modalities:
+            self.offset[m] = pos + int(separators)
+            pos += int(separators) + n_tokens[m]
+        self.pos_emb = nn.Parameter(torch.zeros(1, pos, d))
+        self.n_slots = pos
+
+    def forward(self, parts: Mapping[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]], B: int,
+                device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        xs = [self.null.expand(B, 1, -1) + self.pos_emb[:, :1]]
+        masks = [torch.ones(B, 1, dtype=torch.bool, device=device)]
+        for m in self.modalities:
+            if m not in parts:
+                continue
+            tok, valid, present = parts[m]
+            o = self.offset[m]
+            if self.separators:
+                xs.append(self.sep[m].expand(B, 1, -1) + self.pos_emb[:, o - 1:o])
+                masks.append(present[:, None])
+            xs.append(tok + self.pos_emb[:, o:o + tok.shape[1]])
+            masks.append(valid & present[:, None])
+        return torch.cat(xs, 1), torch.cat(masks, 1)
+
+
+# ---------------------------------------------------------------------------------------------------
+# embodied alignment
+
+
+@dataclass
+class InstructionCache:
+    """The instruction side of one episode, computed once (paper: "we store the instruction's representation").
+
+    tokens `[B, Ns, d]`, mask `[B, Ns]`, pooled `[B, d]`, queries `[B, n_q, d]` (reading (a): the
+    queries after attending to the instruction — they do not depend on the observation).
+    """
+
+    tokens: torch.Tensor
+    mask: torch.Tensor
+    pooled: torch.Tensor
+    queries: torch.Tensor | None = None
+
+    def expand(self, B: int) -> "InstructionCache":
+        """Broadcast a cached batch-1 instruction to B observations."""
+        if self.tokens.shape[0] == B:
+            return self
+        e = lambda t: None if t is None else t.expand(B, *t.shape[1:])  # noqa: E731
+        return InstructionCache(e(self.tokens), e(self.mask), e(self.pooled), e(self.queries))
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """`[B, N, d]`, `[B, N]` -> `[B, d]` mean over real tokens."""
+    w = mask.to(x.dtype)[..., None]
+    return (x * w).sum(1) / w.sum(1).clamp_min(1.0)
+
+
+class EmbodiedAlignment(nn.Module):
+    """16 learnable queries align the observation with the instruction (paper Eq. 1).
+
+    The paper projects "P_o into the key and P_s into the value", which cannot hold literally (K and V
+    must have the same length). Readings (config `alignment`):
+      a: queries attend to the instruction, then to the observation (two cross-attentions) — default;
+      b: one cross-attention over [instruction; observation] with type embeddings;
+      c: keys = observation, values = observation FiLM-modulated by the pooled instruction;
+      none: the Table 2 ablation — no queries; each observation token is concatenated with the pooled
+        instruction and passed through an MLP; the instruction tokens are appended.
+    `forward(obs [B, No, d], obs_mask, cache) -> (memory [B, M, d], memory_mask [B, M])`.
+    """
+
+    def __init__(self, cfg: Any2PolicyConfig):
+        super().__init__()
+        d, self.mode = cfg.d_model, cfg.alignment
+        if self.mode != "none":
+            self.queries = nn.Parameter(torch.randn(1, cfg.n_queries, d) * 0.02)
+            self.obs_stage = CrossBlock(cfg)
+        if self.mode == "a":
+            self.ins_stage = CrossBlock(cfg)
+        elif self.mode == "b":
+            self.type_emb = nn.Parameter(torch.zeros(2, d))  # 0 = instruction, 1 = observation
+        elif self.mode == "c":
+            self.film = nn.Linear(d, 2 * d)
+            nn.init.zeros_(self.film.weight)  # starts as plain attention over the observation
+            nn.init.zeros_(self.film.bias)
+        else:
+            self.ln = nn.LayerNorm(2 * d)
+            self.mlp = MLP(2 * d, cfg.mlp_ratio * d, d, cfg.dropout)
+
+    def prepare(self, ins: torch.Tensor, ins_mask: torch.Tensor) -> InstructionCache:
+        cache = InstructionCache(ins, ins_mask, masked_mean(ins, ins_mask))
+        if self.mode == "a":
+            q = self.queries.expand(ins.shape[0], -1, -1)
+            cache.queries = self.ins_stage(q, ins, ins_mask)
+        return cache
+
+    def forward(self, obs: torch.Tensor, obs_mask: torch.Tensor,
+                cache: InstructionCache) -> tuple[torch.Tensor, torch.Tensor]:
+        B = obs.shape[0]
+        if self.mode == "a":
+            h = self.obs_stage(cache.queries, obs, obs_mask)
+        elif self.mode == "b":
+            ctx = torch.cat([cache.tokens + self.type_emb[0], obs + self.type_emb[1]], 1)
+            h = self.obs_stage(self.queries.expand(B, -1, -1), ctx, torch.cat([cache.mask, obs_mask], 1))
+        elif self.mode == "c":
+            gamma, beta = self.film(cache.pooled)[:, None].chunk(2, dim=-1)  # [B, 1, d] each
+            h = self.obs_stage(self.queries.expand(B, -1, -1), obs, obs_mask, values=obs * (1 + gamma) + beta)
+        else:
+            s = cache.pooled[:, None].expand(-1, obs.shape[1], -1)
+            aligned = obs + self.mlp(self.ln(torch.cat([obs, s], -1)))
+            return torch.cat([aligned, cache.tokens], 1), torch.cat([obs_mask, cache.mask], 1)
+        return h, torch.ones(B, h.shape[1], dtype=torch.bool, device=h.device)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the policy
+
+
+class Any2Policy(nn.Module):
+    """Frozen-encoder tokens of any instruction x observation subset -> continuous actions.
+
+    `forward(batch, instruction=None) -> [B, H, A]` *normalised* actions (the BC target space);
+    `predict_action(batch, instruction=None) -> [B, H, A]` in the dataset's units.
+    """
+
+    def __init__(self, cfg: Any2PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.tokenizers = nn.ModuleDict({m: ModalityTokens(m, cfg) for m in cfg.observations + cfg.instructions})
+        n_tok = {m: t.n_tokens for m, t in self.tokenizers.items()}
+        self.obs_slots = SlotSequence(cfg.observations, n_tok, d, separators=True)
+        self.ins_slots = SlotSequence(cfg.instructions, n_tok, d, separators=False)
+        self.emb_drop = nn.Dropout(cfg.dropout)
+        self.fusion = SelfBlock(cfg)
+        self.ln_obs = nn.LayerNorm(d)
+        self.alignment = EmbodiedAlignment(cfg)
+        # the input rollout sequence: [history action, H action queries]
+        self.history = MLP(cfg.action_dim, d, d) if cfg.history_action else None
+        self.no_prev_action = nn.Parameter(torch.zeros(1, 1, d))
+        self.action_queries = nn.Parameter(torch.zeros(1, cfg.chunk_size, d))
+        self.rollout_pos = nn.Parameter(torch.zeros(1, cfg.chunk_size + 1, d))
+        self.blocks = nn.ModuleList(PolicyBlock(cfg) for _ in range(cfg.n_layer))
+        # residual links from the input rollout sequence into every layer (zero at init: plain stack)
+        self.rollout_gate = nn.Parameter(torch.zeros(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = MLP(d, d, cfg.action_dim)
+        for name, n in (("action", cfg.action_dim), ("state", cfg.state_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(n))
+            self.register_buffer(f"{name}_std", torch.ones(n))
+        self.apply(self._init_weights)
+        for p in (self.obs_slots.pos_emb, self.ins_slots.pos_emb, self.action_queries, self.rollout_pos):
+            nn.init.normal_(p, std=0.02)
+
+    @staticmethod
+    def _init_weights(m: nn.Module) -> None:
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+    # -- normalisation (stats from meta/stats.json, saved with the weights) -------------------------
+    def set_stats(self, action_mean, action_std, state_mean=None, state_std=None) -> None:
+        """Per-dimension mean / std; a constant dimension (std ~ 0) keeps std 1 (it normalises to 0)."""
+        for name, mean, std in (("action", action_mean, action_std), ("state", state_mean, state_std)):
+            if mean is None:
+                continue
+            std = torch.as_tensor(std, dtype=torch.float32).flatten()
+            getattr(self, f"{name}_mean").copy_(torch.as_tensor(mean, dtype=torch.float32).flatten())
+            getattr(self, f"{name}_std").copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - self.action_mean) / self.action_std
+
+    def unnormalize_action(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.action_std + self.action_mean
+
+    # -- which modalities each sample has -------------------------------------------------------------
+    def presence(self, batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...], B: int,
+                 device: torch.device) -> dict[str, torch.Tensor]:
+        """`{m: [B] bool}` for the modalities in the batch; modality dropout applies in training.
+
+        At least one instruction and one non-state observation modality survive dropout per sample
+        (when the sample had one to begin with): train as you infer, never on an empty instruction.
+        """
+        present = {}
+        for m in modalities:
+            if batch_key(m) not in batch:
+                continue
+            p = torch.ones(B, dtype=torch.bool, device=device)
+            if m in MASK_KEY and MASK_KEY[m] in batch:
+                p = p & batch[MASK_KEY[m]].bool().any(-1)
+            if f"present.{m}" in batch:
+                p = p & batch[f"present.{m}"].bool().to(device)
+            present[m] = p
+        if self.training:
+            droppable = [m for m in present if m != "state"]
+            if droppable:
+                P = torch.stack([present[m] for m in droppable], 1)  # [B, M]
+                prob = torch.tensor([float(self.cfg.modality_dropout.get(m, 0.0)) for m in droppable], device=device)
+                K = P & (torch.rand(P.shape, device=device) >= prob)
+                lost = P.any(1) & ~K.any(1)  # every modality dropped: put back one of those it had
+                pick = (torch.rand(P.shape, device=device) * P).argmax(1)
+                K = K | (lost[:, None] & F.one_hot(pick, len(droppable)).bool())
+                present.update({m: K[:, i] for i, m in enumerate(droppable)})
+            if "state" in present and self.cfg.modality_dropout.get("state", 0.0) > 0:
+                present["state"] = present["state"] & (torch.rand(B, device=device) >= self.cfg.modality_dropout["state"])
+        return present
+
+    def _tokens(self, batch, modalities, B, device) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        parts = {}
+        for m, present in self.presence(batch, modalities, B, device).items():
+            x = batch[batch_key(m)]
+            if m == "state":
+                x = (x - self.state_mean) / self.state_std
+            tok, valid = self.tokenizers[m](x, batch.get(MASK_KEY.get(m, "")))
+            parts[m] = (tok, valid, present)
+        return parts
+
+    @staticmethod
+    def _batch_size(batch: Mapping[str, torch.Tensor]) -> tuple[int, torch.device]:
+        for k, v in batch.items():
+            if torch.is_tensor(v) and (k.startswith("obs.") or k.startswith("ins.") or k == "prev_action"):
+                return v.shape[0], v.device
+        raise ValueError("the batch holds no obs.* / ins.* tensor")
+
+    # -- the three stages ---------------------------------------------------------------------------
+    def encode_instruction(self, batch: Mapping[str, torch.Tensor]) -> InstructionCache:
+        """Instruction tokens -> the cache the alignment reuses at every control step."""
+        B, device = self._batch_size(batch)
+        x, mask = self.ins_slots(self._tokens(batch, self.cfg.instructions, B, device), B, device)
+        return self.alignment.prepare(self.emb_drop(x), mask)
+
+    def encode_observation(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observation tokens -> fused `[B, No, d]` + mask `[B, No]` (one transformer block)."""
+        B, device = self._batch_size(batch)
+        x, mask = self.obs_slots(self._tokens(batch, self.cfg.observations, B, device), B, device)
+        return self.ln_obs(self.fusion(self.emb_drop(x), mask)), mask
+
+    def forward(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:
+        B, device = self._batch_size(batch)
+        obs, obs_mask = self.encode_observation(batch)
+        cache = (instruction or self.encode_instruction(batch)).expand(B)
+        memory, memory_mask = self.alignment(obs, obs_mask, cache)  # [B, M, d]
+        # the rollout sequence: one history-action token, then H action queries
+        first = self.no_prev_action.expand(B, 1, -1)
+        if self.history is not None and "prev_action" in batch:
+            h = self.history(self.normalize_action(batch["prev_action"]))[:, None]  # [B, 1, d]
+            valid = batch.get("prev_action_valid", torch.ones(B, dtype=torch.bool, device=device))
+            first = torch.where(valid.bool().view(B, 1, 1), h, first)
+        x0 = torch.cat([first, self.action_queries.expand(B, -1, -1)], 1) + self.rollout_pos  # [B, 1+H, d]
+        x = x0
+        for gate, block in zip(self.rollout_gate, self.blocks):
+            x = block(x, memory, memory_mask) + gate * x0
+        return self.head(self.ln_f(x[:, 1:]))  # [B, H, A]
+
+    @torch.no_grad()
+    def predict_action(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:
+        return self.unnormalize_action(self(batch, instruction))
+
+    def num_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def fusion_tokens(self) -> int:
+        """Slots of the fused observation sequence (null + separators + tokens): the paper's '34'."""
+        return self.obs_slots.n_slots
+
+
+def fusion_flops(n_tokens: int, d: int, mlp_ratio: int = 4) -> int:
+    """Multiply-adds x 2 of one self-attention + FFN block over n tokens (projections, scores, FFN)."""
+    proj = 4 * n_tokens * d * d
+    scores = 2 * n_tokens * n_tokens * d
+    ffn = 2 * n_tokens * d * mlp_ratio * d
+    return 2 * (proj + scores + ffn)

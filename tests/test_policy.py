@@ -1,0 +1,151 @@
+"""The Any2Policy model: shapes for every modality pairing, masking invariance, caching, no NaN."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+
+from _synth_policy import MODALITY_KEYS, synth_batch, tiny_config, without
+from any2policy.common.errors import ConfigError
+from any2policy.policy import INSTRUCTIONS, OBSERVATIONS, Any2Policy
+
+ALIGNMENTS = ("a", "b", "c", "none")
+torch.set_num_threads(1)  # tiny tensors: threads only add contention on the shared 2-core runner
+
+
+def randomised(model):
+    """Trained-looking weights: the init (zero gates, 0.02 std) makes every effect tiny, hiding leaks."""
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.3)
+    return model.eval()
+
+
+@pytest.fixture(scope="module")
+def models():
+    out = {}
+    for a in ALIGNMENTS:
+        torch.manual_seed(0)
+        out[a] = randomised(Any2Policy(tiny_config(alignment=a)))
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _no_grad():
+    with torch.no_grad():
+        yield
+
+
+def subsets(names, min_size=0):
+    return [c for k in range(min_size, len(names) + 1) for c in itertools.combinations(names, k)]
+
+
+def test_shapes_for_every_modality_combination(models):
+    batch = synth_batch(2)
+    obs_sets = [s for s in subsets(OBSERVATIONS, 1) if set(s) - {"state"}]
+    combos = list(itertools.product(obs_sets, subsets(INSTRUCTIONS)))
+    assert len(combos) == 14 * 16
+    for obs, ins in combos:
+        keep = set(obs) | set(ins)
+        b = without(batch, *[m for m in MODALITY_KEYS if m not in keep])
+        for a in (ALIGNMENTS if len(ins) in (0, 4) else ("a",)):
+            out = models[a](b)
+            assert out.shape == (2, 1, 2), (obs, ins, a)
+            assert torch.isfinite(out).all(), (obs, ins, a)
+
+
+@pytest.mark.parametrize("alignment", ALIGNMENTS)
+def test_masking_a_modality_equals_removing_it(models, alignment):
+    model, batch = models[alignment], synth_batch(3)
+    for m in MODALITY_KEYS:
+        masked = dict(batch, **{f"present.{m}": torch.zeros(3, dtype=torch.bool)})
+        a, b = model(masked), model(without(batch, m))
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5, msg=f"{alignment}: {m}")
+        assert not torch.allclose(model(batch), b, atol=1e-4), f"{alignment}: {m} had no effect at all"
+    # per sample: masking sample 1 only changes sample 1
+    part = dict(batch, **{"present.image": torch.tensor([True, False, True])})
+    full, gone = model(batch), model(without(batch, "image"))
+    out = model(part)
+    torch.testing.assert_close(out[[0, 2]], full[[0, 2]], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out[1], gone[1], atol=1e-5, rtol=1e-5)
+
+
+def test_padded_points_and_frames_do_not_matter(models):
+    model, batch = models["a"], synth_batch(2)
+    noisy = dict(batch)
+    noisy["obs.pointcloud"] = batch["obs.pointcloud"].clone()
+    noisy["obs.pointcloud"][:, 200:] = 1e3  # padding content changes, the mask says padding
+    noisy["obs.video"] = batch["obs.video"].clone()
+    noisy["obs.video"][0, 0] = -1e3  # the masked first frame of sample 0
+    torch.testing.assert_close(model(noisy), model(batch), atol=1e-5, rtol=1e-5)
+
+
+def test_nothing_present_is_finite_not_nan(models):
+    batch = synth_batch(2)
+    none = dict(batch, **{f"present.{m}": torch.zeros(2, dtype=torch.bool) for m in MODALITY_KEYS})
+    none["obs.pointcloud_mask"] = torch.zeros(2, 256, dtype=torch.bool)  # an empty cloud too
+    for model in models.values():
+        assert torch.isfinite(model(none)).all()
+        assert torch.isfinite(model({"prev_action": batch["prev_action"]})).all()  # no modality at all
+
+
+def test_cached_instruction_equals_recomputed(models):
+    batch = synth_batch(3)
+    for model in models.values():
+        cache = model.encode_instruction({k: v[:1] for k, v in batch.items()})  # one episode's instruction
+        same = {k: v[:1].expand_as(v) if k.startswith("ins.") else v for k, v in batch.items()}
+        torch.testing.assert_close(model(same, instruction=cache), model(same), atol=1e-5, rtol=1e-5)
+
+
+def test_instruction_and_history_change_the_output(models):
+    model, batch = models["a"], synth_batch(2)
+    other = dict(batch, **{"ins.text": torch.randn_like(batch["ins.text"])})
+    assert not torch.allclose(model(batch), model(other), atol=1e-5)
+    valid = dict(batch, prev_action_valid=torch.ones(2, dtype=torch.bool))
+    assert not torch.allclose(model(batch)[0], model(valid)[0], atol=1e-6)  # "no previous action" token at t = 0
+
+
+def test_modality_dropout_keeps_one_instruction_and_one_observation():
+    torch.manual_seed(0)
+    cfg = tiny_config(modality_dropout={m: 0.9 for m in MODALITY_KEYS if m != "state"})
+    model = Any2Policy(cfg).train()
+    torch.set_grad_enabled(True)
+    batch = synth_batch(64)
+    obs = model.presence(batch, cfg.observations, 64, torch.device("cpu"))
+    ins = model.presence(batch, cfg.instructions, 64, torch.device("cpu"))
+    assert torch.stack([obs[m] for m in ("image", "video", "pointcloud")], 1).any(1).all()
+    assert torch.stack(list(ins.values()), 1).any(1).all()
+    kept = torch.stack(list(ins.values()), 1).float().mean()
+    assert kept < 0.5  # dropout really drops
+    model.eval()
+    assert all(v.all() for v in model.presence(batch, cfg.instructions, 64, torch.device("cpu")).values())
+
+
+def test_chunking_predicts_h_actions():
+    torch.manual_seed(0)
+    model = Any2Policy(tiny_config(chunk_size=5)).eval()
+    assert model(synth_batch(2)).shape == (2, 5, 2)
+
+
+def test_token_budget_matches_the_paper():
+    cfg = tiny_config(observations=("image", "video", "pointcloud"), video_tokens_per="clip")
+    model = Any2Policy(cfg)
+    # 8 + 8 + 16 tokens + one modality token before each of the 3 modalities + the null token
+    assert model.fusion_tokens() == 8 + 8 + 16 + 3 + 1
+    per_frame = Any2Policy(tiny_config(observations=("image", "video", "pointcloud")))
+    assert per_frame.fusion_tokens() == 8 + 2 * 8 + 16 + 3 + 1
+    no_tl = Any2Policy(tiny_config(observations=("image", "video", "pointcloud"), use_tokenlearner=False))
+    assert no_tl.fusion_tokens() == 81 + 2 * 81 + 256 + 3 + 1
+
+
+def test_bad_configs_are_clear_errors():
+    with pytest.raises(ConfigError, match="policy.alignment"):
+        tiny_config(alignment="d")
+    with pytest.raises(ConfigError, match="policy.observations"):
+        tiny_config(observations=("state",))
+    with pytest.raises(ConfigError, match="policy.instructions"):
+        tiny_config(instructions=("smell",))
+    with pytest.raises(ConfigError, match="divisible"):
+        tiny_config(d_model=30, n_head=4)
