@@ -1,0 +1,276 @@
+"""`any2policy recipe PATH`: a first recipe (``docs/contracts.md`` §2) made by classifying topics by type.
+
+The user edits the result; the rules are the ones a person would apply first:
+
+* colour images (Image, CompressedImage, CompressedVideo, RawImage) -> ``observation.images.<name>``,
+  ``nearest``; depth (an Image in 16UC1/32FC1 or compressedDepth, decided by peeking at the first
+  message) -> ``observation.images.<name>_depth`` with the CameraInfo topic of the same namespace;
+* PointCloud2 / foxglove.PointCloud -> ``pointcloud: {from: <topic>}``; otherwise a depth camera
+  with intrinsics -> ``pointcloud: {from: <depth feature>}``;
+* JointState and poses -> ``observation.state``, ``interpolate``;
+* command topics (Twist, Float64MultiArray, or a name with cmd/command/action) -> ``action``, ``hold``;
+  without one, ``action: {from: observation.state, shift: 1}`` (next state as the target, as for
+  position-controlled arms);
+* String -> ``instruction.text`` (hold), audio -> ``instruction.audio``;
+* ``fps`` = the slowest camera's rate, rounded (30 without cameras).
+
+``<name>`` comes from the topic: generic parts (``camera``, ``image_raw``, ``compressed``, ...) are
+dropped, e.g. ``/camera/scene/image_raw`` -> ``scene``, ``/img_node/range_image`` -> ``img_node_range``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from any2policy.common.errors import DataError
+from any2policy.data.messages import DepthMsg, ImageMsg
+from any2policy.data.readers.base import Recording, StreamInfo, open_recording
+from any2policy.data.readers.normalize import canonical_type
+
+IMAGE_TYPES = {"sensor_msgs/Image", "sensor_msgs/CompressedImage", "foxglove.RawImage", "foxglove.CompressedImage",
+               "foxglove.CompressedVideo"}
+INFO_TYPES = {"sensor_msgs/CameraInfo", "foxglove.CameraCalibration"}
+CLOUD_TYPES = {"sensor_msgs/PointCloud2", "foxglove.PointCloud"}
+STATE_TYPES = {"sensor_msgs/JointState", "foxglove.JointStates", "geometry_msgs/Pose", "geometry_msgs/PoseStamped",
+               "foxglove.PoseInFrame"}
+COMMAND_TYPES = {"geometry_msgs/Twist", "geometry_msgs/TwistStamped", "std_msgs/Float64MultiArray",
+                 "std_msgs/Float32MultiArray"}
+TEXT_TYPES = {"std_msgs/String"}
+AUDIO_TYPES = {"audio_common_msgs/AudioData", "audio_common_msgs/AudioDataStamped", "foxglove.RawAudio"}
+COMMAND_WORDS = re.compile(r"(^|[/_])(cmd|command|commands|action|actions)($|[/_])")
+# Topic parts that name no camera, dropped tier by tier until something is left.
+TRANSPORT_PARTS = {"image", "image_raw", "image_rect", "image_rect_raw", "image_color", "image_rect_color",
+                   "compressed", "compresseddepth", "raw", "video", "h264", "theora"}
+CAMERA_PARTS = {"camera", "cameras", "cam", "sensor", "sensors"}
+CONTENT_PARTS = {"color", "rgb", "depth", "aligned_depth_to_color"}
+DEFAULT_FPS = 30
+
+
+@dataclass
+class _Plan:
+    """The recipe being built plus a comment per topic (rendered by :func:`auto_recipe_yaml`)."""
+
+    recipe: dict
+    comments: dict[str, str] = field(default_factory=dict)   # topic -> why it maps as it does
+    unmapped: list[str] = field(default_factory=list)        # "topic (type): reason"
+    notes: list[str] = field(default_factory=list)           # recipe-level remarks
+
+
+def feature_name(topic: str) -> str:
+    """A feature-friendly camera name from a topic or folder stream name."""
+    parts = [p for p in re.split(r"/+", topic.strip("/")) if p]
+    parts = [re.sub(r"^(cam|depth)_", "", p) for p in parts]
+    parts = [re.sub(r"_(image|image_raw|image_rect|compressed|raw)$", "", p) for p in parts]
+    name = "camera"
+    for drop in (TRANSPORT_PARTS | CAMERA_PARTS | CONTENT_PARTS, TRANSPORT_PARTS | CAMERA_PARTS, TRANSPORT_PARTS):
+        kept = [p for p in parts if p.lower() not in drop]
+        if kept:
+            name = "_".join(kept)
+            break
+    return re.sub(r"[^a-z0-9_]+", "_", name.lower()).strip("_") or "camera"
+
+
+def depth_feature_name(topic: str) -> str:
+    """``<camera>_depth``: the contract's suffix for depth features (``/camera/depth`` -> ``camera_depth``)."""
+    base = re.sub(r"_?depth$", "", feature_name(topic)) or "camera"
+    return f"{base}_depth"
+
+
+def _namespace(topic: str) -> str:
+    return topic.rsplit("/", 1)[0] if "/" in topic.strip("/") else ""
+
+
+def _pair_info(topic: str, infos: list[str]) -> str | None:
+    """The CameraInfo topic of `topic`'s namespace (longest shared prefix); the only one if just one."""
+    def shared(a: str, b: str) -> int:
+        n = 0
+        for x, y in zip(a.split("/"), b.split("/")):
+            if x != y:
+                break
+            n += 1
+        return n
+
+    same_ns = [i for i in infos if _namespace(i) in (_namespace(topic), topic)]
+    if same_ns:
+        return max(same_ns, key=lambda i: shared(i, topic))
+    return infos[0] if len(infos) == 1 else None
+
+
+def _peek(rec: Recording, topic: str):
+    try:
+        for _, _, msg in rec.messages([topic]):
+            return msg
+    except DataError:  # a damaged or undecodable stream: classify by type alone
+        return None
+    return None
+
+
+def _plan(path: Path) -> _Plan:
+    with open_recording(path) as rec:
+        streams = rec.streams()
+        by_topic: dict[str, StreamInfo] = {}
+        for s in streams:  # several channels of one topic: keep the one with the most messages
+            if s.name not in by_topic or s.count > by_topic[s.name].count:
+                by_topic[s.name] = s
+        types = {t: canonical_type(s.type_name) for t, s in by_topic.items()}
+        infos = sorted(t for t, ty in types.items() if ty in INFO_TYPES)
+        first = {t: _peek(rec, t) for t, ty in types.items() if ty in IMAGE_TYPES and by_topic[t].count > 0}
+
+    stem = re.sub(r"[^A-Za-z0-9_-]+", "-", path.stem if path.is_file() else path.name).strip("-") or "dataset"
+    plan = _Plan({"name": stem, "fps": DEFAULT_FPS, "time_base": "header", "max_stamp_skew_s": 0.5,
+                  "episodes": {"split": "file"}, "timestamps": "repair", "streams": {}})
+    streams_out: dict = plan.recipe["streams"]
+    cam_rates: list[float] = []
+    used_names: set[str] = set()
+    depth_features: list[tuple[str, str, tuple]] = []  # (feature, camera_info topic, shape)
+    rgb_features: dict[str, tuple] = {}  # feature -> shape
+    clouds: list[str] = []
+    has_command = False
+    text_done = audio_done = False
+
+    def unique(name: str) -> str:
+        base, k = name, 2
+        while name in used_names:
+            name, k = f"{base}_{k}", k + 1
+        used_names.add(name)
+        return name
+
+    for topic in sorted(by_topic):
+        s, ty = by_topic[topic], types[topic]
+        if s.count == 0:
+            plan.unmapped.append(f"{topic} ({s.type_name}): no messages")
+            continue
+        if ty in IMAGE_TYPES:
+            msg = first.get(topic)
+            is_depth = isinstance(msg, DepthMsg)
+            if msg is None and ty != "foxglove.CompressedVideo":
+                plan.unmapped.append(f"{topic} ({s.type_name}): the first message could not be decoded")
+                continue
+            name = unique(depth_feature_name(topic) if is_depth else feature_name(topic))
+            feat = f"observation.images.{name}"
+            tol = round(min(0.05, 0.5 / s.rate_hz) if s.rate_hz else 0.05, 4)
+            spec = {"feature": feat, "sync": "nearest", "tolerance_s": tol}
+            info = _pair_info(topic, infos)
+            if info is not None:
+                spec["camera_info"] = info
+            streams_out[topic] = spec
+            if s.rate_hz:
+                cam_rates.append(s.rate_hz)
+            shape = getattr(msg, "depth_m", getattr(msg, "pixels", None))
+            shape = tuple(shape.shape[:2]) if shape is not None else None
+            kind = "depth (%s)" % msg.encoding if is_depth else ("%s image" % msg.encoding if isinstance(msg, ImageMsg) else "video")
+            plan.comments[topic] = f"{kind}" + (f" {shape[1]}x{shape[0]}" if shape else "") + \
+                (f" @ {s.rate_hz:.1f} Hz" if s.rate_hz else "") + (f", intrinsics from {info}" if info else "")
+            if is_depth:
+                if info is not None:
+                    depth_features.append((feat, info, shape))
+                else:
+                    plan.comments[topic] += "; no CameraInfo found: add camera_info for point clouds"
+            else:
+                rgb_features[feat] = shape
+        elif ty in CLOUD_TYPES:
+            clouds.append(topic)
+        elif ty in STATE_TYPES and not COMMAND_WORDS.search(topic):
+            streams_out[topic] = {"feature": "observation.state", "sync": "interpolate"}
+            plan.comments[topic] = f"{ty} @ {s.rate_hz:.1f} Hz" if s.rate_hz else ty
+        elif ty in COMMAND_TYPES or (COMMAND_WORDS.search(topic) and (ty in STATE_TYPES or ty in COMMAND_TYPES)):
+            age = round(max(0.2, 2.0 / s.rate_hz), 3) if s.rate_hz else 0.2
+            streams_out[topic] = {"feature": "action", "sync": "hold", "max_age_s": age}
+            plan.comments[topic] = f"command stream ({ty}); held, never taken from the future"
+            has_command = True
+        elif ty in TEXT_TYPES:
+            if text_done:
+                plan.unmapped.append(f"{topic} ({s.type_name}): a second text stream (instruction.text is fed by one)")
+                continue
+            streams_out[topic] = {"feature": "instruction.text", "sync": "hold", "required": False}
+            plan.comments[topic] = "text instruction, held until the next one"
+            text_done = True
+        elif ty in AUDIO_TYPES:
+            if audio_done:
+                plan.unmapped.append(f"{topic} ({s.type_name}): a second audio stream")
+                continue
+            streams_out[topic] = {"feature": "instruction.audio"}
+            plan.comments[topic] = "spoken instruction: an episode-level asset, not per frame"
+            audio_done = True
+        elif ty in INFO_TYPES:
+            continue  # paired with its camera above
+        else:
+            plan.unmapped.append(f"{topic} ({s.type_name}): no feature for this type")
+
+    if cam_rates:
+        plan.recipe["fps"] = max(1, int(round(min(cam_rates))))
+        plan.notes.append(f"fps = the slowest camera ({min(cam_rates):.2f} Hz), rounded")
+    else:
+        plan.notes.append(f"fps = {DEFAULT_FPS}: no camera to take the rate from")
+    if clouds:
+        plan.recipe["pointcloud"] = {"from": clouds[0], "num_points": 1024, "voxel_size": 0.005}
+        plan.notes.append(f"point clouds from the PointCloud2 topic {clouds[0]}")
+        plan.unmapped += [f"{c} (point cloud): only one point cloud source is used" for c in clouds[1:]]
+    elif depth_features:
+        feat, _, shape = depth_features[0]
+        pc = {"from": feat, "num_points": 1024, "voxel_size": 0.005}
+        rgb = next((f for f, sh in rgb_features.items() if sh == shape and f + "_depth" == feat), None) or \
+            next((f for f, sh in rgb_features.items() if sh == shape), None)
+        if rgb is not None:
+            pc["rgb_from"] = rgb
+        plan.recipe["pointcloud"] = pc
+        plan.notes.append(f"point clouds unprojected from {feat} with its CameraInfo")
+    has_state = any(v["feature"] == "observation.state" for v in streams_out.values())
+    if not has_command and has_state:
+        plan.recipe["action"] = {"from": "observation.state", "shift": 1}
+        plan.notes.append("no command topic: action = the next frame's state (position control); "
+                          "replace with your command topic if you have one")
+    elif not has_command:
+        plan.notes.append("no command topic and no state: this recipe has no action")
+    return plan
+
+
+def auto_recipe(path: Path) -> dict:
+    """The recipe as a dict, ready for :meth:`any2policy.data.recipe.Recipe.from_dict`."""
+    return _plan(Path(path)).recipe
+
+
+def auto_recipe_yaml(path: Path) -> str:
+    """The same recipe as commented YAML for the user to edit (``yaml.safe_load`` gives :func:`auto_recipe`)."""
+    path = Path(path)
+    plan = _plan(path)
+    r = plan.recipe
+
+    def flow(value) -> str:
+        if isinstance(value, (dict, list)):
+            return yaml.safe_dump(value, default_flow_style=True, sort_keys=False, width=10_000).strip()
+        return yaml.safe_dump([value], default_flow_style=True, width=10_000).strip()[1:-1]
+
+    def line(text: str, comment: str = "") -> str:
+        return f"{text:<28}# {comment}" if comment else text
+
+    out = [f"# Auto-generated recipe for {path} (`any2policy recipe`): edit, then",
+           f"#   any2policy convert {path} --out DIR --recipe THIS_FILE",
+           "# Format: docs/contracts.md section 2."]
+    out += [f"# {n}" for n in plan.notes]
+    out.append(line(f"name: {flow(r['name'])}", "dataset name (repo_id local/<name>)"))
+    out.append(line(f"fps: {r['fps']}", "output grid (Hz)"))
+    out.append(line(f"time_base: {r['time_base']}", "header stamps (stamp 0 -> log time) | log"))
+    out.append(line(f"max_stamp_skew_s: {r['max_stamp_skew_s']}", "|header stamp - log time| allowed"))
+    out.append(line(f"episodes: {flow(r['episodes'])}", "one recording = one episode"))
+    out.append(line(f"timestamps: {r['timestamps']}", "sort, drop duplicates and report | reject"))
+    out.append("streams:")
+    if not r["streams"]:
+        out[-1] = "streams: {}"
+    for topic, spec in r["streams"].items():
+        out.append(f"  # {plan.comments.get(topic, '')}".rstrip())
+        out.append(f"  {flow(topic)}: {flow(spec)}")
+    if plan.unmapped:
+        out.append("# not mapped (add them under streams: if you need them):")
+        out += [f"#   {u}" for u in plan.unmapped]
+    if "action" in r:
+        out.append("# actions = the next state: no command topic was found")
+        out.append(f"action: {flow(r['action'])}")
+    if "pointcloud" in r:
+        out.append("# xyz + rgb, cropped (add crop: {min: [x, y, z], max: [x, y, z]}), voxelised, sampled to N")
+        out.append(f"pointcloud: {flow(r['pointcloud'])}")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,83 @@
+"""`any2policy inspect PATH`: what a recording holds, in the spirit of `ros2 bag info` / `mcap info`.
+
+    $ any2policy inspect ouster_os1_64.mcap
+    file      ouster_os1_64.mcap  (MCAP, profile ros1)
+    span      0.183 s  from 2020-06-22T13:40:42.605Z  (273 messages, 11 streams)
+    metadata  (none)
+    topic                        type                       encoding  count   rate Hz  start s   span s
+    /os1_cloud_node/points       sensor_msgs/PointCloud2    ros1          2     10.14    0.052    0.099
+    ...
+
+Counts, rates and spans come from the file's index when it has one (MCAP summary + message indexes,
+ROS 1 bag index) and from a scan otherwise; nothing is decoded. A topic recorded on two channels
+(e.g. ``/rosout`` from two publishers in an MCAP) is listed once per channel.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from pathlib import Path
+
+from any2policy.data.readers.base import StreamInfo, open_recording
+
+_KIND = {"McapRecording": "MCAP", "RosbagRecording": "bag", "FolderRecording": "episode folder"}
+
+
+def _iso(t_ns: int) -> str:
+    return datetime.fromtimestamp(t_ns / 1e9, tz=timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def stream_rows(streams: list[StreamInfo], t0: int | None) -> list[list[str]]:
+    rows = []
+    for s in streams:
+        start = None if s.start_ns is None or t0 is None else (s.start_ns - t0) / 1e9
+        span = None if s.start_ns is None or s.end_ns is None else (s.end_ns - s.start_ns) / 1e9
+        note = "" if s.extra.get("decodable", True) else "no decoder for this encoding"
+        rows.append([s.name, s.type_name or "(no schema)", s.encoding, str(s.count), _fmt(s.rate_hz, 2),
+                     _fmt(start), _fmt(span), note])
+    return rows
+
+
+def inspect_text(path: Path) -> str:
+    """The table `any2policy inspect` prints: every stream with type, encoding, count, rate and span,
+    then the recording's metadata records and its total span."""
+    path = Path(path)
+    with open_recording(path) as rec:
+        streams = rec.streams()
+        metadata = rec.metadata()
+        kind = _KIND.get(type(rec).__name__, type(rec).__name__)
+        if kind == "MCAP":
+            kind += f", profile {getattr(rec, 'profile', '') or '(none)'}"
+        elif kind == "bag":
+            kind = "ROS 1 bag" if getattr(rec, "is_ros1", False) else "ROS 2 bag folder"
+        damaged = getattr(rec, "damaged", None)
+    starts = [s.start_ns for s in streams if s.start_ns is not None]
+    ends = [s.end_ns for s in streams if s.end_ns is not None]
+    t0 = min(starts) if starts else None
+    total = sum(s.count for s in streams)
+    lines = [f"file      {path}  ({kind})"]
+    if t0 is not None:
+        lines.append(f"span      {(max(ends) - t0) / 1e9:.3f} s  from {_iso(t0)}  "
+                     f"({total} messages, {len(streams)} streams)")
+    else:
+        lines.append(f"span      -  ({total} messages, {len(streams)} streams)")
+    if damaged:
+        lines.append(f"damaged   {damaged}: counts are those of the readable part")
+    if metadata:
+        for name, values in metadata.items():
+            keys = ", ".join(f"{k}={v}" for k, v in values.items()) if isinstance(values, dict) else str(values)
+            lines.append(f"metadata  {name}: {keys}")
+    else:
+        lines.append("metadata  (none)")
+    header = ["topic", "type", "encoding", "count", "rate Hz", "start s", "span s", ""]
+    rows = [header] + stream_rows(streams, t0)
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    right = {3, 4, 5, 6}  # numbers are right-aligned
+    for r in rows:
+        lines.append("  ".join(c.rjust(w) if i in right else c.ljust(w)
+                               for i, (c, w) in enumerate(zip(r, widths))).rstrip())
+    return "\n".join(lines)
