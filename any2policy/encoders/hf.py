@@ -70,6 +70,29 @@ def _family(model_type: str) -> str:
     return model_type
 
 
+def _load(cls, path: Path):
+    """`cls.from_pretrained(path, local_files_only=True)` without the per-key load report on stdout."""
+    from transformers.utils import logging as hf_logging
+
+    level = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()
+    hf_logging.disable_progress_bar()
+    try:
+        return cls.from_pretrained(path, local_files_only=True)
+    finally:
+        hf_logging.set_verbosity(level)
+        hf_logging.enable_progress_bar()
+
+
+def _pooled(x) -> torch.Tensor:
+    """transformers 5 returns model outputs from get_*_features; older versions a tensor."""
+    return x.pooler_output if hasattr(x, "pooler_output") else x
+
+
+def mt_is_full(model) -> bool:
+    return hasattr(model, "get_audio_features")
+
+
 def _frozen(model):
     model.requires_grad_(False)
     return model.eval()
@@ -84,13 +107,17 @@ class HFVisionEncoder(ImageEncoder):
 
         mt = _model_type(path)
         fam = _family(mt)
-        cls = {"clip": tf.CLIPVisionModel, "siglip": tf.SiglipVisionModel, "dinov2": (
-            tf.Dinov2WithRegistersModel if "registers" in mt else tf.Dinov2Model)}.get(fam)
-        if cls is None:
-            raise ConfigError(f"encoders.image.path: {path} holds a {mt!r} model; the hf image backend takes "
-                              f"CLIP, SigLIP or DINOv2 vision towers")
-        self.model = _frozen(cls.from_pretrained(path, local_files_only=True))
-        vc = self.model.config
+        if mt in ("clip", "siglip"):  # a full two-tower checkpoint: keep only its vision transformer
+            full = _load(tf.CLIPModel if fam == "clip" else tf.SiglipModel, path)
+            self.model, vc = _frozen(full.vision_model), full.config.vision_config
+        else:
+            cls = {"clip": tf.CLIPVisionModel, "siglip": tf.SiglipVisionModel, "dinov2": (
+                tf.Dinov2WithRegistersModel if "registers" in mt else tf.Dinov2Model)}.get(fam)
+            if cls is None:
+                raise ConfigError(f"encoders.image.path: {path} holds a {mt!r} model; the hf image backend takes "
+                                  f"CLIP, SigLIP or DINOv2 vision towers")
+            self.model = _frozen(_load(cls, path))
+            vc = self.model.config
         self.patch = vc.patch_size
         # CLIP/SigLIP have fixed position embeddings: use their own resolution. DINOv2 interpolates its
         # position embeddings, so it runs at the configured size (126 px -> 9x9 patches).
@@ -129,20 +156,24 @@ class HFTextEncoder(TextEncoder):
         mt = _model_type(path)
         fam = _family(mt)
         self.tokenizer = tf.AutoTokenizer.from_pretrained(path, local_files_only=True)
-        if fam == "clip":
-            self.model, self.out = tf.CLIPTextModelWithProjection.from_pretrained(path, local_files_only=True), "text_embeds"
-        elif fam == "clap":
-            self.model, self.out = tf.ClapTextModelWithProjection.from_pretrained(path, local_files_only=True), "text_embeds"
-        elif fam == "siglip":
-            self.model, self.out = tf.SiglipTextModel.from_pretrained(path, local_files_only=True), "pooler_output"
+        full = {"clip": tf.CLIPModel, "siglip": tf.SiglipModel, "clap": tf.ClapModel}.get(mt)
+        tower = {"clip_text_model": tf.CLIPTextModel, "siglip_text_model": tf.SiglipTextModel,
+                 "clap_text_model": tf.ClapTextModel}.get(mt)
+        if full is not None:  # two-tower checkpoint: the projected text embedding (the joint space)
+            self.model = _frozen(_load(full, path))
+            self._embed = lambda tok: _pooled(self.model.get_text_features(**tok))
+            self.dim = self.model.config.projection_dim if hasattr(self.model.config, "projection_dim") else \
+                self.model.config.text_config.hidden_size
+        elif tower is not None:  # a bare text tower: its pooled output
+            self.model = _frozen(_load(tower, path))
+            self._embed = lambda tok: self.model(**tok).pooler_output
+            self.dim = self.model.config.hidden_size
         else:
             raise ConfigError(f"encoders.text.path: {path} holds a {mt!r} model; the hf text backend takes CLIP, "
                               f"SigLIP or CLAP")
-        _frozen(self.model)
         self.fam = fam
-        cfg = self.model.config
-        self.dim = getattr(cfg, "projection_dim", None) if self.out == "text_embeds" else cfg.hidden_size
-        self.max_length = getattr(cfg, "max_position_embeddings", 77)
+        tc = getattr(self.model.config, "text_config", self.model.config)
+        self.max_length = getattr(tc, "max_position_embeddings", 77)
 
     @torch.inference_mode()
     def forward(self, texts: list[str]) -> torch.Tensor:
@@ -151,7 +182,7 @@ class HFTextEncoder(TextEncoder):
         # SigLIP was trained with max-length padding; the others with dynamic padding + attention masks.
         pad = "max_length" if self.fam == "siglip" else True
         tok = self.tokenizer(list(texts), padding=pad, truncation=True, max_length=self.max_length, return_tensors="pt")
-        e = getattr(self.model(**tok), self.out)  # [B, D]
+        e = self._embed(tok)  # [B, D]
         return F.normalize(e.float(), dim=-1)[:, None]
 
 
@@ -165,13 +196,13 @@ class HFAudioEncoder(AudioEncoder):
         mt = _model_type(path)
         self.fam, self.sample_rate = _family(mt), sample_rate
         if self.fam == "clap":
-            self.model = _frozen(tf.ClapAudioModelWithProjection.from_pretrained(path, local_files_only=True))
+            self.model = _frozen(_load(tf.ClapModel if mt == "clap" else tf.ClapAudioModelWithProjection, path))
             fe = path / "preprocessor_config.json"
             self.features = (tf.ClapFeatureExtractor.from_pretrained(path, local_files_only=True) if fe.is_file()
                              else tf.ClapFeatureExtractor())
             self.dim = self.model.config.projection_dim
         elif self.fam in ("wav2vec2", "hubert", "wavlm"):
-            self.model = _frozen(tf.AutoModel.from_pretrained(path, local_files_only=True))
+            self.model = _frozen(_load(tf.AutoModel, path))
             self.features = None
             self.dim = self.model.config.hidden_size
         else:
@@ -188,7 +219,9 @@ class HFAudioEncoder(AudioEncoder):
                 sr = self.features.sampling_rate
                 w48 = resample_poly(w.numpy(), sr, self.sample_rate).astype(np.float32)
                 feats = self.features(w48, sampling_rate=sr, return_tensors="pt")
-                e = F.normalize(self.model(input_features=feats["input_features"]).audio_embeds.float(), dim=-1)
+                e = self.model.get_audio_features(input_features=feats["input_features"]) if mt_is_full(self.model) \
+                    else self.model(input_features=feats["input_features"]).audio_embeds
+                e = F.normalize(_pooled(e).float(), dim=-1)
             else:
                 x = (w - w.mean()) / (w.std() + 1e-7)  # wav2vec2 feature extractors normalise per clip
                 if x.numel() < 400:  # the conv front end needs at least one 25 ms frame
