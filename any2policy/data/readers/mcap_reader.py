@@ -28,7 +28,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from any2policy.common.errors import DataError, TruncatedRecording
 from any2policy.data.messages import UnknownMsg
 from any2policy.data.readers.base import Recording, StreamInfo
-from any2policy.data.readers.normalize import Normalizer, audio_namespace, canonical_type
+from any2policy.data.readers.normalize import Normalizer, audio_info_companions
 from any2policy.data.readers.ordering import ReorderBuffer, ReorderConfig
 
 log = logging.getLogger(__name__)
@@ -268,12 +268,7 @@ class McapRecording(Recording):
                     raise DataError(f"cannot decode message encoding {s.encoding!r} with schema {s.type_name!r} "
                                     f"(schema encoding {s.extra.get('schema_encoding')!r})", file=str(self.path),
                                     topic=s.name)
-        companions = set()
-        if requested is not None:
-            audio_ns = {audio_namespace(s.name) for s in infos if s.name in requested
-                        and canonical_type(s.type_name).startswith("audio_common_msgs/AudioData")}
-            companions = {s.name for s in infos if canonical_type(s.type_name) == "audio_common_msgs/AudioInfo"
-                          and audio_namespace(s.name) in audio_ns} - requested
+        companions = audio_info_companions(requested, [(s.name, s.type_name) for s in infos])
         wanted = (lambda t: True) if requested is None else (lambda t: t in requested or t in companions)
         norm = Normalizer(str(self.path))
         chan_cache: dict[int, _Channel] = {}
@@ -282,39 +277,44 @@ class McapRecording(Recording):
             raw = self._raw_indexed(None if requested is None else sorted(requested | companions))
         else:
             raw = self._raw_linear(wanted)
-        try:
-            for schema, channel, message in raw:
-                ch = chan_cache.get(channel.id)
-                if ch is None:
-                    ch = chan_cache[channel.id] = self._channel(schema, channel)
-                t = message.log_time
-                if ch.decode is None or not norm.knows(ch.type_name):
-                    # Unknown encoding (only reached when reading all topics) or a type without a mapping
-                    # (e.g. ouster_ros/PacketMsg): carried as UnknownMsg, not decoded at all.
-                    if ch.topic not in companions:
-                        last_t = t
-                        yield ch.topic, t, UnknownMsg(type_name=ch.type_name or ch.encoding)
-                    continue
-                try:
-                    obj = ch.decode(message.data)
-                except Exception as e:
-                    raise DataError(f"cannot decode {ch.type_name} ({ch.encoding}): {type(e).__name__}: {e}",
-                                    file=str(self.path), topic=ch.topic, t_ns=t) from None
-                for msg in norm.convert(ch.topic, ch.type_name, obj, t):
-                    if ch.topic in companions:
-                        continue
+        for schema, channel, message in raw:  # read errors end `raw` and set self._damaged
+            ch = chan_cache.get(channel.id)
+            if ch is None:
+                ch = chan_cache[channel.id] = self._channel(schema, channel)
+            t = message.log_time
+            if ch.decode is None or not norm.knows(ch.type_name):
+                # Unknown encoding (only reached when reading all topics) or a type without a mapping
+                # (e.g. ouster_ros/PacketMsg): carried as UnknownMsg, not decoded at all.
+                if ch.topic not in companions:
                     last_t = t
-                    yield ch.topic, t, msg
-        except DataError:
-            raise
-        except _READ_ERRORS as e:  # a corrupt chunk inside an indexed file
-            self._damaged = self._damaged or f"{type(e).__name__}: {e}"
-        for topic, msg in norm.flush():
-            yield topic, last_t if last_t is not None else 0, msg
+                    yield ch.topic, t, UnknownMsg(type_name=ch.type_name or ch.encoding)
+                continue
+            try:
+                obj = ch.decode(message.data)
+            except Exception as e:
+                raise DataError(f"cannot decode {ch.type_name} ({ch.encoding}): {type(e).__name__}: {e}",
+                                file=str(self.path), topic=ch.topic, t_ns=t) from None
+            for msg in norm.convert(ch.topic, ch.type_name, obj, t):
+                if ch.topic in companions:
+                    continue
+                last_t = t
+                yield ch.topic, t, msg
+        yield from norm.flush(not_before=last_t)
         if self._damaged:
             raise TruncatedRecording(f"recording is damaged ({self._damaged}); every message up to the last "
                                      "good one was read", file=str(self.path), t_ns=last_t)
 
     def _raw_indexed(self, topics: list[str] | None) -> Iterator[tuple[Any, Any, Message]]:
+        """The library's index-driven merge; a chunk that fails to read (corrupt bytes, cut file with an
+        intact-looking summary) ends the pass and marks the file damaged."""
         with open(self.path, "rb") as f:
-            yield from make_reader(f).iter_messages(topics=topics, log_time_order=True)
+            it = make_reader(f).iter_messages(topics=topics, log_time_order=True)
+            while True:
+                try:
+                    item = next(it)
+                except StopIteration:
+                    return
+                except _READ_ERRORS as e:
+                    self._damaged = self._damaged or f"{type(e).__name__}: {e}"
+                    return
+                yield item

@@ -51,6 +51,17 @@ def audio_namespace(topic: str) -> str:
     return topic.rsplit("/", 1)[0]
 
 
+def audio_info_companions(requested: set[str] | None, streams: list[tuple[str, str]]) -> set[str]:
+    """AudioInfo topics a reader must also read (but not yield) for the requested AudioData topics:
+    the sample rate lives there. streams: (topic, type name)."""
+    if requested is None:
+        return set()
+    audio_ns = {audio_namespace(t) for t, ty in streams if t in requested
+                and canonical_type(ty).startswith("audio_common_msgs/AudioData")}
+    return {t for t, ty in streams if canonical_type(ty) == "audio_common_msgs/AudioInfo"
+            and audio_namespace(t) in audio_ns} - requested
+
+
 # -- accessors over the decoders' spellings ----------------------------------------------------------
 def _get(obj: Any, *names: str, default: Any = None) -> Any:
     for n in names:
@@ -179,26 +190,36 @@ class VideoStreamDecoder:
             raise DataError(f"unsupported CompressedVideo format {fmt!r} (supported: {', '.join(VIDEO_DECODERS)})", **where)
         self.fmt = fmt
         self.codec = av.CodecContext.create(name, "r")
-        self.pending: deque[tuple[int | None, str]] = deque()
+        self.pending: deque[tuple[int, int | None, str]] = deque()  # (log time, stamp, frame_id) per packet
+        self.last_log_t = 0
 
     def decode(self, data: bytes, stamp: int | None, frame_id: str, where: dict) -> list[ImageMsg]:
         import av
 
-        self.pending.append((stamp, frame_id))
+        self.pending.append((where["t_ns"], stamp, frame_id))
         try:
             frames = self.codec.decode(av.Packet(data))
         except av.error.FFmpegError as e:
             raise DataError(f"{self.fmt} decoding failed: {e}", **where) from None
         return [self._frame(f) for f in frames]
 
-    def flush(self) -> list[ImageMsg]:
+    def flush(self) -> list[tuple[int, ImageMsg]]:
+        """(log time of its packet, frame) for frames the decoder still held at the end of the stream."""
+        import av
+
         try:
-            return [self._frame(f) for f in self.codec.decode(None)]
-        except Exception:  # a decoder that never got a keyframe has nothing to flush
+            frames = self.codec.decode(None)
+        except av.error.FFmpegError:  # a decoder that never got a keyframe has nothing to flush
             return []
+        out = []
+        for f in frames:
+            log_t = self.pending[0][0] if self.pending else self.last_log_t
+            out.append((log_t, self._frame(f)))
+        return out
 
     def _frame(self, frame) -> ImageMsg:
-        stamp, frame_id = self.pending.popleft() if self.pending else (None, "")
+        log_t, stamp, frame_id = self.pending.popleft() if self.pending else (self.last_log_t, None, "")
+        self.last_log_t = log_t
         return ImageMsg(pixels=frame.to_ndarray(format="rgb24"), encoding=self.fmt, frame_id=frame_id, stamp_ns=stamp)
 
 
@@ -315,9 +336,12 @@ class Normalizer:
         except (ValueError, TypeError, KeyError, AttributeError, IndexError) as e:
             raise DataError(f"malformed {type_name}: {e}", **where) from None
 
-    def flush(self) -> list[tuple[str, Message]]:
-        """Frames still inside the video decoders at the end of a pass."""
-        return [(topic, f) for topic, dec in self.video.items() for f in dec.flush()]
+    def flush(self, not_before: int | None = None) -> list[tuple[str, int, Message]]:
+        """(topic, log time, frame) for frames still inside the video decoders at the end of a pass.
+        Their times are clamped to `not_before` (the last time yielded) so the output stays in order."""
+        out = [(topic, t if not_before is None else max(t, not_before), f)
+               for topic, dec in self.video.items() for t, f in dec.flush()]
+        return sorted(out, key=lambda x: x[1])
 
     # images
     def _ros_image(self, topic, m, where):

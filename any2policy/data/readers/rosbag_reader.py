@@ -16,7 +16,7 @@ from typing import Any, Iterable, Iterator
 from any2policy.common.errors import DataError, TruncatedRecording
 from any2policy.data.messages import UnknownMsg
 from any2policy.data.readers.base import Recording, StreamInfo
-from any2policy.data.readers.normalize import Normalizer, audio_namespace, canonical_type
+from any2policy.data.readers.normalize import Normalizer, audio_info_companions
 from any2policy.data.writers.ros2_mcap import ros2_typestore
 
 log = logging.getLogger(__name__)
@@ -125,12 +125,7 @@ class RosbagRecording(Recording):
         if requested is not None and requested - topics:
             raise DataError(f"no such topic(s): {', '.join(sorted(requested - topics))} "
                             f"(topics: {', '.join(sorted(topics))})", file=str(self.path))
-        companions: set[str] = set()
-        if requested is not None:
-            audio_ns = {audio_namespace(t) for (t, ty) in groups if t in requested
-                        and canonical_type(ty).startswith("audio_common_msgs/AudioData")}
-            companions = {t for (t, ty) in groups if canonical_type(ty) == "audio_common_msgs/AudioInfo"
-                          and audio_namespace(t) in audio_ns} - requested
+        companions = audio_info_companions(requested, list(groups))
         conns = [c for (t, _), cs in groups.items() for c in cs
                  if requested is None or t in requested or t in companions]
         norm = Normalizer(str(self.path))
@@ -156,5 +151,4 @@ class RosbagRecording(Recording):
         except Exception as e:  # a chunk that fails to decompress or parse mid-file
             raise TruncatedRecording(f"bag is damaged after the last good message ({type(e).__name__}: {e})",
                                      file=str(self.path), t_ns=last_t) from None
-        for topic, msg in norm.flush():
-            yield topic, last_t or 0, msg
+        yield from norm.flush(not_before=last_t)
