@@ -13,6 +13,7 @@ import numpy as np
 from any2policy.data.messages import DepthMsg, ImageMsg, JointStateMsg, TextMsg, VectorMsg
 
 S = 1_000_000_000  # ns per second
+T0_S = 1  # recordings start at 1 s: a header stamp of 0 means "unset" in ROS
 K_TINY = np.array([[40.0, 0, 16.0], [0, 40.0, 12.0], [0, 0, 1]])
 
 
@@ -53,25 +54,25 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
     rng = np.random.default_rng(seed)
     names = [f"j{i}" for i in range(3)]
     events: list[tuple[int, int, str, object]] = []  # (t_ns, order, kind, payload)
-    for k, t in enumerate(ticks(cam_hz, 0.0, seconds)):
+    for k, t in enumerate(ticks(cam_hz, T0_S, T0_S + seconds)):
         events.append((t, 0, "rgb", k))
         if depth:
             events.append((t, 1, "depth", k))
         if camera_info:
             events.append((t, 2, "info", k))
-    for k, t in enumerate(ticks(joint_hz, 0.0, seconds)):
+    for k, t in enumerate(ticks(joint_hz, T0_S, T0_S + seconds)):
         events.append((t, 3, "joint", k))
-    for k, t in enumerate(ticks(cmd_hz, 0.0, seconds)):
+    for k, t in enumerate(ticks(cmd_hz, T0_S, T0_S + seconds)):
         events.append((t + 1_000_000, 4, "cmd", k))  # commands 1 ms after the camera tick
     events.sort(key=lambda e: (e[0], e[1]))
     with Ros2McapWriter(path) as wr:
         if metadata:
             wr.metadata("episode", {k: str(v) for k, v in metadata.items()})
         if text is not None:
-            wr.string("/instruction", 0, text)
+            wr.string("/instruction", T0_S * S, text)
         if audio:
-            wr.audio_info("/instruction_audio", 0, sample_rate=16000, channels=1)
-            wr.audio("/instruction_audio", 0, (rng.standard_normal(1600) * 1000).astype(np.int16))
+            wr.audio_info("/instruction_audio_info", T0_S * S, sample_rate=16000, channels=1)
+            wr.audio("/instruction_audio", T0_S * S, (rng.standard_normal(1600) * 1000).astype(np.int16))
         for t, _, kind, k in events:
             if kind == "rgb":
                 img = scene_rgb(k, h, w)
@@ -143,3 +144,38 @@ def merge(*streams: list[tuple[str, int, object]]) -> list[tuple[str, int, objec
     out = [m for s in streams for m in s]
     out.sort(key=lambda m: m[1])
     return out
+
+
+# ---- comparing datasets -----------------------------------------------------------------------
+def dataset_contents(root: Path, repo_id: str) -> dict:
+    """Everything a user sees in a dataset: data parquet rows, decoded frames of every item, episodes, tasks."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets import LeRobotDataset
+
+    # pyarrow, not pandas: pandas cannot concatenate lerobot's Array2D (point cloud) columns
+    tables = [pq.read_table(p) for p in sorted((root / "data").rglob("*.parquet"))]
+    data = pa.concat_tables([t.replace_schema_metadata(None) for t in tables]).to_pydict()
+    ds = LeRobotDataset(repo_id, root=root)
+    items = []
+    for i in range(len(ds)):
+        it = ds[i]
+        items.append({k: (v.numpy() if hasattr(v, "numpy") else v) for k, v in it.items()})
+    tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
+    return {"data": data, "items": items, "tasks": list(tasks.index), "episodes": ds.meta.total_episodes}
+
+
+def assert_same_dataset(a: dict, b: dict) -> None:
+    assert a["episodes"] == b["episodes"] and a["tasks"] == b["tasks"]
+    assert a["data"].keys() == b["data"].keys()
+    for col in a["data"]:
+        assert a["data"][col] == b["data"][col], f"data column {col} differs"
+    assert len(a["items"]) == len(b["items"])
+    for x, y in zip(a["items"], b["items"]):
+        assert x.keys() == y.keys()
+        for k in x:
+            if isinstance(x[k], np.ndarray):
+                np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+            else:
+                assert x[k] == y[k], k

@@ -50,8 +50,8 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
                    help="skip: report a bad recording and go on (default); fail: stop with non-zero exit")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local worker processes, or Ray remote tasks (ray.init() locally)")
-    p.add_argument("--depth-codec", choices=("hevc", "ffv1", "png"), default=None,
-                   help="override the recipe's depth storage (hevc: lerobot native depth video)")
+    p.add_argument("--depth-codec", choices=("hevc", "image"), default=None,
+                   help="override the recipe: hevc = lerobot depth video (slow), image = raw uint16 mm depth images (fast, large)")
     p.add_argument("--no-mcap", action="store_true", help="do not write the per-episode Foxglove MCAP files")
 
 

@@ -22,7 +22,7 @@ from any2policy.common.errors import ConfigError
 SYNC_POLICIES = ("nearest", "interpolate", "hold")
 TIME_BASES = ("header", "log")
 TIMESTAMP_POLICIES = ("repair", "reject")
-DEPTH_CODECS = ("hevc", "png")
+DEPTH_CODECS = ("hevc", "image")
 TEXT_FEATURES = ("instruction.text",)   # per-frame string features (no `observation.` prefix, see contract)
 AUDIO_FEATURES = ("instruction.audio",)  # episode-level assets, never per frame
 
@@ -94,7 +94,7 @@ class Recipe:
     action: ActionFrom | None = None   # derive actions when no command stream
     pointcloud: PointCloudSpec | None = None
     instructions: Path | None = None   # tasks.yaml, resolved relative to the recipe
-    depth_codec: str = "hevc"          # hevc (lerobot native depth video) | png (16-bit PNG image feature)
+    depth_codec: str = "hevc"          # hevc (lerobot depth video, 12-bit log lossless) | image (uint16 mm TIFF in parquet)
     video_codec: str = "libsvtav1"     # RGB codec handed to lerobot (libsvtav1 | h264 | hevc)
     source: str = "<recipe>"           # where it was read from
 
@@ -150,8 +150,17 @@ class Recipe:
             video_codec=v.choice(data, "video_codec", ("libsvtav1", "h264", "hevc"), "libsvtav1"),
             source=source,
         )
+        recipe._add_pointcloud_topic()
         recipe._check_features(v)
         return recipe
+
+    def _add_pointcloud_topic(self) -> None:
+        """`pointcloud.from: /lidar/points` (a topic, not a feature): the topic feeds observation.pointcloud."""
+        pc = self.pointcloud
+        if pc is None or pc.source in self.features() or any(s.topic == pc.source for s in self.streams):
+            return
+        self.streams.append(StreamSpec(topic=pc.source, feature="observation.pointcloud", sync="nearest",
+                                       tolerance_s=max(0.05, 0.5 / self.fps)))
 
     @staticmethod
     def _stream(v: "_Validator", topic: str, spec: Any) -> StreamSpec:
@@ -255,6 +264,10 @@ class Recipe:
         if self.pointcloud is not None:
             pc = self.pointcloud
             is_feature = pc.source in by_feature
+            if not is_feature and not any(s.topic == pc.source and s.feature == "observation.pointcloud"
+                                          for s in self.streams):
+                raise v.err("pointcloud.from", f"{pc.source!r} feeds another feature; name a depth feature or "
+                                               "a PointCloud2 topic")
             if is_feature and not pc.source.endswith("_depth"):
                 raise v.err("pointcloud.from", f"{pc.source!r} must be a depth feature (..._depth) or a topic")
             if is_feature and not by_feature[pc.source][0].camera_info:

@@ -1,0 +1,575 @@
+"""`any2policy convert`: recordings -> one LeRobot v3 dataset + per-episode MCAP + instruction assets + card.
+
+Design for crash safety and scale:
+
+1. **Discover** the recordings (files, bag folders, plain folders, folders of them) in a fixed order.
+2. **Shard**: each recording is converted on its own into ``OUT/.staging/<stable id>/`` (a complete
+   one-recording lerobot dataset, its episode MCAPs, ``shard.json``), written through
+   :func:`atomic_dir`, so a SIGKILL leaves either a finished shard or nothing. Shards run in
+   parallel worker processes (``--workers``) or as Ray tasks (``--backend ray``).
+3. **Merge**: the finished shards are aggregated in discovery order with lerobot's
+   ``aggregate_datasets`` (stream copy of videos, parquet concatenation, stats merge) into
+   ``OUT/.staging/merged``, which is then moved into ``OUT``. Episode indices therefore never depend on
+   which worker finished first: ``--workers 2`` writes the same dataset as ``--workers 1``.
+4. ``--resume`` keeps shards made with the same recipe (fingerprint) and recording (size, mtime), and
+   converts only the rest; the merge is always redone from the shards (it is cheap).
+
+Bad input is reported per recording as one line (file, topic, time); ``--on-error skip`` keeps going,
+``fail`` stops with a non-zero exit. A truncated recording is salvaged (its readable prefix is
+converted, with a warning) unless ``--on-error fail``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from any2policy.common.errors import Any2PolicyError, ConfigError, DataError, TruncatedRecording
+from any2policy.common.io import atomic_dir, atomic_write_json, clean_stale_tmp
+from any2policy.common.log import get_logger, progress
+from any2policy.data.episode import AlignedEpisode
+from any2policy.data.recipe import Recipe
+
+log = get_logger(__name__)
+
+STAGING = ".staging"
+SIDECAR = Path("meta") / "any2policy"
+# Entries of OUT that a conversion owns (replaced when the merge is published).
+PUBLISHED = ("meta", "data", "videos", "images", "mcap", "README.md")
+
+
+@dataclass
+class ConvertOptions:
+    """What `any2policy convert` was asked to do."""
+
+    inputs: list[Path]                  # recordings or folders of recordings
+    out: Path                           # dataset root to write
+    recipe: Path | Recipe | None = None  # recipe file / object; None = auto recipe of the first recording
+    workers: int = 1                    # recordings converted in parallel
+    resume: bool = False                # reuse finished shards of an earlier run
+    on_error: str = "skip"              # skip | fail
+    backend: str = "local"              # local | ray
+    depth_codec: str | None = None      # override recipe.depth_codec (hevc | image)
+    write_mcap: bool = True             # per-episode Foxglove MCAP in OUT/mcap/
+    write_assets: bool = True           # instruction assets + dataset card (modalities' functions)
+
+
+@dataclass
+class ShardResult:
+    """What one worker reports for one recording."""
+
+    source: str                         # recording path
+    shard: str | None = None            # shard folder name under .staging (None = failed)
+    episodes: int = 0
+    frames: int = 0
+    error: str | None = None            # one-line reason when the recording was skipped
+    warnings: list[str] = field(default_factory=list)
+    reused: bool = False                # shard came from an earlier run (--resume)
+    seconds: float = 0.0
+
+
+@dataclass
+class ConvertSummary:
+    """The end-of-run report: counts, skipped recordings with reasons, warnings."""
+
+    out: Path
+    results: list[ShardResult]
+    episodes: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+    fail: bool = False                  # --on-error fail and something failed
+
+    @property
+    def skipped(self) -> list[ShardResult]:
+        return [r for r in self.results if r.error]
+
+    @property
+    def exit_code(self) -> int:
+        if self.fail:
+            return 2
+        return 0 if self.episodes > 0 or not self.results else 1
+
+    def text(self) -> str:
+        ok = [r for r in self.results if not r.error]
+        lines = [f"converted {len(ok)}/{len(self.results)} recordings -> {self.episodes} episodes, "
+                 f"{self.frames} frames in {self.seconds:.1f} s -> {self.out}"]
+        reused = sum(r.reused for r in ok)
+        if reused:
+            lines.append(f"  reused {reused} finished shard(s) (--resume)")
+        for r in self.results:
+            for w in r.warnings:
+                lines.append(f"  warning: {w}")
+        for r in self.skipped:
+            lines.append(f"  skipped: {r.error}")
+        if self.episodes == 0 and self.results and not self.fail:
+            lines.append("  no episode was written")
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# discovery
+# ---------------------------------------------------------------------------------------------
+def discover(inputs: list[Path]) -> list[Path]:
+    """Recordings in `inputs`, in a fixed order (inputs in order, folder contents sorted), no duplicates.
+
+    What counts as a recording (MCAP, ROS 1 bag, ROS 2 bag folder, plain episode folder) is the
+    readers' decision (:func:`discover_recordings`).
+    """
+    from any2policy.data.readers.registry import discover_recordings
+
+    seen, unique = set(), []
+    for inp in inputs:
+        for p in discover_recordings(Path(inp)):
+            key = p.resolve()
+            if key not in seen:
+                seen.add(key)
+                unique.append(p)
+    return unique
+
+
+def stable_id(path: Path) -> str:
+    """Shard name for a recording: readable stem + hash of its absolute path."""
+    h = hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:10]
+    stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in path.stem)[:40]
+    return f"{stem}-{h}"
+
+
+def recording_stamp(path: Path) -> dict:
+    """Size + mtime of a recording (all files of a folder): a changed recording invalidates its shard."""
+    files = [path] if path.is_file() else sorted(f for f in path.rglob("*") if f.is_file())
+    return {"bytes": sum(f.stat().st_size for f in files),
+            "mtime_ns": max((f.stat().st_mtime_ns for f in files), default=0)}
+
+
+# ---------------------------------------------------------------------------------------------
+# one recording -> one shard (runs in a worker)
+# ---------------------------------------------------------------------------------------------
+def pointcloud_hook(recipe: Recipe):
+    """The frame hook that adds observation.pointcloud [N, 6] + mask [N] (or None without point clouds)."""
+    pc = recipe.pointcloud
+    has_topic = any(s.feature == "observation.pointcloud" for s in recipe.streams)
+    if pc is None and not has_topic:
+        return None
+    from any2policy.data.pointcloud import PointCloudConfig, depth_to_points, process_points
+
+    if pc is not None:
+        cfg = PointCloudConfig(num_points=pc.num_points, crop_min=pc.crop_min and tuple(pc.crop_min),
+                               crop_max=pc.crop_max and tuple(pc.crop_max), voxel_size=pc.voxel_size, seed=pc.seed)
+        extrinsics = np.asarray(pc.extrinsics, np.float64) if pc.frame == "world" else None
+        period = int(1e9 / pc.rate_hz) if pc.rate_hz else None
+    else:
+        cfg, extrinsics, period = PointCloudConfig(), None, None
+    last: dict = {"slot": None, "value": None}
+
+    def hook(frame: dict, t_ns: int, camera_info: dict) -> dict:
+        if period is not None:  # compute at rate_hz, hold in between (a cloud never comes from the future)
+            slot = t_ns // period
+            if slot == last["slot"]:
+                return last["value"]
+            last["slot"] = slot
+        if pc is not None and pc.source in frame:
+            info = camera_info.get(pc.source)
+            if info is None:
+                raise DataError(f"point clouds from {pc.source} need its CameraInfo", t_ns=t_ns)
+            rgb = frame.get(pc.rgb_from) if pc.rgb_from else None
+            depth = frame[pc.source]
+            if rgb is not None and rgb.shape[:2] != depth.shape[:2]:
+                raise DataError(f"{pc.rgb_from} ({rgb.shape[1]}x{rgb.shape[0]}) is not registered to "
+                                f"{pc.source} ({depth.shape[1]}x{depth.shape[0]}): drop pointcloud.rgb_from",
+                                t_ns=t_ns)
+            points, mask = depth_to_points(depth, info.K, rgb, cfg, extrinsics)
+        else:
+            xyz, rgb = frame["observation.pointcloud"]
+            points, mask = process_points(xyz, rgb, cfg, extrinsics)
+        last["value"] = {"observation.pointcloud": points, "observation.pointcloud_mask": mask}
+        return last["value"]
+
+    return hook
+
+
+def resolve_task(ep: AlignedEpisode, recipe: Recipe, tasks: dict[str, list[str]]) -> tuple[str, str | None]:
+    """(lerobot task text, task name): tasks.yaml texts[0] > recorded instruction > metadata task > name."""
+    meta = ep.metadata.get("episode", ep.metadata) if isinstance(ep.metadata, dict) else {}
+    name = meta.get("task") if isinstance(meta, dict) else None
+    if name and name in tasks and tasks[name]:
+        return tasks[name][0], name
+    spoken = next((t for t in ep.texts.get("instruction.text", []) if t), "")
+    if spoken:
+        return spoken, name
+    if name:
+        return str(name).replace("-", " ").replace("_", " "), name
+    return recipe.name.replace("-", " ").replace("_", " "), None
+
+
+def load_task_texts(recipe: Recipe) -> dict[str, list[str]]:
+    """Task name -> paraphrases from the recipe's tasks.yaml (the modalities' loader), {} without one."""
+    if recipe.instructions is None:
+        return {}
+    from any2policy.data.instructions import load_tasks_yaml
+
+    spec = load_tasks_yaml(recipe.instructions)
+    return {name: list(t.texts) for name, t in spec.tasks.items()}
+
+
+class _Salvage:
+    """Wrap a message iterator: a TruncatedRecording ends it cleanly (prefix kept) and is remembered."""
+
+    def __init__(self, it, fail: bool):
+        self.it, self.fail, self.error = it, fail, None
+
+    def __iter__(self):
+        try:
+            yield from self.it
+        except TruncatedRecording as e:
+            if self.fail:
+                raise
+            self.error = e
+
+
+def convert_recording(path: str, recipe: Recipe, staging: str, on_error: str = "skip",
+                      write_mcap: bool = True) -> ShardResult:
+    """Convert one recording into ``staging/<stable id>/``. Never raises for bad input: errors go in the result."""
+    t_start = time.time()
+    path_p = Path(path)
+    name = stable_id(path_p)
+    result = ShardResult(source=str(path))
+    try:
+        result = _convert_recording(path_p, recipe, Path(staging), name, on_error, write_mcap, result)
+    except Any2PolicyError as e:
+        result.error = e.at(file=str(path)).__str__() if isinstance(e, DataError) else str(e)
+    except Exception as e:  # a bug or a library failure: still one line, the traceback at debug level
+        log.debug("converting %s failed:\n%s", path, traceback.format_exc())
+        result.error = f"{path}: internal error while converting: {type(e).__name__}: {e}"
+    result.seconds = time.time() - t_start
+    return result
+
+
+def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_error: str,
+                       write_mcap: bool, result: ShardResult) -> ShardResult:
+    from any2policy.data.readers.base import open_recording
+    from any2policy.data.sync import Aligner
+    from any2policy.data.writers.lerobot import LeRobotWriter, LeRobotWriterConfig, lerobot_features
+
+    tasks = load_task_texts(recipe)
+    cfg = LeRobotWriterConfig(repo_id=recipe.repo_id, fps=recipe.fps, robot_type=recipe.robot_type,
+                              depth_codec=recipe.depth_codec, video_codec=recipe.video_codec)
+    rows: list[dict] = []
+    with atomic_dir(staging / name) as tmp, open_recording(path) as rec:
+        available = {s.name for s in rec.streams()}
+        metadata = rec.metadata()
+        aligner = Aligner(recipe, path, available_topics=available, spill_dir=tmp / "spill",
+                          hook=pointcloud_hook(recipe), metadata=metadata)
+        messages = _Salvage(rec.messages(streams=sorted(aligner.topics() & available)), on_error == "fail")
+        writer = None
+        for ep in aligner.episodes(iter(messages)):
+            if writer is None:
+                features = lerobot_features(ep, cfg)
+                writer = LeRobotWriter(tmp / "ds", cfg, features)
+            task, task_name = resolve_task(ep, recipe, tasks)
+            n = writer.write(ep, task)
+            seg = len(rows)
+            row = {"source": str(path), "index_in_source": ep.index_in_source, "frames": n, "task": task,
+                   "task_name": task_name, "t0_ns": ep.t0_ns, "metadata": _jsonable(ep.metadata),
+                   "diagnostics": ep.diagnostics,
+                   "camera_info": {f: _camera_info_json(ci) for f, ci in ep.camera_info.items()}}
+            if ep.audio:
+                row["audio"] = _write_audio(tmp / "audio", seg, ep)
+            if write_mcap:
+                from any2policy.data.writers.mcap_episode import write_episode_mcap
+
+                ep.task = task
+                ep.task_name = task_name
+                write_episode_mcap(tmp / "mcap" / f"seg_{seg:04d}.mcap", ep)
+            rows.append(row)
+            for arr in ep.frames.values():
+                if hasattr(arr, "close"):
+                    arr.close(delete=True)
+        result.warnings.extend(aligner.warnings)
+        if messages.error is not None:
+            result.warnings.append(f"{messages.error} -- salvaged the readable prefix "
+                                   "(use --on-error fail to reject damaged recordings)")
+        if writer is None:
+            raise DataError("empty episode: no span where every stream of the recipe has data", file=str(path))
+        writer.finalize()
+        shutil.rmtree(tmp / "spill", ignore_errors=True)
+        atomic_write_json(tmp / "shard.json", {
+            "source": str(path), "recording": recording_stamp(path), "recipe": recipe.fingerprint(),
+            "episodes": rows, "warnings": result.warnings, "features": _jsonable(features)})
+    result.shard, result.episodes, result.frames = name, len(rows), sum(r["frames"] for r in rows)
+    return result
+
+
+def _write_audio(folder: Path, seg: int, ep: AlignedEpisode) -> dict:
+    """The recorded spoken instruction of an episode as wav (16-bit PCM, its own rate)."""
+    import soundfile as sf
+
+    out = {}
+    for feat, a in ep.audio.items():
+        folder.mkdir(parents=True, exist_ok=True)
+        p = folder / f"seg_{seg:04d}.{feat.split('.')[-1]}.wav"
+        sf.write(p, np.asarray(a.samples, np.int16), int(a.sample_rate), subtype="PCM_16")
+        out[feat] = {"file": p.name, "sample_rate": int(a.sample_rate), "samples": int(len(a.samples))}
+    return out
+
+
+def _camera_info_json(ci) -> dict:
+    return {"width": int(ci.width), "height": int(ci.height), "K": np.asarray(ci.K, float).reshape(3, 3).tolist(),
+            "D": np.asarray(ci.D, float).ravel().tolist(), "distortion_model": ci.distortion_model,
+            "frame": ci.frame_id}
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
+# ---------------------------------------------------------------------------------------------
+# orchestration
+# ---------------------------------------------------------------------------------------------
+def load_recipe(opts: ConvertOptions, recordings: list[Path]) -> Recipe:
+    if isinstance(opts.recipe, Recipe):
+        recipe = opts.recipe
+    elif opts.recipe is not None:
+        recipe = Recipe.load(opts.recipe)
+    else:
+        if not recordings:
+            raise ConfigError("no recording found to build an auto recipe from")
+        recipe = Recipe.from_auto(recordings[0])
+        log.info("no --recipe: using the auto recipe of %s (`any2policy recipe %s` prints it)",
+                 recordings[0], recordings[0])
+    if opts.depth_codec:
+        recipe.depth_codec = opts.depth_codec
+    return recipe
+
+
+def _reusable(shard: Path, recipe: Recipe, path: Path) -> dict | None:
+    meta_path = shard / "shard.json"
+    if not meta_path.is_file():
+        return None
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if meta.get("recipe") != recipe.fingerprint() or meta.get("recording") != recording_stamp(path):
+        return None
+    return meta
+
+
+def convert(opts: ConvertOptions) -> ConvertSummary:
+    """Run a whole conversion (see the module docstring). Raises only for a bad command line / recipe."""
+    t_start = time.time()
+    out = Path(opts.out)
+    if opts.on_error not in ("skip", "fail"):
+        raise ConfigError(f"--on-error {opts.on_error!r}: expected skip or fail")
+    recordings = discover(opts.inputs)
+    if not recordings:
+        raise DataError("no recording found (.mcap, .bag, ROS 2 bag folder, plain folder)",
+                        file=", ".join(map(str, opts.inputs)))
+    recipe = load_recipe(opts, recordings)
+    staging = out / STAGING
+    if out.exists() and not opts.resume and any(out.iterdir()):
+        raise ConfigError(f"{out}: output folder exists and is not empty; use --resume or another --out")
+    staging.mkdir(parents=True, exist_ok=True)
+    clean_stale_tmp(staging)
+
+    results: dict[int, ShardResult] = {}
+    todo: list[int] = []
+    for i, path in enumerate(recordings):
+        shard = staging / stable_id(path)
+        meta = _reusable(shard, recipe, path) if opts.resume else None
+        if meta is not None:
+            results[i] = ShardResult(source=str(path), shard=shard.name, episodes=len(meta["episodes"]),
+                                     frames=sum(r["frames"] for r in meta["episodes"]),
+                                     warnings=list(meta.get("warnings", [])), reused=True)
+        else:
+            shutil.rmtree(shard, ignore_errors=True)
+            todo.append(i)
+    log.info("converting %d recording(s) (%d reused) with %d worker(s) on %s", len(todo),
+             len(recordings) - len(todo), max(1, opts.workers), opts.backend)
+    fail = False
+    for i, res in _run_shards([recordings[i] for i in todo], todo, recipe, staging, opts):
+        results[i] = res
+        if res.error:
+            log.warning("skipped: %s", res.error)
+            if opts.on_error == "fail":
+                fail = True
+                break
+    ordered = [results[i] for i in sorted(results)]
+    summary = ConvertSummary(out=out, results=ordered, fail=fail)
+    if fail:
+        summary.seconds = time.time() - t_start
+        return summary
+    good = [r for r in ordered if r.shard]
+    if good:
+        good = merge_shards(staging, good, recipe, out, opts)
+        summary.episodes = sum(r.episodes for r in good)
+        summary.frames = sum(r.frames for r in good)
+        shutil.rmtree(staging, ignore_errors=True)
+    summary.seconds = time.time() - t_start
+    return summary
+
+
+def _run_shards(paths: list[Path], indices: list[int], recipe: Recipe, staging: Path, opts: ConvertOptions):
+    """Yield (index, ShardResult) as shards finish (any order), with a progress bar over recordings."""
+    args = [(str(p), recipe, str(staging), opts.on_error, opts.write_mcap) for p in paths]
+    if opts.backend == "ray":
+        with progress(total=len(paths), desc="recordings", unit="rec") as bar:
+            yield from _run_ray(args, indices, opts.workers, bar)
+    elif opts.workers <= 1 or len(paths) <= 1:
+        with progress(total=len(paths), desc="recordings", unit="rec") as bar:
+            for i, a in zip(indices, args):
+                yield i, convert_recording(*a)
+                bar.update()
+    else:
+        import multiprocessing as mp
+
+        # fork: workers inherit the already imported libraries (a cold lerobot/torch import costs
+        # 20-50 s here). The pool is created before the progress bar, so no thread exists at fork time.
+        with ProcessPoolExecutor(max_workers=opts.workers, mp_context=mp.get_context("fork")) as pool:
+            futures = {pool.submit(convert_recording, *a): i for i, a in zip(indices, args)}
+            with progress(total=len(paths), desc="recordings", unit="rec") as bar:
+                for fut in as_completed(futures):
+                    bar.update()
+                    yield futures[fut], fut.result()
+
+
+def _run_ray(args: list[tuple], indices: list[int], workers: int, bar):
+    """The same shard task as a Ray remote function (``ray.init()`` locally when no cluster is attached)."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--backend ray needs the `ray` package") from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False,
+                 ignore_reinit_error=True)
+    try:
+        task = ray.remote(num_cpus=1)(convert_recording)
+        refs = {task.remote(*a): i for i, a in zip(indices, args)}
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                bar.update()
+                yield refs[ref], ray.get(ref)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: Path,
+                 opts: ConvertOptions) -> list[ShardResult]:
+    """Aggregate shards (in order) into OUT; writes the sidecar, MCAPs, instruction assets, card.
+
+    Shards whose features differ from the first shard's are skipped (or fail the run) with one line.
+    Returns the shards that made it into the dataset.
+    """
+    from any2policy.data.writers.lerobot import merge_datasets
+
+    metas = [json.loads((staging / r.shard / "shard.json").read_text()) for r in shards]
+    ref = metas[0]["features"]
+    kept: list[tuple[ShardResult, dict]] = []
+    for r, m in zip(shards, metas):
+        if m["features"] != ref:
+            diff = sorted(k for k in set(ref) | set(m["features"]) if ref.get(k) != m["features"].get(k))
+            r.error = str(DataError(f"features differ from the first recording's ({', '.join(diff)}); "
+                                    "convert it into another dataset", file=r.source))
+            r.shard = None
+            if opts.on_error == "fail":
+                raise DataError(r.error)
+            continue
+        kept.append((r, m))
+    with atomic_dir(staging / "merged") as tmp:
+        root = tmp / "ds"
+        merge_datasets([staging / r.shard / "ds" for r, _ in kept], recipe.repo_id, root)
+        _write_sidecar(root, staging, kept, opts)
+    _publish(staging / "merged" / "ds", out)
+    if opts.write_assets:
+        _write_assets(out, recipe)
+    return [r for r, _ in kept]
+
+
+def _write_sidecar(root: Path, staging: Path, kept: list[tuple[ShardResult, dict]], opts: ConvertOptions) -> None:
+    """meta/any2policy/{episodes,camera_info,sync}.json, recorded audio, and mcap/episode_XXXXXX.mcap."""
+    episodes, sync, cameras = {}, {}, {}
+    side = root / SIDECAR
+    index = 0
+    for r, meta in kept:
+        shard = staging / r.shard
+        for seg, row in enumerate(meta["episodes"]):
+            md = row.get("metadata") or {}
+            ep_md = md.get("episode", md) if isinstance(md, dict) else {}
+            entry = {"source": row["source"], "index_in_source": row["index_in_source"], "frames": row["frames"],
+                     "task": row["task"], "task_name": row["task_name"], "t0_ns": row["t0_ns"],
+                     "seed": _maybe_int(ep_md.get("seed")), "success": _maybe_bool(ep_md.get("success")),
+                     "split": ep_md.get("split", "train") if isinstance(ep_md, dict) else "train",
+                     "metadata": md}
+            for feat, a in (row.get("audio") or {}).items():
+                dst = side / "audio" / f"episode_{index:06d}.{feat.split('.')[-1]}.wav"
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(shard / "audio" / a["file"], dst)
+                entry.setdefault("audio", {})[feat] = {**a, "file": str(dst.relative_to(root))}
+            src_mcap = shard / "mcap" / f"seg_{seg:04d}.mcap"
+            if src_mcap.is_file():
+                dst = root / "mcap" / f"episode_{index:06d}.mcap"
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(src_mcap, dst)
+                entry["mcap"] = str(dst.relative_to(root))
+            episodes[str(index)] = entry
+            sync[str(index)] = row["diagnostics"]
+            for feat, ci in row["camera_info"].items():
+                cameras.setdefault(feat, ci)
+            index += 1
+    atomic_write_json(side / "episodes.json", episodes)
+    atomic_write_json(side / "sync.json", sync)
+    atomic_write_json(side / "camera_info.json", cameras)
+
+
+def _publish(merged: Path, out: Path) -> None:
+    """Move the merged dataset's entries into OUT (replacing a previous conversion's)."""
+    for name in PUBLISHED:
+        dst = out / name
+        if dst.is_dir():
+            shutil.rmtree(dst)
+        elif dst.exists():
+            dst.unlink()
+    for entry in sorted(merged.iterdir()):
+        os.replace(entry, out / entry.name)
+
+
+def _write_assets(out: Path, recipe: Recipe) -> None:
+    """Instruction assets (tasks.yaml texts / speech / goal images / demo videos) and the dataset card."""
+    from any2policy.data.instructions import build_instruction_assets, load_tasks_yaml
+    from any2policy.data.writers.card import write_dataset_card
+
+    import pandas as pd
+
+    episodes = json.loads((out / SIDECAR / "episodes.json").read_text())
+    tasks = pd.read_parquet(out / "meta" / "tasks.parquet")
+    task_index = {t: int(i) for t, i in zip(tasks.index, tasks["task_index"])}
+    rows = [{"episode_index": int(i), "task_index": task_index[e["task"]], "task_name": e["task_name"],
+             "task": e["task"], "split": e["split"]} for i, e in sorted(episodes.items(), key=lambda x: int(x[0]))]
+    spec = load_tasks_yaml(recipe.instructions) if recipe.instructions else None
+    build_instruction_assets(out, spec, rows)
+    write_dataset_card(out)
+
+
+def _maybe_int(v):
+    try:
+        return int(v)
+    except (TypeError, ValueError):
+        return None
+
+
+def _maybe_bool(v):
+    if isinstance(v, bool) or v is None:
+        return v
+    return str(v).strip().lower() in ("1", "true", "yes")

@@ -1,0 +1,174 @@
+"""AlignedEpisode -> LeRobot v3.0 dataset, through lerobot's own API (create / add_frame / save_episode / finalize).
+
+Feature mapping (`docs/contracts.md` §3):
+
+| AlignedEpisode                              | lerobot feature                                              |
+|---------------------------------------------|--------------------------------------------------------------|
+| ``observation.images.<cam>`` [T,H,W,3] u8   | ``video`` (H, W, 3), names height/width/channels              |
+| ``observation.images.<cam>_depth`` [T,H,W] m| depth: ``video`` (H, W, 1) + ``info.is_depth_map`` (lossless  |
+|                                             | 12-bit log HEVC, float32 metres in) or, ``depth_codec: image``,|
+|                                             | an ``image`` (uint16 mm, raw TIFF embedded in parquet)        |
+| ``observation.pointcloud`` [T,N,6] f32      | ``float32`` (N, 6), names points/xyzrgb                       |
+| ``observation.pointcloud_mask`` [T,N] bool  | ``bool`` (N,)                                                 |
+| ``observation.state`` / ``action`` [T,D]    | ``float32`` (D,), names = joint / pose labels                |
+| ``texts["instruction.text"]``               | ``string`` (1,)                                               |
+| ``task``                                    | lerobot's per-frame task (-> task_index)                       |
+
+Measured with lerobot 0.6.1: its stats accept the bool mask (mean = fraction of real points) and
+ACT trains on such datasets (only `observation.state` and image features are policy inputs; the
+point-cloud arrays are carried but unused by ACT).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from any2policy.common.errors import DataError
+from any2policy.data.episode import AlignedEpisode
+from any2policy.data.recipe import TEXT_FEATURES
+
+IMAGE_NAMES = ["height", "width", "channels"]
+
+
+@dataclass
+class LeRobotWriterConfig:
+    """How features are stored; the same for every shard of a dataset (so shards merge)."""
+
+    repo_id: str                        # local/<name>
+    fps: float                          # the aligner's grid rate (lerobot stores int fps)
+    robot_type: str | None = None       # lerobot robot_type
+    depth_codec: str = "hevc"           # hevc (depth video) | image (uint16 mm depth images)
+    video_codec: str = "libsvtav1"      # RGB video codec (lerobot default: SVT-AV1 crf 30 g 2)
+    image_writer_threads: int = 2       # threads writing the per-frame PNG/TIFF files during add_frame
+    parallel_encoding: bool = True      # encode the cameras of an episode in parallel processes
+
+
+def lerobot_features(episode: AlignedEpisode, cfg: LeRobotWriterConfig) -> dict:
+    """The lerobot feature spec for episodes shaped like `episode`."""
+    feats: dict[str, dict] = {}
+    for key, arr in episode.frames.items():
+        shape = tuple(arr.shape[1:])
+        if key.startswith("observation.images.") and key.endswith("_depth"):
+            info = {"is_depth_map": True}
+            feats[key] = {"dtype": "video" if cfg.depth_codec == "hevc" else "image",
+                          "shape": (*shape[:2], 1), "names": IMAGE_NAMES, "info": info}
+        elif key.startswith("observation.images."):
+            feats[key] = {"dtype": "video", "shape": shape, "names": IMAGE_NAMES}
+        elif key == "observation.pointcloud":
+            feats[key] = {"dtype": "float32", "shape": shape, "names": ["points", "xyzrgb"]}
+        elif key == "observation.pointcloud_mask":
+            feats[key] = {"dtype": "bool", "shape": shape, "names": None}
+        else:
+            names = episode.feature_names.get(key) or [f"{key.split('.')[-1]}_{i}" for i in range(shape[0])]
+            if len(names) != shape[0]:
+                names = [f"{key.split('.')[-1]}_{i}" for i in range(shape[0])]
+            feats[key] = {"dtype": "float32", "shape": shape, "names": list(names)}
+    for key in episode.texts:
+        if key in TEXT_FEATURES:
+            feats[key] = {"dtype": "string", "shape": (1,), "names": None}
+    return feats
+
+
+def _frame_value(key: str, value: np.ndarray, feature: dict) -> np.ndarray:
+    """Cast one frame to exactly what lerobot's validate_frame expects (dtype and shape)."""
+    if feature["dtype"] in ("video", "image") and feature.get("info", {}).get("is_depth_map"):
+        d = np.asarray(value, np.float32).reshape(feature["shape"])
+        if feature["dtype"] == "image":  # lossless at 1 mm, the resolution of 16UC1 sensors
+            return np.clip(np.rint(d * 1000.0), 0, 65535).astype(np.uint16)
+        return d
+    if feature["dtype"] in ("video", "image"):
+        return np.asarray(value, np.uint8)
+    return np.asarray(value, dtype=np.dtype(feature["dtype"])).reshape(feature["shape"])
+
+
+class LeRobotWriter:
+    """Write episodes into a new LeRobot dataset at `root` (which must not exist yet).
+
+    ``with LeRobotWriter(root, cfg, features) as w: w.write(ep)`` — `finalize` runs on exit.
+    """
+
+    def __init__(self, root: Path, cfg: LeRobotWriterConfig, features: dict):
+        from lerobot.configs.video import RGBEncoderConfig
+        from lerobot.datasets import LeRobotDataset
+
+        self.root, self.cfg, self.features = Path(root), cfg, features
+        fps = int(round(cfg.fps))
+        if abs(fps - cfg.fps) > 1e-9:
+            raise DataError(f"lerobot stores an integer fps; the recipe asks for {cfg.fps}")
+        self.ds = LeRobotDataset.create(
+            cfg.repo_id, fps, features, root=self.root, robot_type=cfg.robot_type, use_videos=True,
+            image_writer_threads=cfg.image_writer_threads,
+            rgb_encoder=RGBEncoderConfig(vcodec=cfg.video_codec) if cfg.video_codec != "libsvtav1" else None,
+        )
+        self.episodes_written = 0
+        self.frames_written = 0
+
+    def write(self, episode: AlignedEpisode, task: str) -> int:
+        """add_frame every frame of `episode` with lerobot `task`, then save_episode. Returns the frame count."""
+        n = episode.num_frames
+        missing = [k for k in self.features if k not in episode.frames and k not in episode.texts]
+        extra = [k for k in episode.frames if k not in self.features]
+        if missing or extra:
+            raise DataError(f"episode features differ from the dataset's (missing {missing}, extra {extra})",
+                            file=str(episode.source))
+        for k in range(n):
+            frame = {key: _frame_value(key, episode.frames[key][k], self.features[key])
+                     for key in episode.frames}
+            for key, texts in episode.texts.items():
+                if key in self.features:
+                    frame[key] = texts[k]
+            frame["task"] = task
+            self.ds.add_frame(frame)
+        self.ds.save_episode(parallel_encoding=self.cfg.parallel_encoding)
+        self.episodes_written += 1
+        self.frames_written += n
+        return n
+
+    def finalize(self) -> None:
+        self.ds.finalize()
+
+    def __enter__(self) -> "LeRobotWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.finalize()
+
+
+def merge_datasets(roots: list[Path], repo_id: str, out_root: Path) -> None:
+    """Concatenate finished datasets (in order) into `out_root` with lerobot's ``aggregate_datasets``.
+
+    Videos are stream-copied, parquet files concatenated, stats merged. lerobot 0.6.1 writes the merged
+    data parquet through ``pa.Table.from_pandas``, which cannot infer the type of a column whose cells
+    are 2-D arrays (our ``observation.pointcloud`` [N, 6]) and raises ``ArrowTypeError``. During the
+    merge we therefore route that one writer through the dataset's own HF feature schema, exactly as
+    lerobot's recorder writes the same column in the first place.
+    """
+    import datasets as hf_datasets
+    from lerobot.datasets import aggregate
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.feature_utils import get_hf_features_from_features
+    from lerobot.datasets.io_utils import write_table_one_row_group_per_episode
+
+    features = LeRobotDatasetMetadata(repo_id, root=roots[0]).features
+    # pandas cannot concatenate the HF Array2D extension column either: keep one data file per shard
+    concatenate_data = not any(len(f["shape"]) > 1 for f in features.values() if f["dtype"] not in ("video", "image"))
+    hf_features = get_hf_features_from_features(features)
+    original = aggregate.to_parquet_one_row_group_per_episode
+
+    def typed_writer(df, path):
+        if not set(hf_features).issubset(df.columns):
+            return original(df, path)
+        table = hf_datasets.Dataset.from_dict(df.to_dict(orient="list"), features=hf_features) \
+            .with_format("arrow")[:]
+        write_table_one_row_group_per_episode(table, path)
+
+    aggregate.to_parquet_one_row_group_per_episode = typed_writer
+    try:
+        aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=list(roots), aggr_root=out_root,
+                                     concatenate_data=concatenate_data)
+    finally:
+        aggregate.to_parquet_one_row_group_per_episode = original

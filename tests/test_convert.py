@@ -1,0 +1,149 @@
+"""End to end: synthesised rig recordings -> `any2policy convert` -> a LeRobot v3 dataset that loads.
+
+One module-scoped conversion feeds most checks; workers / resume-after-SIGKILL / Ray compare
+against it. Recordings are tiny (1 s, 32x24 px) so lerobot's encoders dominate, not the data.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _synth_convert import assert_same_dataset, dataset_contents, rig_recipe, write_rig_mcap
+from any2policy.data.convert import ConvertOptions, convert, stable_id
+from any2policy.data.recipe import Recipe
+
+pytestmark = pytest.mark.xdist_group("convert")
+
+RECIPE = rig_recipe(pointcloud={"from": "observation.images.scene_depth", "rgb_from": "observation.images.scene",
+                                "num_points": 64, "voxel_size": 0.0})
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("recs")
+    write_rig_mcap(d / "a.mcap", seconds=1.0, seed=0, metadata={"task": "pick", "seed": 3, "split": "train"})
+    write_rig_mcap(d / "b.mcap", seconds=1.2, seed=1, text="put it in the box", metadata={"seed": 4, "split": "val"})
+    write_rig_mcap(d / "c.mcap", seconds=0.8, seed=2)
+    return d
+
+
+def _opts(inputs, out, **kw) -> ConvertOptions:
+    kw.setdefault("write_mcap", False)
+    kw.setdefault("write_assets", False)
+    return ConvertOptions(inputs=list(inputs), out=out, recipe=Recipe.from_dict(RECIPE), **kw)
+
+
+@pytest.fixture(scope="module")
+def converted(recordings, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out") / "ds"
+    summary = convert(_opts([recordings], out))
+    return out, summary, dataset_contents(out, "local/rig")
+
+
+def test_summary_counts(converted):
+    out, summary, _ = converted
+    assert summary.exit_code == 0 and summary.episodes == 3
+    assert summary.frames == 10 + 12 + 8
+    assert "converted 3/3 recordings -> 3 episodes, 30 frames" in summary.text()
+    assert not (out / ".staging").exists()
+
+
+def test_loads_in_lerobot_with_every_feature(converted):
+    from lerobot.datasets import LeRobotDataset
+
+    out, _, _ = converted
+    ds = LeRobotDataset("local/rig", root=out)
+    assert ds.meta.total_episodes == 3 and len(ds) == 30 and ds.fps == 10
+    f = ds.meta.features
+    assert f["observation.images.scene"]["dtype"] == "video"
+    assert f["observation.images.scene_depth"]["info"]["is_depth_map"] is True
+    assert f["observation.pointcloud"]["shape"] == [64, 6] or tuple(f["observation.pointcloud"]["shape"]) == (64, 6)
+    assert f["instruction.text"]["dtype"] == "string"
+    assert f["observation.state"]["names"] == ["j0", "j1", "j2"]
+    x = ds[12]
+    assert tuple(x["observation.images.scene"].shape) == (3, 24, 32)
+    depth_mm = x["observation.images.scene_depth"].numpy()
+    assert np.median(depth_mm) == pytest.approx(800, abs=2)   # lossless-ish 12-bit log quantisation
+    pts, mask = x["observation.pointcloud"].numpy(), x["observation.pointcloud_mask"].numpy()
+    assert pts.shape == (64, 6) and mask.all()
+    assert np.allclose(pts[mask, 2].max(), 0.8, atol=0.01) and np.allclose(pts[mask, 2].min(), 0.5, atol=0.01)
+    assert x["instruction.text"] == "put it in the box" == x["task"]
+
+
+def test_images_and_state_match_the_recording(converted):
+    """Frame k of episode 0 is the camera frame nearest to t0 + k/fps, state interpolated at that time."""
+    from _synth_convert import S, T0_S, scene_rgb
+
+    out, _, contents = converted
+    side = json.loads((out / "meta/any2policy/episodes.json").read_text())
+    t0 = side["0"]["t0_ns"]
+    items = [it for it in contents["items"] if int(it["episode_index"]) == 0]
+    for k, it in enumerate(items):
+        t = (t0 + k * S // 10) / S
+        cam_k = int(round((t - T0_S) * 30))
+        img = (it["observation.images.scene"].transpose(1, 2, 0) * 255)
+        err = np.abs(img - scene_rgb(cam_k).astype(float)).mean()
+        assert err < 12, (k, err)  # AV1 crf 30 on a 32x24 frame: close, not exact
+        np.testing.assert_allclose(it["observation.state"], np.sin(np.arange(3) + t), atol=2e-3)
+
+
+def test_sidecar(converted):
+    out, _, _ = converted
+    side = out / "meta/any2policy"
+    eps = json.loads((side / "episodes.json").read_text())
+    assert [eps[str(i)]["source"].rsplit("/", 1)[-1] for i in range(3)] == ["a.mcap", "b.mcap", "c.mcap"]
+    assert eps["0"]["seed"] == 3 and eps["1"]["split"] == "val" and eps["0"]["task_name"] == "pick"
+    assert eps["0"]["audio"]["instruction.audio"]["sample_rate"] == 16000
+    assert (out / eps["0"]["audio"]["instruction.audio"]["file"]).is_file()
+    cams = json.loads((side / "camera_info.json").read_text())
+    assert cams["observation.images.scene_depth"]["K"][0][0] == 40.0
+    sync = json.loads((side / "sync.json").read_text())
+    d = sync["0"]["topics"]["/joint_states"]
+    assert d["rate_hz"] == pytest.approx(100, rel=0.02) and d["interpolated"] + d["exact"] == 10
+    c = sync["0"]["topics"]["/cmd"]
+    assert c["held"] + c["exact"] == 10 and c["abs_dt_s"]["max"] < 1 / 30  # the latest command, never older
+
+
+def test_workers_2_equals_workers_1(recordings, converted, tmp_path):
+    out2 = tmp_path / "w2"
+    s = convert(_opts([recordings], out2, workers=2))
+    assert s.exit_code == 0
+    assert_same_dataset(converted[2], dataset_contents(out2, "local/rig"))
+
+
+@pytest.mark.parametrize("kill_after", [1, 3])
+def test_resume_after_sigkill_equals_clean_run(recordings, converted, tmp_path, kill_after):
+    out = tmp_path / "killed"
+    names = [stable_id(recordings / n) for n in ("a.mcap", "b.mcap", "c.mcap")]
+    pid = os.fork()
+    if pid == 0:  # the child converts; the parent kills it once `kill_after` shards are committed
+        try:
+            convert(_opts([recordings], out))
+        finally:
+            os._exit(0)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if sum((out / ".staging" / n / "shard.json").is_file() for n in names) >= kill_after or \
+                (out / "meta" / "info.json").is_file():
+            break
+        time.sleep(0.01)
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    s = convert(_opts([recordings], out, resume=True))
+    assert s.exit_code == 0 and s.episodes == 3
+    assert_same_dataset(converted[2], dataset_contents(out, "local/rig"))
+
+
+def test_ray_backend(recordings, converted, tmp_path):
+    out = tmp_path / "ray"
+    s = convert(_opts([recordings / "a.mcap", recordings / "b.mcap", recordings / "c.mcap"], out,
+                      backend="ray", workers=2))
+    assert s.exit_code == 0, s.text()
+    assert_same_dataset(converted[2], dataset_contents(out, "local/rig"))
