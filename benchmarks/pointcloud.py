@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
 
 import numpy as np
 
@@ -56,20 +57,20 @@ def main() -> None:
         for method in pc.METHODS:
             for voxel in (0.005, 0.0):
                 cfg = pc.PointCloudConfig(num_points=1024, voxel_size=voxel, method=method)
-                wall, cpu = timeit(lambda: pc.depth_to_points(depth, K, rgb, cfg), args.repeats)
-                _, mask = pc.depth_to_points(depth, K, rgb, cfg)
+                run = partial(pc.depth_to_points, depth, K, rgb, cfg)
+                wall, cpu = timeit(run, args.repeats)
+                _, mask = run()
                 print(f"{w}x{h:<4} {method:>7} {voxel:>6} {1024:>5} {wall:>8.1f} {cpu:>7.1f} {int(mask.sum()):>6}")
         cfg = pc.PointCloudConfig(num_points=1024)
         xyz, col = pc.unproject(depth, K, rgb, cfg)
-        vx, vc = pc.voxel_downsample(xyz, col, cfg.voxel_size)
+        vx, _ = pc.voxel_downsample(xyz, col, cfg.voxel_size)
         stages = {
-            "unproject": lambda: pc.unproject(depth, K, rgb, cfg),
-            "voxel": lambda: pc.voxel_downsample(xyz, col, cfg.voxel_size),
-            "fps": lambda: pc.farthest_point_indices(vx, cfg.num_points),
+            "unproject": partial(pc.unproject, depth, K, rgb, cfg),
+            "voxel": partial(pc.voxel_downsample, xyz, col, cfg.voxel_size),
+            "fps": partial(pc.farthest_point_indices, vx, cfg.num_points),
         }
         split = ", ".join(f"{k} {timeit(f, args.repeats)[1]:.1f}" for k, f in stages.items())
         print(f"  {w}x{h} numpy stages (median cpu ms): {split}; {len(xyz)} valid pixels -> {len(vx)} voxels")
-
 
 if __name__ == "__main__":
     main()

@@ -7,8 +7,8 @@ import re
 
 import pytest
 import yaml
-
 from _synth_modalities import make_dataset
+
 from any2policy.common.errors import DataError
 from any2policy.common.io import atomic_write_json
 from any2policy.data.instructions import build_instruction_assets, parse_tasks
@@ -50,7 +50,7 @@ def dataset(tmp_path_factory):
 
 
 def front_matter(card: str) -> dict:
-    m = re.match(r"^---\n(.*?)\n---\n", card, re.S)
+    m = re.match(r"^---\n(.*?)\n---\n", card, re.DOTALL)
     assert m, "no YAML front matter"
     return yaml.safe_load(m.group(1))
 

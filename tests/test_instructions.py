@@ -8,12 +8,18 @@ import textwrap
 
 import numpy as np
 import pytest
-
 from _synth_modalities import CAMERA, H, W, frame_pixels, identify, make_dataset
+
 from any2policy.common.errors import ConfigError, DataError
 from any2policy.data import tts
-from any2policy.data.instructions import (INDEX_FILE, InstructionAssets, build_instruction_assets,
-                                          load_tasks_yaml, parse_tasks, read_mp4)
+from any2policy.data.instructions import (
+    INDEX_FILE,
+    InstructionAssets,
+    build_instruction_assets,
+    load_tasks_yaml,
+    parse_tasks,
+    read_mp4,
+)
 
 TASKS_YAML = """
 voices: [en-us, en-gb+f3]

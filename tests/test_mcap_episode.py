@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _synth_modalities import frame_pixels, read_ouster
+
 from any2policy.common.errors import ConfigError, DataError
 from any2policy.data import tts
 from any2policy.data.episode import AlignedEpisode, SpillArray
@@ -70,7 +70,7 @@ def times():
 
 
 def test_topics_counts_and_timestamps(written):
-    ep, _, counts, topics, meta = written
+    _, _, counts, topics, meta = written
     per_frame = ["/observation/images/scene", "/observation/images/scene_depth", "/observation/pointcloud",
                  "/observation/images/scene/calibration", "/observation/images/scene_depth/calibration",
                  "/observation/state", "/action", "/joint_states"]

@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 
 from any2policy.common.errors import ConfigError, DataError
-from any2policy.data.pointcloud import (PointCloudConfig, depth_to_points, farthest_point_indices,
-                                        process_points, unproject, voxel_downsample)
+from any2policy.data.pointcloud import (
+    PointCloudConfig,
+    depth_to_points,
+    farthest_point_indices,
+    process_points,
+    unproject,
+    voxel_downsample,
+)
 
 K = np.array([[40.0, 0, 16.0], [0, 40.0, 12.0], [0, 0, 1]])  # a 32x24 camera
 

@@ -20,9 +20,10 @@ task's assets through its ``task_index``.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 import yaml
@@ -268,24 +269,24 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 
 def write_mp4(path: Path, frames: np.ndarray, fps: float, crf: int = 18) -> None:
     """Encode uint8 ``[T, H, W, 3]`` as H.264 (yuv420p) mp4 with PyAV; odd sizes are edge-padded."""
-    import av
     from fractions import Fraction
+
+    import av
 
     from any2policy.common.io import atomic_path
 
-    t, h, w, _ = frames.shape
+    _, h, w, _ = frames.shape
     pad_h, pad_w = h % 2, w % 2  # yuv420p needs even sizes
     if pad_h or pad_w:
         frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
-    with atomic_path(path) as tmp:
-        with av.open(str(tmp), "w", format="mp4") as container:
-            stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
-            stream.width, stream.height = w + pad_w, h + pad_h
-            stream.pix_fmt = "yuv420p"
-            stream.options = {"crf": str(crf), "preset": "veryfast"}
-            for img in frames:
-                container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")))
-            container.mux(stream.encode())
+    with atomic_path(path) as tmp, av.open(str(tmp), "w", format="mp4") as container:
+        stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
+        stream.width, stream.height = w + pad_w, h + pad_h
+        stream.pix_fmt = "yuv420p"
+        stream.options = {"crf": str(crf), "preset": "veryfast"}
+        for img in frames:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")))
+        container.mux(stream.encode())
 
 
 def read_mp4(path: str | Path) -> np.ndarray:
@@ -315,7 +316,7 @@ def _recorded_audio(row: dict, root: Path, sidecar: dict) -> np.ndarray | None:
         files = (sidecar.get(str(row["episode_index"])) or {}).get("audio") or {}
         if not files:
             return None
-        audio = root / files[sorted(files)[0]]["file"]
+        audio = root / files[min(files)]["file"]
     if isinstance(audio, (str, Path)):
         samples, sr = tts.read_wav(audio)
     elif isinstance(audio, dict):
@@ -387,7 +388,7 @@ def build_instruction_assets(root: Path, tasks: TasksSpec | str | Path | None, e
     with atomic_dir(root / ASSETS_DIR) as tmp_dir:
         for task_index, task_rows in progress(sorted(by_task.items()), desc="instruction assets", unit="task"):
             names = {r.get("task_name") for r in task_rows} - {None}
-            name = sorted(names)[0] if names else None
+            name = min(names) if names else None
             if len(names) > 1:
                 log.warning("task_index %d has episodes of several task names %s; using %s's assets",
                             task_index, sorted(names), name)
@@ -496,7 +497,7 @@ class InstructionAssets:
         if split is not None and split not in SPLITS:
             raise ConfigError(f"instruction split must be one of {SPLITS} or None, got {split!r}")
         e = self.entry(task_index)
-        keep = lambda s: split is None or s == split  # noqa: E731
+        keep = lambda s: split is None or s == split
         splits = e.get("text_splits", ["train"] * len(e["texts"]))
         audio = [a for a in e["audio"] if keep(a["split"])]
         goals = [g for g in e["goal_images"] if keep(g["split"])]

@@ -108,7 +108,7 @@ def speak(text: str, voice: str = "en-us", rate_wpm: int = 160, sample_rate: int
     name = _canonical_voice(voice)
     # "--" ends options so a text starting with "-" is spoken, not parsed; -z drops the final pause.
     proc = subprocess.run([exe, "-v", name, "-s", str(int(rate_wpm)), "-z", "--stdout", "--", text],
-                          capture_output=True)
+                          capture_output=True, check=False)  # returncode checked below
     if proc.returncode != 0 or len(proc.stdout) <= 44:
         msg = proc.stderr.decode(errors="replace").strip() or f"exit code {proc.returncode}"
         raise DataError(f"espeak-ng failed for voice {voice!r} on {text!r}: {msg}")

@@ -66,7 +66,8 @@ def _features_rows(info: dict) -> list[str]:
         names = f.get("names")
         if isinstance(names, dict):
             names = next(iter(names.values()), None)
-        if isinstance(names, list) and dtype not in ("video", "video (depth)", "image"):
+        # names label the entries of a vector; for images and [N, D] arrays they name axes, not shown
+        if isinstance(names, list) and len(f.get("shape", ())) == 1 and dtype not in ("video", "video (depth)", "image"):
             shown = ", ".join(map(str, names[:8])) + (f", ... ({len(names)})" if len(names) > 8 else "")
             note = f"{shown}" + (f"; {note}" if note else "")
         rows.append(f"| `{key}` | {dtype} | {tuple(f.get('shape', ()))} | {_md(note)} |")
@@ -203,7 +204,7 @@ def render_dataset_card(root: Path, extra: dict | None = None) -> str:
     codecs = sorted({(f.get("info") or {}).get("video.codec", "?") for f in info.get("features", {}).values()
                      if f.get("dtype") == "video"})
     licence = extra.get("license", "other")
-    none_row = lambda cols: "| " + " | ".join(["—"] * cols) + " |"  # noqa: E731
+    none_row = lambda cols: "| " + " | ".join(["—"] * cols) + " |"
     fields = {
         "front_matter": _front_matter(info, extra, n_frames),
         "name": extra.get("pretty_name") or extra.get("name") or root.name,
