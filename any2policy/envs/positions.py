@@ -1,0 +1,87 @@
+"""Fresh initial object/goal positions per episode, with train/val/test splits that never share one.
+
+``gym.make('Meta-World/MT1', ...)`` only cycles through 50 preset positions per task, so evaluation
+on it re-visits training layouts. Here every episode draws its own reset vector uniformly from the
+task's own ``_random_reset_space`` (the ranges Meta-World samples from), and the space is cut into
+2 cm cells, each cell owned by exactly one split (by a fixed hash of its integer coordinates, 7/1/2).
+A draw is kept only if its cell belongs to the episode's split, so test layouts come from cells that
+no training episode can ever visit, wherever the sampling lands.
+
+A task's own reset constraints (e.g. reach/push/pick-place re-sample until object and goal are
+>= 0.15 m apart) stay in Meta-World's ``reset_model``: it simply asks for another vector, and the
+sampler hands out the next split-valid draw from the same seeded stream, so episodes stay
+reproducible and constraints are honoured without duplicating them here.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+SPLITS = ("train", "val", "test")
+SPLIT_FRACTIONS = (0.7, 0.1, 0.2)  # the paper's 7/1/2 episode split
+CELL_M = 0.02  # cell edge in metres: two layouts in one cell are "the same position"
+MIN_CELLS = 200  # narrow spaces (drawer-open varies 0.2 m in x only) get smaller cells, so that
+# every split owns many cells: with 10 cells the val split would own none 35 % of the time
+
+
+def stable_hash(*parts: object) -> int:
+    """A process-independent 32-bit hash (Python's ``hash`` of str is salted per process)."""
+    return zlib.crc32("\x1f".join(map(str, parts)).encode())
+
+
+def cell_size(low: np.ndarray, high: np.ndarray) -> float:
+    """Cell edge for a reset space: CELL_M, or smaller so that the space holds >= MIN_CELLS cells."""
+    span = np.asarray(high, np.float64) - np.asarray(low, np.float64)
+    span = span[span > 1e-9]
+    if span.size == 0:
+        raise ValueError("the reset space has no extent: every episode would start the same")
+    if np.prod(np.ceil(span / CELL_M)) >= MIN_CELLS:
+        return CELL_M
+    return float((np.prod(span) / MIN_CELLS) ** (1.0 / span.size))
+
+
+def cell_split(vec: np.ndarray, cell_m: float = CELL_M) -> str:
+    """The split that owns the cell containing reset vector `vec` [D]."""
+    cell = np.floor(np.asarray(vec, np.float64) / cell_m).astype(np.int64)
+    u = zlib.crc32(cell.tobytes()) / 2**32
+    edges = np.cumsum(SPLIT_FRACTIONS)
+    return SPLITS[int(np.searchsorted(edges, u, side="right"))]
+
+
+def split_of_episode(index: int) -> str:
+    """Episode i of a task -> its split: indices 0-6 train, 7 val, 8-9 test in every block of 10."""
+    r = index % 10
+    return "train" if r < 7 else "val" if r < 8 else "test"
+
+
+@dataclass
+class PositionSampler:
+    """A seeded stream of reset vectors inside [low, high] whose cells belong to `split`.
+
+    `key` names the stream (the task, or the family for multi-goal scenes, so that one seed gives one
+    layout whichever goal of the family is asked).
+    """
+
+    low: np.ndarray  # [D] lower corner of the task's reset space
+    high: np.ndarray  # [D] upper corner
+    split: str  # "train" | "val" | "test"
+    key: str  # stream name
+    seed: int  # episode seed
+    max_draws: int = 10_000  # a split with no cell in the space would otherwise loop forever
+
+    def __post_init__(self):
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
+        self.low, self.high = np.asarray(self.low, np.float64), np.asarray(self.high, np.float64)
+        self.cell_m = cell_size(self.low, self.high)
+        self._rng = np.random.default_rng([stable_hash(self.key), SPLITS.index(self.split), int(self.seed)])
+
+    def draw(self) -> np.ndarray:
+        for _ in range(self.max_draws):
+            vec = self._rng.uniform(self.low, self.high)
+            if cell_split(vec, self.cell_m) == self.split:
+                return vec
+        raise RuntimeError(f"{self.key}: no {self.split} cell found in the reset space after {self.max_draws} draws")

@@ -1,0 +1,252 @@
+"""`SuiteEnv`: one suite task as a robot rig sees it — the one observation path of recorder and evaluator.
+
+    env = make_env("push-blue", seed=3, cfg=SimConfig(), split="test")
+    obs = env.reset()                      # Observation: RGB per camera, scene depth (m), K, state
+    while True:
+        obs, success, done = env.step(env.expert_action(obs))
+        if done: break
+
+Timing. Meta-World steps physics 5 x 2.5 ms = 12.5 ms per `env.step` (80 Hz). A control step here is
+`action_repeat` = 4 Meta-World steps = 50 ms (20 Hz, the camera and command rate); during it the
+physics is stepped substep by substep and the joint state is sampled every 10 ms (100 Hz, as a
+robot driver publishes it) into ``env.joint_samples``.
+
+The state vector (``Observation.state``, the order of the recipe's ``observation.state``) is the 9
+joint positions (``JOINT_NAMES``) followed by the end-effector pose (x, y, z, qx, qy, qz, qw) of the
+Sawyer hand in the world frame: what a real arm reports, never object or goal positions. The scripted
+expert alone reads Meta-World's 39-d privileged observation (``Observation.privileged``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from any2policy.envs.families import build_metaworld_env
+from any2policy.envs.positions import PositionSampler, stable_hash
+from any2policy.envs.render import RenderConfig, RGBDRenderer, intrinsics, make_cameras_upright
+from any2policy.envs.tasks import TASKS_YAML, TaskSpec, get_task, load_task_texts
+
+import mujoco  # noqa: E402  (setup_mujoco ran in any2policy.envs.render)
+from metaworld.policies import ENV_POLICY_MAP  # noqa: E402
+
+# Logical camera name -> Meta-World camera. "scene": a fixed view of the whole workspace (corner3,
+# rolled upright); "gripper": the wrist view that moves with the hand (behindGripper).
+CAMERAS: dict[str, str] = {"scene": "corner3", "gripper": "behindGripper"}
+JOINT_NAMES: tuple[str, ...] = ("right_j0", "right_j1", "right_j2", "right_j3", "right_j4", "right_j5",
+                                "right_j6", "r_close", "l_close")
+EE_POSE_NAMES: tuple[str, ...] = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
+STATE_NAMES: tuple[str, ...] = JOINT_NAMES + EE_POSE_NAMES
+SIM_STEP_S = 0.0125  # one Meta-World env.step: frame_skip 5 x timestep 2.5 ms
+
+
+@dataclass
+class SimConfig:
+    """How the suite is simulated and sensed (the recorder and the evaluator use the same one)."""
+
+    cameras: tuple[str, ...] = ("scene", "gripper")  # logical cameras (keys of CAMERAS), first = scene
+    width: int = 128  # image width (pixels)
+    height: int = 128  # image height (pixels)
+    depth_cameras: tuple[str, ...] = ("scene",)  # cameras that also give metric depth
+    action_repeat: int = 4  # Meta-World steps per control step: 4 x 12.5 ms = 50 ms = 20 Hz
+    joint_state_hz: int = 100  # joint-state sampling rate during a control step
+    max_steps: int = 100  # control steps (5 s) before an episode ends as failed
+    post_success_steps: int = 6  # control steps kept after the first success (0.3 s), then done
+    tasks_yaml: str = str(TASKS_YAML)  # paraphrases / voices of the tasks
+
+    @property
+    def control_hz(self) -> float:
+        return 1.0 / (self.action_repeat * SIM_STEP_S)
+
+    def __post_init__(self):
+        from any2policy.common.errors import ConfigError
+
+        unknown = [c for c in (*self.cameras, *self.depth_cameras) if c not in CAMERAS]
+        if unknown:
+            raise ConfigError(f"unknown camera(s) {unknown}; choose from {list(CAMERAS)}")
+        if not set(self.depth_cameras) <= set(self.cameras):
+            raise ConfigError(f"depth_cameras {list(self.depth_cameras)} must be among cameras {list(self.cameras)}")
+        substep_ns = 2_500_000
+        if (1_000_000_000 // self.joint_state_hz) % substep_ns:
+            raise ConfigError(f"joint_state_hz={self.joint_state_hz} must divide the 400 Hz physics rate")
+
+
+@dataclass
+class Observation:
+    """What the rig's sensors report at one control step (the recorder writes exactly this)."""
+
+    t_ns: int  # time since reset (ns)
+    images: dict[str, np.ndarray]  # camera -> RGB [H, W, 3] uint8, upright
+    depth: dict[str, np.ndarray]  # depth camera -> [H, W] float32 metres along the optical axis, 0 = no return
+    K: dict[str, np.ndarray]  # camera -> pinhole intrinsics [3, 3] float64
+    state: np.ndarray  # [16] float32 in STATE_NAMES order (joint positions, then end-effector pose)
+    privileged: np.ndarray = field(repr=False)  # [39] Meta-World observation, goal included (expert only)
+
+    @property
+    def joint_position(self) -> np.ndarray:
+        return self.state[: len(JOINT_NAMES)]
+
+    @property
+    def ee_pose(self) -> np.ndarray:
+        return self.state[len(JOINT_NAMES):]
+
+
+def instruction_for(task: str, split: str, seed: int, tasks_yaml: str | Path = TASKS_YAML) -> str:
+    """The paraphrase an episode's operator reads: a training text, or a held-out one for test episodes."""
+    texts, _ = _texts(str(tasks_yaml))
+    if task not in texts:
+        from any2policy.common.errors import ConfigError
+
+        raise ConfigError(f"{tasks_yaml}: no entry for task {task!r}")
+    pool = texts[task].for_split(split)
+    return pool[stable_hash(task, seed) % len(pool)]
+
+
+@lru_cache(maxsize=4)
+def _texts(path: str):
+    return load_task_texts(path)
+
+
+class SuiteEnv:
+    """One suite task with its cameras; see the module docstring."""
+
+    def __init__(self, task: TaskSpec, seed: int, cfg: SimConfig, split: str = "train", render: bool = True):
+        self.task, self.seed, self.cfg, self.split = task, int(seed), cfg, split
+        self.mw = build_metaworld_env(task)
+        # Meta-World raises past its 500-step horizon; the suite's own limit is max_steps control steps.
+        self.mw.max_path_length = max(self.mw.max_path_length, cfg.max_steps * cfg.action_repeat)
+        self.model, self.data = self.mw.model, self.mw.data
+        mujoco.mj_forward(self.model, self.data)
+        self.upright_fixed = make_cameras_upright(self.model, self.data, [CAMERAS[c] for c in cfg.cameras])
+        self.renderer = RGBDRenderer(self.model, RenderConfig(cfg.width, cfg.height)) if render else None
+        self.K = {c: intrinsics(self.model, CAMERAS[c], cfg.width, cfg.height) for c in cfg.cameras}
+        self._expert = ENV_POLICY_MAP[task.metaworld]()
+        self._qadr = np.array([self.model.jnt_qposadr[self.model.joint(j).id] for j in JOINT_NAMES])
+        self._hand = self.model.body("hand").id
+        self.joint_samples: list[tuple[int, np.ndarray]] = []  # (t_ns, state [16]) at joint_state_hz
+        self.steps = 0
+        self._success_at: int | None = None
+
+    # -- sensing ---------------------------------------------------------------------------------
+    def _t_ns(self) -> int:
+        return int(round((self.data.time - self._t0) * 1e9))
+
+    def robot_state(self) -> np.ndarray:
+        """[16] float32: joint positions then hand pose (x, y, z, qx, qy, qz, qw)."""
+        w, x, y, z = self.data.xquat[self._hand]
+        return np.concatenate([self.data.qpos[self._qadr], self.data.xpos[self._hand], [x, y, z, w]]).astype(np.float32)
+
+    def _observe(self, privileged: np.ndarray) -> Observation:
+        images, depth = {}, {}
+        if self.renderer is not None:
+            for cam in self.cfg.cameras:
+                rgb, d = self.renderer.render(self.data, CAMERAS[cam], depth=cam in self.cfg.depth_cameras)
+                images[cam] = rgb
+                if d is not None:
+                    depth[cam] = d
+        return Observation(self._t_ns(), images, depth, dict(self.K), self.robot_state(), privileged.astype(np.float32))
+
+    def _on_substep(self) -> None:
+        t = self._t_ns()
+        if t % self._joint_period_ns == 0:
+            self.joint_samples.append((t, self.robot_state()))
+
+    # -- episode ---------------------------------------------------------------------------------
+    @property
+    def instruction_text(self) -> str:
+        """The paraphrase this episode's operator reads (held-out texts for test episodes)."""
+        return instruction_for(self.task.name, self.split, self.seed, self.cfg.tasks_yaml)
+
+    def reset(self, seed: int | None = None, split: str | None = None) -> Observation:
+        """Start the episode of (task, split, seed): fresh positions from the split's cells.
+
+        One environment serves many episodes (building a scene costs ~1 s): pass the next `seed`
+        (and `split`), or set ``env.seed`` before calling; the episode is the same as in a fresh env.
+        """
+        if seed is not None:
+            self.seed = int(seed)
+        if split is not None:
+            self.split = split
+        fam = self.task.family_spec
+        key = fam.name if fam is not None else self.task.name  # one layout per seed across a family's goals
+        low, high = self.mw.reset_space()
+        self.mw.set_sampler(PositionSampler(low, high, self.split, key, self.seed))
+        self.mw.substep_hook = None
+        obs, _ = self.mw.reset()
+        self._t0 = self.data.time
+        self._joint_period_ns = 1_000_000_000 // self.cfg.joint_state_hz
+        self.joint_samples = [(0, self.robot_state())]
+        self.steps, self._success_at = 0, None
+        self._last = self._observe(obs)
+        return self._last
+
+    def step(self, action: np.ndarray) -> tuple[Observation, bool, bool]:
+        """Apply action [4] (xyz hand velocity in [-1, 1] = up to 1 cm per 12.5 ms, gripper) for one control step.
+
+        Returns (observation, success, done). `success` is Meta-World's success test on the asked
+        goal now; `done` is True `post_success_steps` after the first success, or at `max_steps`.
+        ``joint_samples`` then holds the joint states sampled during this step.
+        """
+        action = np.clip(np.asarray(action, np.float64).reshape(4), -1.0, 1.0)
+        self.joint_samples = []
+        self.mw.substep_hook = self._on_substep
+        success = False
+        for _ in range(self.cfg.action_repeat):
+            obs, _, _, _, info = self.mw.step(action)
+            success = success or bool(info["success"])
+        self.mw.substep_hook = None
+        self.steps += 1
+        if success and self._success_at is None:
+            self._success_at = self.steps
+        done = (self.steps >= self.cfg.max_steps or
+                (self._success_at is not None and self.steps - self._success_at >= self.cfg.post_success_steps))
+        self._last = self._observe(obs)
+        return self._last, success, done
+
+    def expert_action(self, obs: Observation | None = None) -> np.ndarray:
+        """The scripted expert's action [4] for `obs` (default: the latest observation)."""
+        obs = self._last if obs is None else obs
+        return np.asarray(self._expert.get_action(obs.privileged.astype(np.float64)), np.float32)
+
+    @property
+    def succeeded(self) -> bool:
+        """Whether the episode has reached success at some step."""
+        return self._success_at is not None
+
+    @property
+    def success_step(self) -> int | None:
+        return self._success_at
+
+    def init_positions(self) -> dict[str, list[float]]:
+        """Where things started this episode (world frame, metres), for the recording's metadata."""
+        out = {"reset_vector": [float(v) for v in self.mw._last_rand_vec],
+               "object": [float(v) for v in self.mw.obj_init_pos],
+               "goal": [float(v) for v in self.mw._target_pos]}
+        if self.task.family_spec is not None:
+            for t, p in zip(self.task.family_spec.targets, self.mw.target_positions()):
+                out[f"target_{t.colour}"] = [float(v) for v in p]
+        return out
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+        self.mw.close()
+
+
+def make_env(task: str, seed: int, cfg: SimConfig | None = None, split: str = "train", render: bool = True) -> SuiteEnv:
+    """A suite task's environment for one episode seed; ``reset()`` starts that episode."""
+    return SuiteEnv(get_task(task), seed, cfg or SimConfig(), split=split, render=render)
+
+
+def sample_positions(task: str, split: str, seed: int) -> dict[str, list[float]]:
+    """The initial positions episode (task, split, seed) starts from; cells of different splits never overlap."""
+    env = make_env(task, seed, SimConfig(), split=split, render=False)
+    try:
+        env.reset()
+        return env.init_positions()
+    finally:
+        env.close()

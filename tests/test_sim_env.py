@@ -1,0 +1,182 @@
+"""The simulated suite's environments: cameras, depth, positions, families, several envs per process."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from any2policy.envs.positions import PositionSampler, cell_split
+from any2policy.envs.render import camera_extrinsics
+from any2policy.envs.suite import CAMERAS, SimConfig, make_env, sample_positions
+from any2policy.envs.tasks import FAMILIES, SUITE_DIR, TASKS, family_tasks
+
+import mujoco  # noqa: E402  (imported after setup_mujoco by any2policy.envs)
+
+pytestmark = pytest.mark.xdist_group("sim")
+SMALL = SimConfig(width=96, height=96)
+
+
+def _blob_centroid(rgb: np.ndarray, target) -> np.ndarray | None:
+    """(row, col) centre of the pixels of a target's colour, or None if fewer than 4.
+
+    Rules on the channels rather than distance to the geom's rgba: lit faces come out brighter or
+    darker than the material colour, but their dominant channels stay the same.
+    """
+    r, g, b = (rgb[..., i].astype(int) for i in range(3))
+    mask = {"yellow": (r > 150) & (g > 120) & (b < 80),
+            "blue": (b > r + 60) & (b > g + 40),
+            "green": (g > r + 40) & (g > b + 40)}[target.colour]
+    rows, cols = np.nonzero(mask)
+    return None if len(rows) < 4 else np.array([rows.mean(), cols.mean()])
+
+
+def _project(env, cam: str, xyz: np.ndarray) -> np.ndarray:
+    """World point -> (row, col) through the env's K and the camera's optical->world extrinsics."""
+    T = camera_extrinsics(env.model, env.data, CAMERAS[cam])
+    p = np.linalg.inv(T) @ np.append(xyz, 1.0)
+    u, v, w = env.K[cam] @ p[:3]
+    return np.array([v / w, u / w])
+
+
+@pytest.fixture(scope="module")
+def reach_env():
+    env = make_env("reach-blue", 5, SMALL)
+    yield env
+    env.close()
+
+
+def test_images_upright_on_a_known_layout(reach_env):
+    """Targets stacked in z must appear stacked upwards; every blob sits where geometry projects it."""
+    env = reach_env
+    env.reset()
+    fam = FAMILIES["reach-colors"]
+    placed = {"yellow": (0.0, 0.8, 0.35), "blue": (0.0, 0.8, 0.06), "green": (0.2, 0.7, 0.2)}
+    for colour, pos in placed.items():
+        env.model.geom(f"target_{colour}").pos = pos
+    mujoco.mj_forward(env.model, env.data)
+    rgb, _ = env.renderer.render(env.data, CAMERAS["scene"])
+    blobs = {t.colour: _blob_centroid(rgb, t) for t in fam.targets}
+    assert all(b is not None for b in blobs.values()), blobs
+    assert blobs["yellow"][0] < blobs["blue"][0] - 10, "higher target must be higher in the image (upright)"
+    for colour, pos in placed.items():  # no mirror, right intrinsics and extrinsics
+        np.testing.assert_allclose(blobs[colour], _project(env, "scene", np.asarray(pos)), atol=2.5)
+
+
+def test_depth_is_metric_distance_along_the_axis(reach_env):
+    """Rendered depth equals ray-cast geometry (mj_ray) to the table, robot and scene, in metres."""
+    env = reach_env
+    obs = env.reset()
+    depth, K = obs.depth["scene"], obs.K["scene"]
+    cid = env.model.camera(CAMERAS["scene"]).id
+    T = camera_extrinsics(env.model, env.data, CAMERAS["scene"])
+    errs = []
+    geomid = np.zeros(1, np.int32)
+    for r in range(4, depth.shape[0], 9):
+        for c in range(4, depth.shape[1], 9):
+            ray_opt = np.linalg.inv(K) @ np.array([c, r, 1.0])  # optical frame, z = 1
+            ray_world = T[:3, :3] @ (ray_opt / np.linalg.norm(ray_opt))
+            dist = mujoco.mj_ray(env.model, env.data, env.data.cam_xpos[cid], ray_world, None, 1, -1, geomid)
+            if dist > 0 and depth[r, c] > 0:
+                errs.append(abs(dist / np.linalg.norm(ray_opt) - depth[r, c]))
+    errs = np.array(errs)
+    assert len(errs) > 50
+    # Pixel centres vs geometry edges differ on a few pixels; the bulk must agree to the millimetre.
+    assert np.median(errs) < 1e-3 and np.quantile(errs, 0.8) < 5e-3, (np.median(errs), np.quantile(errs, 0.8))
+    assert 0.8 < np.median(depth[depth > 0]) < 2.5  # the table is ~1-2 m from corner3
+
+
+def test_recipe_extrinsics_match_the_scene_camera(reach_env):
+    recipe = yaml.safe_load((SUITE_DIR / "recipe.yaml").read_text())
+    T = camera_extrinsics(reach_env.model, reach_env.data, CAMERAS["scene"])
+    np.testing.assert_allclose(np.array(recipe["pointcloud"]["extrinsics"]), T, atol=1e-5)
+
+
+def _frames(task: str, seed: int, n: int, other=None) -> list[np.ndarray]:
+    env = make_env(task, seed, SMALL)
+    obs, frames = env.reset(), []
+    if other is not None:
+        other.reset()
+    frames.append(obs.images["scene"])
+    for _ in range(n):
+        obs, _, _ = env.step(env.expert_action(obs))
+        if other is not None:  # the other env renders between this env's renders
+            other.step(other.expert_action())
+        frames.append(np.concatenate([obs.images["scene"], obs.images["gripper"]]))
+    env.close()
+    return frames
+
+
+def test_two_interleaved_envs_render_the_same_frames_as_each_alone():
+    alone = _frames("drawer-open", 3, 3)
+    other = make_env("push-blue", 4, SMALL)
+    together = _frames("drawer-open", 3, 3, other=other)
+    other.close()
+    for a, b in zip(alone, together):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_reused_env_replays_a_fresh_episode(reach_env):
+    fresh = make_env("reach-blue", 11, SMALL)
+    f0 = fresh.reset()
+    fresh.close()
+    reach_env.reset(seed=99)
+    r0 = reach_env.reset(seed=11)
+    np.testing.assert_array_equal(f0.images["scene"], r0.images["scene"])
+    np.testing.assert_array_equal(f0.state, r0.state)
+
+
+def test_positions_are_fresh_per_seed_and_split_disjoint():
+    a, b = sample_positions("push", "train", 1), sample_positions("push", "train", 2)
+    assert a["object"] != b["object"] and a["goal"] != b["goal"]
+    assert sample_positions("push", "train", 1) == a  # reproducible
+    env = make_env("drawer-open", 0, render=False)
+    low, high = env.mw.reset_space()
+    env.close()
+    for split in ("train", "val", "test"):
+        s = PositionSampler(low, high, split, "drawer-open", 0)
+        draws = [s.draw() for _ in range(50)]
+        assert all(cell_split(v, s.cell_m) == split for v in draws)
+        assert len({float(v[0]) for v in draws}) == 50  # fresh positions, not 50 presets
+    cell_m = PositionSampler(low, high, "train", "drawer-open", 0).cell_m
+    cells = {split: {tuple(np.floor(PositionSampler(low, high, split, "drawer-open", k).draw() / cell_m).astype(int))
+                     for k in range(60)} for split in ("train", "test")}
+    assert len(cells["test"]) > 5 and not cells["train"] & cells["test"]
+
+
+def test_family_scenes_do_not_leak_the_goal():
+    """Same seed: the same first frame whichever goal is asked; every seed shows all target colours."""
+    fam = FAMILIES["push-colors"]
+    firsts = {}
+    for task in family_tasks("push-colors"):
+        env = make_env(task, 21, SMALL)
+        firsts[task] = env.reset().images["scene"]
+        if task.endswith("yellow"):
+            for seed in (22, 23, 24):
+                rgb = env.reset(seed=seed).images["scene"]
+                assert all(_blob_centroid(rgb, t) is not None for t in fam.targets), seed
+        env.close()
+    imgs = list(firsts.values())
+    for img in imgs[1:]:
+        np.testing.assert_array_equal(imgs[0], img)
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+def test_family_expert_reaches_the_asked_target(family):
+    """Clean scripted expert, 3 goals x 4 seeds: >= 90 % success, and it ends at the asked target."""
+    fam, hits, n = FAMILIES[family], 0, 0
+    for task in family_tasks(family):
+        env = make_env(task, 0, render=False)
+        for seed in range(4):
+            obs = env.reset(seed=seed)
+            targets = env.mw.target_positions()
+            while True:
+                obs, _, done = env.step(env.expert_action(obs))
+                if done:
+                    break
+            moved = env.mw.tcp_center if fam.base == "reach" else obs.privileged[4:7]
+            d = np.linalg.norm((targets - moved)[:, :2], axis=1)
+            hits += env.succeeded and int(np.argmin(d)) == TASKS[task].goal_index
+            n += 1
+        env.close()
+    assert hits / n >= 0.9, f"{family}: {hits}/{n}"
