@@ -29,18 +29,21 @@ def identify(img: np.ndarray) -> tuple[int, int]:
     return round((red - 20) / 40), round(green / 8)
 
 
-def make_dataset(root: Path, episodes: list[tuple[str, int]], fps: int = 10) -> Path:
-    """Write a LeRobot dataset at `root`: one episode per (task text, number of frames)."""
+def make_dataset(root: Path, episodes: list[tuple[str, int]], fps: int = 10, camera_dtype: str = "video") -> Path:
+    """Write a LeRobot dataset at `root`: one episode per (task text, number of frames).
+
+    camera_dtype: "video" (mp4, lerobot's default) or "image" (PNG frames inside the parquet files).
+    """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
-        CAMERA: {"dtype": "video", "shape": (H, W, 3), "names": ["height", "width", "channels"]},
+        CAMERA: {"dtype": camera_dtype, "shape": (H, W, 3), "names": ["height", "width", "channels"]},
         "observation.state": {"dtype": "float32", "shape": (2,), "names": ["j1", "j2"]},
         "action": {"dtype": "float32", "shape": (2,), "names": ["j1", "j2"]},
         "instruction.text": {"dtype": "string", "shape": (1,), "names": None},
     }
     ds = LeRobotDataset.create(f"local/{root.name}", fps, features, root=root, robot_type="sawyer",
-                               use_videos=True)
+                               use_videos=camera_dtype == "video")
     for e, (task, n) in enumerate(episodes):
         for k in range(n):
             ds.add_frame({CAMERA: frame_pixels(e, k),

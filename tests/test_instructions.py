@@ -241,3 +241,14 @@ def test_recorded_speech_is_found_through_the_converters_episodes_json(tmp_path)
     # the round trip 16k -> 44.1k -> 16k keeps the waveform (correlation, not bit-exactness)
     n = min(len(pcm), len(speech))
     assert np.corrcoef(pcm[:n].astype(float), speech[:n].astype(float))[0, 1] > 0.99
+
+
+def test_goal_images_and_demos_from_png_image_features(tmp_path):
+    root = make_dataset(tmp_path / "png", [("stack the blocks", 3), ("stack the blocks", 4)], camera_dtype="image")
+    spec = parse_tasks({"voices": ["en-us"], "tasks": {"stack": {
+        "texts": ["stack the blocks"], "goal_images": {"episodes": [1]}, "demo_videos": {"episodes": [0]}}}})
+    rows = [{"episode_index": e, "task_index": 0, "task": "stack the blocks", "task_name": "stack"} for e in (0, 1)]
+    build_instruction_assets(root, spec, rows)
+    got = InstructionAssets(root).for_task(0)
+    np.testing.assert_array_equal(got["goal_images"][0], frame_pixels(1, 3))  # PNG is lossless
+    assert [identify(f) for f in got["demo_videos"][0]] == [(0, 0), (0, 1), (0, 2)]
