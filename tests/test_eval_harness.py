@@ -47,12 +47,13 @@ def test_random_policy_near_zero_and_workers_deterministic(tmp_path):
 
 def test_observation_has_only_the_pairing_modalities():
     from any2policy.envs.suite import SimConfig, make_env
+    from any2policy.eval.loading import dataset_recipe
     from any2policy.eval.rollout import ObservationBuilder
 
     env = make_env("drawer-open", 3, SimConfig(), split="test")
     try:
         env_obs = env.reset()
-        build = ObservationBuilder()
+        build = ObservationBuilder(dataset_recipe(None))
         o = build(env_obs, Pairing.parse("text:pointcloud"))
         assert "image" not in o and o["pointcloud"].shape == (1024, 6) and o["pointcloud_mask"].dtype == bool
         assert o["pointcloud_mask"].sum() > 100 and o["state"].shape == (16,)

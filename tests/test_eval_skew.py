@@ -35,7 +35,8 @@ def _first(path, topic):
 
 
 def test_first_frame_equals_recording(recording):
-    from any2policy.data.pointcloud import PointCloudConfig, depth_to_points
+    from any2policy.data.convert import pointcloud_hook
+    from any2policy.eval.loading import dataset_recipe
     from any2policy.envs.suite import SimConfig, make_env
     from any2policy.eval.harness import _env_for
     from any2policy.eval.rollout import ObservationBuilder, run_episode
@@ -44,7 +45,8 @@ def test_first_frame_equals_recording(recording):
     path, job = recording
     sim = SimConfig()
     ctx = {"make_env": lambda task, seed: make_env(task, seed, sim, split=job.split)}
-    build = ObservationBuilder(pointcloud_cfg=PointCloudConfig())
+    recipe = dataset_recipe(None)  # the suite's recipe: world-frame crop + extrinsics, 1024 points
+    build = ObservationBuilder(recipe)
     pairing = Pairing.parse("text:image+pointcloud")
     # Another scene made after... and used between the evaluator's renders (the GL-context trap).
     other = make_env("reach-blue", 5, sim, split="test")
@@ -61,8 +63,15 @@ def test_first_frame_equals_recording(recording):
     rec_rgb = _first(path, "/camera/scene/image_raw").pixels
     assert rec_rgb.shape == first["image"].shape
     assert np.array_equal(rec_rgb, first["image"]), "evaluation frame differs from the recorded frame"
-    rec_depth = _first(path, "/camera/scene/depth").depth_m
+    # The cloud the converter makes from the recorded depth + CameraInfo (its own frame hook) is the
+    # cloud the evaluator hands the policy.
+    rec_depth = _first(path, "/camera/scene/depth")
     info = _first(path, "/camera/scene/camera_info")
-    points, mask = depth_to_points(rec_depth, np.asarray(info.K).reshape(3, 3), rec_rgb, PointCloudConfig())
-    assert np.array_equal(mask, first["pointcloud_mask"])
-    np.testing.assert_allclose(points, first["pointcloud"], atol=1e-5)
+    hook = pointcloud_hook(recipe)
+    conv = hook({"observation.images.scene_depth": rec_depth.depth_m, "observation.images.scene": rec_rgb}, 0,
+                {"observation.images.scene_depth": info})
+    assert np.array_equal(conv["observation.pointcloud_mask"], first["pointcloud_mask"])
+    np.testing.assert_allclose(conv["observation.pointcloud"], first["pointcloud"], atol=1e-6)
+    # World frame (recipe extrinsics): the table top is at z ~ 0 and nothing is below the crop.
+    pts = first["pointcloud"][first["pointcloud_mask"]]
+    assert first["pointcloud_mask"].sum() > 500 and pts[:, 2].min() > -0.011

@@ -11,7 +11,10 @@ from typing import Any
 import numpy as np
 
 from any2policy.common.errors import ConfigError, MissingCheckpoint
+from any2policy.common.log import get_logger
 from any2policy.eval.pairings import Pairing
+
+log = get_logger(__name__)
 
 # Where a policy run records the dataset it was trained on (first key found wins).
 _RUN_DATASET_KEYS = ("dataset", "dataset_root", "data.dataset", "data.root")
@@ -132,7 +135,18 @@ class InstructionProvider:
                                   f"(it has {', '.join(sorted(self._index))})")
             i = self._index[task]
             if i not in self._cache:
-                self._cache[i] = self._assets.for_task(i, split="test")
+                test, train = self._assets.for_task(i, split="test"), None
+                merged = {}
+                for m, key in self.KEYS.items():
+                    if len(test.get(key) or []):
+                        merged[key] = test[key]
+                    else:  # a tiny dataset has no held-out episode for this asset: say so in every record
+                        train = train or self._assets.for_task(i, split="train")
+                        merged[key] = train.get(key) or []
+                        merged[f"{key}_split"] = "train"
+                        if merged[key]:
+                            log.warning("task %s: no held-out %s in %s; using a training one", task, m, self.dataset)
+                self._cache[i] = merged
             return self._cache[i]
         from any2policy.data.tts import speak
         from any2policy.envs.tasks import load_task_texts
@@ -158,6 +172,8 @@ class InstructionProvider:
             k = int(rng.integers(len(pool)))
             out[m] = pool[k]
             used[m] = k
+            if assets.get(f"{self.KEYS[m]}_split") == "train":
+                used[f"{m}_split"] = "train"  # not held out (the dataset had none): flagged per episode
         if "text" in out:
             used["text_value"] = out["text"]
         return out, used
@@ -186,20 +202,7 @@ def load_policy(cfg) -> Any:
     return Any2PolicyPolicy(cfg.policy, name=cfg.label or None, device=cfg.device)
 
 
-def pointcloud_config(dataset: Path | None):
-    """The recipe's point-cloud settings as the converter applied them (defaults without a dataset)."""
-    from any2policy.data.pointcloud import PointCloudConfig
-
-    recipe = _dataset_recipe(dataset)
-    spec = recipe.pointcloud if recipe is not None else None
-    if spec is None:
-        return PointCloudConfig()
-    from any2policy.data.convert import pointcloud_config_from_spec
-
-    return pointcloud_config_from_spec(spec)
-
-
-def _dataset_recipe(dataset: Path | None):
+def dataset_recipe(dataset: Path | None):
     """The recipe a dataset was converted with (kept beside it), else the suite's own recipe."""
     from any2policy.data.recipe import Recipe
 
@@ -231,7 +234,7 @@ def build_context(cfg) -> dict[str, Any]:
         "label": cfg.label,
         "policy": load_policy(cfg),
         "instructions": InstructionProvider(dataset),
-        "builder": ObservationBuilder(camera=sim.cameras[0], pointcloud_cfg=pointcloud_config(dataset)),
+        "builder": ObservationBuilder(dataset_recipe(dataset), camera=sim.cameras[0]),
         "make_env": lambda task, seed: make_env(task, seed, sim, split="test"),
         "max_steps": max_steps,
         "fps": int(round(sim.control_hz)),

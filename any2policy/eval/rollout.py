@@ -14,34 +14,58 @@ from typing import Any
 
 import numpy as np
 
+from any2policy.common.errors import ConfigError
 from any2policy.eval.pairings import Pairing
 from any2policy.eval.policies import Policy
 
 
-@dataclass
 class ObservationBuilder:
     """Turns a simulator observation into the raw policy observation of contract §6.
 
     `image` / `video` come from the scene camera (a video policy keeps its own window of past frames,
-    contract §6); `pointcloud` is the scene depth unprojected with the recipe's `PointCloudConfig`.
+    contract §6). `pointcloud` is made by the converter's own frame hook
+    (`any2policy.data.convert.pointcloud_hook(recipe)`: the recipe's crop, voxel size, number of points,
+    camera -> world extrinsics and rate), fed the simulator's depth and intrinsics exactly as the
+    converter is fed the recorded ones - one code path, so no train/test skew.
     """
 
-    camera: str = "scene"  # camera whose RGB is the `image` modality (recipe: observation.images.<camera>)
-    pointcloud_cfg: Any = None  # any2policy.data.pointcloud.PointCloudConfig from the recipe (None = defaults)
+    def __init__(self, recipe=None, camera: str = "scene"):
+        self.recipe = recipe  # any2policy.data.recipe.Recipe the dataset was converted with (None: no clouds)
+        self.camera = camera  # camera whose RGB is `image` (dataset feature observation.images.<camera>)
+        self._hook = None
+
+    def start_episode(self) -> None:
+        """A fresh converter hook per episode (its held-rate state must not leak across episodes)."""
+        from any2policy.data.convert import pointcloud_hook
+
+        self._hook = pointcloud_hook(self.recipe) if self.recipe is not None else None
+
+    def _pointcloud(self, env_obs) -> tuple[np.ndarray, np.ndarray]:
+        from any2policy.data.messages import CameraInfoMsg
+
+        if self._hook is None:
+            self.start_episode()
+        if self._hook is None:
+            raise ConfigError("a point-cloud pairing needs the dataset's recipe (it defines the cloud)")
+        pc = self.recipe.pointcloud
+        cam = pc.source.removeprefix("observation.images.").removesuffix("_depth")
+        rgb_cam = pc.rgb_from.removeprefix("observation.images.") if pc.rgb_from else None
+        frame = {pc.source: env_obs.depth[cam]}
+        if rgb_cam:
+            frame[pc.rgb_from] = env_obs.images[rgb_cam]
+        h, w = env_obs.depth[cam].shape[:2]
+        info = {pc.source: CameraInfoMsg(width=w, height=h, K=np.asarray(env_obs.K[cam], np.float64))}
+        out = self._hook(frame, int(env_obs.t_ns), info)
+        return out["observation.pointcloud"], out["observation.pointcloud_mask"]
 
     def __call__(self, env_obs, pairing: Pairing) -> dict[str, Any]:
         obs: dict[str, Any] = {"state": np.asarray(env_obs.state, dtype=np.float32)}
-        rgb = env_obs.images[self.camera]
         if "image" in pairing.observations or "video" in pairing.observations:
-            obs["image"] = rgb
+            obs["image"] = env_obs.images[self.camera]
         # Every camera, under its dataset feature name, for policies trained on several (LeRobot ACT).
         obs["images"] = {f"observation.images.{cam}": img for cam, img in env_obs.images.items()}
         if "pointcloud" in pairing.observations:
-            from any2policy.data.pointcloud import depth_to_points
-
-            points, mask = depth_to_points(env_obs.depth[self.camera], env_obs.K[self.camera], rgb,
-                                           self.pointcloud_cfg)
-            obs["pointcloud"], obs["pointcloud_mask"] = points, mask
+            obs["pointcloud"], obs["pointcloud_mask"] = self._pointcloud(env_obs)
         obs["modalities"] = pairing.observations
         return obs
 
@@ -61,6 +85,7 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
     """Roll `policy` out in `env` (already made for this seed) for at most `max_steps` control steps."""
     t0 = time.perf_counter()
     env_obs = env.reset()
+    builder.start_episode()
     if hasattr(policy, "seed"):
         policy.seed(seed)
     policy.reset(instruction)
