@@ -44,9 +44,12 @@ def scene_depth_mm(k: int, h: int = 24, w: int = 32) -> np.ndarray:
 def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, joint_hz: float = 100,
                    cmd_hz: float = 30, text: str | None = "pick up the red cube", audio: bool = True,
                    depth: bool = True, camera_info: bool = True, h: int = 24, w: int = 32, seed: int = 0,
-                   metadata: dict | None = None, faults: dict | None = None) -> Path:
+                   metadata: dict | None = None, faults: dict | None = None,
+                   cmd_window_s: tuple[float, float] | None = None, chunk_size: int = 1 << 20) -> Path:
     """A small rig recording: RGB + depth + CameraInfo @ cam_hz, joint states @ joint_hz, commands @ cmd_hz,
-    an instruction string and its audio. `faults` injects problems: {"nan_joint_at": k,
+    an instruction string and its audio. `cmd_window_s` = (start, end) of the commands relative to the
+    start (default: the whole recording); small `chunk_size` makes a truncated copy salvageable.
+    `faults` injects problems: {"nan_joint_at": k,
     "resize_at": k, "reencode_at": k, "dup_joint_at": k}."""
     from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 
@@ -62,10 +65,11 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
             events.append((t, 2, "info", k))
     for k, t in enumerate(ticks(joint_hz, T0_S, T0_S + seconds)):
         events.append((t, 3, "joint", k))
-    for k, t in enumerate(ticks(cmd_hz, T0_S, T0_S + seconds)):
+    c0, c1 = cmd_window_s or (0.0, seconds)
+    for k, t in enumerate(ticks(cmd_hz, T0_S + c0, T0_S + c1)):
         events.append((t + 1_000_000, 4, "cmd", k))  # commands 1 ms after the camera tick
     events.sort(key=lambda e: (e[0], e[1]))
-    with Ros2McapWriter(path) as wr:
+    with Ros2McapWriter(path, chunk_size=chunk_size) as wr:
         if metadata:
             wr.metadata("episode", {k: str(v) for k, v in metadata.items()})
         if text is not None:

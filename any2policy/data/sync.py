@@ -498,7 +498,9 @@ class Aligner:
                                 file=str(self.file), topic=s.topic)
         for s in specs:
             if s.camera_info and s.camera_info not in available:
-                raise DataError(f"{s.feature} names camera_info {s.camera_info}, which the recording lacks",
+                raise DataError(f"depth without CameraInfo: the recipe names {s.camera_info}, which the "
+                                "recording lacks" if is_depth_feature(s.feature) else
+                                f"{s.feature} names camera_info {s.camera_info}, which the recording lacks",
                                 file=str(self.file), topic=s.topic)
         if not any(s.per_frame and s.feature not in TEXT_FEATURES for s in specs):
             raise DataError("no observation stream of the recipe is in this recording "

@@ -1,0 +1,134 @@
+"""Bad input: one clear line naming file, topic and time; --on-error skip keeps going, fail stops."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from _synth_convert import rig_recipe, write_rig_mcap
+from any2policy.cli import main
+from any2policy.data.convert import ConvertOptions, convert
+from any2policy.data.recipe import Recipe
+
+pytestmark = pytest.mark.xdist_group("convert")
+
+FAST = dict(write_mcap=False, write_assets=False)
+
+
+def _convert(paths, out, recipe=None, **kw):
+    r = Recipe.from_dict(recipe or rig_recipe())
+    return convert(ConvertOptions(inputs=list(paths), out=out, recipe=r, **FAST, **kw))
+
+
+def _one_error(summary) -> str:
+    assert len(summary.skipped) == 1, summary.text()
+    return summary.skipped[0].error
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory) -> Path:
+    return write_rig_mcap(tmp_path_factory.mktemp("good") / "good.mcap", seconds=0.6)
+
+
+@pytest.mark.parametrize("fault, pattern", [
+    ({"nan_joint_at": 30}, r"bad\.mcap: /joint_states @ 1\.300000000 s: NaN/inf value in observation.state \(j1\)"),
+    ({"resize_at": 9}, r"bad\.mcap: /camera/scene/image_raw @ 1\.300000000 s: 32x24x3 changed to 16x12x3 mid-stream"),
+    ({"reencode_at": 9}, r"bad\.mcap: /camera/scene/image_raw @ 1\.300000000 s: encoding changed from rgb8 to bgr8"),
+])
+def test_content_faults_skip_the_recording_and_keep_going(tmp_path, good, fault, pattern):
+    bad = write_rig_mcap(tmp_path / "bad.mcap", seconds=0.6, faults=fault)
+    s = _convert([good, bad], tmp_path / "out")
+    assert s.episodes == 1 and s.exit_code == 0
+    import re
+    assert re.search(pattern, _one_error(s)), _one_error(s)
+
+
+def test_required_topic_missing(tmp_path):
+    rec = write_rig_mcap(tmp_path / "nodepth.mcap", seconds=0.5, depth=False)
+    s = _convert([rec], tmp_path / "out")
+    assert s.exit_code == 1 and s.episodes == 0
+    assert "nodepth.mcap: /camera/scene/depth: required topic missing" in _one_error(s)
+
+
+def test_depth_without_camera_info(tmp_path):
+    rec = write_rig_mcap(tmp_path / "noinfo.mcap", seconds=0.5, camera_info=False)
+    s = _convert([rec], tmp_path / "out")
+    assert "noinfo.mcap: /camera/scene/depth: depth without CameraInfo: the recipe names " \
+           "/camera/scene/camera_info, which the recording lacks" in _one_error(s)
+    recipe = rig_recipe()
+    del recipe["streams"]["/camera/scene/depth"]["camera_info"]
+    s = _convert([rec], tmp_path / "out2", recipe=recipe)
+    assert "noinfo.mcap: /camera/scene/depth: depth without CameraInfo" in _one_error(s)
+
+
+def test_empty_episode(tmp_path):
+    # commands start after the camera and joint states stopped: no span where every stream has data
+    rec = write_rig_mcap(tmp_path / "empty.mcap", seconds=0.5, cmd_window_s=(0.6, 1.0))
+    s = _convert([rec], tmp_path / "out")
+    assert "empty.mcap: empty episode" in _one_error(s)
+
+
+def test_duplicate_timestamps_repaired_and_reported(tmp_path):
+    import json
+
+    rec = write_rig_mcap(tmp_path / "dup.mcap", seconds=0.6, faults={"dup_joint_at": 20})
+    s = _convert([rec], tmp_path / "out")
+    assert s.episodes == 1
+    sync = json.loads((tmp_path / "out/meta/any2policy/sync.json").read_text())
+    assert sync["0"]["topics"]["/joint_states"]["duplicates"] == 1
+    s = _convert([rec], tmp_path / "out2", recipe=rig_recipe(timestamps="reject"))
+    assert "dup.mcap: /joint_states @ 1.200000000 s: timestamp duplicated" in _one_error(s)
+
+
+def _truncate(src: Path, dst: Path, frac: float = 0.6) -> Path:
+    data = src.read_bytes()
+    dst.write_bytes(data[: int(len(data) * frac)])
+    return dst
+
+
+def test_truncated_recording_salvaged_by_default_and_fails_with_on_error_fail(tmp_path):
+    full = write_rig_mcap(tmp_path / "full.mcap", seconds=1.5, chunk_size=4096)
+    cut = _truncate(full, tmp_path / "cut.mcap")
+    s = _convert([cut], tmp_path / "out")
+    assert s.episodes == 1 and s.exit_code == 0
+    assert 0 < s.frames < 15
+    assert any("salvaged the readable prefix" in w for r in s.results for w in r.warnings), s.text()
+    s = _convert([cut], tmp_path / "out2", on_error="fail")
+    assert s.exit_code != 0 and "cut.mcap" in s.skipped[0].error
+
+
+def test_on_error_fail_stops_and_keeps_earlier_output_untouched(tmp_path, good):
+    bad = write_rig_mcap(tmp_path / "bad.mcap", seconds=0.5, faults={"nan_joint_at": 3})
+    s = _convert([bad, good], tmp_path / "out", on_error="fail")
+    assert s.exit_code == 2 and s.episodes == 0
+    assert not (tmp_path / "out" / "meta").exists()
+
+
+def test_cli_prints_one_line_no_traceback(tmp_path, good, capsys):
+    recipe = tmp_path / "recipe.yaml"
+    import yaml
+    r = rig_recipe()
+    r["streams"]["/cmd"]["sync"] = "closest"
+    recipe.write_text(yaml.safe_dump(r))
+    rc = main(["convert", str(good), "--out", str(tmp_path / "o"), "--recipe", str(recipe)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    assert f"{recipe}: streams./cmd.sync: 'closest' is not one of nearest, interpolate, hold" in err
+
+    bad = write_rig_mcap(tmp_path / "bad.mcap", seconds=0.5, faults={"nan_joint_at": 3})
+    r["streams"]["/cmd"]["sync"] = "hold"
+    recipe.write_text(yaml.safe_dump(r))
+    rc = main(["convert", str(bad), "--out", str(tmp_path / "o2"), "--recipe", str(recipe), "--no-mcap",
+               "--on-error", "fail"])
+    cap = capsys.readouterr()
+    assert rc == 2 and "Traceback" not in cap.err + cap.out
+    assert "skipped: " in cap.out and "bad.mcap: /joint_states @" in cap.out
+
+
+def test_not_a_recording(tmp_path):
+    (tmp_path / "notes.txt").write_text("hello")
+    from any2policy.common.errors import DataError
+    with pytest.raises(DataError, match="notes.txt"):
+        _convert([tmp_path / "notes.txt"], tmp_path / "out")
