@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from _synth_recordings import DEPTH_MM, JOINTS, K, RGB, T0, write_folder
-from any2policy.data.autorecipe import auto_recipe, auto_recipe_yaml, feature_name
+from any2policy.data.autorecipe import auto_recipe, auto_recipe_yaml, depth_feature_name, feature_name
 from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 
 
@@ -74,6 +74,8 @@ def test_real_recordings(real_data):
     assert kuka["streams"] == {"/joint_states": {"feature": "observation.state", "sync": "interpolate"}}
     ouster = auto_recipe(real_data / "ouster_os1_mcap/ouster_os1_64.mcap")
     assert ouster["fps"] == 10 and ouster["pointcloud"]["from"] == "/os1_cloud_node/points"
+    assert ouster["time_base"] == "log"  # replayed: header stamps are ~55 days before the log times
+    assert kuka["time_base"] == "header"
     assert {v["feature"] for v in ouster["streams"].values()} == {
         "observation.images.img_node_range", "observation.images.img_node_noise",
         "observation.images.img_node_intensity"}
@@ -100,3 +102,10 @@ def test_folder_recipe(tmp_path):
                                         ("/wrist_cam/image_rect_color", "wrist_cam")])
 def test_feature_name(topic, name):
     assert feature_name(topic) == name
+
+
+@pytest.mark.parametrize("topic,name", [("/camera/scene/depth", "scene_depth"), ("/camera/depth/image_raw", "camera_depth"),
+                                        ("depth_front", "front_depth"), ("/realsense/aligned_depth_to_color/image_raw",
+                                                                         "realsense_depth")])
+def test_depth_feature_name(topic, name):
+    assert depth_feature_name(topic) == name

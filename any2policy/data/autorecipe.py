@@ -100,13 +100,14 @@ def _pair_info(topic: str, infos: list[str]) -> str | None:
     return infos[0] if len(infos) == 1 else None
 
 
-def _peek(rec: Recording, topic: str):
+def _peek(rec: Recording, topic: str) -> tuple[int | None, object]:
+    """(log time, message) of the first message of `topic`; (None, None) if it cannot be read."""
     try:
-        for _, _, msg in rec.messages([topic]):
-            return msg
+        for _, t, msg in rec.messages([topic]):
+            return t, msg
     except DataError:  # a damaged or undecodable stream: classify by type alone
-        return None
-    return None
+        pass
+    return None, None
 
 
 def _plan(path: Path) -> _Plan:
@@ -118,12 +119,23 @@ def _plan(path: Path) -> _Plan:
                 by_topic[s.name] = s
         types = {t: canonical_type(s.type_name) for t, s in by_topic.items()}
         infos = sorted(t for t, ty in types.items() if ty in INFO_TYPES)
-        first = {t: _peek(rec, t) for t, ty in types.items() if ty in IMAGE_TYPES and by_topic[t].count > 0}
+        peeked = {t: _peek(rec, t) for t, ty in types.items()
+                  if ty in IMAGE_TYPES | CLOUD_TYPES | STATE_TYPES | COMMAND_TYPES and by_topic[t].count > 0}
+    first = {t: m for t, (_, m) in peeked.items()}
+    # Header stamps far from log times (a replayed bag, a sensor on its own clock) make `time_base:
+    # header` fail the skew check: use log times then.
+    skews = {t: (m.stamp_ns - lt) / 1e9 for t, (lt, m) in peeked.items()
+             if lt is not None and getattr(m, "stamp_ns", None) is not None}
 
     stem = re.sub(r"[^A-Za-z0-9_-]+", "-", path.stem if path.is_file() else path.name).strip("-") or "dataset"
     plan = _Plan({"name": stem, "fps": DEFAULT_FPS, "time_base": "header", "max_stamp_skew_s": 0.5,
                   "episodes": {"split": "file"}, "timestamps": "repair", "streams": {}})
     streams_out: dict = plan.recipe["streams"]
+    worst = max(skews.items(), key=lambda kv: abs(kv[1]), default=None)
+    if worst is not None and abs(worst[1]) > plan.recipe["max_stamp_skew_s"]:
+        plan.recipe["time_base"] = "log"
+        plan.notes.append(f"time_base: log because header stamps are up to {worst[1]:+.3f} s from the log "
+                          f"times ({worst[0]}): a replayed recording or a sensor on its own clock")
     cam_rates: list[float] = []
     used_names: set[str] = set()
     depth_features: list[tuple[str, str, tuple]] = []  # (feature, camera_info topic, shape)
@@ -254,7 +266,7 @@ def auto_recipe_yaml(path: Path) -> str:
     out += [f"# {n}" for n in plan.notes]
     out.append(line(f"name: {flow(r['name'])}", "dataset name (repo_id local/<name>)"))
     out.append(line(f"fps: {r['fps']}", "output grid (Hz)"))
-    out.append(line(f"time_base: {r['time_base']}", "header stamps (stamp 0 -> log time) | log"))
+    out.append(line(f"time_base: {r['time_base']}", "header (stamps; 0 -> log time) | log (recording times)"))
     out.append(line(f"max_stamp_skew_s: {r['max_stamp_skew_s']}", "|header stamp - log time| allowed"))
     out.append(line(f"episodes: {flow(r['episodes'])}", "one recording = one episode"))
     out.append(line(f"timestamps: {r['timestamps']}", "sort, drop duplicates and report | reject"))
