@@ -180,6 +180,19 @@ def test_h264_compressed_video_from_spilled_frames_decodes_frame_exact_count(tmp
     assert np.abs(np.stack(decoded).astype(int) - ep.frames["observation.images.scene"][:]).mean() < 4
 
 
+def test_lz4_chunks_decode_to_the_same_messages(written, tmp_path):
+    from mcap.reader import make_reader
+
+    ep, _, counts, topics, _ = written
+    path = tmp_path / "lz4.mcap"
+    assert write_episode_mcap(path, ep, McapEpisodeConfig(compression="lz4")) == counts
+    with open(path, "rb") as f:
+        assert {c.compression for c in make_reader(f).get_summary().chunk_indexes} == {"lz4"}
+    again, _ = read_episode_mcap(path)
+    assert [m["values"] for _, m in again["/action"]] == [m["values"] for _, m in topics["/action"]]
+    assert again["/observation/images/scene_depth"][2][1].data == topics["/observation/images/scene_depth"][2][1].data
+
+
 def _nal_headers(data: bytes) -> list[int]:
     """Bytes following each Annex-B start code (00 00 01)."""
     out, i = [], data.find(b"\x00\x00\x01")
@@ -218,6 +231,8 @@ def test_real_ouster_scan_as_an_episode(tmp_path, real_data):
 def test_errors_and_a_failed_write_keeps_the_old_file(tmp_path):
     with pytest.raises(ConfigError, match="image_format"):
         McapEpisodeConfig(image_format="png")
+    with pytest.raises(ConfigError, match="compression"):
+        McapEpisodeConfig(compression="gzip")
     ep = make_episode()
     path = tmp_path / "e.mcap"
     write_episode_mcap(path, ep)

@@ -39,6 +39,7 @@ from any2policy.data.episode import AlignedEpisode
 log = get_logger(__name__)
 
 IMAGE_FORMATS = ("jpeg", "h264")
+COMPRESSIONS = ("zstd", "lz4", "none")
 
 VECTOR_SCHEMA = {
     "title": "any2policy.Vector", "type": "object",
@@ -69,11 +70,14 @@ class McapEpisodeConfig:
     keyframe_interval_s: float = 1.0      # h264: seconds between keyframes (seek granularity in Foxglove)
     audio_chunk_s: float = 0.1            # RawAudio message length; Foxglove plays messages back to back
     chunk_size: int = 1 << 20             # MCAP chunk size in bytes (1 MiB measured fastest with zstd)
+    compression: str = "zstd"             # chunk compression: "zstd" | "lz4" (faster, larger) | "none"
     pointcloud_frame: str | None = None   # frame_id of the cloud; None = the depth camera's frame
 
     def __post_init__(self) -> None:
         if self.image_format not in IMAGE_FORMATS:
             raise ConfigError(f"mcap image_format must be one of {IMAGE_FORMATS}, got {self.image_format!r}")
+        if self.compression not in COMPRESSIONS:
+            raise ConfigError(f"mcap compression must be one of {COMPRESSIONS}, got {self.compression!r}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ConfigError(f"mcap jpeg_quality must be in 1..100, got {self.jpeg_quality}")
 
@@ -164,7 +168,8 @@ class _H264Stream:
 def _jpeg(img: np.ndarray, quality: int) -> bytes:
     import cv2
 
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    bgr = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)  # ~10x cheaper than a reversed copy
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise DataError("JPEG encoding failed")
     return buf.tobytes()
@@ -271,7 +276,9 @@ def write_episode_mcap(path: str | Path, episode: AlignedEpisode, cfg: McapEpiso
 
     cloud_frame = cfg.pointcloud_frame or (_frame_id(episode, depths[0]) if depths else "camera")
     with atomic_path(path) as tmp, open(tmp, "wb") as stream:
-        writer = Writer(stream, chunk_size=cfg.chunk_size, compression=CompressionType.ZSTD)
+        compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                       "none": CompressionType.NONE}[cfg.compression]
+        writer = Writer(stream, chunk_size=cfg.chunk_size, compression=compression)
         writer.start(profile="", library="any2policy")
         ch = _Channels(writer)
         meta = {"task": episode.task, "task_name": episode.task_name or "", "source": str(episode.source),
