@@ -15,13 +15,16 @@ Input batch keys (contract §5): `obs.image [B, 81, D_img]`, `obs.video [B, t, 8
 `obs.state [B, S]`, `ins.text [B, 1, D_txt]`, `ins.audio [B, 1, D_aud]`, `ins.image_goal [B, 81, D_img]`,
 `ins.video_demo [B, t_d, 81, D_img]` + `ins.video_demo_mask [B, t_d]`, `prev_action [B, A]`,
 `prev_action_valid [B]`. A modality absent from the batch is simply not there; an optional
-`present.<modality> [B]` bool marks it absent for some samples.
+`<key>_present [B]` bool (e.g. `ins.audio_present`) marks it absent for some samples.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
-from typing import Mapping
+from pathlib import Path
+from typing import Any, Mapping
 
 import torch
 import torch.nn.functional as F
@@ -408,8 +411,8 @@ class Any2Policy(nn.Module):
             p = torch.ones(B, dtype=torch.bool, device=device)
             if m in MASK_KEY and MASK_KEY[m] in batch:
                 p = p & batch[MASK_KEY[m]].bool().any(-1)
-            if f"present.{m}" in batch:
-                p = p & batch[f"present.{m}"].bool().to(device)
+            if f"{batch_key(m)}_present" in batch:  # e.g. ins.audio_present: the task has no speech
+                p = p & batch[f"{batch_key(m)}_present"].bool().to(device).reshape(B)
             present[m] = p
         if self.training:
             droppable = [m for m in present if m != "state"]
@@ -478,6 +481,38 @@ class Any2Policy(nn.Module):
 
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+    # -- export: `pretrained_model/{config.json, model.safetensors}` ----------------------------------
+    def save_pretrained(self, directory: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
+        """Write config.json (policy config + `extra`, e.g. encoder and sample configs) and the weights
+        (stats buffers included) atomically as one folder."""
+        from safetensors.torch import save_file
+
+        from any2policy.common.io import atomic_dir
+
+        directory = Path(directory)
+        with atomic_dir(directory) as tmp:
+            cfg = {"type": "any2policy", "policy": dataclasses.asdict(self.cfg), **dict(extra or {})}
+            (tmp / "config.json").write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+            save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
+                      str(tmp / "model.safetensors"))
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> tuple["Any2Policy", dict[str, Any]]:
+        """(model in eval mode, the config.json dict) from a `save_pretrained` folder; never unpickles."""
+        from safetensors.torch import load_file
+
+        from any2policy.common.errors import MissingCheckpoint
+        from any2policy.train.config import from_dict
+
+        directory = Path(directory)
+        if not (directory / "config.json").is_file() or not (directory / "model.safetensors").is_file():
+            raise MissingCheckpoint(f"{directory}: no config.json + model.safetensors (an exported pretrained_model/)")
+        meta = json.loads((directory / "config.json").read_text())
+        model = cls(from_dict(Any2PolicyConfig, meta["policy"], where=f"{directory}/config.json:policy"))
+        model.load_state_dict(load_file(str(directory / "model.safetensors")))
+        return model.eval(), meta
 
     def fusion_tokens(self) -> int:
         """Slots of the fused observation sequence (null + separators + tokens): the paper's '34'."""

@@ -25,7 +25,7 @@ T = TypeVar("T")
 
 # Fields that only change *how often we look*, not what is computed; a resumed run may change them.
 # `steps` is here too: `--steps` is the total, and extending a finished run is a normal request.
-NON_HASHED_FIELDS = frozenset({"steps", "log_every", "ckpt_every", "keep_last", "num_workers", "device",
+NON_HASHED_FIELDS = frozenset({"steps", "log_every", "ckpt_every", "keep_last", "num_workers", "threads", "device",
                                "progress"})
 
 
@@ -80,6 +80,8 @@ class TrainConfig:
     keep_last: int = 3  # checkpoints kept on disk (older ones are deleted)
     max_nonfinite_steps: int = 20  # a NaN/inf loss or gradient skips the step; this many in total stops the run
     num_workers: int = 0  # DataLoader worker processes (0 = load in the training process)
+    threads: int = 0  # torch intra-op threads per process (0 = torch's default; 1 on a busy shared CPU:
+    #                   measured 57 ms vs 3.4 s per tiny-model step with 2 threads on an oversubscribed 2-core box)
     device: str = "auto"  # auto (cuda if available) | cpu | cuda | cuda:N
     progress: bool = True  # tqdm bar with loss and samples/s
     optim: OptimConfig = field(default_factory=OptimConfig)  # optimiser + schedule

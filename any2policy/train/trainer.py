@@ -134,25 +134,29 @@ class OfflineData:
             raise ConfigError(f"the dataset has {len(dataset)} training samples, fewer than train.batch_size "
                               f"{batch_size}: lower --batch-size")
 
-    def _local_indices(self, start_step: int) -> Iterator[list[int]]:
+    def _epoch_batches(self, epoch: int, first: int) -> list[list[int]]:
+        """This process's index lists for steps `first..` of `epoch`."""
         local = self.batch_size // self.dist.world
-        step = start_step
-        while True:
-            epoch, k = divmod(step, self.steps_per_epoch)
-            perm = torch.randperm(len(self.dataset), generator=torch.Generator().manual_seed(self.seed + epoch))
-            for k in range(k, self.steps_per_epoch):
-                glob = perm[k * self.batch_size:(k + 1) * self.batch_size]
-                yield glob[self.dist.rank * local:(self.dist.rank + 1) * local].tolist()
-                step += 1
+        perm = torch.randperm(len(self.dataset), generator=torch.Generator().manual_seed(self.seed + epoch))
+        out = []
+        for k in range(first, self.steps_per_epoch):
+            glob = perm[k * self.batch_size:(k + 1) * self.batch_size]
+            out.append(glob[self.dist.rank * local:(self.dist.rank + 1) * local].tolist())
+        return out
 
     def batches(self, start_step: int) -> Iterator[Any]:
-        # An own generator: a DataLoader otherwise draws its worker seed from the *global* torch RNG when
-        # its iterator is created, which would make a resumed run diverge from an uninterrupted one.
-        loader = torch.utils.data.DataLoader(
-            self.dataset, batch_sampler=self._local_indices(start_step), num_workers=self.num_workers,
-            collate_fn=self.collate_fn, generator=torch.Generator().manual_seed(self.seed + start_step),
-            persistent_workers=False)
-        return iter(loader)
+        epoch, first = divmod(start_step, self.steps_per_epoch)
+        while True:
+            if hasattr(self.dataset, "set_epoch"):  # e.g. a fresh instruction paraphrase draw per epoch
+                self.dataset.set_epoch(epoch)
+            # A new loader per epoch so worker processes see the epoch, and an own generator: a DataLoader
+            # otherwise draws its worker seed from the *global* torch RNG when its iterator is created,
+            # which would make a resumed run diverge from an uninterrupted one.
+            loader = torch.utils.data.DataLoader(
+                self.dataset, batch_sampler=self._epoch_batches(epoch, first), num_workers=self.num_workers,
+                collate_fn=self.collate_fn, generator=torch.Generator().manual_seed(self.seed + epoch))
+            yield from loader
+            epoch, first = epoch + 1, 0
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -248,6 +252,8 @@ class Trainer:
                  run_config: Any = None, card: Mapping[str, Any] | None = None,
                  callbacks: list[Any] | None = None, resume: bool = False, dist_: Dist | None = None):
         self.run_dir, self.cfg = Path(run_dir), cfg
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
         self.dist = dist_ or init_distributed(cfg.device)
         self.device = resolve_device(cfg.device, self.dist)
         self.modules = {k: m.to(self.device) for k, m in modules.items()}

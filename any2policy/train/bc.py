@@ -1,0 +1,160 @@
+"""Behaviour cloning of the Any2Policy policy on a converted dataset's feature cache.
+
+`train_bc(cfg, run_dir)`: feature cache (built when missing or stale) -> `CachedBCDataset` -> policy
+with the dataset's action / state statistics -> the shared :class:`~any2policy.train.Trainer` ->
+`RUN/pretrained_model/{config.json, model.safetensors}` (exported at every checkpoint and at the end).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from any2policy.common.errors import ConfigError
+from any2policy.common.log import get_logger
+from any2policy.objectives.bc import bc_update
+from any2policy.policy.configuration_any2policy import Any2PolicyConfig
+from any2policy.policy.modeling_any2policy import Any2Policy
+from any2policy.train.config import TrainConfig, from_dict
+from any2policy.train.trainer import Dist, OfflineData, TrainState, Trainer, init_distributed, seed_everything
+
+log = get_logger(__name__)
+
+
+@dataclass
+class DataConfig:
+    """Which samples the cache dataset yields (the modalities come from the policy config)."""
+
+    camera: str | None = None  # image feature for obs.image / obs.video (None: ...images.scene, else the first)
+    video_stride: int = 1  # dataset frames between consecutive video-window frames
+    split: str = "train"  # episodes of this split (meta/any2policy/episodes.json)
+    instruction_split: str = "train"  # instruction assets drawn: train (seen) | test (held out)
+
+
+@dataclass
+class BCRunConfig:
+    """Everything one `any2policy train` run needs; saved as RUN/config.yaml."""
+
+    dataset: str = ""  # LeRobot v3 dataset root (a converted dataset)
+    encoders: dict[str, Any] = field(default_factory=lambda: {"name": "builtin", "backend": "builtin"})  # EncoderConfig
+    data: DataConfig = field(default_factory=DataConfig)  # sample selection
+    policy: Any2PolicyConfig = field(default_factory=Any2PolicyConfig)  # architecture (dims filled from the data)
+    train: TrainConfig = field(default_factory=TrainConfig)  # loop, optimiser, schedule
+
+    def __post_init__(self) -> None:
+        for name, cls in (("data", DataConfig), ("policy", Any2PolicyConfig), ("train", TrainConfig)):
+            if isinstance(getattr(self, name), dict):
+                setattr(self, name, from_dict(cls, getattr(self, name), where=name))
+
+
+def load_stats(root: Path, dataset) -> dict[str, np.ndarray]:
+    """Action / state mean and std from meta/stats.json; recomputed from the training frames if absent."""
+    stats_file = root / "meta" / "stats.json"
+    stats = json.loads(stats_file.read_text()) if stats_file.is_file() else {}
+    out = {}
+    for feature, name, arrays in (("action", "action", dataset.actions),
+                                  ("observation.state", "state", getattr(dataset, "states", {}))):
+        if feature in stats and "mean" in stats[feature] and "std" in stats[feature]:
+            out[f"{name}_mean"] = np.asarray(stats[feature]["mean"], np.float32).ravel()
+            out[f"{name}_std"] = np.asarray(stats[feature]["std"], np.float32).ravel()
+        elif arrays:
+            x = np.concatenate(list(arrays.values()))
+            out[f"{name}_mean"], out[f"{name}_std"] = x.mean(0), x.std(0)
+    return out
+
+
+class ExportPretrained:
+    """Writes RUN/pretrained_model at every checkpoint, so the newest exported weights always exist."""
+
+    def __init__(self, model: Any2Policy, extra: dict[str, Any]):
+        self.model, self.extra = model, extra
+
+    def on_checkpoint(self, trainer: Trainer, step: int) -> None:
+        self.model.save_pretrained(trainer.run_dir / "pretrained_model", {**self.extra, "step": step})
+
+
+def _card(cfg: BCRunConfig, model: Any2Policy, cache, n_samples: int) -> dict[str, Any]:
+    p = cfg.policy
+    align = {"a": "(a) queries attend to the instruction, then to the observation",
+             "b": "(b) one cross-attention over [instruction; observation] with type embeddings",
+             "c": "(c) keys = observation, values FiLM-modulated by the pooled instruction",
+             "none": "none (Table 2 ablation: concatenation + MLP alignment)"}[p.alignment]
+    enc = cache.encoder_config
+    return {
+        "title": f"Any2Policy — {Path(cfg.dataset).name}",
+        "summary": "A multimodal behaviour-cloning policy (Any2Policy, Sec. 3) trained with `any2policy train`: "
+                   "any subset of the instruction and observation modalities below in, continuous actions out.",
+        "architecture": "\n".join([
+            f"- {model.num_params():,} trainable parameters; d_model {p.d_model}, {p.n_head} heads, "
+            f"L = {p.n_layer} policy blocks, dropout {p.dropout}",
+            f"- TokenLearner v1.1: image -> {p.image_tokens}, video -> {p.video_tokens} per {p.video_tokens_per}, "
+            f"point cloud -> {p.pointcloud_tokens}; fused observation sequence of {model.fusion_tokens()} slots, "
+            f"one transformer block",
+            f"- Embodied alignment: {p.n_queries} learnable queries, reading {align}",
+            f"- History-action token: {'on' if p.history_action else 'off'}; action chunk H = {p.chunk_size}; "
+            f"BC MSE on per-dimension normalised actions (stats from meta/stats.json, stored with the weights)"]),
+        "encoders": f"`{enc.name}` (backend `{enc.backend}`), token widths {cache.dims}, digest `{cache.encoder_digest}`",
+        "dataset": cfg.dataset, "num_samples": n_samples,
+        "instructions": ", ".join(p.instructions) or "none",
+        "observations": ", ".join(p.observations),
+        "usage": "```python\nfrom any2policy.policy.control import load_agent\nagent = load_agent('RUN/pretrained_model')\n"
+                 "agent.reset({'text': 'open the drawer'})\naction = agent.act({'image': rgb, 'state': q})\n```",
+        "limitations": "Frozen encoders: the policy only knows what their tokens expose (the builtin backend keeps "
+                       "geometry and appearance, not web-scale semantics). Trained on one dataset; evaluate per "
+                       "modality pairing (`any2policy eval`) before trusting it on a robot.",
+    }
+
+
+def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dist_: Dist | None = None) -> TrainState:
+    """Build the cache if needed, fill the data-derived config fields, train, export. Returns the final state."""
+    from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
+
+    root = Path(cfg.dataset)
+    if not (root / "meta" / "info.json").is_file():
+        raise ConfigError(f"--dataset {root}: not a LeRobot v3 dataset (no meta/info.json)")
+    if cfg.train.threads > 0:  # before the cache build: its encoders run torch too
+        torch.set_num_threads(cfg.train.threads)
+    d = dist_ or init_distributed(cfg.train.device)
+    if d.main:
+        cache = ensure_cache(root, cfg.encoders)
+    if d.world > 1:  # the other processes wait for rank 0's cache, then open it
+        torch.distributed.barrier()
+    if not d.main:
+        cache = ensure_cache(root, cfg.encoders)
+
+    p = cfg.policy
+    sample = SampleConfig(camera=cfg.data.camera, observations=p.observations, instructions=p.instructions,
+                          video_frames=p.video_frames, video_stride=cfg.data.video_stride, demo_frames=p.demo_frames,
+                          chunk_size=p.chunk_size, split=cfg.data.split, instruction_split=cfg.data.instruction_split,
+                          seed=cfg.train.seed)
+    dataset = CachedBCDataset(root, cache, sample)
+    # Modality-specific training (Table 1) and datasets lacking a modality: train on what is there.
+    observations = tuple(m for m in p.observations if m in dataset.observations)
+    instructions = tuple(m for m in p.instructions if m in dataset.instructions)
+    if not any(m != "state" for m in observations):
+        raise ConfigError(f"{root}: none of the observation modalities {list(p.observations)} is in the dataset/cache "
+                          f"(it has {list(dataset.observations)})")
+    first = dataset[0]
+    cfg.policy = p = dataclasses.replace(
+        p, observations=observations, instructions=instructions, feature_dims=dict(cache.dims),
+        action_dim=int(first["action"].shape[-1]),
+        state_dim=int(first["obs.state"].shape[-1]) if "obs.state" in first else p.state_dim)
+
+    seed_everything(cfg.train.seed)
+    model = Any2Policy(p)
+    model.set_stats(**{k: torch.from_numpy(v) for k, v in load_stats(root, dataset).items()})
+    data = OfflineData(dataset, cfg.train.batch_size, seed=cfg.train.seed, dist_=d, num_workers=cfg.train.num_workers)
+    extra = {"encoders": cache.encoder_config.to_dict(), "encoder_digest": cache.encoder_digest,
+             "sample": dataclasses.asdict(sample), "dataset": str(root)}
+    log.info("training on %d samples (%s -> %s), %d parameters", len(dataset), ",".join(instructions) or "-",
+             ",".join(observations), model.num_params())
+    trainer = Trainer(run_dir, cfg.train, modules={"policy": model}, update=bc_update(model), data=data,
+                      run_config=cfg, card=_card(cfg, model, cache, len(dataset)),
+                      callbacks=[ExportPretrained(model, extra)], resume=resume, dist_=d)
+    return trainer.fit()

@@ -1,0 +1,99 @@
+"""`any2policy train`: behaviour cloning of the Any2Policy policy (one process, or `torchrun`).
+
+    any2policy train --dataset DIR --out RUN [--config YAML] [--steps N] [--resume] [--batch-size B]
+                     [--preset paper|sim] [--observations image,pointcloud] [--instructions text,audio,...]
+
+Config precedence: defaults < `RUN/config.yaml` (with --resume) < `--config YAML` < flags. `--steps` is
+the total; `--resume` continues the run in RUN up to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from any2policy.common.errors import ConfigError
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", help="converted LeRobot v3 dataset root")
+    p.add_argument("--out", required=True, help="run directory (config, logs, checkpoints, pretrained_model/)")
+    p.add_argument("--config", help="YAML with any of: dataset, encoders, data, policy, train")
+    p.add_argument("--steps", type=int, help="total optimiser steps")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    p.add_argument("--batch-size", type=int, help="global batch size (split over torchrun processes)")
+    p.add_argument("--preset", choices=("paper", "sim"), help="optimiser preset: paper (AdamW 3e-5, linear) | "
+                   "sim (Adam 1e-3, cosine)")
+    p.add_argument("--lr", type=float, help="peak learning rate (after the preset)")
+    p.add_argument("--observations", type=_csv, help="observation modalities, e.g. image,pointcloud,state")
+    p.add_argument("--instructions", type=_csv, help="instruction modalities, e.g. text,audio (empty: none)")
+    p.add_argument("--alignment", choices=("a", "b", "c", "none"), help="embodied-alignment reading")
+    p.add_argument("--encoders", help="encoder preset name or YAML (default builtin)")
+    p.add_argument("--seed", type=int, help="seed of weights, data order and modality dropout")
+    p.add_argument("--device", help="auto | cpu | cuda")
+    p.add_argument("--log-every", type=int, help="steps between logged rows")
+    p.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
+    p.add_argument("--workers", type=int, help="DataLoader worker processes")
+    p.add_argument("--threads", type=int, help="torch threads per process (0 = torch default)")
+
+
+def build_config(args: argparse.Namespace):
+    """Merge defaults, the run's saved config (resume), --config and flags into a BCRunConfig."""
+    from any2policy.encoders import EncoderConfig
+    from any2policy.train.bc import BCRunConfig
+    from any2policy.train.config import OptimConfig, from_dict, load_yaml, to_dict
+
+    data: dict = {}
+    saved = Path(args.out) / "config.yaml"
+    if args.resume and saved.is_file():
+        data = load_yaml(saved)
+    if args.config:
+        user = load_yaml(args.config)
+        for k, v in user.items():  # one level deep: a YAML may set only some policy/train fields
+            data[k] = {**data.get(k, {}), **v} if isinstance(v, dict) and isinstance(data.get(k), dict) else v
+    cfg = from_dict(BCRunConfig, data, where=str(args.config or saved))
+    if args.dataset:
+        cfg.dataset = str(Path(args.dataset))
+    if not cfg.dataset:
+        raise ConfigError("--dataset is required (or `dataset:` in --config)")
+    if args.encoders:
+        cfg.encoders = EncoderConfig.load(args.encoders).to_dict()
+    t = cfg.train
+    if args.preset:
+        t.optim = OptimConfig.preset(args.preset)
+    if args.lr is not None:
+        t.optim.lr = args.lr
+    for flag, name in (("steps", "steps"), ("batch_size", "batch_size"), ("seed", "seed"), ("device", "device"),
+                       ("log_every", "log_every"), ("ckpt_every", "ckpt_every"), ("workers", "num_workers"), ("threads", "threads")):
+        if getattr(args, flag) is not None:
+            setattr(t, name, getattr(args, flag))
+    policy = to_dict(cfg.policy)
+    if args.observations is not None:
+        policy["observations"] = list(args.observations)
+    if args.instructions is not None:
+        policy["instructions"] = list(args.instructions)
+    if args.alignment:
+        policy["alignment"] = args.alignment
+    from any2policy.policy.configuration_any2policy import Any2PolicyConfig
+
+    cfg.policy = from_dict(Any2PolicyConfig, policy, where="policy")
+    cfg.train = from_dict(type(t), to_dict(t), where="train")  # re-validate after the flags
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    from any2policy.common.log import get_logger
+    from any2policy.train.bc import train_bc
+
+    cfg = build_config(args)
+    state = train_bc(cfg, args.out, resume=args.resume)
+    get_logger(__name__).info("done: %d steps (%d skipped as non-finite); model in %s", state.step,
+                              state.nonfinite_steps, Path(args.out) / "pretrained_model")
+    return 0
+
+
+COMMANDS = {"train": (add_arguments, run)}
