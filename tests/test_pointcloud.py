@@ -194,3 +194,20 @@ def test_bad_inputs_and_configs_are_clear_errors():
         PointCloudConfig(crop_min=(0, 0, 0))
     with pytest.raises(ConfigError, match="num_points"):
         PointCloudConfig(num_points=0)
+
+
+@pytest.mark.parametrize("m, n", [(2, 1), (3, 2), (33, 32), (40, 33)])
+def test_fps_on_clouds_smaller_than_the_kd_tree_buckets(m, n):
+    xyz = np.random.default_rng(m).random((m, 3)).astype(np.float32)
+    idx = farthest_point_indices(xyz, n)
+    assert len(idx) == n and len(np.unique(idx)) == n
+
+
+def test_repeated_points_become_padding_not_duplicates():
+    xyz = np.zeros((50, 3), np.float32)
+    xyz[:3] = np.eye(3)  # 4 distinct positions, 47 copies of the origin
+    pts, mask = process_points(xyz, None, PointCloudConfig(num_points=10, voxel_size=0.0))
+    assert 4 <= mask.sum() < 10
+    assert len(np.unique(np.flatnonzero(mask))) == mask.sum() and not pts[~mask].any()
+    pts, mask = process_points(xyz, None, PointCloudConfig(num_points=10, voxel_size=0.01))
+    assert mask.sum() == 4  # the voxel grid merges the copies first

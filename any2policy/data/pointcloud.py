@@ -157,16 +157,23 @@ def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray | None, voxel_size: float)
 
 
 def farthest_point_indices(xyz: np.ndarray, n: int, seed: int = 0, bucket_height: int = 5) -> np.ndarray:
-    """Indices ``[min(n, M)]`` of a farthest-point sample of ``xyz [M, 3]``; start point from `seed`."""
+    """Indices ``[<= min(n, M)]`` of a farthest-point sample of ``xyz [M, 3]``, in FPS order, each at
+    most once; the start point comes from `seed`."""
     m = len(xyz)
     if m <= n:
         return np.arange(m)
     import fpsample
 
     start = int(np.random.default_rng(seed).integers(m))
+    # QuickFPS needs 2**h <= M: small clouds (a tight crop) get a shallower KD-tree
+    h = max(1, min(bucket_height, int(np.log2(m))))
     idx = fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(xyz, dtype=np.float32), n,
-                                              h=bucket_height, start_idx=start)
-    return np.asarray(idx, dtype=np.int64)
+                                              h=h, start_idx=start)
+    idx = np.asarray(idx, dtype=np.int64)
+    # With fewer distinct points than n (duplicates, voxel grid off) QuickFPS repeats an index;
+    # keep each point once so the mask counts real points and the rest becomes padding.
+    _, first = np.unique(idx, return_index=True)
+    return idx if len(first) == len(idx) else idx[np.sort(first)]
 
 
 def _transform(xyz: np.ndarray, extrinsics: np.ndarray | None) -> np.ndarray:
