@@ -132,8 +132,9 @@ class Rosbag2Writer(Ros2McapWriter):
         self._bag.write(self._conns[topic], int(t_ns), self.typestore.serialize_cdr(msg, msg.__msgtype__))
 
 
-def write_ros1_bag(path: Path, compression: str | None = None, n: int = 20) -> dict:
-    """A ROS 1 bag (Noetic types): 100 Hz joint states, 10 Hz rgb8 + CameraInfo (upper-case K/D), a String."""
+def write_ros1_bag(path: Path, compression: str | None = None, n: int = 20, chunk_bytes: int = 1 << 20) -> dict:
+    """A ROS 1 bag (Noetic types): 100 Hz joint states, 10 Hz rgb8 + CameraInfo (upper-case K/D), a String.
+    `chunk_bytes` is the writer's chunk threshold (small values give many chunks, as a long bag has)."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -142,6 +143,7 @@ def write_ros1_bag(path: Path, compression: str | None = None, n: int = 20) -> d
     Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
     hdr = lambda t, seq, frame="": Header(seq=seq, stamp=Time(sec=t // 10**9, nanosec=t % 10**9), frame_id=frame)  # noqa: E731
     w = Writer(path)
+    w.chunk_threshold = chunk_bytes
     if compression:
         w.set_compression({"bz2": Writer.CompressionFormat.BZ2, "lz4": Writer.CompressionFormat.LZ4}[compression])
     w.open()

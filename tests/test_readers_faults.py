@@ -118,12 +118,37 @@ def test_messages_is_lazy(tmp_path):
     it.close()
 
 
-def test_truncated_ros1_bag_is_one_clear_line(tmp_path):
+@pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
+def test_truncated_ros1_bag_salvages_prefix(tmp_path, compression):
+    """rosbags cannot open a bag without its index: it is read linearly, the prefix comes out, then
+    TruncatedRecording."""
     p = tmp_path / "run.bag"
-    write_ros1_bag(p, "lz4", n=50)
+    truth = write_ros1_bag(p, compression, n=400, chunk_bytes=4096)
     cut = tmp_path / "cut.bag"
-    cut.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.5)])
+    rec = open_recording(cut)
+    assert rec.damaged and "cannot open bag" in rec.damaged
+    s = {x.name: x for x in rec.streams()}
+    n = s["/joint_states"].count
+    assert 0 < n < 400 and s["/joint_states"].type_name == "sensor_msgs/msg/JointState"
+    got = []
+    with pytest.raises(TruncatedRecording) as e:
+        for item in rec.messages():
+            got.append(item)
+    ts = [t for _, t, _ in got]
+    assert ts == sorted(ts) and e.value.t_ns == ts[-1] and "cut.bag" in str(e.value)
+    pos = np.stack([m.position for topic, _, m in got if topic == "/joint_states"])
+    assert len(pos) == n
+    np.testing.assert_allclose(pos, truth["positions"][:n])
+    info = next(m for topic, _, m in got if topic == "/camera/camera_info")
+    assert info.K[0, 0] == 50.0  # decoded with the bag's own (ROS 1) definitions
+    assert next(m for topic, _, m in got if topic == "/instruction").text == "pick the cube"
+
+
+def test_garbage_bag_is_one_clear_line(tmp_path):
+    p = tmp_path / "junk.bag"
+    p.write_bytes(b"#ROSBAG V2.0\n" + b"\xff" * 64)
+    rec = open_recording(p)
     with pytest.raises(DataError) as e:
-        rec = open_recording(cut)
         list(rec.messages())
-    assert "cut.bag" in str(e.value) and "\n" not in str(e.value)
+    assert "junk.bag" in str(e.value) and "\n" not in str(e.value)

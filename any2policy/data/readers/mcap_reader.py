@@ -26,9 +26,8 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from any2policy.common.errors import DataError, TruncatedRecording
-from any2policy.data.messages import UnknownMsg
 from any2policy.data.readers.base import Recording, StreamInfo
-from any2policy.data.readers.normalize import Normalizer, audio_info_companions
+from any2policy.data.readers.normalize import Normalizer, audio_info_companions, normalized
 from any2policy.data.readers.ordering import ReorderBuffer, ReorderConfig
 
 log = logging.getLogger(__name__)
@@ -270,36 +269,24 @@ class McapRecording(Recording):
                                     topic=s.name)
         companions = audio_info_companions(requested, [(s.name, s.type_name) for s in infos])
         wanted = (lambda t: True) if requested is None else (lambda t: t in requested or t in companions)
-        norm = Normalizer(str(self.path))
         chan_cache: dict[int, _Channel] = {}
-        last_t: int | None = None
         if self._indexed:
             raw = self._raw_indexed(None if requested is None else sorted(requested | companions))
         else:
             raw = self._raw_linear(wanted)
-        for schema, channel, message in raw:  # read errors end `raw` and set self._damaged
-            ch = chan_cache.get(channel.id)
-            if ch is None:
-                ch = chan_cache[channel.id] = self._channel(schema, channel)
-            t = message.log_time
-            if ch.decode is None or not norm.knows(ch.type_name):
-                # Unknown encoding (only reached when reading all topics) or a type without a mapping
-                # (e.g. ouster_ros/PacketMsg): carried as UnknownMsg, not decoded at all.
-                if ch.topic not in companions:
-                    last_t = t
-                    yield ch.topic, t, UnknownMsg(type_name=ch.type_name or ch.encoding)
-                continue
-            try:
-                obj = ch.decode(message.data)
-            except Exception as e:
-                raise DataError(f"cannot decode {ch.type_name} ({ch.encoding}): {type(e).__name__}: {e}",
-                                file=str(self.path), topic=ch.topic, t_ns=t) from None
-            for msg in norm.convert(ch.topic, ch.type_name, obj, t):
-                if ch.topic in companions:
-                    continue
-                last_t = t
-                yield ch.topic, t, msg
-        yield from norm.flush(not_before=last_t)
+
+        def items():  # read errors end `raw` and set self._damaged
+            for schema, channel, message in raw:
+                ch = chan_cache.get(channel.id)
+                if ch is None:
+                    ch = chan_cache[channel.id] = self._channel(schema, channel)
+                decode = None if ch.decode is None else (lambda d=ch.decode, data=message.data: d(data))
+                yield ch.topic, ch.type_name or ch.encoding, message.log_time, decode
+
+        last_t: int | None = None
+        for topic, t, msg in normalized(str(self.path), items(), companions):
+            last_t = t
+            yield topic, t, msg
         if self._damaged:
             raise TruncatedRecording(f"recording is damaged ({self._damaged}); every message up to the last "
                                      "good one was read", file=str(self.path), t_ns=last_t)

@@ -18,7 +18,7 @@ import base64
 import logging
 from collections import deque
 from types import SimpleNamespace
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -60,6 +60,34 @@ def audio_info_companions(requested: set[str] | None, streams: list[tuple[str, s
                 and canonical_type(ty).startswith("audio_common_msgs/AudioData")}
     return {t for t, ty in streams if canonical_type(ty) == "audio_common_msgs/AudioInfo"
             and audio_namespace(t) in audio_ns} - requested
+
+
+def normalized(file: str, items: Iterable[tuple[str, str, int, Callable[[], Any] | None]],
+               companions: set[str] = frozenset()) -> Iterator[tuple[str, int, Message]]:
+    """The loop every reader shares: raw ``(topic, type, log time, decode)`` items -> ``(topic, t, message)``.
+
+    ``decode()`` returns the decoded object (called only for types the normaliser maps, so unknown
+    types such as ``ouster_ros/PacketMsg`` cost nothing); ``decode=None`` means no decoder exists for
+    the encoding. Both become :class:`UnknownMsg`. `companions` are read but not yielded (AudioInfo).
+    """
+    norm = Normalizer(file)
+    last_t = None
+    for topic, type_name, t, decode in items:
+        if decode is None or not norm.knows(type_name):
+            if topic not in companions:
+                last_t = t
+                yield topic, t, UnknownMsg(type_name=type_name)
+            continue
+        try:
+            obj = decode()
+        except Exception as e:  # each decoder has its own error classes
+            raise DataError(f"cannot decode {type_name}: {type(e).__name__}: {e}", file=file, topic=topic,
+                            t_ns=t) from None
+        for msg in norm.convert(topic, type_name, obj, t):
+            if topic not in companions:
+                last_t = t
+                yield topic, t, msg
+    yield from norm.flush(not_before=last_t)
 
 
 # -- accessors over the decoders' spellings ----------------------------------------------------------

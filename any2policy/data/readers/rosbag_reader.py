@@ -14,9 +14,10 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from any2policy.common.errors import DataError, TruncatedRecording
-from any2policy.data.messages import UnknownMsg
 from any2policy.data.readers.base import Recording, StreamInfo
-from any2policy.data.readers.normalize import Normalizer, audio_info_companions
+from any2policy.data.readers.normalize import Normalizer, audio_info_companions, normalized
+from any2policy.data.readers.ordering import ReorderBuffer
+from any2policy.data.readers.rosbag1_salvage import BagDamage, Ros1Types, iter_bag
 from any2policy.data.writers.ros2_mcap import ros2_typestore
 
 log = logging.getLogger(__name__)
@@ -28,8 +29,19 @@ class RosbagRecording(Recording):
     def __init__(self, path: str | Path):
         super().__init__(path)
         self._streams: list[StreamInfo] | None = None
-        self._reader = self._open()
         self.is_ros1 = self.path.is_file()
+        self._salvage: str | None = None  # why rosbags could not open the bag (ROS 1: read it linearly)
+        try:
+            self._reader = self._open()
+        except DataError as e:
+            if not self.is_ros1:
+                raise
+            self._reader, self._salvage = None, e.message
+            log.warning("%s: %s; reading the bag linearly without its index", self.path, e.message)
+
+    @property
+    def damaged(self) -> str | None:
+        return self._salvage
 
     def _open(self):
         reader = self._any_reader([self.path])
@@ -73,12 +85,42 @@ class RosbagRecording(Recording):
 
     def _groups(self) -> dict[tuple[str, str], list]:
         groups: dict[tuple[str, str], list] = {}
-        for c in self._reader.connections:
+        for c in self._reader.connections if self._reader is not None else self._scan()[0].values():
             groups.setdefault((c.topic, c.msgtype), []).append(c)
         return groups
 
+    def _scan(self):
+        """Salvage mode: connections and per-connection (count, first, last) from one linear pass."""
+        if getattr(self, "_scanned", None) is None:
+            conns: dict = {}
+            stats: dict[int, list] = {}
+            try:
+                for conn, t, _ in iter_bag(self.path, conns):
+                    st = stats.setdefault(conn.id, [0, t, t])
+                    st[0] += 1
+                    st[1], st[2] = min(st[1], t), max(st[2], t)
+            except BagDamage:
+                pass
+            self._scanned = (conns, stats)
+        return self._scanned
+
+    def _salvage_streams(self) -> list[StreamInfo]:
+        conns, stats = self._scan()
+        out = []
+        for (topic, msgtype), cs in sorted(self._groups().items()):
+            st = [stats[c.id] for c in cs if c.id in stats]
+            out.append(StreamInfo(name=topic, type_name=msgtype, encoding="ros1", count=sum(x[0] for x in st),
+                                  start_ns=min((x[1] for x in st), default=None),
+                                  end_ns=max((x[2] for x in st), default=None),
+                                  extra={"connections": len(cs), "decodable": True, "salvaged": True,
+                                         "known_type": Normalizer(str(self.path)).knows(msgtype)}))
+        return out
+
     def streams(self) -> list[StreamInfo]:
         if self._streams is not None:
+            return self._streams
+        if self._reader is None:
+            self._streams = self._salvage_streams()
             return self._streams
         spans = self._spans()
         out = []
@@ -128,27 +170,58 @@ class RosbagRecording(Recording):
         companions = audio_info_companions(requested, list(groups))
         conns = [c for (t, _), cs in groups.items() for c in cs
                  if requested is None or t in requested or t in companions]
-        norm = Normalizer(str(self.path))
+        if self._salvage is not None:
+            wanted = None if requested is None else requested | companions
+            items, damage = self._salvage_items(wanted)
+        else:
+            items, damage = self._indexed_items(conns)
         last_t = None
-        try:
-            for conn, t, raw in self._reader.messages(connections=conns):
-                if not norm.knows(conn.msgtype):
-                    if conn.topic not in companions:
-                        last_t = t
-                        yield conn.topic, t, UnknownMsg(type_name=conn.msgtype)
-                    continue
+        for topic, t, msg in normalized(str(self.path), items, companions):
+            last_t = t
+            yield topic, t, msg
+        if damage:
+            raise TruncatedRecording(f"bag is damaged ({damage[0]}); every message up to the last good one was read",
+                                     file=str(self.path), t_ns=last_t)
+
+    def _indexed_items(self, conns):
+        """rosbags' index-ordered messages; an error mid-file (corrupt chunk) ends them, noted in `damage`."""
+        damage: list[str] = []
+
+        def items():
+            it = self._reader.messages(connections=conns)
+            while True:
                 try:
-                    obj = self._reader.deserialize(raw, conn.msgtype)
-                except Exception as e:
-                    raise DataError(f"cannot deserialise {conn.msgtype}: {type(e).__name__}: {e}",
-                                    file=str(self.path), topic=conn.topic, t_ns=t) from None
-                for msg in norm.convert(conn.topic, conn.msgtype, obj, t):
-                    if conn.topic not in companions:
-                        last_t = t
-                        yield conn.topic, t, msg
-        except DataError:
-            raise
-        except Exception as e:  # a chunk that fails to decompress or parse mid-file
-            raise TruncatedRecording(f"bag is damaged after the last good message ({type(e).__name__}: {e})",
-                                     file=str(self.path), t_ns=last_t) from None
-        yield from norm.flush(not_before=last_t)
+                    conn, t, raw = next(it)
+                except StopIteration:
+                    return
+                except Exception as e:  # rosbags/bz2/lz4/sqlite errors on a damaged chunk or page
+                    damage.append(f"{type(e).__name__}: {e}")
+                    return
+                yield conn.topic, conn.msgtype, t, (lambda raw=raw, ty=conn.msgtype: self._reader.deserialize(raw, ty))
+
+        return items(), damage
+
+    def _salvage_items(self, wanted: set[str] | None):
+        """Messages of an unindexed/cut ROS 1 bag, read linearly through the bounded reorder buffer."""
+        damage = [self._salvage]
+        types = Ros1Types()
+
+        def items():
+            buf = ReorderBuffer(what=str(self.path))
+            conns: dict = {}
+            try:
+                for conn, t, raw in iter_bag(self.path, conns):
+                    if wanted is None or conn.topic in wanted:
+                        buf.push(t, len(raw), (conn, raw))
+                        for t_out, item in buf.ready():
+                            yield self._salvaged(types, t_out, *item)
+            except BagDamage as e:
+                damage.append(str(e))
+            for t_out, item in buf.drain():
+                yield self._salvaged(types, t_out, *item)
+
+        return items(), damage
+
+    @staticmethod
+    def _salvaged(types, t, conn, raw):
+        return conn.topic, conn.msgtype, t, (lambda: types.deserialize(conn, raw))
