@@ -29,7 +29,10 @@ from torch import nn
 
 def as_uint8_images(images) -> torch.Tensor:
     """`[B, H, W, 3]` uint8 (numpy or torch) -> a uint8 tensor; a single `[H, W, 3]` image gets B = 1."""
-    t = torch.as_tensor(np.asarray(images) if not isinstance(images, torch.Tensor) else images)
+    if not isinstance(images, torch.Tensor):
+        a = np.asarray(images)
+        images = a if a.flags.writeable else a.copy()  # PIL / memmap arrays are read-only; torch must not alias them
+    t = torch.as_tensor(images)
     if t.ndim == 3:
         t = t[None]
     if t.ndim != 4 or t.shape[-1] != 3 or t.dtype != torch.uint8:

@@ -61,7 +61,7 @@ class OnlineEncoder:
                                                    else np.asarray(raw["pointcloud_mask"], bool)[None])
             out["obs.pointcloud"], out["obs.pointcloud_mask"] = tok, mask
         if raw.get("state") is not None:
-            out["obs.state"] = torch.as_tensor(np.asarray(raw["state"], np.float32))[None]
+            out["obs.state"] = torch.from_numpy(np.array(raw["state"], np.float32))[None]  # a copy: inputs may be read-only
         return out
 
     def _window(self) -> tuple[torch.Tensor, torch.Tensor]:
