@@ -197,6 +197,8 @@ def test_frames_reader_rows_and_recorded_audio_without_a_lerobot_dataset(tmp_pat
     ("tasks: {a: {texts: [x], held_out: {voices: [en-us+f3]}}}", "held_out.voices: 'en-us\\+f3' is not one"),
     ("voices: [klingon]\ntasks: {}", r"voices\[0\]: unknown espeak-ng voice 'klingon'"),
     ("tasks: [a, b]", "tasks: must be a mapping"),
+    ("tasks: {a: {texts: [x], goal_images: {episodes: [0, -1]}}}", "goal_images.episodes: must be distinct integers >= 0"),
+    ("voices: [en-us, en-us]\ntasks: {}", r"voices: has repeated entries: \['en-us'\]"),
     ("tasks: {a: {texts: [x]}}\n  bad: [indent", "not valid YAML"),
 ])
 def test_bad_tasks_yaml_names_file_and_key(tmp_path, text, message):

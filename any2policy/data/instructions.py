@@ -98,8 +98,11 @@ def _fail(path: Path | str | None, key: str, msg: str) -> ConfigError:
 
 
 def _int_list(value: Any, path, key: str) -> list[int]:
+    """Non-negative, distinct integers (ordinals or indices)."""
     if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
         raise _fail(path, key, f"must be a list of integers, got {value!r}")
+    if any(v < 0 for v in value) or len(set(value)) != len(value):
+        raise _fail(path, key, f"must be distinct integers >= 0, got {value}")
     return list(value)
 
 
@@ -108,7 +111,10 @@ def _str_list(value: Any, path, key: str, nonempty: bool = True) -> list[str]:
         raise _fail(path, key, f"must be a list of non-empty strings, got {value!r}")
     if nonempty and not value:
         raise _fail(path, key, "must not be empty")
-    return [v.strip() for v in value]
+    out = [v.strip() for v in value]
+    if len(set(out)) != len(out):
+        raise _fail(path, key, f"has repeated entries: {sorted({v for v in out if out.count(v) > 1})}")
+    return out
 
 
 def _mapping(value: Any, path, key: str, allowed: set[str]) -> dict:
