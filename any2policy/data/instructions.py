@@ -29,7 +29,7 @@ import numpy as np
 import yaml
 
 from any2policy.common.errors import ConfigError, DataError
-from any2policy.common.io import atomic_dir, atomic_write_json, clean_stale_tmp
+from any2policy.common.io import atomic_dir, atomic_path, atomic_write_json, clean_stale_tmp
 from any2policy.common.log import get_logger, progress
 from any2policy.data import tts
 
@@ -267,8 +267,6 @@ def _voice_tag(voice: str) -> str:
 def _write_png(path: Path, img: np.ndarray) -> None:
     from PIL import Image
 
-    from any2policy.common.io import atomic_path
-
     with atomic_path(path) as tmp:
         Image.fromarray(np.ascontiguousarray(img, dtype=np.uint8), "RGB").save(tmp, format="PNG")
 
@@ -278,8 +276,6 @@ def write_mp4(path: Path, frames: np.ndarray, fps: float, crf: int = 18) -> None
     from fractions import Fraction
 
     import av
-
-    from any2policy.common.io import atomic_path
 
     _, h, w, _ = frames.shape
     pad_h, pad_w = h % 2, w % 2  # yuv420p needs even sizes
