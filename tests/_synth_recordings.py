@@ -174,10 +174,52 @@ def write_ros1_bag(path: Path, compression: str | None = None, n: int = 20, chun
     return {"positions": np.stack(positions)}
 
 
+# Encoders writing what Foxglove's CompressedVideo expects: no B-frames, one frame per packet.
+VIDEO_ENCODERS = {
+    "h264": ("libx264", {"bf": "0", "tune": "zerolatency", "preset": "ultrafast", "g": "10", "crf": "12"}),
+    "h265": ("libx265", {"x265-params": "bframes=0:log-level=none", "preset": "ultrafast", "crf": "12"}),
+    "av1": ("libsvtav1", {"preset": "12", "crf": "20"}),
+}
+
+
+def encode_video(fmt: str, n: int = 5, size: int = 32) -> tuple[list[np.ndarray], list[bytes]]:
+    """n moving gradient frames [size, size, 3] and their packets (Annex B / low-overhead OBUs)."""
+    import av
+    from fractions import Fraction
+
+    codec, options = VIDEO_ENCODERS[fmt]
+    enc = av.CodecContext.create(codec, "w")
+    enc.width = enc.height = size
+    enc.pix_fmt, enc.time_base, enc.options = "yuv420p", Fraction(1, 30), options
+    frames = [np.roll(smooth_rgb(size, size), 3 * i, axis=1) for i in range(n)]
+    packets = []
+    for i, f in enumerate(frames):
+        vf = av.VideoFrame.from_ndarray(f, format="rgb24")
+        vf.pts = i
+        packets += [bytes(p) for p in enc.encode(vf)]
+    packets += [bytes(p) for p in enc.encode(None)]
+    assert len(packets) == n, (fmt, len(packets))
+    return frames, packets
+
+
+def write_foxglove_video(path: Path, fmt: str, n: int = 5) -> list[np.ndarray]:
+    """Only a foxglove.CompressedVideo topic in `fmt`; returns the frames that were encoded."""
+    from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+    from google.protobuf.timestamp_pb2 import Timestamp
+    from mcap_protobuf.writer import Writer
+
+    frames, packets = encode_video(fmt, n, size=64)
+    with open(path, "wb") as f, Writer(f) as w:
+        for i, pkt in enumerate(packets):
+            t = T0 + i * 33_000_000
+            w.write_message("/video", CompressedVideo(timestamp=Timestamp(seconds=t // 10**9, nanos=t % 10**9),
+                                                      frame_id="cam", format=fmt, data=pkt), log_time=t, publish_time=t)
+    return frames
+
+
 def write_foxglove_protobuf(path: Path, n_video: int = 5) -> dict:
     """Foxglove well-known schemas in protobuf: RawImage, CompressedImage, CompressedVideo (h264),
     PointCloud, CameraCalibration, RawAudio, FrameTransform."""
-    import av
     from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
@@ -192,16 +234,7 @@ def write_foxglove_protobuf(path: Path, n_video: int = 5) -> dict:
     def ts(t):
         return Timestamp(seconds=t // 10**9, nanos=t % 10**9)
 
-    # h264 without B-frames (Foxglove's requirement), one access unit per message.
-    enc = av.CodecContext.create("libx264", "w")
-    enc.width, enc.height, enc.pix_fmt = 32, 32, "yuv420p"
-    enc.options = {"bf": "0", "tune": "zerolatency", "preset": "ultrafast", "g": "10", "crf": "12"}
-    frames = [np.roll(smooth_rgb(), 3 * i, axis=1) for i in range(n_video)]
-    packets = []
-    for f in frames:
-        packets += [bytes(p) for p in enc.encode(av.VideoFrame.from_ndarray(f, format="rgb24"))]
-    packets += [bytes(p) for p in enc.encode(None)]
-    assert len(packets) == n_video, len(packets)
+    frames, packets = encode_video("h264", n_video)
 
     xyz = RNG.normal(size=(10, 3)).astype(np.float32)
     rgba = RNG.integers(0, 256, (10, 4), dtype=np.uint8)

@@ -152,3 +152,23 @@ def test_garbage_bag_is_one_clear_line(tmp_path):
     with pytest.raises(DataError) as e:
         list(rec.messages())
     assert "junk.bag" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_ros2idl_schema_decodes_standard_types(tmp_path):
+    """mcap_ros2 reads only `ros2msg` schemas; CDR with an IDL schema falls back to rosbags' type store."""
+    from mcap.writer import Writer
+
+    from any2policy.data.writers.ros2_mcap import ros2_typestore
+
+    ts = ros2_typestore()
+    msg = ts.types["std_msgs/msg/String"](data="from an idl schema")
+    p = tmp_path / "idl.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema("std_msgs/msg/String", "ros2idl", b"module std_msgs { module msg { struct String { string data; }; }; };")
+        cid = w.register_channel("/s", "cdr", sid)
+        w.add_message(cid, log_time=T0, data=bytes(ts.serialize_cdr(msg, "std_msgs/msg/String")), publish_time=T0)
+        w.finish()
+    ((topic, t, m),) = list(open_recording(p).messages(["/s"]))
+    assert (topic, t, m.text) == ("/s", T0, "from an idl schema")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from _synth_recordings import (AUDIO, DEPTH_MM, JOINTS, K, RGB, T0, Rosbag2Writer, smooth_rgb, write_folder,
-                               write_foxglove_protobuf, write_json_mcap, write_ros1_bag, write_ros2_everything)
+                               write_foxglove_protobuf, write_foxglove_video, write_json_mcap, write_ros1_bag, write_ros2_everything)
 from any2policy.data.messages import (AudioInfoMsg, AudioMsg, CameraInfoMsg, DepthMsg, ImageMsg, JointStateMsg,
                                       PointCloudMsg, TextMsg, TransformMsg, UnknownMsg, VectorMsg)
 from any2policy.data.readers.base import open_recording
@@ -172,6 +172,17 @@ def test_foxglove_protobuf_mcap(tmp_path):
         assert int(np.argmin(errs)) == i and errs[i] < 6, (i, errs)
     with open_recording(p) as rec:
         assert {s.encoding for s in rec.streams()} == {"protobuf"}
+
+
+@pytest.mark.parametrize("fmt", ["h265", "av1"])
+def test_foxglove_compressed_video_codecs(tmp_path, fmt):
+    p = tmp_path / f"{fmt}.mcap"
+    frames = write_foxglove_video(p, fmt)
+    got = [m for _, _, m in open_recording(p).messages()]
+    assert len(got) == len(frames) and all(m.encoding == fmt for m in got)
+    for i, m in enumerate(got):
+        errs = [np.abs(m.pixels.astype(int) - f).mean() for f in frames]
+        assert int(np.argmin(errs)) == i and errs[i] < 8, (i, errs)
 
 
 def test_json_mcap_and_unknown_encoding(tmp_path):

@@ -132,6 +132,13 @@ class McapRecording(Recording):
                     decode = None
                 if decode is not None:
                     break
+        if decode is None and enc == "cdr" and type_name:
+            # e.g. a `ros2idl` schema, which mcap_ros2 cannot parse: standard types are in rosbags' store.
+            from any2policy.data.writers.ros2_mcap import ros2_typestore
+
+            ts, name = ros2_typestore(), type_name if "/msg/" in type_name else type_name.replace("/", "/msg/", 1)
+            if name in ts.types:
+                decode = lambda data, ts=ts, name=name: ts.deserialize_cdr(data, name)  # noqa: E731
         return _Channel(channel.topic, type_name, enc, decode)
 
     # -- streams ---------------------------------------------------------------------------------

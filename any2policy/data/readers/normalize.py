@@ -37,8 +37,10 @@ FOXGLOVE_DTYPES: dict[int, np.dtype] = {
     5: np.dtype(np.uint32), 6: np.dtype(np.int32), 7: np.dtype(np.float32), 8: np.dtype(np.float64),
 }
 
-# PyAV decoder names for Foxglove CompressedVideo.format.
-VIDEO_DECODERS = {"h264": "h264", "h265": "hevc", "hevc": "hevc", "av1": "av1", "vp9": "vp9"}
+# PyAV decoders for Foxglove CompressedVideo.format, best first. FFmpeg's native `av1` decoder only
+# works with a hardware accelerator ("Function not implemented" on CPU): use dav1d or libaom.
+VIDEO_DECODERS = {"h264": ("h264",), "h265": ("hevc",), "hevc": ("hevc",), "av1": ("libdav1d", "libaom-av1", "av1"),
+                  "vp9": ("libvpx-vp9", "vp9")}
 
 
 def canonical_type(type_name: str) -> str:
@@ -213,11 +215,19 @@ class VideoStreamDecoder:
     def __init__(self, fmt: str, where: dict):
         import av
 
-        name = VIDEO_DECODERS.get(fmt.lower())
-        if name is None:
+        names = VIDEO_DECODERS.get(fmt.lower())
+        if names is None:
             raise DataError(f"unsupported CompressedVideo format {fmt!r} (supported: {', '.join(VIDEO_DECODERS)})", **where)
         self.fmt = fmt
-        self.codec = av.CodecContext.create(name, "r")
+        self.codec = None
+        for name in names:
+            try:
+                self.codec = av.CodecContext.create(name, "r")
+                break
+            except (av.error.FFmpegError, ValueError):  # decoder not built into this FFmpeg
+                continue
+        if self.codec is None:
+            raise DataError(f"no {fmt} decoder in this FFmpeg build (tried {', '.join(names)})", **where)
         self.pending: deque[tuple[int, int | None, str]] = deque()  # (log time, stamp, frame_id) per packet
         self.last_log_t = 0
 
