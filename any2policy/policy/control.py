@@ -1,0 +1,98 @@
+"""The control API (contract §6): raw instruction once per episode, raw observation per step -> action.
+
+    agent = load_agent("RUN/pretrained_model")
+    agent.reset({"text": "open the drawer"})                 # encoded and cached once per episode
+    while not done:
+        a = agent.act({"image": rgb, "state": q})           # np.float32 [A]
+
+The agent keeps the video window (through :class:`~any2policy.encoders.OnlineEncoder`, the same
+preprocessing as the feature cache) and the previous action (the history-action token). Used by the
+evaluator and by a real-robot loop alike.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from any2policy.common.errors import ConfigError
+from any2policy.policy.modeling_any2policy import MASK_KEY, Any2Policy, InstructionCache
+
+RAW_FOR = {"image": "image", "video": "image", "pointcloud": "pointcloud", "state": "state"}
+
+
+class Any2PolicyAgent:
+    """`reset(instruction)` / `act(observation)` around a trained :class:`Any2Policy` and its encoders.
+
+    instruction: `{"text": str, "audio": int16 [S] @ 16 kHz, "image_goal": uint8 [H, W, 3],
+    "video_demo": uint8 [T, H, W, 3]}` (any subset; modalities the policy was not trained on are ignored).
+    observation: `{"image": uint8 [H, W, 3], "pointcloud": float32 [N, 6], "pointcloud_mask": bool [N],
+    "state": float32 [S]}` (any subset the policy reads).
+    With action chunking (H > 1) the first action of each predicted chunk is executed (receding horizon).
+    """
+
+    def __init__(self, policy: Any2Policy, encoders, sample_cfg=None, device: str | torch.device = "cpu"):
+        from any2policy.encoders import OnlineEncoder, SampleConfig
+
+        cfg = policy.cfg
+        self.policy = policy.to(device).eval()
+        self.device = torch.device(device)
+        sample_cfg = sample_cfg or SampleConfig(video_frames=cfg.video_frames, demo_frames=cfg.demo_frames)
+        self.encoder = OnlineEncoder(encoders, sample_cfg)
+        self._wanted_obs = {RAW_FOR[m] for m in cfg.observations}
+        self._obs_keys = {f"obs.{m}" for m in cfg.observations} | {MASK_KEY[m] for m in cfg.observations if m in MASK_KEY}
+        self._instruction: InstructionCache | None = None
+        self._prev_action: torch.Tensor | None = None
+
+    def _to_device(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return {k: v.to(self.device) for k, v in batch.items()}
+
+    @torch.inference_mode()
+    def reset(self, instruction: Mapping[str, Any] | None = None) -> None:
+        """New episode: encode and cache the instruction; forget the video window and previous action."""
+        used = set(self.policy.cfg.instructions)
+        raw = {k: v for k, v in (instruction or {}).items() if k in used and v is not None}
+        self.encoder.reset()
+        self._instruction = self.policy.encode_instruction(
+            {**self._to_device(self.encoder.encode_instruction(raw)),
+             "prev_action": torch.zeros(1, self.policy.cfg.action_dim, device=self.device)})
+        self._prev_action = None
+
+    @torch.inference_mode()
+    def act(self, observation: Mapping[str, Any]) -> np.ndarray:
+        """One control step -> action `[A]` in the dataset's units (float32)."""
+        if self._instruction is None:
+            raise ConfigError("Any2PolicyAgent.act() before reset(instruction): call reset at each episode start")
+        raw = {k: v for k, v in observation.items() if k in self._wanted_obs or k == "pointcloud_mask"}
+        batch = self._to_device(self.encoder.encode_observation(raw))
+        batch = {k: v for k, v in batch.items() if k in self._obs_keys}
+        A = self.policy.cfg.action_dim
+        batch["prev_action"] = self._prev_action if self._prev_action is not None else torch.zeros(1, A, device=self.device)
+        batch["prev_action_valid"] = torch.tensor([self._prev_action is not None], device=self.device)
+        action = self.policy.predict_action(batch, instruction=self._instruction)[:, 0]  # [1, A]
+        self._prev_action = action
+        return action[0].float().cpu().numpy()
+
+
+def load_agent(pretrained: str | Path, device: str = "cpu") -> Any2PolicyAgent:
+    """An agent from `RUN/pretrained_model` (or RUN): the policy plus the encoders its cache was built with."""
+    from any2policy.encoders import EncoderConfig, SampleConfig, create_encoders
+    from any2policy.train.config import from_dict
+
+    path = Path(pretrained)
+    if (path / "pretrained_model").is_dir():
+        path = path / "pretrained_model"
+    policy, meta = Any2Policy.from_pretrained(path)
+    if "encoders" not in meta:
+        raise ConfigError(f"{path}/config.json: no `encoders` section; export with any2policy train")
+    enc_cfg = EncoderConfig.from_dict({k: v for k, v in meta["encoders"].items()}, f"{path}/config.json:encoders")
+    enc_cfg.device = device
+    encoders = create_encoders(enc_cfg)
+    if meta.get("encoder_digest") and encoders.digest() != meta["encoder_digest"]:
+        raise ConfigError(f"{path}: the encoders built here (digest {encoders.digest()}) differ from those the policy "
+                          f"was trained on ({meta['encoder_digest']}); the policy would see different tokens")
+    sample = from_dict(SampleConfig, meta["sample"], where=f"{path}/config.json:sample") if "sample" in meta else None
+    return Any2PolicyAgent(policy, encoders, sample, device=device)

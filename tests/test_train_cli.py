@@ -1,0 +1,140 @@
+"""`any2policy train` end to end on a tiny real LeRobot v3 dataset (encoders' test builder) and its cache:
+overfitting, resume after a real SIGKILL, torchrun data-parallel parity, export + control API."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from any2policy.cli import build_command_parser
+from any2policy.common.errors import ConfigError
+
+pytestmark = pytest.mark.xdist_group("train_cli")
+torch.set_num_threads(1)  # as the subprocesses (--threads 1): identical kernels, and no oversubscription
+ROOT = Path(__file__).resolve().parents[1]
+TINY = "policy: {d_model: 32, n_head: 2, n_layer: 1, tokenlearner_hidden: 16, dropout: 0.0, video_frames: 2,\n" \
+       "         modality_dropout: {}}\n"
+STEPS = 300
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    sys.path.insert(0, str(ROOT / "tests"))
+    from _synth_encoders import make_dataset
+
+    root = make_dataset(tmp_path_factory.mktemp("ds") / "tiny")
+    from any2policy.encoders import ensure_cache
+
+    ensure_cache(root, "builtin")  # built once here; every run below finds it ready
+    return root
+
+
+def train_args(dataset: Path, out: Path, cfg: Path, *extra: str) -> list[str]:
+    return ["--dataset", str(dataset), "--out", str(out), "--config", str(cfg), "--steps", str(STEPS),
+            "--batch-size", "4", "--preset", "sim", "--log-every", "1", "--ckpt-every", "25", "--threads", "1",
+            "--observations", "image,video,pointcloud,state", *extra]
+
+
+def run_in_process(argv: list[str]) -> int:
+    from any2policy.train.commands import build_config
+    from any2policy.train.bc import train_bc
+
+    parser, _ = build_command_parser("train")
+    args = parser.parse_args(argv)
+    return train_bc(build_config(args), args.out, resume=args.resume).step
+
+
+def losses(run: Path) -> list[tuple[int, float]]:
+    with open(run / "metrics.csv") as f:
+        return [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
+
+
+@pytest.fixture(scope="module")
+def reference(dataset, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ref")
+    (tmp / "tiny.yaml").write_text(TINY)
+    out = tmp / "run"
+    assert run_in_process(train_args(dataset, out, tmp / "tiny.yaml")) == STEPS
+    return out
+
+
+def test_tiny_dataset_is_overfitted(reference):
+    ls = [v for _, v in losses(reference)]
+    first, last = np.mean(ls[:5]), np.mean(ls[-20:])
+    assert last < first / 10, (first, last)
+    for name in ("README.md", "curves.png", "config.yaml", "pretrained_model/config.json",
+                 "pretrained_model/model.safetensors"):
+        assert (reference / name).is_file(), name
+    card = (reference / "README.md").read_text()
+    assert "Steps: 300" in card and "image, video, pointcloud, state" in card and "text, audio" in card
+
+
+def test_resume_after_sigkill_continues_exactly(dataset, reference, tmp_path):
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    out = tmp_path / "run"
+    argv = train_args(dataset, out, tmp_path / "tiny.yaml")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "any2policy.cli", "train", *argv], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ckpt = out / "checkpoints" / "step_00000050.safetensors"
+    deadline = time.monotonic() + 240
+    while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]  # killed mid-run, not finished
+    killed_at = max(s for s, _ in losses(out))
+    assert 50 <= killed_at < STEPS
+    assert run_in_process(argv + ["--resume"]) == STEPS
+    assert losses(out) == losses(reference)  # same loss at every step, before and after the kill
+
+
+def test_resume_with_another_config_is_refused(dataset, reference, tmp_path):
+    (tmp_path / "other.yaml").write_text(TINY.replace("n_layer: 1", "n_layer: 2"))
+    with pytest.raises(ConfigError, match="different config"):
+        run_in_process(train_args(dataset, reference, tmp_path / "other.yaml", "--resume"))
+
+
+def test_torchrun_two_processes_match_one(dataset, tmp_path):
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    common = ["--steps", "12", "--ckpt-every", "100"]
+    single = tmp_path / "single"
+    run_in_process(train_args(dataset, single, tmp_path / "tiny.yaml") + common)
+    ddp = tmp_path / "ddp"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                        str(29500 + os.getpid() % 1000), "-m", "any2policy.cli", "train",
+                        *train_args(dataset, ddp, tmp_path / "tiny.yaml"), *common],
+                       env=env, capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    a, b = losses(single), losses(ddp)
+    assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, 13))
+    np.testing.assert_allclose([v for _, v in b], [v for _, v in a], rtol=1e-4, atol=1e-6)
+
+
+def test_exported_policy_acts_through_the_control_api(reference):
+    from any2policy.policy.control import load_agent
+
+    agent = load_agent(reference)
+    rng = np.random.default_rng(0)
+    calls = []
+    original = agent.policy.encode_instruction
+    agent.policy.encode_instruction = lambda b: calls.append(1) or original(b)
+    agent.reset({"text": "open the drawer", "audio": (rng.normal(size=16000) * 3000).astype(np.int16)})
+    obs = {"image": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+           "pointcloud": rng.uniform(-0.5, 0.5, (64, 6)).astype(np.float32),
+           "pointcloud_mask": np.ones(64, bool), "state": np.zeros(4, np.float32)}
+    a1, a2 = agent.act(obs), agent.act(obs)
+    assert a1.shape == (3,) and a1.dtype == np.float32 and np.isfinite(a1).all()
+    assert not np.allclose(a1, a2)  # the second step sees a previous action and a 2-frame video window
+    assert len(calls) == 1  # the instruction was encoded once for the episode
+    assert agent.encoder._frames and len(agent.encoder._frames) == 2
