@@ -150,14 +150,15 @@ def test_task_without_entry_gets_its_recorded_text_and_speech(dataset):
 class MemoryFrames:
     """A FrameSource over in-memory frames (what a converter can pass instead of re-reading videos)."""
 
-    def __init__(self, episode: int, n: int, fps: float = 20.0):
-        self.length, self.fps, self.episode = n, fps, episode
+    def __init__(self, episode: int, n: int, fps: float = 20.0, odd: bool = False):
+        self.length, self.fps, self.episode, self.odd = n, fps, episode, odd
 
     def cameras(self):
         return [CAMERA]
 
     def frames(self, camera, indices):
-        return np.stack([frame_pixels(self.episode, int(i) % self.length) for i in indices])
+        frames = np.stack([frame_pixels(self.episode, int(i) % self.length) for i in indices])
+        return frames[:, :-1, :-1] if self.odd else frames  # 31 x 47: not yuv420p-friendly
 
 
 def test_frames_reader_rows_and_recorded_audio_without_a_lerobot_dataset(tmp_path):
@@ -167,7 +168,7 @@ def test_frames_reader_rows_and_recorded_audio_without_a_lerobot_dataset(tmp_pat
     speech = tts.speak("reach the red goal", voice="en-gb")
     stereo_22k = np.repeat(tts.resample(speech, 16000, 22050)[:, None], 2, axis=1)
     rows = [{"episode_index": 0, "task_index": 0, "task": "reach the goal", "task_name": "reach", "split": "test",
-             "frames_reader": MemoryFrames(0, 12), "audio": {"samples": stereo_22k, "sample_rate": 22050}}]
+             "frames_reader": MemoryFrames(0, 12, odd=True), "audio": {"samples": stereo_22k, "sample_rate": 22050}}]
     index = build_instruction_assets(tmp_path, spec, rows)
     e = index["0"]
     assert e["goal_images"][0]["frame_index"] == 10
@@ -177,6 +178,7 @@ def test_frames_reader_rows_and_recorded_audio_without_a_lerobot_dataset(tmp_pat
     pcm, sr = tts.read_wav(tmp_path / recorded[0]["path"])
     assert sr == 16000 and pcm.ndim == 1 and abs(len(pcm) - len(speech)) <= 2
     clip = InstructionAssets(tmp_path).for_task(0, split=None)["demo_videos"][0]
+    assert clip.shape == (12, H - 1, W - 1, 3)  # the encoder's padding row/column is cropped on read
     assert [identify(f)[1] for f in clip] == list(range(12))
 
     # a rebuild replaces the whole asset folder: files of a dropped task disappear

@@ -454,9 +454,11 @@ def _build_task(tmp_dir: Path, task_index: int, name: str | None, task_rows: lis
             n = min(src.length, ts.demo_videos.max_frames)
             idx = np.unique(np.round(np.linspace(0, src.length - 1, n)).astype(int)).tolist()
             fps = src.fps * (len(idx) - 1) / max(src.length - 1, 1) if len(idx) > 1 else src.fps
-            write_mp4(folder / f"demo_{k}.mp4", src.frames(cam, idx), fps)
+            clip = src.frames(cam, idx)
+            write_mp4(folder / f"demo_{k}.mp4", clip, fps)
             entry["demo_videos"].append({"path": str(rel / f"demo_{k}.mp4"), "episode_index": int(row["episode_index"]),
                                          "fps": round(fps, 6), "num_frames": len(idx), "camera": cam,
+                                         "height": int(clip.shape[1]), "width": int(clip.shape[2]),
                                          "split": split_of(k in held.demo_videos)})
     text_json = {"name": name, "task": recorded, "texts": texts, "text_splits": text_splits, "voices": voices}
     folder.mkdir(parents=True, exist_ok=True)
@@ -509,7 +511,8 @@ class InstructionAssets:
             "audio": [tts.read_wav(self.root / a["path"])[0] for a in audio],
             "voices": [a["voice"] for a in audio],
             "goal_images": [_read_png(self.root / g["path"]) for g in goals],
-            "demo_videos": [read_mp4(self.root / d["path"]) for d in demos],
+            # crop the one-pixel padding an odd-sized clip got for yuv420p
+            "demo_videos": [read_mp4(self.root / d["path"])[:, :d.get("height"), :d.get("width")] for d in demos],
         }
 
 
