@@ -83,7 +83,7 @@ class Observation:
     depth: dict[str, np.ndarray]  # depth camera -> [H, W] float32 metres along the optical axis, 0 = no return
     K: dict[str, np.ndarray]  # camera -> pinhole intrinsics [3, 3] float64
     state: np.ndarray  # [16] float32 in STATE_NAMES order (joint positions, then end-effector pose)
-    privileged: np.ndarray = field(repr=False)  # [39] Meta-World observation, goal included (expert only)
+    privileged: np.ndarray = field(repr=False)  # [39] float64 Meta-World observation, goal included (expert only)
 
     @property
     def joint_position(self) -> np.ndarray:
@@ -121,7 +121,8 @@ class SuiteEnv:
         self.model, self.data = self.mw.model, self.mw.data
         mujoco.mj_forward(self.model, self.data)
         self.upright_fixed = make_cameras_upright(self.model, self.data, [CAMERAS[c] for c in cfg.cameras])
-        self.renderer = RGBDRenderer(self.model, RenderConfig(cfg.width, cfg.height)) if render else None
+        self.renderer = (RGBDRenderer(self.model, RenderConfig(cfg.width, cfg.height))
+                         if render and cfg.cameras else None)
         self.K = {c: intrinsics(self.model, CAMERAS[c], cfg.width, cfg.height) for c in cfg.cameras}
         self._expert = ENV_POLICY_MAP[task.metaworld]()
         self._qadr = np.array([self.model.jnt_qposadr[self.model.joint(j).id] for j in JOINT_NAMES])
@@ -147,7 +148,7 @@ class SuiteEnv:
                 images[cam] = rgb
                 if d is not None:
                     depth[cam] = d
-        return Observation(self._t_ns(), images, depth, dict(self.K), self.robot_state(), privileged.astype(np.float32))
+        return Observation(self._t_ns(), images, depth, dict(self.K), self.robot_state(), np.asarray(privileged, np.float64))
 
     def _on_substep(self) -> None:
         t = self._t_ns()
@@ -209,7 +210,7 @@ class SuiteEnv:
     def expert_action(self, obs: Observation | None = None) -> np.ndarray:
         """The scripted expert's action [4] for `obs` (default: the latest observation)."""
         obs = self._last if obs is None else obs
-        return np.asarray(self._expert.get_action(obs.privileged.astype(np.float64)), np.float32)
+        return np.asarray(self._expert.get_action(obs.privileged), np.float32)
 
     @property
     def succeeded(self) -> bool:

@@ -29,8 +29,8 @@ class TeleopConfig:
     pause_prob: float = 0.03  # chance to start a pause
     pause_steps: tuple[int, int] = (2, 6)  # pause length range in control steps (inclusive)
     correction_prob: float = 0.02  # chance to start an off-course drift
-    correction_steps: tuple[int, int] = (2, 4)  # drift length range in control steps (inclusive)
-    correction_speed: float = 0.6  # drift command magnitude (action units)
+    correction_steps: tuple[int, int] = (1, 3)  # drift length range in control steps (inclusive)
+    correction_speed: float = 0.3  # drift command magnitude (action units: <= 3.6 cm off course per drift)
 
     @classmethod
     def clean(cls) -> "TeleopConfig":

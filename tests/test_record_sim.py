@@ -1,0 +1,156 @@
+"""`record-sim`: ROS 2 MCAP episodes that read back through the project's own readers."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from any2policy.cli import main
+from any2policy.data.messages import (AudioMsg, CameraInfoMsg, DepthMsg, ImageMsg, JointStateMsg, TextMsg,
+                                      VectorMsg)
+from any2policy.data.readers.base import open_recording
+from any2policy.envs.record import (DEFAULT_TASKS, EpisodeRecorder, RecordConfig, episode_split, plan,
+                                    record_suite)
+from any2policy.envs.suite import SimConfig, make_env
+from any2policy.envs.tasks import MT10
+from any2policy.envs.teleop import TeleopConfig
+
+pytestmark = pytest.mark.xdist_group("sim")
+TINY = SimConfig(width=64, height=64)
+
+
+def _metadata(path: Path) -> dict[str, str]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == "episode":
+                return dict(m.metadata)
+    raise AssertionError(f"{path}: no episode metadata")
+
+
+def _decoded(path: Path) -> list[tuple]:
+    """Every message as comparable plain data."""
+    out = []
+    for stream, t, msg in open_recording(path).messages():
+        payload = {k: (v.tobytes() if isinstance(v, np.ndarray) else v) for k, v in vars(msg).items()}
+        out.append((stream, t, type(msg).__name__, repr(sorted(payload.items()))))
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    """drawer-open x 2 and reach-blue x 1, noisy operator (the default), 64x64, through the CLI."""
+    out = tmp_path_factory.mktemp("rec")
+    rc = main(["record-sim", "--tasks", "drawer-open", "--episodes", "2", "--resolution", "64", "--out", str(out), "-q"])
+    assert rc == 0
+    rc = main(["record-sim", "--tasks", "reach-blue", "--episodes", "1", "--resolution", "64", "--out", str(out / "b"),
+               "-q"])
+    assert rc == 0
+    return out
+
+
+def test_episode_has_every_topic_at_its_rate(recorded):
+    path = recorded / "drawer-open_ep000.mcap"
+    by_topic: dict[str, list] = {}
+    for stream, t, msg in open_recording(path).messages():
+        by_topic.setdefault(stream, []).append((t, msg))
+    types = {"/camera/scene/image_raw": ImageMsg, "/camera/gripper/image_raw": ImageMsg,
+             "/camera/scene/depth": DepthMsg, "/camera/scene/camera_info": CameraInfoMsg,
+             "/joint_states": JointStateMsg, "/ee_pose": VectorMsg, "/cmd": VectorMsg,
+             "/instruction": TextMsg, "/instruction_audio/audio": AudioMsg}
+    for topic, cls in types.items():
+        assert topic in by_topic and all(isinstance(m, cls) for _, m in by_topic[topic]), topic
+    rate = lambda topic: (len(by_topic[topic]) - 1) / ((by_topic[topic][-1][0] - by_topic[topic][0][0]) / 1e9)  # noqa: E731
+    assert rate("/camera/scene/image_raw") == pytest.approx(20, rel=1e-6)
+    assert rate("/joint_states") == pytest.approx(100, rel=1e-6)
+    assert len(by_topic["/cmd"]) == len(by_topic["/camera/scene/image_raw"])
+    img = by_topic["/camera/scene/image_raw"][0][1].pixels
+    depth = by_topic["/camera/scene/depth"][0][1].depth_m
+    assert img.shape == (64, 64, 3) and img.dtype == np.uint8 and depth.shape == (64, 64)
+    assert 0.5 < np.median(depth[depth > 0]) < 3.0
+    info = by_topic["/camera/scene/camera_info"][0][1]
+    fovy = 2 * np.degrees(np.arctan(0.5 * info.height / info.K[1, 1]))
+    assert fovy == pytest.approx(45.0)  # Meta-World's corner3 fovy
+    js = by_topic["/joint_states"][0][1]
+    assert js.name[:2] == ["right_j0", "right_j1"] and len(js.position) == 9
+    audio = by_topic["/instruction_audio/audio"][0][1]
+    assert audio.sample_rate == 16000 and len(audio.samples) > 8000  # > 0.5 s of speech
+    meta = _metadata(path)
+    assert by_topic["/instruction"][0][1].text == meta["instruction"]
+    assert meta["task"] == "drawer-open" and meta["family"] == "mt10" and meta["metaworld_version"] == "3.1.1"
+    assert set(json.loads(meta["init_positions"])) >= {"object", "goal", "reset_vector"}
+    assert json.loads(meta["teleop"])["noise_std"] == 0.1
+    # the episode ends a little after success, long before Meta-World's 500-step limit
+    steps, success_step = int(meta["steps"]), int(meta["success_step"])
+    assert meta["success"] == "true" and steps - success_step == SimConfig().post_success_steps
+
+
+def test_same_seed_same_recording_and_different_seeds_differ(recorded, tmp_path):
+    again = tmp_path / "again"
+    main(["record-sim", "--tasks", "drawer-open", "--episodes", "1", "--resolution", "64", "--out", str(again), "-q"])
+    a, b = recorded / "drawer-open_ep000.mcap", again / "drawer-open_ep000.mcap"
+    assert _decoded(a) == _decoded(b)
+    assert a.read_bytes() == b.read_bytes()
+    m0, m1 = _metadata(a), _metadata(recorded / "drawer-open_ep001.mcap")
+    assert json.loads(m0["init_positions"])["object"] != json.loads(m1["init_positions"])["object"]
+    assert m0["seed"] != m1["seed"] and (m0["split"], m1["split"]) == ("train", "test")
+
+
+def test_manifest_lists_every_episode(recorded):
+    manifest = json.loads((recorded / "suite.json").read_text())
+    assert [e["path"] for e in manifest["episodes"]] == ["drawer-open_ep000.mcap", "drawer-open_ep001.mcap"]
+    assert manifest["config"]["teleop"]["noise_std"] == 0.1
+    fam = _metadata(recorded / "b" / "reach-blue_ep000.mcap")
+    assert fam["family"] == "reach-colors" and fam["goal"] == "blue cube" and "blue cube" in fam["instruction"]
+    assert {"target_yellow", "target_blue", "target_green"} <= set(json.loads(fam["init_positions"]))
+
+
+def test_failed_demos_are_flagged(tmp_path):
+    cfg = RecordConfig(sim=replace(TINY, max_steps=3), audio=False)
+    results = record_suite(tmp_path, ["door-open"], 1, cfg)
+    assert [r.success for r in results] == [False]
+    meta = _metadata(tmp_path / results[0].path)
+    assert meta["success"] == "false" and meta["steps"] == "3"
+    assert json.loads((tmp_path / "suite.json").read_text())["episodes"][0]["success"] is False
+
+
+def test_resume_keeps_finished_episodes(tmp_path):
+    cfg = RecordConfig(sim=TINY, teleop=TeleopConfig.clean(), audio=False)
+    record_suite(tmp_path, ["reach-green"], 1, cfg)
+    first = (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns
+    results = record_suite(tmp_path, ["reach-green"], 2, cfg, resume=True)
+    assert (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns == first
+    assert [r.index for r in results] == [0, 1]
+
+
+def test_clean_experts_succeed_on_every_default_task(tmp_path):
+    """Every default task recorded with the clean expert (no cameras: physics, commands and success flags).
+
+    MT10: 2 episodes each, all must succeed; families: 1 episode per goal here (their >= 90 % over 12
+    episodes per family is tests/test_sim_env.py::test_family_expert_reaches_the_asked_target).
+    """
+    cfg = RecordConfig(sim=SimConfig(cameras=(), depth_cameras=()), teleop=TeleopConfig.clean(), audio=False)
+    flags: dict[str, list[bool]] = {}
+    for task in DEFAULT_TASKS:
+        recorder = EpisodeRecorder(cfg)  # one scene in memory at a time
+        try:
+            for job in plan([task], 2 if task in MT10 else 1, 0):
+                recorder.record(job.task, job.index, job.seed, job.split, tmp_path / job.file)
+                flags.setdefault(task, []).append(_metadata(tmp_path / job.file)["success"] == "true")
+        finally:
+            recorder.close()
+    failed = {k: v for k, v in flags.items() if not all(v)}
+    assert not {k for k in failed if k in MT10}, failed
+    assert sum(map(sum, flags.values())) >= 0.9 * sum(map(len, flags.values())), failed
+
+
+def test_episode_split_is_7_1_2():
+    splits = [episode_split(i, 20) for i in range(20)]
+    assert splits.count("train") == 14 and splits.count("val") == 2 and splits.count("test") == 4
+    assert [episode_split(i, 2) for i in range(2)] == ["train", "test"]
+    assert make_env("reach", 0, TINY, render=False).instruction_text != ""
