@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from any2policy.data.writers.ros2_mcap import Ros2McapWriter, encode_image, ros2_typestore
+from any2policy.data.writers.ros2_mcap import Ros2McapWriter, encode_image
 
 T0 = 1_700_000_000_000_000_000  # a realistic epoch time (2023-11-14), ns
 RNG = np.random.default_rng(7)
@@ -141,7 +141,7 @@ def write_ros1_bag(path: Path, compression: str | None = None, n: int = 20, chun
     ts = get_typestore(Stores.ROS1_NOETIC)
     T = ts.types
     Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
-    hdr = lambda t, seq, frame="": Header(seq=seq, stamp=Time(sec=t // 10**9, nanosec=t % 10**9), frame_id=frame)  # noqa: E731
+    hdr = lambda t, seq, frame="": Header(seq=seq, stamp=Time(sec=t // 10**9, nanosec=t % 10**9), frame_id=frame)
     w = Writer(path)
     w.chunk_threshold = chunk_bytes
     if compression:
@@ -184,8 +184,9 @@ VIDEO_ENCODERS = {
 
 def encode_video(fmt: str, n: int = 5, size: int = 32) -> tuple[list[np.ndarray], list[bytes]]:
     """n moving gradient frames [size, size, 3] and their packets (Annex B / low-overhead OBUs)."""
-    import av
     from fractions import Fraction
+
+    import av
 
     codec, options = VIDEO_ENCODERS[fmt]
     enc = av.CodecContext.create(codec, "w")

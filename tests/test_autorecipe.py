@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import yaml
+from _synth_recordings import DEPTH_MM, JOINTS, RGB, T0, K, write_folder
 
-from _synth_recordings import DEPTH_MM, JOINTS, K, RGB, T0, write_folder
 from any2policy.data.autorecipe import auto_recipe, auto_recipe_yaml, depth_feature_name, feature_name
 from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 

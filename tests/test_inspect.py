@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 
 import pytest
-
 from _synth_recordings import write_folder, write_json_mcap
+
 from any2policy.data.inspect import inspect_text
 
 pytestmark = pytest.mark.xdist_group("real_recordings")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _synth_recordings import JOINTS, T0, write_ros1_bag
+
 from any2policy.common.errors import DataError, TruncatedRecording
 from any2policy.data.readers.base import open_recording
 from any2policy.data.writers.ros2_mcap import Ros2McapWriter
@@ -39,7 +39,7 @@ def test_truncated_mcap_salvages_prefix_then_raises(tmp_path, keep):
     got = []
     with pytest.raises(TruncatedRecording) as e:
         for item in rec.messages(["/joint_states"]):
-            got.append(item)
+            got.append(item)  # noqa: PERF402  (collect until the generator raises)
     assert len(got) == n_js
     pos = [m.position[0] for _, _, m in got]
     assert pos == list(range(n_js))  # the prefix, in order, nothing invented
@@ -134,7 +134,7 @@ def test_truncated_ros1_bag_salvages_prefix(tmp_path, compression):
     got = []
     with pytest.raises(TruncatedRecording) as e:
         for item in rec.messages():
-            got.append(item)
+            got.append(item)  # noqa: PERF402  (collect until the generator raises)
     ts = [t for _, t, _ in got]
     assert ts == sorted(ts) and e.value.t_ns == ts[-1] and "cut.bag" in str(e.value)
     pos = np.stack([m.position for topic, _, m in got if topic == "/joint_states"])

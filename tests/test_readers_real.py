@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections import Counter
-
 import numpy as np
 import pytest
 
@@ -107,6 +105,6 @@ def test_not_a_recording_is_one_line_error(real_data):
         open_recording(real_data / "README.md")
     with pytest.raises(DataError, match="no such"):
         open_recording(real_data / "nope.mcap")
-    with open_recording(real_data / "kuka_lwr_joint_states_ros1/kuka_lwr.bag") as rec:
-        with pytest.raises(DataError, match="no such topic.*/cmd"):
-            next(rec.messages(["/cmd"]))
+    with (open_recording(real_data / "kuka_lwr_joint_states_ros1/kuka_lwr.bag") as rec,
+          pytest.raises(DataError, match="no such topic.*/cmd")):
+        next(rec.messages(["/cmd"]))

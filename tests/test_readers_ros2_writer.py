@@ -35,7 +35,7 @@ def test_writer_matches_ros2_bag_record_layout(tmp_path):
     assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
     assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
     assert meta == {"episode": {"task": "reach", "seed": "3"}}
-    (t0, n0, _, _, lt0, img), (_, n1, _, _, lt1, js), (_, _, _, _, _, s) = msgs
+    (_, n0, _, _, lt0, img), (_, _, _, _, _, js), (_, _, _, _, _, s) = msgs
     assert (n0, lt0, img.encoding, img.step, img.frame_id if hasattr(img, "frame_id") else img.header.frame_id) == (
         "sensor_msgs/msg/Image", 1_000, "rgb8", 15, "cam")
     np.testing.assert_array_equal(np.frombuffer(img.data, np.uint8).reshape(4, 5, 3), rgb)
@@ -46,8 +46,7 @@ def test_writer_matches_ros2_bag_record_layout(tmp_path):
 
 def test_writer_leaves_nothing_on_error(tmp_path):
     p = tmp_path / "ep.mcap"
-    with pytest.raises(RuntimeError):
-        with Ros2McapWriter(p) as w:
-            w.string("/s", 1, "x")
-            raise RuntimeError("boom")
+    with pytest.raises(RuntimeError), Ros2McapWriter(p) as w:
+        w.string("/s", 1, "x")
+        raise RuntimeError("boom")
     assert list(tmp_path.iterdir()) == []

@@ -4,11 +4,36 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _synth_recordings import (
+    AUDIO,
+    DEPTH_MM,
+    JOINTS,
+    RGB,
+    T0,
+    K,
+    Rosbag2Writer,
+    smooth_rgb,
+    write_folder,
+    write_foxglove_protobuf,
+    write_foxglove_video,
+    write_json_mcap,
+    write_ros1_bag,
+    write_ros2_everything,
+)
 
-from _synth_recordings import (AUDIO, DEPTH_MM, JOINTS, K, RGB, T0, Rosbag2Writer, smooth_rgb, write_folder,
-                               write_foxglove_protobuf, write_foxglove_video, write_json_mcap, write_ros1_bag, write_ros2_everything)
-from any2policy.data.messages import (AudioInfoMsg, AudioMsg, CameraInfoMsg, DepthMsg, ImageMsg, JointStateMsg,
-                                      PointCloudMsg, TextMsg, TransformMsg, UnknownMsg, VectorMsg)
+from any2policy.data.messages import (
+    AudioInfoMsg,
+    AudioMsg,
+    CameraInfoMsg,
+    DepthMsg,
+    ImageMsg,
+    JointStateMsg,
+    PointCloudMsg,
+    TextMsg,
+    TransformMsg,
+    UnknownMsg,
+    VectorMsg,
+)
 from any2policy.data.readers.base import open_recording
 from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 

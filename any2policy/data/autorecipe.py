@@ -174,7 +174,8 @@ def _plan(path: Path) -> _Plan:
                 cam_rates.append(s.rate_hz)
             shape = getattr(msg, "depth_m", getattr(msg, "pixels", None))
             shape = tuple(shape.shape[:2]) if shape is not None else None
-            kind = "depth (%s)" % msg.encoding if is_depth else ("%s image" % msg.encoding if isinstance(msg, ImageMsg) else "video")
+            kind = (f"depth ({msg.encoding})" if is_depth
+                    else f"{msg.encoding} image" if isinstance(msg, ImageMsg) else "video")
             plan.comments[topic] = f"{kind}" + (f" {shape[1]}x{shape[0]}" if shape else "") + \
                 (f" @ {s.rate_hz:.1f} Hz" if s.rate_hz else "") + (f", intrinsics from {info}" if info else "")
             if is_depth:
@@ -214,7 +215,7 @@ def _plan(path: Path) -> _Plan:
             plan.unmapped.append(f"{topic} ({s.type_name}): no feature for this type")
 
     if cam_rates:
-        plan.recipe["fps"] = max(1, int(round(min(cam_rates))))
+        plan.recipe["fps"] = max(1, round(min(cam_rates)))
         plan.notes.append(f"fps = the slowest camera ({min(cam_rates):.2f} Hz), rounded")
     else:
         plan.notes.append(f"fps = {DEFAULT_FPS}: no camera to take the rate from")

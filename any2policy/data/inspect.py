@@ -15,7 +15,7 @@ ROS 1 bag index) and from a scan otherwise; nothing is decoded. A topic recorded
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from any2policy.data.readers.base import StreamInfo, open_recording
@@ -24,7 +24,7 @@ _KIND = {"McapRecording": "MCAP", "RosbagRecording": "bag", "FolderRecording": "
 
 
 def _iso(t_ns: int) -> str:
-    return datetime.fromtimestamp(t_ns / 1e9, tz=timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+    return datetime.fromtimestamp(t_ns / 1e9, tz=UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
 
 
 def _fmt(x: float | None, digits: int = 3) -> str:

@@ -14,9 +14,9 @@ so the caller can salvage the prefix (default) or fail (``--on-error fail``).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
 
 from any2policy.data.messages import Message
 

@@ -39,7 +39,7 @@ def synthesise(path: Path, seconds: float) -> dict:
     t0, n_cam, n_joint = 1_700_000_000_000_000_000, int(seconds * CAM_HZ), int(seconds * JOINT_HZ)
     # Pre-render a short loop of frames so writing measures the writer, not numpy.
     loop = [(_frame(k, rng, 0.0), _frame(k, rng, 1.0)) for k in range(30)]
-    yy, xx = np.mgrid[0:H, 0:W]
+    xx = np.mgrid[0:H, 0:W][1]
     K = np.array([[525.0, 0, W / 2], [0, 525.0, H / 2], [0, 0, 1]])
     start = time.perf_counter()
     events = sorted([(t0 + k * 10**9 // CAM_HZ, 0, k) for k in range(n_cam)]
@@ -85,7 +85,7 @@ def main() -> None:
     ap.add_argument("--write", nargs=2, metavar=("PATH", "SECONDS"), help=argparse.SUPPRESS)  # internal
     ap.add_argument("--read", metavar="PATH", help=argparse.SUPPRESS)  # internal
     args = ap.parse_args()
-    rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # noqa: E731  (MiB)
+    rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.write:
         print(json.dumps({**synthesise(Path(args.write[0]), float(args.write[1])), "rss_mib": rss()}))
         return

@@ -27,14 +27,23 @@ import csv
 import heapq
 import json
 import math
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import yaml
 
 from any2policy.common.errors import DataError
-from any2policy.data.messages import AudioMsg, CameraInfoMsg, DepthMsg, ImageMsg, JointStateMsg, TextMsg, VectorMsg
+from any2policy.data.messages import (
+    AudioMsg,
+    CameraInfoMsg,
+    DepthMsg,
+    ImageMsg,
+    JointStateMsg,
+    TextMsg,
+    VectorMsg,
+)
 from any2policy.data.readers.base import Recording, StreamInfo
 from any2policy.data.readers.ordering import reorder
 
@@ -49,7 +58,7 @@ def is_episode_folder(path: Path) -> bool:
     """True when `path` holds at least one stream of the folder format."""
     for p in Path(path).iterdir():
         n = p.name
-        if (p.is_dir() and (n.startswith("cam_") or n.startswith("depth_"))) or n == "audio.wav" \
+        if (p.is_dir() and n.startswith(("cam_", "depth_"))) or n == "audio.wav" \
                 or n == "instruction.txt" or (p.suffix in (".jsonl", ".csv") and not n.endswith(".timestamps.csv")) \
                 or (n.startswith("cam_") and p.suffix == ".mp4"):
             return True
@@ -115,7 +124,7 @@ class FolderRecording(Recording):
                 streams[p.stem] = self._table_stream(p, kind, times, lambda p=p: (
                     (t, self._jsonl_msg(p, t, row)) for t, row in self._iter_jsonl(p)))
             elif p.suffix == ".csv" and not p.name.endswith(".timestamps.csv"):
-                cols, times = self._csv_header_and_times(p)
+                _, times = self._csv_header_and_times(p)
                 kind = "joint" if p.stem.startswith(("state", "joint")) else "vector"
                 streams[p.stem] = self._table_stream(p, kind, times, lambda p=p, kind=kind: self._read_csv(p, kind))
         start = min((s.info.start_ns for s in streams.values() if s.info.start_ns is not None), default=0)
@@ -154,7 +163,7 @@ class FolderRecording(Recording):
             info = sf.info(str(path))
         except RuntimeError as e:
             raise DataError(f"unreadable audio: {e}", file=str(path)) from None
-        block = max(1, int(round(info.samplerate * AUDIO_BLOCK_S)))
+        block = max(1, round(info.samplerate * AUDIO_BLOCK_S))
         n = math.ceil(info.frames / block)
         end = start + int((n - 1) * block * 1e9 / info.samplerate) if n else start
 
@@ -194,7 +203,7 @@ class FolderRecording(Recording):
     @staticmethod
     def _jsonl_msg(path: Path, t: int, row: dict):
         if "position" in row:
-            arr = lambda k: np.asarray(row.get(k, []), np.float64)  # noqa: E731
+            arr = lambda k: np.asarray(row.get(k, []), np.float64)
             return JointStateMsg(name=[str(n) for n in row.get("name", [])], position=arr("position"),
                                  velocity=arr("velocity"), effort=arr("effort"), stamp_ns=t)
         if "text" in row:

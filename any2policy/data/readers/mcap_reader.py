@@ -11,17 +11,18 @@ killed, copy cut short) is read linearly with ``StreamReader``, through a bounde
 from __future__ import annotations
 
 import json
-import struct
 import logging
+import struct
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
 from mcap.opcode import Opcode
+from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
@@ -119,14 +120,14 @@ class McapRecording(Recording):
         enc = channel.message_encoding
         decode = None
         if enc == "json":
-            decode = lambda data: json.loads(data)  # noqa: E731
+            decode = lambda data: json.loads(data)
         elif schema is not None:
             if self._factories is None:
                 self._factories = _decoder_factories()
             for factory in self._factories:
                 try:
                     decode = factory.decoder_for(enc, schema)
-                except Exception as e:  # a schema the decoder cannot parse: treat as undecodable
+                except Exception as e:  # noqa: BLE001  (a schema the decoder cannot parse: treat as undecodable)
                     log.debug("%s: %s: %s decoder failed on schema %s: %s", self.path, channel.topic,
                               type(factory).__module__, type_name, e)
                     decode = None
@@ -138,7 +139,7 @@ class McapRecording(Recording):
 
             ts, name = ros2_typestore(), type_name if "/msg/" in type_name else type_name.replace("/", "/msg/", 1)
             if name in ts.types:
-                decode = lambda data, ts=ts, name=name: ts.deserialize_cdr(data, name)  # noqa: E731
+                decode = lambda data, ts=ts, name=name: ts.deserialize_cdr(data, name)
         return _Channel(channel.topic, type_name, enc, decode)
 
     # -- streams ---------------------------------------------------------------------------------

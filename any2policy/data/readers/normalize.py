@@ -17,14 +17,27 @@ from __future__ import annotations
 import base64
 import logging
 from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from types import SimpleNamespace
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
 from any2policy.common.errors import DataError
-from any2policy.data.messages import (AudioInfoMsg, AudioMsg, CameraInfoMsg, DepthMsg, ImageMsg, JointStateMsg,
-                                      Message, PointCloudMsg, TextMsg, TransformMsg, UnknownMsg, VectorMsg)
+from any2policy.data.messages import (
+    AudioInfoMsg,
+    AudioMsg,
+    CameraInfoMsg,
+    DepthMsg,
+    ImageMsg,
+    JointStateMsg,
+    Message,
+    PointCloudMsg,
+    TextMsg,
+    TransformMsg,
+    UnknownMsg,
+    VectorMsg,
+)
 from any2policy.data.writers.ros2_mcap import COMPRESSED_DEPTH_HEADER_BYTES, POINTFIELD_DTYPES
 
 log = logging.getLogger(__name__)
@@ -82,7 +95,7 @@ def normalized(file: str, items: Iterable[tuple[str, str, int, Callable[[], Any]
             continue
         try:
             obj = decode()
-        except Exception as e:  # each decoder has its own error classes
+        except Exception as e:  # noqa: BLE001  (each decoder has its own error classes)
             raise DataError(f"cannot decode {type_name}: {type(e).__name__}: {e}", file=file, topic=topic,
                             t_ns=t) from None
         for msg in norm.convert(topic, type_name, obj, t):
@@ -456,7 +469,7 @@ class Normalizer:
     def _fox_joint_states(self, topic, m, where):
         stamp, _ = _header(m)
         joints = list(m.joints)
-        col = lambda k: np.array([float(_get(j, k, default=np.nan)) for j in joints])  # noqa: E731
+        col = lambda k: np.array([float(_get(j, k, default=np.nan)) for j in joints])
         return [JointStateMsg(name=[str(j.name) for j in joints], position=col("position"), velocity=col("velocity"),
                               effort=col("effort"), stamp_ns=stamp)]
 

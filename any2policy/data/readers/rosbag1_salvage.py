@@ -11,10 +11,14 @@ connections' own message definitions, so custom messages decode too.
 from __future__ import annotations
 
 import bz2
+import logging
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Iterator
+from typing import BinaryIO
+
+log = logging.getLogger(__name__)
 
 OP_MSG_DATA, OP_BAG_HEADER, OP_INDEX_DATA, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 0x02, 0x03, 0x04, 0x05, 0x06, 0x07
 MAGIC = b"#ROSBAG V2.0\n"
@@ -116,7 +120,7 @@ def iter_bag(path: Path, connections: dict[int, Connection]) -> Iterator[tuple[C
                     inner = _decompress(fields.get("compression", b"none"), data)
                 except BagDamage:
                     raise
-                except Exception as e:  # bz2/lz4 raise their own classes on a corrupt chunk
+                except Exception as e:  # noqa: BLE001  (bz2/lz4 raise their own classes on a corrupt chunk)
                     raise BagDamage(f"corrupt chunk ({type(e).__name__}: {e})") from None
                 for ifields, idata in _records(memoryview(inner)):
                     yield from _one(ifields, idata, connections)
@@ -155,7 +159,7 @@ class Ros1Types:
             if conn.msgdef:
                 try:
                     self.ts.register(get_types_from_msg(conn.msgdef, conn.msgtype))
-                except Exception:  # a definition rosbags cannot parse: keep Noetic's, if it has the type
-                    pass
+                except Exception as e:  # noqa: BLE001  (a definition rosbags cannot parse: keep Noetic's)
+                    log.debug("%s: own definition of %s not usable (%s); using Noetic's", conn.topic, conn.msgtype, e)
             self._known.add(conn.msgtype)
         return self.ts.deserialize_ros1(raw, conn.msgtype)

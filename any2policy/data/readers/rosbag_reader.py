@@ -10,8 +10,9 @@ stream. Spans come from the ROS 1 index; for ROS 2 bags, whose metadata has only
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 from any2policy.common.errors import DataError, TruncatedRecording
 from any2policy.data.readers.base import Recording, StreamInfo
@@ -64,7 +65,7 @@ class RosbagRecording(Recording):
         reader = AnyReader(paths, default_typestore=ros2_typestore())
         try:
             reader.open()
-        except Exception as e:  # rosbags raises several unrelated classes for a damaged bag
+        except Exception as e:  # noqa: BLE001  (rosbags raises several unrelated classes for a damaged bag)
             raise DataError(f"cannot open bag: {type(e).__name__}: {e}", file=str(self.path)) from None
         return reader
 
@@ -105,7 +106,7 @@ class RosbagRecording(Recording):
         return self._scanned
 
     def _salvage_streams(self) -> list[StreamInfo]:
-        conns, stats = self._scan()
+        _, stats = self._scan()
         out = []
         for (topic, msgtype), cs in sorted(self._groups().items()):
             st = [stats[c.id] for c in cs if c.id in stats]
@@ -194,7 +195,7 @@ class RosbagRecording(Recording):
                     conn, t, raw = next(it)
                 except StopIteration:
                     return
-                except Exception as e:  # rosbags/bz2/lz4/sqlite errors on a damaged chunk or page
+                except Exception as e:  # noqa: BLE001  (rosbags/bz2/lz4/sqlite errors on a damaged chunk or page)
                     damage.append(f"{type(e).__name__}: {e}")
                     return
                 yield conn.topic, conn.msgtype, t, (lambda raw=raw, ty=conn.msgtype: self._reader.deserialize(raw, ty))

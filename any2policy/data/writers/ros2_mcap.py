@@ -22,9 +22,10 @@ half-written recording under the final name.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Self
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -104,10 +105,10 @@ class Ros2McapWriter:
         self._writer: Writer | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def open(self) -> "Ros2McapWriter":
+    def open(self) -> Self:
         self._stack = contextlib.ExitStack()
         tmp = self._stack.enter_context(atomic_path(self.path))
-        self._file = self._stack.enter_context(open(tmp, "wb"))
+        self._file = self._stack.enter_context(open(tmp, "wb"))  # noqa: SIM115  (closed by the stack)
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=self.compression)
         self._writer.start(profile=self.profile, library="any2policy ros2_mcap")
         return self
@@ -120,7 +121,7 @@ class Ros2McapWriter:
             self._writer = None
             self._stack.close()
 
-    def __enter__(self) -> "Ros2McapWriter":
+    def __enter__(self) -> Self:
         return self.open()
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -236,7 +237,7 @@ class Ros2McapWriter:
                     velocity: Sequence[float] | None = None, effort: Sequence[float] | None = None, *,
                     header_stamp_ns: int | None = None) -> None:
         """sensor_msgs/JointState (velocity/effort empty when not given, as drivers do)."""
-        arr = lambda v: np.asarray([] if v is None else v, dtype=np.float64)  # noqa: E731
+        arr = lambda v: np.asarray([] if v is None else v, dtype=np.float64)
         msg = self._t("sensor_msgs/msg/JointState")(
             header=self.header(t_ns, "", header_stamp_ns), name=list(names), position=arr(position),
             velocity=arr(velocity), effort=arr(effort))
