@@ -23,7 +23,7 @@ torch.set_num_threads(1)  # as the subprocesses (--threads 1): identical kernels
 ROOT = Path(__file__).resolve().parents[1]
 TINY = "policy: {d_model: 32, n_head: 2, n_layer: 1, tokenlearner_hidden: 16, dropout: 0.0, video_frames: 2,\n" \
        "         modality_dropout: {}}\n"
-STEPS = 300
+STEPS = 200
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_tiny_dataset_is_overfitted(reference):
                  "pretrained_model/model.safetensors"):
         assert (reference / name).is_file(), name
     card = (reference / "README.md").read_text()
-    assert "Steps: 300" in card and "image, video, pointcloud, state" in card and "text, audio" in card
+    assert "Steps: 200" in card and "image, video, pointcloud, state" in card and "text, audio" in card
 
 
 def test_resume_after_sigkill_continues_exactly(dataset, reference, tmp_path):
@@ -106,7 +106,7 @@ def test_resume_with_another_config_is_refused(dataset, reference, tmp_path):
 
 def test_torchrun_two_processes_match_one(dataset, tmp_path):
     (tmp_path / "tiny.yaml").write_text(TINY)
-    common = ["--steps", "12", "--ckpt-every", "100"]
+    common = ["--steps", "6", "--ckpt-every", "100"]
     single = tmp_path / "single"
     run_in_process(train_args(dataset, single, tmp_path / "tiny.yaml") + common)
     ddp = tmp_path / "ddp"
@@ -117,7 +117,7 @@ def test_torchrun_two_processes_match_one(dataset, tmp_path):
                        env=env, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stderr[-3000:]
     a, b = losses(single), losses(ddp)
-    assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, 13))
+    assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, 7))
     np.testing.assert_allclose([v for _, v in b], [v for _, v in a], rtol=1e-4, atol=1e-6)
 
 

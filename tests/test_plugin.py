@@ -1,0 +1,62 @@
+"""The LeRobot plugin: `lerobot-train --policy.type=any2policy` trains on a tiny LeRobot v3 dataset, and the
+saved checkpoint loads with `from_pretrained` and acts."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+LEROBOT_TRAIN = Path(sys.executable).with_name("lerobot-train")
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    sys.path.insert(0, str(ROOT / "tests"))
+    from _synth_encoders import make_dataset
+
+    tmp = tmp_path_factory.mktemp("plugin")
+    root = make_dataset(tmp / "tiny")
+    out = tmp / "run"
+    cmd = [str(LEROBOT_TRAIN), "--policy.type=any2policy", "--dataset.repo_id=local/tiny", f"--dataset.root={root}",
+           "--steps=3", "--batch_size=2", "--policy.device=cpu", "--wandb.enable=false", f"--output_dir={out}",
+           "--policy.push_to_hub=false", "--policy.d_model=32", "--policy.n_head=2", "--policy.n_layer=1",
+           "--save_freq=3", "--log_freq=1", "--num_workers=0"]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=500)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
+    return root, out, r.stdout + r.stderr
+
+
+def test_lerobot_train_runs_the_plugin(trained):
+    _, out, log = trained
+    assert "step:3" in log and "loss:" in log  # three optimiser steps were logged by lerobot
+    ckpt = out / "checkpoints" / "000003" / "pretrained_model"
+    for name in ("config.json", "model.safetensors"):
+        assert (ckpt / name).is_file()
+    assert '"type": "any2policy"' in (ckpt / "config.json").read_text()
+
+
+def test_checkpoint_loads_and_selects_actions(trained):
+    from lerobot_policy_any2policy.modeling_any2policy import Any2PolicyPolicy
+
+    _, out, _ = trained
+    policy = Any2PolicyPolicy.from_pretrained(out / "checkpoints" / "000003" / "pretrained_model").eval()
+    assert policy.image_key == "observation.images.scene"
+    assert set(policy.config.input_features) == {"observation.images.scene", "observation.state"}
+    batch = {"observation.images.scene": torch.rand(1, 3, 32, 32), "observation.state": torch.zeros(1, 4),
+             "task": ["open the drawer"]}
+    policy.reset()
+    a1 = policy.select_action(batch)
+    a2 = policy.select_action(batch)
+    assert a1.shape == (1, 3) and torch.isfinite(a1).all()
+    assert not torch.allclose(a1, a2)  # the second step sees the previous action (history token)
+    # weights round-trip: the loaded policy predicts what a fresh forward of the same weights predicts
+    policy.reset()
+    torch.testing.assert_close(policy.select_action(batch), a1)
