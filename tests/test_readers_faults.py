@@ -172,3 +172,31 @@ def test_ros2idl_schema_decodes_standard_types(tmp_path):
         w.finish()
     ((topic, t, m),) = list(open_recording(p).messages(["/s"]))
     assert (topic, t, m.text) == ("/s", T0, "from an idl schema")
+
+
+def test_mcap_without_statistics_counts_from_message_indexes(tmp_path):
+    """The statistics record is optional in MCAP: counts then come from the message indexes."""
+    from mcap.writer import Writer
+
+    from any2policy.data.writers.ros2_mcap import ros2_typestore
+
+    ts = ros2_typestore()
+    text, _ = ts.generate_msgdef("std_msgs/msg/String", ros_version=2)
+    p = tmp_path / "nostats.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f, chunk_size=64, use_statistics=False)
+        w.start(profile="ros2", library="test")
+        cid = w.register_channel("/s", "cdr", w.register_schema("std_msgs/msg/String", "ros2msg", text.encode()))
+        for i in range(7):
+            data = bytes(ts.serialize_cdr(ts.types["std_msgs/msg/String"](data=f"m{i}"), "std_msgs/msg/String"))
+            w.add_message(cid, log_time=T0 + i * 1000, data=data, publish_time=T0)
+        w.finish()
+    from mcap.reader import make_reader
+
+    with open(p, "rb") as f:
+        assert make_reader(f).get_summary().statistics is None
+    rec = open_recording(p)
+    assert rec.damaged is None
+    (s,) = rec.streams()
+    assert (s.count, s.start_ns, s.end_ns) == (7, T0, T0 + 6000)
+    assert [m.text for _, _, m in rec.messages()] == [f"m{i}" for i in range(7)]

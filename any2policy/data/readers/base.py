@@ -52,6 +52,12 @@ class Recording(ABC):
     def metadata(self) -> dict:
         return {}
 
+    @property
+    def damaged(self) -> str | None:
+        """Why the recording is read without its index (cut file, corrupt index), or None when intact.
+        ``messages()`` of a damaged recording ends with :class:`TruncatedRecording`."""
+        return None
+
     @abstractmethod
     def messages(self, streams: Iterable[str] | None = None) -> Iterator[tuple[str, int, Message]]:
         """Yield ``(stream, log_time_ns, message)`` in log-time order for the chosen streams (all if None)."""

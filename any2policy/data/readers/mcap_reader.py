@@ -158,18 +158,19 @@ class McapRecording(Recording):
 
     def _streams_from_summary(self) -> list[StreamInfo]:
         s = self._summary
-        counts = s.statistics.channel_message_counts if s.statistics else {}
         spans = self._channel_spans()
+        # The statistics record is optional in MCAP; the message indexes count the same messages.
+        counts = s.statistics.channel_message_counts if s.statistics else {c: n for c, (_, _, n) in spans.items()}
         out = []
         for cid, channel in sorted(s.channels.items()):
             schema = s.schemas.get(channel.schema_id)
-            start, end = spans.get(cid, (None, None))
+            start, end, _ = spans.get(cid, (None, None, 0))
             out.append(self._stream_info(schema, channel, int(counts.get(cid, 0)), start, end))
         return out
 
-    def _channel_spans(self) -> dict[int, tuple[int, int]]:
-        """Exact first/last log time per channel from the message indexes (no chunk is decompressed)."""
-        spans: dict[int, tuple[int, int]] = {}
+    def _channel_spans(self) -> dict[int, tuple[int, int, int]]:
+        """Exact (first, last log time, count) per channel from the message indexes (no chunk is decompressed)."""
+        spans: dict[int, tuple[int, int, int]] = {}
         with open(self.path, "rb") as f:
             for ci in self._summary.chunk_indexes:
                 if not ci.message_index_offsets:
@@ -177,9 +178,9 @@ class McapRecording(Recording):
                 f.seek(ci.chunk_start_offset + ci.chunk_length)
                 blob = f.read(ci.message_index_length)
                 for channel_id, times in _message_index_times(blob):
-                    lo, hi = int(times.min()), int(times.max())
+                    lo, hi, n = int(times.min()), int(times.max()), len(times)
                     old = spans.get(channel_id)
-                    spans[channel_id] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
+                    spans[channel_id] = (lo, hi, n) if old is None else (min(old[0], lo), max(old[1], hi), old[2] + n)
         return spans
 
     def _streams_by_scan(self) -> list[StreamInfo]:
