@@ -76,12 +76,10 @@ def _get_mj_state(model, data) -> np.ndarray:
     return state
 
 
-def _set_mj_state(model, data, state: np.ndarray, forward: bool = True) -> None:
+def _set_mj_state(model, data, state: np.ndarray) -> None:
     import mujoco
 
     mujoco.mj_setState(model, data, np.asarray(state, dtype=np.float64), int(mujoco.mjtState.mjSTATE_INTEGRATION))
-    if forward:  # derived quantities (body positions, sensors) for observations
-        mujoco.mj_forward(model, data)
 
 
 class Env:
@@ -173,8 +171,13 @@ class DMCEnv(Env):
         return out
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
+        import mujoco
+
         p = self._env.physics
         _set_mj_state(p.model.ptr, p.data.ptr, state["mj"])
+        # dm_control's step ends with mj_step1 (positions, velocities, their sensors); recomputing exactly
+        # that — not a full mj_forward — leaves the data as an uninterrupted run has it, bit for bit.
+        mujoco.mj_step1(p.model.ptr, p.data.ptr)
         meta = _from_json_array(state["meta"])
         name, pos, has_gauss, gauss = meta["rng"]
         self._env.task.random.set_state((name, np.asarray(state["rng_keys"], dtype=np.uint32), pos, has_gauss, gauss))
@@ -251,7 +254,7 @@ class GymEnv(Env):
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         d = self._env.data
-        _set_mj_state(self._env.model, d, state["mj"], forward=False)
+        _set_mj_state(self._env.model, d, state["mj"])  # no mj_forward: gymnasium steps from qpos/qvel
         d.xpos[:], d.xipos[:] = state["xpos"], state["xipos"]
         meta = _from_json_array(state["meta"])
         self._t = meta["t"]

@@ -163,6 +163,8 @@ def train_config(cfg: RLConfig) -> TrainConfig:
 def train_rl(cfg: RLConfig, out: str | Path, *, resume: bool = False, card: dict | None = None) -> Trainer:
     """Train (or resume) one online RL run into ``out``; returns the finished trainer."""
     tcfg = train_config(cfg)
+    if cfg.eval_every:  # evaluations land on metric rows, or they would not be logged
+        cfg.eval_every = math.ceil(cfg.eval_every / tcfg.log_every) * tcfg.log_every
     seed_everything(cfg.seed)
     env = make_env(cfg.env)
     agent = build_agent(cfg, env)
