@@ -45,10 +45,12 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
                    cmd_hz: float = 30, text: str | None = "pick up the red cube", audio: bool = True,
                    depth: bool = True, camera_info: bool = True, h: int = 24, w: int = 32, seed: int = 0,
                    metadata: dict | None = None, faults: dict | None = None,
-                   cmd_window_s: tuple[float, float] | None = None, chunk_size: int = 1 << 20) -> Path:
+                   cmd_window_s: tuple[float, float] | None = None, chunk_size: int = 1 << 20,
+                   points_hz: float = 0) -> Path:
     """A small rig recording: RGB + depth + CameraInfo @ cam_hz, joint states @ joint_hz, commands @ cmd_hz,
     an instruction string and its audio. `cmd_window_s` = (start, end) of the commands relative to the
     start (default: the whole recording); small `chunk_size` makes a truncated copy salvageable.
+    `points_hz` > 0 adds a PointCloud2 topic (/points: a coloured 400-point box at 0.6-0.9 m).
     `faults` injects problems: {"nan_joint_at": k,
     "resize_at": k, "reencode_at": k, "dup_joint_at": k}."""
     from any2policy.data.writers.ros2_mcap import Ros2McapWriter
@@ -68,6 +70,9 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
     c0, c1 = cmd_window_s or (0.0, seconds)
     for k, t in enumerate(ticks(cmd_hz, T0_S + c0, T0_S + c1)):
         events.append((t + 1_000_000, 4, "cmd", k))  # commands 1 ms after the camera tick
+    if points_hz:
+        for k, t in enumerate(ticks(points_hz, T0_S, T0_S + seconds)):
+            events.append((t, 5, "points", k))
     events.sort(key=lambda e: (e[0], e[1]))
     with Ros2McapWriter(path, chunk_size=chunk_size) as wr:
         if metadata:
@@ -97,6 +102,9 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
                 wr.joint_state("/joint_states", t, names, pos)
                 if faults.get("dup_joint_at") == k:
                     wr.joint_state("/joint_states", t, names, pos)
+            elif kind == "points":
+                xyz = rng.uniform([-0.2, -0.2, 0.6], [0.2, 0.2, 0.9], (400, 3)).astype(np.float32)
+                wr.pointcloud2("/points", t, xyz, rgb=rng.integers(0, 256, (400, 3), dtype=np.uint8))
             elif kind == "cmd":
                 wr.float_array("/cmd", t, np.cos(np.arange(4) + k * 0.1))
     return path

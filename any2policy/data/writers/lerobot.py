@@ -21,6 +21,7 @@ point-cloud arrays are carried but unused by ACT).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,8 +43,10 @@ class LeRobotWriterConfig:
     robot_type: str | None = None       # lerobot robot_type
     depth_codec: str = "hevc"           # hevc (depth video) | image (uint16 mm depth images)
     video_codec: str = "libsvtav1"      # RGB video codec (lerobot default: SVT-AV1 crf 30 g 2)
-    image_writer_threads: int = 2       # threads writing the per-frame PNG/TIFF files during add_frame
-    parallel_encoding: bool = True      # encode the cameras of an episode in parallel processes
+    image_writer_threads: int = 2       # threads writing per-frame image files (image features, non-streaming video)
+    parallel_encoding: bool = True      # non-streaming: encode the cameras of an episode in parallel processes
+    streaming_encoding: bool = True     # feed video frames straight to encoder threads (no PNG round trip)
+    encoder_queue: int = 8              # frames buffered per camera before add_frame waits (backpressure)
 
 
 def lerobot_features(episode: AlignedEpisode, cfg: LeRobotWriterConfig) -> dict:
@@ -102,7 +105,12 @@ class LeRobotWriter:
             cfg.repo_id, fps, features, root=self.root, robot_type=cfg.robot_type, use_videos=True,
             image_writer_threads=cfg.image_writer_threads,
             rgb_encoder=RGBEncoderConfig(vcodec=cfg.video_codec) if cfg.video_codec != "libsvtav1" else None,
+            streaming_encoding=cfg.streaming_encoding, encoder_queue_maxsize=cfg.encoder_queue,
         )
+        # lerobot's streaming encoder drops a frame when its queue stays full for 0.1 s (upstream
+        # #4462: fine for live capture, silent data loss for a converter that reads faster than real
+        # time). We apply backpressure instead: wait for room before every add_frame.
+        self._encoder = getattr(self.ds.writer, "_streaming_encoder", None)
         self.episodes_written = 0
         self.frames_written = 0
 
@@ -121,11 +129,23 @@ class LeRobotWriter:
                 if key in self.features:
                     frame[key] = texts[k]
             frame["task"] = task
+            self._wait_for_encoder_room()
             self.ds.add_frame(frame)
+        dropped = dict(getattr(self._encoder, "_dropped_frames", {}) or {})
         self.ds.save_episode(parallel_encoding=self.cfg.parallel_encoding)
+        if any(dropped.values()):
+            raise DataError(f"lerobot's streaming encoder dropped frames {dropped}; rerun with a larger "
+                            "encoder queue or without streaming encoding", file=str(episode.source))
         self.episodes_written += 1
         self.frames_written += n
         return n
+
+    def _wait_for_encoder_room(self) -> None:
+        queues = getattr(self._encoder, "_frame_queues", None)
+        if not queues:
+            return
+        while any(q.maxsize and q.qsize() >= q.maxsize for q in queues.values()):
+            time.sleep(0.002)
 
     def finalize(self) -> None:
         self.ds.finalize()
@@ -172,3 +192,28 @@ def merge_datasets(roots: list[Path], repo_id: str, out_root: Path) -> None:
                                      concatenate_data=concatenate_data)
     finally:
         aggregate.to_parquet_one_row_group_per_episode = original
+    drop_bool_stats(out_root)
+
+
+def drop_bool_stats(root: Path) -> list[str]:
+    """Remove bool features (the point-cloud mask) from ``meta/stats.json``; returns their names.
+
+    lerobot computes a mean/std for a bool feature, and its normaliser then computes
+    ``(mask - mean) / std`` on a bool tensor, which torch refuses ("Subtraction ... with two bool
+    tensors"): `lerobot-train --policy.type=act` crashes on the first batch. A mask has no meaningful
+    normalisation; without a stats entry lerobot passes the feature through unchanged (IDENTITY).
+    The per-episode stats in ``meta/episodes`` keep the mask's counts.
+    """
+    import json
+
+    from any2policy.common.io import atomic_write_text
+
+    info = json.loads((root / "meta" / "info.json").read_text())
+    bools = [k for k, f in info["features"].items() if f["dtype"] == "bool"]
+    path = root / "meta" / "stats.json"
+    if bools and path.is_file():
+        stats = json.loads(path.read_text())
+        for k in bools:
+            stats.pop(k, None)
+        atomic_write_text(path, json.dumps(stats, indent=4) + "\n")
+    return bools

@@ -1,0 +1,54 @@
+"""The real public recordings in ../shared/data/real convert with their auto recipes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from any2policy.data.convert import ConvertOptions, convert
+
+pytestmark = pytest.mark.xdist_group("convert")
+
+
+def _convert(path, out):
+    return convert(ConvertOptions(inputs=[path], out=out, write_mcap=False, write_assets=False))
+
+
+def test_kuka_bag_state_only_with_derived_actions(real_data, tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    s = _convert(real_data / "kuka_lwr_joint_states_ros1" / "kuka_lwr.bag", tmp_path / "kuka")
+    assert s.exit_code == 0 and s.episodes == 1, s.text()
+    ds = LeRobotDataset("local/kuka_lwr", root=tmp_path / "kuka")
+    f = ds.meta.features
+    assert f["observation.state"]["shape"] in ([7], (7,)) and f["action"]["names"] == f["observation.state"]["names"]
+    assert 30 * 40 <= len(ds) <= 30 * 41  # 41 s of 100 Hz joint states on a 30 fps grid, last frame dropped
+    st = np.stack([ds[i]["observation.state"].numpy() for i in (10, 11)])
+    np.testing.assert_allclose(ds[10]["action"].numpy(), st[1], atol=1e-6)  # action = next state
+    sync = json.loads((tmp_path / "kuka/meta/any2policy/sync.json").read_text())["0"]["topics"]["/joint_states"]
+    assert sync["rate_hz"] == pytest.approx(100, rel=0.05)
+
+
+def test_ouster_mcap_point_cloud_and_images(real_data, tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    s = _convert(real_data / "ouster_os1_mcap" / "ouster_os1_64.mcap", tmp_path / "ouster")
+    assert s.exit_code == 0 and s.episodes == 1, s.text()
+    assert any("state only" in w or "no `action`" in w for r in s.results for w in r.warnings)
+    ds = LeRobotDataset("local/ouster_os1_64", root=tmp_path / "ouster")
+    x = ds[0]
+    assert tuple(x["observation.images.img_node_range"].shape) == (3, 64, 2048)
+    pts, mask = x["observation.pointcloud"].numpy(), x["observation.pointcloud_mask"].numpy()
+    assert pts.shape == (1024, 6) and mask.all()
+    r = np.linalg.norm(pts[:, :3], axis=1)
+    assert 0.5 < np.median(r) < 100  # a real lidar scan: metres, not millimetres or garbage
+
+
+def test_talker_bags_have_no_observation_stream(real_data, tmp_path):
+    for storage in ("mcap", "sqlite3"):
+        s = _convert(real_data / "rosbag2_talker" / storage, tmp_path / storage)
+        assert s.exit_code == 1 and s.episodes == 0
+        err, = [r.error for r in s.skipped]
+        assert err.startswith(str(real_data / "rosbag2_talker" / storage)) and "no observation stream" in err
