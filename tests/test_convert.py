@@ -43,7 +43,7 @@ def _opts(inputs, out, **kw) -> ConvertOptions:
 @pytest.fixture(scope="module")
 def converted(recordings, tmp_path_factory):
     out = tmp_path_factory.mktemp("out") / "ds"
-    summary = convert(_opts([recordings], out))
+    summary = convert(_opts([recordings], out, write_mcap=True, write_assets=True))
     return out, summary, dataset_contents(out, "local/rig")
 
 
@@ -109,6 +109,23 @@ def test_sidecar(converted):
     assert d["rate_hz"] == pytest.approx(100, rel=0.02) and d["interpolated"] + d["exact"] == 10
     c = sync["0"]["topics"]["/cmd"]
     assert c["held"] + c["exact"] == 10 and c["abs_dt_s"]["max"] < 1 / 30  # the latest command, never older
+
+
+def test_episode_mcap_instruction_assets_and_card(converted):
+    from any2policy.data.writers.mcap_episode import read_episode_mcap
+
+    out, _, _ = converted
+    eps = json.loads((out / "meta/any2policy/episodes.json").read_text())
+    for i in range(3):
+        assert eps[str(i)]["mcap"] == f"mcap/episode_{i:06d}.mcap"
+    messages, _ = read_episode_mcap(out / "mcap/episode_000001.mcap")
+    counts = {topic: len(v) for topic, v in messages.items()}
+    assert max(counts.values()) == 12  # episode 1 has 12 frames
+    index = json.loads((out / "meta/any2policy/instructions.json").read_text())
+    assert {e["task"] for e in index.values()} == {"pick up the red cube", "put it in the box"}
+    assert all(e["audio"] for e in index.values())
+    card = (out / "README.md").read_text()
+    assert card.startswith("---") and "LeRobot" in card
 
 
 def test_workers_2_equals_workers_1(recordings, converted, tmp_path):

@@ -21,6 +21,7 @@ point-cloud arrays are carried but unused by ACT).
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,12 +162,19 @@ class LeRobotWriter:
 def merge_datasets(roots: list[Path], repo_id: str, out_root: Path) -> None:
     """Concatenate finished datasets (in order) into `out_root` with lerobot's ``aggregate_datasets``.
 
-    Videos are stream-copied, parquet files concatenated, stats merged. lerobot 0.6.1 writes the merged
+    Videos are stream-copied, parquet files concatenated, stats merged. One dataset is hard-linked
+    instead (files are never modified in place afterwards: stats.json is replaced atomically). lerobot 0.6.1 writes the merged
     data parquet through ``pa.Table.from_pandas``, which cannot infer the type of a column whose cells
     are 2-D arrays (our ``observation.pointcloud`` [N, 6]) and raises ``ArrowTypeError``. During the
     merge we therefore route that one writer through the dataset's own HF feature schema, exactly as
     lerobot's recorder writes the same column in the first place.
     """
+    import shutil
+
+    if len(roots) == 1:  # nothing to concatenate: hard-link the finished dataset (instant, source intact)
+        shutil.copytree(roots[0], out_root, copy_function=os.link)
+        drop_bool_stats(out_root)
+        return
     import datasets as hf_datasets
     from lerobot.datasets import aggregate
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
