@@ -1,0 +1,58 @@
+"""End to end: a recorded family episode converts with the real converter and the suite's recipe."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from any2policy.cli import main
+from any2policy.envs.record import episode_seed
+from any2policy.envs.suite import SimConfig, make_env
+from any2policy.envs.tasks import SUITE_DIR
+
+pytestmark = pytest.mark.xdist_group("sim")
+
+
+@pytest.fixture(scope="module")
+def converted(tmp_path_factory):
+    rec, out = tmp_path_factory.mktemp("rec"), tmp_path_factory.mktemp("ds") / "dataset"
+    assert main(["record-sim", "--tasks", "reach-green", "--episodes", "1", "--clean", "--out", str(rec), "-q"]) == 0
+    assert main(["convert", str(rec), "--recipe", str(SUITE_DIR / "recipe.yaml"), "--out", str(out), "--no-mcap",
+                 "-q"]) == 0
+    return rec, out
+
+
+def test_recorded_episode_becomes_a_multimodal_lerobot_dataset(converted):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rec, root = converted
+    ds = LeRobotDataset("local/metaworld-any", root=root)
+    feats = ds.meta.features
+    assert feats["observation.images.scene"]["dtype"] == "video"
+    assert feats["observation.images.scene_depth"]["shape"][-1] == 1
+    assert tuple(feats["observation.state"]["shape"]) == (16,) and tuple(feats["action"]["shape"]) == (4,)
+    assert tuple(feats["observation.pointcloud"]["shape"]) == (1024, 6)
+    frame = ds[0]
+    # point clouds lie inside the recipe's workspace crop (world frame)
+    crop = yaml.safe_load((SUITE_DIR / "recipe.yaml").read_text())["pointcloud"]["crop"]
+    pts, mask = frame["observation.pointcloud"].numpy(), frame["observation.pointcloud_mask"].numpy()
+    assert mask.sum() > 500
+    xyz = pts[mask, :3]
+    assert np.all(xyz >= np.array(crop["min"]) - 1e-4) and np.all(xyz <= np.array(crop["max"]) + 1e-4)
+    assert abs(np.quantile(xyz[:, 2], 0.2)) < 0.01  # most of the crop is table top, at z = 0
+    # the dataset's first frame is the simulator's (upright) first frame, up to video compression
+    env = make_env("reach-green", episode_seed(0, 0), SimConfig())
+    sim_first = env.reset().images["scene"].astype(float)
+    env.close()
+    ds_first = frame["observation.images.scene"].permute(1, 2, 0).numpy() * 255.0
+    assert np.abs(ds_first - sim_first).mean() < 6.0
+    assert np.abs(ds_first[::-1] - sim_first).mean() > 3 * np.abs(ds_first - sim_first).mean()
+    assert "green cylinder" in frame["instruction.text"]
+    # instruction assets and episode metadata reach the dataset
+    episodes = json.loads((root / "meta" / "any2policy" / "episodes.json").read_text())
+    row = next(iter(episodes.values())) if isinstance(episodes, dict) else episodes[0]
+    assert row["success"] is True and row["split"] == "train"
+    assert (root / "meta" / "any2policy" / "instructions.json").exists()
