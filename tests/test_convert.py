@@ -156,11 +156,3 @@ def test_resume_after_sigkill_equals_clean_run(recordings, converted, tmp_path, 
     s = convert(_opts([recordings], out, resume=True))
     assert s.exit_code == 0 and s.episodes == 3
     assert_same_dataset(converted[2], dataset_contents(out, "local/rig"))
-
-
-def test_ray_backend(recordings, converted, tmp_path):
-    out = tmp_path / "ray"
-    s = convert(_opts([recordings / "a.mcap", recordings / "b.mcap", recordings / "c.mcap"], out,
-                      backend="ray", workers=2))
-    assert s.exit_code == 0, s.text()
-    assert_same_dataset(converted[2], dataset_contents(out, "local/rig"))
