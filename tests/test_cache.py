@@ -281,3 +281,32 @@ def test_real_so101_frames_line_up_with_lerobot(real_data):
     for t in (0, len(ours) // 2, len(ours) - 1):
         ref = (ds[t][cam].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         assert np.abs(ref.astype(int) - ours[t].astype(int)).max() <= 1
+
+
+def test_sidecar_written_by_the_converter_is_cached(tmp_path, enc):
+    """The instruction assets exactly as `any2policy.data.instructions` writes them (espeak speech, goal
+    PNGs and demo mp4s from the finished dataset) go through the cache and the held-out split."""
+    from any2policy.data.instructions import InstructionAssets, build_instruction_assets, parse_tasks
+
+    ds = make_dataset(tmp_path / "ds", with_pointcloud=False, with_sidecar=False)
+    spec = parse_tasks({"voices": ["en-us"], "tasks": {"drawer": {
+        "texts": ["open the drawer", "pull the drawer open"], "goal_images": {"episodes": [0, 1]},
+        "demo_videos": {"episodes": [0, 1], "max_frames": 4},
+        "held_out": {"texts": [1], "goal_images": [1], "demo_videos": [1]}}}})
+    rows = [{"episode_index": e, "task_index": 0 if task == "open the drawer" else 1, "task": task,
+             "task_name": "drawer" if task == "open the drawer" else None, "split": split}
+            for e, (task, _, split) in enumerate(EPISODES)]
+    build_instruction_assets(ds, spec, rows)
+    c = ensure_cache(ds, "builtin")
+    assert [i["split"] for i in c.items(0, "text")] == ["train", "test"]
+    assert [i["split"] for i in c.items(0, "video_demo")] == ["train", "test"]
+    assert c.items(1, "image_goal") == [] and len(c.items(1, "audio")) == 1  # no tasks.yaml entry: text + speech
+    ref = InstructionAssets(ds).for_task(0, split="test")
+    assert np.allclose(c.ins(0, "audio")[[i for i, a in enumerate(c.items(0, "audio")) if a["split"] == "test"]],
+                       enc.encode_audio(ref["audio"]).numpy(), atol=1e-5)
+    s = CachedBCDataset(ds, c, SampleConfig(split=None, instruction_split="test"))[0]
+    assert s["ins.image_goal_present"] and torch.allclose(s["ins.image_goal"], enc.encode_image(ref["goal_images"][0])[0], atol=1e-5)
+    last = CachedBCDataset(ds, c, SampleConfig(split=None))[len(CachedBCDataset(ds, c, SampleConfig(split=None))) - 1]
+    assert int(last["task_index"]) == 0 and last["ins.video_demo_present"]
+    press = CachedBCDataset(ds, c, SampleConfig(split=None))[EPISODES[0][1]]  # task 1 has no goal images
+    assert int(press["task_index"]) == 1 and not press["ins.image_goal_present"] and (press["ins.image_goal"] == 0).all()

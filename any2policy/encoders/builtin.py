@@ -56,20 +56,20 @@ class SeededConvImageEncoder(ImageEncoder):
 
 
 class MiniPointNet(nn.Module):
-    """Point-BERT's group embedding: shared MLP per point -> max -> concat global -> MLP -> max.
+    """A PointNet per group: shared per-point MLP -> max over the group -> linear. `[B, G, k, C]` -> `[B, G, dim]`.
 
-    `[B, G, k, C]` -> `[B, G, dim]`.
+    Point-BERT's group embedding has a second per-point stage (concat with the pooled feature); frozen
+    and random it costs ~6x the time for no measured gain here, so the second stage acts on the pooled
+    feature only (8.6k multiply-adds per point instead of 57k).
     """
 
     def __init__(self, c_in: int, hidden: int, dim: int):
         super().__init__()
-        self.first = nn.Sequential(nn.Linear(c_in, hidden), nn.ReLU(), nn.Linear(hidden, 2 * hidden))
-        self.second = nn.Sequential(nn.Linear(4 * hidden, 4 * hidden), nn.ReLU(), nn.Linear(4 * hidden, dim))
+        self.point = nn.Sequential(nn.Linear(c_in, hidden), nn.ReLU(), nn.Linear(hidden, 2 * hidden), nn.ReLU())
+        self.out = nn.Linear(2 * hidden, dim)
 
     def forward(self, g: torch.Tensor) -> torch.Tensor:
-        f = self.first(g)  # [B, G, k, 2h]
-        glob = f.max(dim=2, keepdim=True).values.expand_as(f)  # [B, G, k, 2h]
-        return self.second(torch.cat([f, glob], -1)).max(dim=2).values  # [B, G, dim]
+        return self.out(self.point(g).amax(dim=2))  # [B, G, dim]
 
 
 class SeededPointGroupEncoder(PointCloudEncoder):

@@ -7,28 +7,34 @@ invalid (mask False) so the policy's TokenLearner gives them zero weight.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
 def farthest_point_sample(xyz: torch.Tensor, mask: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
     """xyz `[B, N, 3]`, mask `[B, N]` bool -> centre indices `[B, m]` long, valid `[B, m]` bool.
 
-    Deterministic: starts from the first real point, then repeatedly takes the real point farthest
-    from the chosen set (ties -> lowest index).
+    Vanilla FPS over the real points only (`fpsample`, compiled: ~1 ms per 1024-point cloud where a
+    torch loop of m steps takes ~90 ms), deterministic: it starts from the first real point and then
+    repeatedly takes the real point farthest from the chosen set. Clouds with n_real < m fill the
+    remaining slots with their first centre, marked invalid.
     """
-    b, n, _ = xyz.shape
-    idx = torch.zeros(b, m, dtype=torch.long, device=xyz.device)
-    # Distance to the chosen set; -1 on padding so argmax never picks it while a real point is left.
-    dist = torch.where(mask, torch.full((b, n), float("inf"), device=xyz.device), torch.full((b, n), -1.0, device=xyz.device))
-    far = mask.float().argmax(1)  # first real point (0 when none is real; masked invalid below)
-    rows = torch.arange(b, device=xyz.device)
-    for i in range(m):
-        idx[:, i] = far
-        d = (xyz - xyz[rows, far][:, None]).pow(2).sum(-1)  # [B, N]
-        dist = torch.where(mask, torch.minimum(dist, d), dist)
-        far = dist.argmax(1)
-    valid = torch.arange(m, device=xyz.device)[None] < mask.sum(1, keepdim=True)  # the first n_real are distinct
-    return idx, valid
+    import fpsample
+
+    b = xyz.shape[0]
+    idx = torch.zeros(b, m, dtype=torch.long)
+    valid = torch.zeros(b, m, dtype=torch.bool)
+    pts, real = xyz.detach().cpu().numpy(), mask.cpu().numpy()
+    for i in range(b):
+        where = np.flatnonzero(real[i])
+        n = min(m, len(where))
+        if n == 0:
+            continue
+        chosen = where[fpsample.fps_sampling(np.ascontiguousarray(pts[i, where], np.float32), n, start_idx=0).astype(np.int64)]
+        idx[i, :n] = torch.from_numpy(chosen)
+        idx[i, n:] = int(chosen[0])
+        valid[i, :n] = True
+    return idx.to(xyz.device), valid.to(xyz.device)
 
 
 def group_points(xyz: torch.Tensor, mask: torch.Tensor, num_groups: int, group_size: int
