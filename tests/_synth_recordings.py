@@ -117,6 +117,7 @@ class Rosbag2Writer(Ros2McapWriter):
         plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[self.storage]
         self._bag = Writer(self.path, version=9, storage_plugin=plugin)
         self._bag.open()
+        self._bag.set_custom_data("episode_task", "drawer-open")
         self._conns = {}
         return self
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 
 import pytest
-from _synth_recordings import write_folder, write_json_mcap
+from _synth_recordings import write_folder, write_json_mcap, write_ros1_bag
 
 from any2policy.data.inspect import inspect_text
 
@@ -57,3 +57,14 @@ def test_inspect_synthetic_folder_json_and_damaged(tmp_path):
     cut.write_bytes(p.read_bytes()[:-100])
     text = inspect_text(cut)
     assert "damaged" in text and _row(text, "/cam")[0][3] == "1"
+
+
+def test_inspect_salvaged_ros1_bag(tmp_path):
+    p = tmp_path / "run.bag"
+    write_ros1_bag(p, "bz2", n=200, chunk_bytes=2048)
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    text = inspect_text(cut)
+    assert "ROS 1 bag" in text and "damaged   cannot open bag" in text
+    (js,) = _row(text, "/joint_states")
+    assert 0 < int(js[3]) < 200

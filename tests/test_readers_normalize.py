@@ -74,3 +74,15 @@ def test_unknown_type_and_malformed_message():
     assert m.type_name == "my_pkg/msg/Thing"
     with pytest.raises(DataError, match="x.mcap: /t .*malformed sensor_msgs/msg/JointState"):
         n.convert("/t", "sensor_msgs/msg/JointState", {"header": {}}, 1)
+
+
+def test_reorder_buffer_sorts_within_its_window_and_counts_the_rest():
+    from any2policy.data.readers.ordering import ReorderConfig, reorder
+
+    near = [3, 1, 2, 6, 4, 5, 9, 7, 8]  # disorder of 2 < window of 3
+    assert [t for t, _ in reorder(((t, 0, t) for t in near), ReorderConfig(max_items=3))] == sorted(near)
+    far = [10, 11, 12, 13, 1]  # 1 arrives 4 messages late: past a window of 2, passed on and counted
+    out = [t for t, _ in reorder(((t, 0, t) for t in far), ReorderConfig(max_items=2))]
+    assert sorted(out) == sorted(far) and out != sorted(far)
+    # the byte bound releases early too: 3 payloads of 10 bytes with max_bytes 15 hold at most one back
+    assert [t for t, _ in reorder(((t, 10, t) for t in [2, 1, 3]), ReorderConfig(max_items=99, max_bytes=15))] == [1, 2, 3]

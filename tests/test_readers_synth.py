@@ -145,6 +145,7 @@ def test_ros2_bag_folder_round_trips(tmp_path, storage):
         assert type(rec).__name__ == "RosbagRecording"
         s = {x.name: x for x in rec.streams()}
         assert s["/joint_states"].count == 1 and s["/joint_states"].start_ns == T0 + 15_000_000
+        assert rec.metadata() == {"custom_data": {"episode_task": "drawer-open"}}
     check_everything(_by_topic(bag), truth)
 
 

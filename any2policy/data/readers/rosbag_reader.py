@@ -158,7 +158,18 @@ class RosbagRecording(Recording):
         return spans
 
     def metadata(self) -> dict:
-        return {}
+        """ROS 2 bags: ``custom_data`` of metadata.yaml (rosbag2 >= Iron, ``ros2 bag record --custom-data``,
+        where recorders put episode information); ROS 1 bags carry none."""
+        if self.is_ros1:
+            return {}
+        import yaml
+
+        try:
+            info = yaml.safe_load((self.path / "metadata.yaml").read_text()) or {}
+        except yaml.YAMLError as e:
+            raise DataError(f"metadata.yaml is not valid YAML: {e}", file=str(self.path)) from None
+        custom = (info.get("rosbag2_bagfile_information") or {}).get("custom_data") or {}
+        return {"custom_data": {str(k): str(v) for k, v in custom.items()}} if custom else {}
 
     def messages(self, streams: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
         """Yield (topic, log_time_ns, message) in log-time order; AudioData pulls in its AudioInfo topic."""
