@@ -5,6 +5,11 @@ bag's index and deserialises without a ROS install (ROS 1 messages are converted
 names). Connections that share a topic and type (e.g. ``/rosout`` from several publishers) form one
 stream. Spans come from the ROS 1 index; for ROS 2 bags, whose metadata has only per-topic counts,
 ``streams()`` scans the raw message times once (no deserialisation).
+
+A ROS 1 bag rosbags cannot open (no index: a killed recorder or a cut copy) is read linearly by
+:mod:`.rosbag1_salvage` instead; ``damaged`` says why, and ``messages()`` ends with
+:class:`TruncatedRecording` after the readable prefix. A corrupt chunk in an indexed bag ends the
+read the same way.
 """
 
 from __future__ import annotations
