@@ -219,3 +219,27 @@ def test_slerp_midpoint():
     q1 = np.array([0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])  # 90 deg about z
     q = slerp(q0, q1, 0.5)
     np.testing.assert_allclose(q, [0, 0, np.sin(np.pi / 8), np.cos(np.pi / 8)], atol=1e-9)
+
+
+def test_action_from_state_with_a_dropped_frame_inside_spilled_episode(tmp_path):
+    """A hole in the grid: frames whose next grid frame is missing get no action and are removed,
+    also from on-disk (spilled) image arrays."""
+    from any2policy.data import sync
+
+    r = Recipe.from_dict({"name": "t", "fps": 10, "time_base": "log", "action": {"from": "observation.state"},
+                          "streams": {"/state": {"feature": "observation.state", "sync": "interpolate"},
+                                      "/cam": {"feature": "observation.images.cam", "tolerance_s": 0.02}}})
+    cam = [("/cam", int(k / 30 * S), image(k)) for k in range(30) if not 14 <= k <= 16]  # no frame near 0.5 s
+    old = sync.SPILL_MIN_BYTES
+    sync.SPILL_MIN_BYTES = 40  # spill the 4x4x3 images (48 B), keep the 2-float state in memory
+    try:
+        ep, = align_recording(r, "mem", merge(states(), cam), spill_dir=tmp_path)
+    finally:
+        sync.SPILL_MIN_BYTES = old
+    st, act, img = ep.frames["observation.state"], ep.frames["action"], ep.frames["observation.images.cam"]
+    # grid 0.0..0.9: 0.5 dropped (no camera frame), 0.4 has no next grid frame, 0.9 is the last
+    assert len(st) == len(act) == len(img) == 7
+    np.testing.assert_allclose(st[:, 0], [0.0, 0.1, 0.2, 0.3, 0.6, 0.7, 0.8], atol=1e-6)
+    np.testing.assert_allclose(act[:, 0], [0.1, 0.2, 0.3, 0.4, 0.7, 0.8, 0.9], atol=1e-6)
+    from _synth_convert import scene_rgb
+    np.testing.assert_array_equal(img[4], scene_rgb(18, 4, 4))  # the 0.6 s frame

@@ -94,6 +94,13 @@ class SpillArray:
         self._len = min(self._len, n)
         os.ftruncate(self._fd, self._len * self._frame_bytes)
 
+    def select(self, rows: list[int], path: str | Path) -> "SpillArray":
+        """A new SpillArray at `path` holding frames `rows` (in that order); this one is left as is."""
+        out = SpillArray(path, self.frame_shape, self.dtype)
+        for k in rows:
+            out.append(self[k])
+        return out
+
     def __getitem__(self, k: int) -> np.ndarray:
         if isinstance(k, (int, np.integer)):
             k = int(k) + self._len if k < 0 else int(k)

@@ -406,9 +406,10 @@ class _EpisodeAligner:
                     if feat == "action":
                         continue
                     if isinstance(arr, SpillArray):
-                        raise DataError("derived actions after a dropped frame inside the episode need "
-                                        "in-memory frames", file=str(source))
-                    frames[feat] = arr[keep]
+                        frames[feat] = arr.select(keep, arr.path.with_suffix(".kept.raw"))
+                        arr.close(delete=True)
+                    else:
+                        frames[feat] = arr[keep]
                 texts = {f: [v[j] for j in keep] for f, v in texts.items()}
             else:
                 for feat, arr in list(frames.items()):
