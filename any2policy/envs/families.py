@@ -101,10 +101,12 @@ class MultiGoalMixin:
 
     def _get_state_rand_vec(self) -> np.ndarray:
         assert self._sampler is not None, "set_sampler() before reset()"
-        while True:  # the family's own reset rule, like Meta-World's re-sampling loops
+        for _ in range(10_000):  # the family's own reset rule, like Meta-World's re-sampling loops
             layout = self._sampler.draw()
             if self._layout_ok(layout):
                 break
+        else:
+            raise RuntimeError(f"{self.family.name}: no layout satisfies the separation rules; widen the target region")
         self.layout = layout
         g = 3 + 3 * self.goal_index
         vec = np.concatenate([layout[:3], layout[g:g + 3]])  # what the stock reset_model expects
