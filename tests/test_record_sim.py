@@ -154,3 +154,10 @@ def test_episode_split_is_7_1_2():
     assert splits.count("train") == 14 and splits.count("val") == 2 and splits.count("test") == 4
     assert [episode_split(i, 2) for i in range(2)] == ["train", "test"]
     assert make_env("reach", 0, TINY, render=False).instruction_text != ""
+
+
+def test_unknown_task_is_one_clear_line(tmp_path, capsys):
+    assert main(["record-sim", "--tasks", "drawer-opne", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown task 'drawer-opne'" in err[0] and "drawer-open" in err[0]
+    assert not list(tmp_path.glob("*.mcap"))
