@@ -23,7 +23,7 @@ torch.set_num_threads(1)  # as the subprocesses (--threads 1): identical kernels
 ROOT = Path(__file__).resolve().parents[1]
 TINY = "policy: {d_model: 32, n_head: 2, n_layer: 1, tokenlearner_hidden: 16, dropout: 0.0, video_frames: 2,\n" \
        "         modality_dropout: {}}\n"
-STEPS = 200
+STEPS = 300
 
 
 @pytest.fixture(scope="module")
@@ -31,11 +31,7 @@ def dataset(tmp_path_factory):
     sys.path.insert(0, str(ROOT / "tests"))
     from _synth_encoders import make_dataset
 
-    root = make_dataset(tmp_path_factory.mktemp("ds") / "tiny")
-    from any2policy.encoders import ensure_cache
-
-    ensure_cache(root, "builtin")  # built once here; every run below finds it ready
-    return root
+    return make_dataset(tmp_path_factory.mktemp("ds") / "tiny")  # the reference run builds its feature cache
 
 
 def train_args(dataset: Path, out: Path, cfg: Path, *extra: str) -> list[str]:
@@ -75,7 +71,7 @@ def test_tiny_dataset_is_overfitted(reference):
                  "pretrained_model/model.safetensors"):
         assert (reference / name).is_file(), name
     card = (reference / "README.md").read_text()
-    assert "Steps: 200" in card and "image, video, pointcloud, state" in card and "text, audio" in card
+    assert "Steps: 300" in card and "image, video, pointcloud, state" in card and "text, audio" in card
 
 
 def test_resume_after_sigkill_continues_exactly(dataset, reference, tmp_path):
