@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _synth_recordings import JOINTS, T0, write_ros1_bag
+from _synth_recordings import JOINTS, T0, Rosbag2Writer, write_ros1_bag
 
 from any2policy.common.errors import DataError, TruncatedRecording
 from any2policy.data.readers.base import open_recording
@@ -200,3 +200,21 @@ def test_mcap_without_statistics_counts_from_message_indexes(tmp_path):
     (s,) = rec.streams()
     assert (s.count, s.start_ns, s.end_ns) == (7, T0, T0 + 6000)
     assert [m.text for _, _, m in rec.messages()] == [f"m{i}" for i in range(7)]
+
+
+def test_cut_ros2_bag_on_mcap_storage_is_salvaged(tmp_path):
+    """rosbags cannot open a ROS 2 bag whose .mcap has no footer; the MCAP reader salvages it."""
+    bag = tmp_path / "bag"
+    rng = np.random.default_rng(0)
+    with Rosbag2Writer(bag, "mcap") as w:  # rosbags writes 1 MiB chunks: 120 x 30 kB images = 4 chunks
+        for i in range(120):
+            w.image("/cam", T0 + i * 33_000_000, rng.integers(0, 256, (100, 100, 3), dtype=np.uint8), frame_id=str(i))
+    (storage,) = bag.glob("*.mcap")
+    storage.write_bytes(storage.read_bytes()[: int(storage.stat().st_size * 0.6)])
+    rec = open_recording(bag)
+    assert rec.damaged
+    got = []
+    with pytest.raises(TruncatedRecording):
+        for _, _, m in rec.messages(["/cam"]):
+            got.append(int(m.frame_id))  # noqa: PERF401  (collect until the generator raises)
+    assert 0 < len(got) < 120 and got == list(range(len(got)))

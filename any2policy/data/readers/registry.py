@@ -6,10 +6,13 @@ Files are recognised by their magic bytes (extensions are only a hint), folders 
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from any2policy.common.errors import DataError
 from any2policy.data.readers.base import Recording
+
+log = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 ROSBAG1_MAGIC = b"#ROSBAG V2.0\n"
@@ -51,7 +54,18 @@ def open_recording(path: Path) -> Recording:
     if kind in ("rosbag1", "rosbag2"):
         from any2policy.data.readers.rosbag_reader import RosbagRecording
 
-        return RosbagRecording(path.parent if path.suffix == ".db3" else path)
+        try:
+            return RosbagRecording(path.parent if path.suffix == ".db3" else path)
+        except DataError as e:
+            # A ROS 2 bag on mcap storage that rosbags cannot open (a killed recorder leaves no footer):
+            # its one storage file is an MCAP, which the MCAP reader salvages.
+            mcaps = sorted(path.glob("*.mcap")) if kind == "rosbag2" and path.is_dir() else []
+            if len(mcaps) != 1:
+                raise
+            from any2policy.data.readers.mcap_reader import McapRecording
+
+            log.warning("%s; reading its storage file %s with the MCAP reader", e, mcaps[0].name)
+            return McapRecording(mcaps[0])
     if kind == "folder":
         from any2policy.data.readers.folder_reader import FolderRecording
 
