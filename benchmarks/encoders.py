@@ -46,19 +46,22 @@ def _timed(fn) -> float:
 
 
 def encode_throughput(enc, label: str, rows: list, batch: int = 32) -> None:
+    """Items/s per modality. Pretrained-size towers get smaller batches (they run at ~1-3 items/s here)."""
     rng = np.random.default_rng(0)
+    small = not label.startswith("builtin")
+    batch = 8 if small else batch
     for h, w in ((128, 128), (360, 640)):
         img = rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8)
         rows.append((label, f"image {w}x{h} -> 81 x {enc.dims['image']}", rate(lambda: enc.encode_image(img), batch)))
-    vid = rng.integers(0, 256, (4, 8, 128, 128, 3), dtype=np.uint8)
-    rows.append((label, "video 8 x 128x128 (frames/s)", rate(lambda: enc.encode_video(vid), 32)))
+    vid = rng.integers(0, 256, (1 if small else 4, 8, 128, 128, 3), dtype=np.uint8)
+    rows.append((label, "video 8 x 128x128 (frames/s)", rate(lambda: enc.encode_video(vid), vid.shape[0] * 8)))
     if label.startswith("builtin"):
         pc = rng.normal(size=(16, 1024, 6)).astype(np.float32)
         rows.append((label, f"point cloud 1024 pts -> 256 x {enc.dims['pointcloud']}", rate(lambda: enc.encode_pointcloud(pc), 16)))
     texts = ["pick up the red cube and put it in the drawer"] * batch
     rows.append((label, f"text -> 1 x {enc.dims['text']}", rate(lambda: enc.encode_text(texts), batch)))
-    clips = [rng.normal(size=32000).astype(np.float32) * 0.1 for _ in range(8)]
-    rows.append((label, f"audio 2 s @ 16 kHz -> 1 x {enc.dims['audio']}", rate(lambda: enc.encode_audio(clips), 8)))
+    clips = [rng.normal(size=32000).astype(np.float32) * 0.1 for _ in range(2 if small else 8)]
+    rows.append((label, f"audio 2 s @ 16 kHz -> 1 x {enc.dims['audio']}", rate(lambda: enc.encode_audio(clips), len(clips))))
 
 
 def real_size_hf(tmp: Path):
@@ -122,7 +125,7 @@ def main() -> int:
             dino, clip = real_size_hf(tmp)
             encode_throughput(dino, "hf dinov2-s/14 126px + wav2vec2-base", rows)
             rows.append(("hf clip vit-b/32 224px", "image 128x128 -> 81 x 768",
-                         rate(lambda: clip.encode_image(np.zeros((32, 128, 128, 3), np.uint8)), 32)))
+                         rate(lambda: clip.encode_image(np.zeros((8, 128, 128, 3), np.uint8)), 8)))
         print(f"\nencode throughput ({args.threads} torch threads, items/s)")
         for label, what, r in rows:
             print(f"  {label:<40} {what:<40} {r:9.1f}")

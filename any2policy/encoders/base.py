@@ -93,8 +93,11 @@ class AudioEncoder(nn.Module):
 
 def as_float_waves(audio) -> list[torch.Tensor]:
     """int16 / float clips -> a list of float32 1-D tensors in [-1, 1] (clips may differ in length)."""
-    clips = list(audio) if isinstance(audio, (list, tuple)) else list(torch.as_tensor(np.asarray(audio)).reshape(
-        -1, np.asarray(audio).shape[-1]))
+    if isinstance(audio, (list, tuple)):
+        clips = list(audio)
+    else:
+        a = np.asarray(audio)
+        clips = list(a.reshape(-1, a.shape[-1]))  # [B, S] (or one [S] clip)
     out = []
     for c in clips:
         a = np.asarray(c)
@@ -141,7 +144,7 @@ class Encoders:
         if v.ndim != 5:
             raise ValueError(f"videos must be uint8 [B, t, H, W, 3], got {tuple(v.shape)}")
         b, t = v.shape[:2]
-        return self.encode_image(v.reshape(b * t, *v.shape[2:]), batch_size).reshape(b, t, *self._img_tail())
+        return self.encode_image(v.reshape(b * t, *v.shape[2:]), batch_size).reshape(b, t, self.image.num_tokens, self.image.dim)
 
     def encode_pointcloud(self, points, mask=None) -> tuple[torch.Tensor, torch.Tensor]:
         """float32 `[B, N, 3|6]` (+ bool `[B, N]`, default all real) -> (`[B, 256, D_pc]`, `[B, 256]`)."""
@@ -160,6 +163,3 @@ class Encoders:
     def encode_audio(self, audio) -> torch.Tensor:
         """`[B, S]` or a list of 1-D clips at 16 kHz -> `[B, 1, D_aud]`."""
         return self.audio(audio)
-
-    def _img_tail(self) -> tuple[int, int]:
-        return (self.image.num_tokens, self.image.dim)

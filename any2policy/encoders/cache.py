@@ -93,7 +93,8 @@ class CacheIndex:
         if self.manifest.get("version") != CACHE_VERSION:
             raise StaleCache(f"{self.path}: cache layout v{self.manifest.get('version')}, this code reads "
                              f"v{CACHE_VERSION}; rebuild it")
-        self._maps: dict[Path, np.ndarray] = {}
+        self._maps: dict[Path, np.ndarray] = {}  # opened shards
+        self._items: dict[int, dict] = {}  # task -> items.json
 
     # -- what this cache is ------------------------------------------------------------------------------
     @property
@@ -159,13 +160,9 @@ class CacheIndex:
         return self._map(shard_path(self.path, POINTCLOUD, ep, mask=True), (t, self.manifest["tokens"][POINTCLOUD]))
 
     def items(self, task: int, modality: str) -> list[dict]:
-        return self._items(task)[modality]
-
-    def _items(self, task: int) -> dict:
-        key = ("items", task)
-        if key not in self._maps:
-            self._maps[key] = json.loads((self.path / "ins" / f"task_{task:03d}" / "items.json").read_text())
-        return self._maps[key]
+        if task not in self._items:
+            self._items[task] = json.loads((self.path / "ins" / f"task_{task:03d}" / "items.json").read_text())
+        return self._items[task][modality]
 
     def ins(self, task: int, modality: str) -> np.ndarray | None:
         """Stacked tokens of one task's assets of one modality; None if the task has none."""
@@ -179,7 +176,7 @@ class CacheIndex:
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._maps = {}
+        self._maps, self._items = {}, {}
 
     def __repr__(self) -> str:
         return f"CacheIndex({self.path}, {self.size_bytes / 1e6:.1f} MB)"

@@ -34,6 +34,7 @@ class DatasetMeta:
 
     def __post_init__(self):
         self.fps = float(self.info["fps"])
+        self._by_index = {int(r["episode_index"]): r for r in self.episodes}
 
     @property
     def features(self) -> dict:
@@ -49,13 +50,9 @@ class DatasetMeta:
         return keys
 
     def episode(self, ep: int) -> dict:
+        if ep not in self._by_index:
+            raise DataError(f"no episode {ep} (the dataset has {len(self.episodes)})", file=str(self.root))
         return self._by_index[ep]
-
-    @property
-    def _by_index(self) -> dict[int, dict]:
-        if not hasattr(self, "_idx"):
-            self._idx = {int(r["episode_index"]): r for r in self.episodes}
-        return self._idx
 
     def data_file(self, ep: int) -> Path:
         r = self.episode(ep)

@@ -13,6 +13,7 @@ Every load is `from_pretrained(dir, local_files_only=True)`; a missing directory
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -50,13 +51,7 @@ def dir_digest(path: Path) -> str:
     for f in sorted(path.iterdir()):
         if f.is_file() and f.suffix in _WEIGHT_SUFFIXES:
             h.append(f"{f.name}:{file_digest(f)}")
-    return file_digest_text("|".join(h))
-
-
-def file_digest_text(s: str) -> str:
-    import hashlib
-
-    return hashlib.sha256(s.encode()).hexdigest()[:16]
+    return hashlib.sha256("|".join(h).encode()).hexdigest()[:16]
 
 
 def _model_type(path: Path) -> str:
@@ -87,10 +82,6 @@ def _load(cls, path: Path):
 def _pooled(x) -> torch.Tensor:
     """transformers 5 returns model outputs from get_*_features; older versions a tensor."""
     return x.pooler_output if hasattr(x, "pooler_output") else x
-
-
-def mt_is_full(model) -> bool:
-    return hasattr(model, "get_audio_features")
 
 
 def _frozen(model):
@@ -219,7 +210,7 @@ class HFAudioEncoder(AudioEncoder):
                 sr = self.features.sampling_rate
                 w48 = resample_poly(w.numpy(), sr, self.sample_rate).astype(np.float32)
                 feats = self.features(w48, sampling_rate=sr, return_tensors="pt")
-                e = self.model.get_audio_features(input_features=feats["input_features"]) if mt_is_full(self.model) \
+                e = self.model.get_audio_features(input_features=feats["input_features"]) if hasattr(self.model, "get_audio_features") \
                     else self.model(input_features=feats["input_features"]).audio_embeds
                 e = F.normalize(_pooled(e).float(), dim=-1)
             else:
