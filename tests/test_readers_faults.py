@@ -216,5 +216,5 @@ def test_cut_ros2_bag_on_mcap_storage_is_salvaged(tmp_path):
     got = []
     with pytest.raises(TruncatedRecording):
         for _, _, m in rec.messages(["/cam"]):
-            got.append(int(m.frame_id))  # noqa: PERF401  (collect until the generator raises)
+            got.append(int(m.frame_id))
     assert 0 < len(got) < 120 and got == list(range(len(got)))
