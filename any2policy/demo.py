@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Callable
 
 from any2policy.common.errors import Any2PolicyError, ConfigError
-from any2policy.common.io import atomic_write_json
+from any2policy.common.io import atomic_write_json, atomic_write_text
 from any2policy.common.log import get_logger
 
 log = get_logger(__name__)
@@ -36,9 +36,12 @@ class DemoConfig:
 
     out: str = "runs/demo"  # everything goes under here
     size: str = "small"  # simulated suite size (record-sim --size)
+    record_episodes: int = 0  # episodes per task (0 = the size's default; small: 20)
     workers: int = 2  # processes for record / convert / cache / eval
     train_steps: int = 3000  # Any2Policy optimiser steps
     batch_size: int = 64  # training batch
+    d_model: int = 128  # policy width: a CPU-sized model (the paper-sized default is 256 x 4 blocks)
+    n_layer: int = 2  # policy transformer blocks
     control_steps: int = 3000  # steps for each control MLP
     episodes: int = 5  # test episodes per task x pairing for Any2Policy
     control_episodes: int = 5  # test episodes per task for each control (on text:image)
@@ -71,6 +74,18 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
     recipe = REPO / "datasets" / "metaworld-any" / "recipe.yaml"
     w = str(cfg.workers)
 
+    def train() -> None:
+        # Every observation modality (video included) and every instruction modality: the paper's
+        # "any" model. The width/depth are CPU-sized; everything else is the policy's default.
+        yaml_path = out / "train_config.yaml"
+        atomic_write_text(yaml_path, "policy:\n"
+                          "  observations: [image, video, pointcloud, state]\n"
+                          "  instructions: [text, audio, image_goal, video_demo]\n"
+                          f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n")
+        _cli("train", "--dataset", str(ds), "--out", str(run), "--config", str(yaml_path), "--steps",
+             str(cfg.train_steps), "--batch-size", str(cfg.batch_size), "--preset", "sim", "--seed", str(cfg.seed),
+             *(["--resume"] if (run / "config.yaml").exists() else []))
+
     def train_controls() -> None:
         from any2policy.eval.controls import ControlConfig, train_control
 
@@ -90,15 +105,15 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
     return [
         Stage("record", f"record the {cfg.size} simulated suite (ROS 2 MCAP, scripted teleop)",
               lambda: _cli("record-sim", "--suite", "metaworld-any", "--size", cfg.size, "--out", str(rec),
-                           "--workers", w, "--seed", str(cfg.seed)), [rec]),
+                           "--workers", w, "--seed", str(cfg.seed), "--resume",
+                           *(["--episodes", str(cfg.record_episodes)] if cfg.record_episodes else [])),
+              [rec / "suite.json"]),
         Stage("convert", "convert the recordings into a LeRobot v3 dataset + instruction assets",
               lambda: _cli("convert", str(rec), "--out", str(ds), "--recipe", str(recipe), "--workers", w,
                            "--resume"), [ds / "meta" / "info.json"]),
         Stage("cache", "encode every frame and instruction asset with the frozen builtin encoders",
               lambda: _cli("cache", str(ds), "--encoders", "builtin", "--workers", w), [ds / "cache"]),
-        Stage("train", "train Any2Policy on all modalities (behaviour cloning)",
-              lambda: _cli("train", "--dataset", str(ds), "--out", str(run), "--steps", str(cfg.train_steps),
-                           "--batch-size", str(cfg.batch_size), "--preset", "sim", "--resume"), [run]),
+        Stage("train", "train Any2Policy on all modalities (behaviour cloning)", train, [run / "pretrained_model"]),
         Stage("controls", "train the blind (state) and instruction-blind (image + state) controls",
               train_controls, [ctl / "blind" / "control.json", ctl / "instruction-blind" / "control.json"]),
         Stage("eval", "evaluate every instruction x observation pairing in MuJoCo (+ controls)", evaluate,
@@ -160,6 +175,8 @@ def add_arguments(p) -> None:
     d = DemoConfig()
     p.add_argument("--out", default=d.out, help="output folder (default: %(default)s)")
     p.add_argument("--size", default=d.size, help="simulated suite size: tiny | small | paper (default: %(default)s)")
+    p.add_argument("--record-episodes", type=int, default=d.record_episodes,
+                   help="episodes per task (default: the size's)")
     p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default: %(default)s)")
     p.add_argument("--train-steps", type=int, default=d.train_steps, help="Any2Policy steps (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="training batch (default: %(default)s)")
@@ -172,7 +189,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    cfg = DemoConfig(out=args.out, size=args.size, workers=args.workers, train_steps=args.train_steps,
+    cfg = DemoConfig(out=args.out, size=args.size, record_episodes=args.record_episodes, workers=args.workers, train_steps=args.train_steps,
                      batch_size=args.batch_size, control_steps=args.control_steps, episodes=args.episodes,
                      control_episodes=args.control_episodes, pairs=args.pairs, seed=args.seed)
     if cfg.workers < 1 or cfg.train_steps < 1 or cfg.episodes < 1:

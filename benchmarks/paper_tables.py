@@ -58,22 +58,47 @@ def _train(ds: Path, out: Path, steps: int, *extra: str) -> None:
          "--preset", "sim", "--resume", *extra)
 
 
+# Features LeRobot's image policies cannot take: a bool mask is normalised like robot state (it crashes
+# the normaliser), a point cloud would be too, and a 1-channel depth video breaks ACT's ResNet stem.
+NOT_FOR_LEROBOT = ["observation.pointcloud", "observation.pointcloud_mask", "observation.images.scene_depth"]
+
+
+def lerobot_view(ds: Path) -> Path:
+    """The converted dataset minus the features above, written by lerobot's own `lerobot-edit-dataset`."""
+    view = ds.parent / f"{ds.name}-lerobot"
+    if (view / "meta" / "info.json").exists():
+        return view
+    cmd = [str(Path(sys.executable).parent / "lerobot-edit-dataset"), f"--repo_id=local/{ds.name}", f"--root={ds}",
+           f"--new_repo_id=local/{view.name}", f"--new_root={view}", "--operation.type=remove_feature",
+           f"--operation.feature_names={NOT_FOR_LEROBOT}"]
+    print("$", " ".join(cmd), flush=True)
+    if subprocess.run(cmd, env={**os.environ, "HF_HUB_OFFLINE": "1"}).returncode != 0:
+        raise RuntimeError("lerobot-edit-dataset failed")
+    return view
+
+
+def _train_episodes(ds: Path) -> list[int]:
+    from any2policy.encoders.dataset import episode_splits
+
+    return sorted(e for e, split in episode_splits(ds).items() if split == "train")
+
+
 def _lerobot_train(ds: Path, out: Path, policy: str, steps: int) -> None:
-    """LeRobot's own trainer on the same converted dataset (offline: no pretrained backbone)."""
-    repo_id = json.loads((ds / "meta" / "info.json").read_text()).get("repo_id", f"local/{ds.name}")
-    cmd = [str(Path(sys.executable).parent / "lerobot-train"), f"--dataset.repo_id={repo_id}",
-           f"--dataset.root={ds}", f"--policy.type={policy}", "--policy.device=cpu", "--policy.push_to_hub=false",
-           "--wandb.enable=false", f"--steps={steps}", f"--batch_size={BATCH if policy == 'act' else 32}",
-           f"--save_freq={steps}", f"--output_dir={out}", "--num_workers=0"]
+    """LeRobot's own trainer on the same converted dataset and train episodes (offline: no pretrained backbone)."""
+    view = lerobot_view(ds)
+    cmd = [str(Path(sys.executable).parent / "lerobot-train"), f"--dataset.repo_id=local/{view.name}",
+           f"--dataset.root={view}", f"--dataset.episodes={_train_episodes(ds)}", f"--policy.type={policy}",
+           "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", f"--steps={steps}",
+           f"--batch_size={BATCH if policy == 'act' else 32}", f"--save_freq={steps}", f"--output_dir={out}",
+           "--num_workers=0"]
     if policy == "act":
         cmd.append("--policy.pretrained_backbone_weights=null")
-    if out.exists() and not (out / "checkpoints").exists():
+    if out.exists():
         import shutil
 
-        shutil.rmtree(out)  # lerobot-train refuses an existing output dir without resume
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+        shutil.rmtree(out)  # lerobot-train refuses an existing output dir; a finished run is never re-entered
     print("$", " ".join(cmd), flush=True)
-    if subprocess.run(cmd, env=env).returncode != 0:
+    if subprocess.run(cmd, env={**os.environ, "HF_HUB_OFFLINE": "1"}).returncode != 0:
         raise RuntimeError(f"lerobot-train --policy.type={policy} failed")
 
 
@@ -100,13 +125,9 @@ def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[S
                   lambda f=folder, p=p: _train(ds, f, size.steps, "--instructions", ",".join(p.instructions),
                                                "--observations", ",".join(p.observations)), pname)
     for reading in ("none", *ALIGNMENTS):
-        cfg_path = out / "configs" / f"alignment-{reading}.yaml"
         folder = models / f"alignment-{reading}"
-
-        def fn(cfg_path=cfg_path, folder=folder, reading=reading) -> None:
-            atomic_write_text(cfg_path, f"policy:\n  alignment: {reading}\n")
-            _train(ds, folder, size.steps, "--config", str(cfg_path))
-        add_train("no-alignment" if reading == "none" else f"alignment-{reading}", folder, fn,
+        add_train("no-alignment" if reading == "none" else f"alignment-{reading}", folder,
+                  lambda folder=folder, reading=reading: _train(ds, folder, size.steps, "--alignment", reading),
                   "table1" if reading == "none" else "text:image,audio:image,image_goal:image,video_demo:image")
     add_train("lerobot-act", models / "lerobot-act",
               lambda: _lerobot_train(ds, models / "lerobot-act", "act", size.act_steps), "text:image")

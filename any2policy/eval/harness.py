@@ -90,10 +90,11 @@ def _env_for(ctx: dict, task: str, seed: int):
     return env
 
 
-def _run_job(job: Job) -> EpisodeRecord:
+def _run_job(job: Job, ctx: dict | None = None) -> EpisodeRecord:
+    """One episode in this worker's context (or in `ctx`, e.g. a context a test assembled)."""
     from any2policy.eval.rollout import run_episode, write_video
 
-    ctx = _WORKER
+    ctx = _WORKER if ctx is None else ctx
     cfg: EvalConfig = ctx["cfg"]
     pairing = Pairing.parse(job.pairing)
     env = _env_for(ctx, job.task, job.seed)

@@ -117,9 +117,10 @@ class InstructionProvider:
 
     KEYS = {"text": "texts", "audio": "audio", "image_goal": "goal_images", "video_demo": "demo_videos"}
 
-    def __init__(self, dataset: Path | None):
-        self.dataset = dataset
+    def __init__(self, dataset: Path | None, assets: dict[str, dict[str, list]] | None = None):
+        self.dataset = dataset  # dataset root with meta/any2policy/instructions.json, or None
         self._assets = None
+        self._given = assets or {}  # task -> {texts, audio, goal_images, demo_videos}: assets made by the caller
         self._index: dict[str, int] = {}
         self._cache: dict[int, dict] = {}
         if dataset is not None:
@@ -129,6 +130,8 @@ class InstructionProvider:
             self._index = dataset_tasks(dataset)
 
     def _for_task(self, task: str) -> dict[str, list]:
+        if task in self._given:
+            return self._given[task]
         if self._assets is not None:
             if task not in self._index:
                 raise ConfigError(f"task {task!r} is not in dataset {self.dataset} "
