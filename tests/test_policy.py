@@ -60,12 +60,12 @@ def test_shapes_for_every_modality_combination(models):
 def test_masking_a_modality_equals_removing_it(models, alignment):
     model, batch = models[alignment], synth_batch(3)
     for m in MODALITY_KEYS:
-        masked = dict(batch, **{f"present.{m}": torch.zeros(3, dtype=torch.bool)})
+        masked = dict(batch, **{f"{MODALITY_KEYS[m][0]}_present": torch.zeros(3, dtype=torch.bool)})
         a, b = model(masked), model(without(batch, m))
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5, msg=f"{alignment}: {m}")
         assert not torch.allclose(model(batch), b, atol=1e-4), f"{alignment}: {m} had no effect at all"
     # per sample: masking sample 1 only changes sample 1
-    part = dict(batch, **{"present.image": torch.tensor([True, False, True])})
+    part = dict(batch, **{"obs.image_present": torch.tensor([True, False, True])})
     full, gone = model(batch), model(without(batch, "image"))
     out = model(part)
     torch.testing.assert_close(out[[0, 2]], full[[0, 2]], atol=1e-5, rtol=1e-5)
@@ -84,7 +84,7 @@ def test_padded_points_and_frames_do_not_matter(models):
 
 def test_nothing_present_is_finite_not_nan(models):
     batch = synth_batch(2)
-    none = dict(batch, **{f"present.{m}": torch.zeros(2, dtype=torch.bool) for m in MODALITY_KEYS})
+    none = dict(batch, **{f"{MODALITY_KEYS[m][0]}_present": torch.zeros(2, dtype=torch.bool) for m in MODALITY_KEYS})
     none["obs.pointcloud_mask"] = torch.zeros(2, 256, dtype=torch.bool)  # an empty cloud too
     for model in models.values():
         assert torch.isfinite(model(none)).all()
@@ -149,3 +149,30 @@ def test_bad_configs_are_clear_errors():
         tiny_config(instructions=("smell",))
     with pytest.raises(ConfigError, match="divisible"):
         tiny_config(d_model=30, n_head=4)
+
+
+@pytest.mark.parametrize("kw", [dict(video_tokens_per="clip"), dict(use_tokenlearner=False),
+                                dict(history_action=False), dict(alignment="none", chunk_size=3)])
+def test_variants_run_and_keep_masking_invariance(kw):
+    torch.manual_seed(0)
+    cfg = tiny_config(**kw)
+    model = randomised(Any2Policy(cfg))
+    batch = synth_batch(2, cfg)
+    out = model(batch)
+    assert out.shape == (2, cfg.chunk_size, 2) and torch.isfinite(out).all()
+    masked = dict(batch, **{"obs.video_present": torch.zeros(2, dtype=torch.bool)})
+    torch.testing.assert_close(model(masked), model(without(batch, "video")), atol=1e-5, rtol=1e-5)
+
+
+def test_save_and_load_pretrained_round_trip(tmp_path):
+    torch.manual_seed(0)
+    model = randomised(Any2Policy(tiny_config(alignment="c")))
+    model.set_stats(torch.tensor([1.0, -1.0]), torch.tensor([2.0, 0.0]))  # a constant dimension keeps std 1
+    assert model.action_std.tolist() == [2.0, 1.0]
+    model.save_pretrained(tmp_path / "pm", {"note": "x"})
+    loaded, meta = Any2Policy.from_pretrained(tmp_path / "pm")
+    batch = synth_batch(2)
+    torch.testing.assert_close(loaded.predict_action(batch), model.predict_action(batch))
+    assert meta["note"] == "x" and meta["policy"]["alignment"] == "c"
+    with pytest.raises(ConfigError, match="no config.json"):
+        Any2Policy.from_pretrained(tmp_path / "missing")
