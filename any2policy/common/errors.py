@@ -18,6 +18,17 @@ class ConfigError(Any2PolicyError):
     """A config/recipe key is missing or has a bad value. Name the key and the file."""
 
 
+def format_time_ns(t_ns: int) -> str:
+    """Seconds with all nine decimals, by integer division (a float loses ns at epoch times).
+
+    >>> format_time_ns(1_700_000_000_000_000_005)
+    '1700000000.000000005 s'
+    """
+    sign = "-" if t_ns < 0 else ""
+    s, ns = divmod(abs(int(t_ns)), 1_000_000_000)
+    return f"{sign}{s}.{ns:09d} s"
+
+
 class DataError(Any2PolicyError):
     """Bad recording content: names file, topic (stream) and timestamp where known.
 
@@ -35,9 +46,9 @@ class DataError(Any2PolicyError):
         if self.file:
             where.append(str(self.file))
         if self.topic:
-            where.append(self.topic + (f" @ {self.t_ns / 1e9:.9f} s" if self.t_ns is not None else ""))
+            where.append(self.topic + (f" @ {format_time_ns(self.t_ns)}" if self.t_ns is not None else ""))
         elif self.t_ns is not None:
-            where.append(f"@ {self.t_ns / 1e9:.9f} s")
+            where.append(f"@ {format_time_ns(self.t_ns)}")
         return ": ".join(where + [self.message])
 
     def at(self, *, file: str | None = None, topic: str | None = None, t_ns: int | None = None) -> "DataError":
