@@ -125,12 +125,8 @@ def _fmt_s(s: float) -> str:
     return f"{int(s // 60)}m{int(s % 60):02d}s"
 
 
-def run_demo(cfg: DemoConfig) -> int:
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    marks = out / "stages"
-    atomic_write_json(out / "demo_config.json", asdict(cfg))
-    stages = build_stages(cfg)
+def run_stages(stages: list[Stage], marks: Path) -> float:
+    """Run each stage unless its marker and outputs exist; a failing stage leaves no marker. Returns seconds."""
     t_all = time.perf_counter()
     for i, st in enumerate(stages, 1):
         mark = marks / f"{st.name}.json"
@@ -142,10 +138,21 @@ def run_demo(cfg: DemoConfig) -> int:
         print(f"{head} ...", flush=True)
         t0 = time.perf_counter()
         st.run()
+        missing = [str(p) for p in st.outputs if not p.exists()]
+        if missing:
+            raise Any2PolicyError(f"stage {st.name} finished without writing {', '.join(missing)}")
         dt = time.perf_counter() - t0
         atomic_write_json(mark, {"stage": st.name, "seconds": round(dt, 1), "finished": time.time()})
         print(f"{head}: done in {_fmt_s(dt)} (total {_fmt_s(time.perf_counter() - t_all)})", flush=True)
-    return _final_report(cfg, time.perf_counter() - t_all)
+    return time.perf_counter() - t_all
+
+
+def run_demo(cfg: DemoConfig) -> int:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "demo_config.json", asdict(cfg))
+    seconds = run_stages(build_stages(cfg), out / "stages")
+    return _final_report(cfg, seconds)
 
 
 def _final_report(cfg: DemoConfig, seconds: float) -> int:
