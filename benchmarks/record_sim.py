@@ -66,6 +66,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=60, help="control steps per sensing row")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--paper-episodes", type=int, default=3, help="episodes per task timed for the paper estimate")
+    ap.add_argument("--suites", default="small,paper", help="which suite wall times to measure")
     ap.add_argument("--skip-suites", action="store_true")
     ap.add_argument("--skip-sensing", action="store_true")
     args = ap.parse_args()
@@ -80,8 +81,12 @@ def main() -> None:
         from any2policy.envs.record import SIZES
 
         print(f"\n== suite wall time, --workers {args.workers}, default cameras (2 x 128x128 + depth), noisy operator ==")
+        suites = args.suites.split(",")
         with tempfile.TemporaryDirectory() as d:
-            time_suite("small", args.workers, None, Path(d))
+            if "small" in suites:
+                time_suite("small", args.workers, None, Path(d))
+            if "paper" not in suites:
+                return
             dt, n = time_suite("paper", args.workers, args.paper_episodes, Path(d))
             tasks, per_task = SIZES["paper"]
             total = len(tasks) * per_task

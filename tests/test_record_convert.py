@@ -28,7 +28,7 @@ def converted(tmp_path_factory):
 def test_recorded_episode_becomes_a_multimodal_lerobot_dataset(converted):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    rec, root = converted
+    _, root = converted
     ds = LeRobotDataset("local/metaworld-any", root=root)
     feats = ds.meta.features
     assert feats["observation.images.scene"]["dtype"] == "video"

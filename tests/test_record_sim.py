@@ -10,11 +10,24 @@ import numpy as np
 import pytest
 
 from any2policy.cli import main
-from any2policy.data.messages import (AudioMsg, CameraInfoMsg, DepthMsg, ImageMsg, JointStateMsg, TextMsg,
-                                      VectorMsg)
+from any2policy.data.messages import (
+    AudioMsg,
+    CameraInfoMsg,
+    DepthMsg,
+    ImageMsg,
+    JointStateMsg,
+    TextMsg,
+    VectorMsg,
+)
 from any2policy.data.readers.base import open_recording
-from any2policy.envs.record import (DEFAULT_TASKS, EpisodeRecorder, RecordConfig, episode_split, plan,
-                                    record_suite)
+from any2policy.envs.record import (
+    DEFAULT_TASKS,
+    EpisodeRecorder,
+    RecordConfig,
+    episode_split,
+    plan,
+    record_suite,
+)
 from any2policy.envs.suite import SimConfig, make_env
 from any2policy.envs.tasks import MT10
 from any2policy.envs.teleop import TeleopConfig
@@ -65,7 +78,7 @@ def test_episode_has_every_topic_at_its_rate(recorded):
              "/instruction": TextMsg, "/instruction_audio/audio": AudioMsg}
     for topic, cls in types.items():
         assert topic in by_topic and all(isinstance(m, cls) for _, m in by_topic[topic]), topic
-    rate = lambda topic: (len(by_topic[topic]) - 1) / ((by_topic[topic][-1][0] - by_topic[topic][0][0]) / 1e9)  # noqa: E731
+    rate = lambda topic: (len(by_topic[topic]) - 1) / ((by_topic[topic][-1][0] - by_topic[topic][0][0]) / 1e9)
     assert rate("/camera/scene/image_raw") == pytest.approx(20, rel=1e-6)
     assert rate("/joint_states") == pytest.approx(100, rel=1e-6)
     assert len(by_topic["/cmd"]) == len(by_topic["/camera/scene/image_raw"])

@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 import yaml
 
+from any2policy.common.mujoco_setup import setup_mujoco
 from any2policy.envs.positions import PositionSampler, cell_split
 from any2policy.envs.render import camera_extrinsics
 from any2policy.envs.suite import CAMERAS, SimConfig, make_env, sample_positions
 from any2policy.envs.tasks import FAMILIES, SUITE_DIR, TASKS, family_tasks
 
-import mujoco  # noqa: E402  (imported after setup_mujoco by any2policy.envs)
+setup_mujoco()  # before importing mujoco (any2policy.envs did it already; explicit for readers)
+import mujoco
 
 pytestmark = pytest.mark.xdist_group("sim")
 SMALL = SimConfig(width=96, height=96)

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from any2policy.common.errors import ConfigError
 from any2policy.common.log import get_logger
+
+if TYPE_CHECKING:
+    from any2policy.envs.record import RecordConfig
 
 log = get_logger(__name__)
 
@@ -30,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="keep episodes an earlier run of the same command finished")
 
 
-def config_from_args(args) -> "RecordConfig":
+def config_from_args(args) -> RecordConfig:
     from any2policy.envs.record import RecordConfig
     from any2policy.envs.suite import SimConfig
     from any2policy.envs.teleop import TeleopConfig

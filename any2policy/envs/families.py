@@ -13,8 +13,8 @@ Nothing of Meta-World is forked. :func:`suite_env_class` subclasses the stock en
 
 from __future__ import annotations
 
-from functools import lru_cache
-from typing import Callable
+from collections.abc import Callable
+from functools import cache
 
 import numpy as np
 from gymnasium.spaces import Box
@@ -23,9 +23,9 @@ from any2policy.common.mujoco_setup import setup_mujoco
 from any2policy.envs.positions import PositionSampler
 from any2policy.envs.tasks import VISIBLE_GOAL_TASKS, FamilySpec, TaskSpec
 
-setup_mujoco()
-import mujoco  # noqa: E402
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
+setup_mujoco()  # must run before mujoco / metaworld are imported (MUJOCO_GL, torch._dynamo order)
+import mujoco
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
 SubstepHook = Callable[[], None]
 
@@ -131,7 +131,7 @@ class MultiGoalMixin:
         return np.stack([self.data.geom(f"target_{t.colour}").xpos.copy() for t in self.family.targets])
 
 
-@lru_cache(maxsize=None)
+@cache
 def suite_env_class(task: TaskSpec) -> type:
     """The environment class of a suite task (a subclass of the stock Meta-World class)."""
     base = ALL_V3_ENVIRONMENTS[task.metaworld]

@@ -25,8 +25,8 @@ import numpy as np
 
 from any2policy.common.mujoco_setup import fast_cpu_visuals, setup_mujoco
 
-setup_mujoco()
-import mujoco  # noqa: E402  (after setup_mujoco, see any2policy.common.mujoco_setup)
+setup_mujoco()  # must run before mujoco / metaworld are imported (MUJOCO_GL, torch._dynamo order)
+import mujoco
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -144,7 +144,7 @@ class RGBDRenderer:
     def __del__(self):  # GL resources are process-wide; free them even if close() was forgotten
         try:
             self.close()
-        except Exception:  # noqa: BLE001  (interpreter shutdown: the GL library may already be gone)
+        except Exception:  # noqa: BLE001, S110  (interpreter shutdown: the GL library may already be gone)
             pass
 
 

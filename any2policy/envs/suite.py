@@ -25,13 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
+from any2policy.common.errors import ConfigError
+from any2policy.common.mujoco_setup import setup_mujoco
 from any2policy.envs.families import build_metaworld_env
 from any2policy.envs.positions import PositionSampler, stable_hash
 from any2policy.envs.render import RenderConfig, RGBDRenderer, intrinsics, make_cameras_upright
 from any2policy.envs.tasks import TASKS_YAML, TaskSpec, get_task, load_task_texts
 
-import mujoco  # noqa: E402  (setup_mujoco ran in any2policy.envs.render)
-from metaworld.policies import ENV_POLICY_MAP  # noqa: E402
+setup_mujoco()  # must run before mujoco / metaworld are imported (MUJOCO_GL, torch._dynamo order)
+import mujoco
+from metaworld.policies import ENV_POLICY_MAP
 
 # Logical camera name -> Meta-World camera. "scene": a fixed view of the whole workspace (corner3,
 # rolled upright); "gripper": the wrist view that moves with the hand (behindGripper).
@@ -62,8 +65,6 @@ class SimConfig:
         return 1.0 / (self.action_repeat * SIM_STEP_S)
 
     def __post_init__(self):
-        from any2policy.common.errors import ConfigError
-
         unknown = [c for c in (*self.cameras, *self.depth_cameras) if c not in CAMERAS]
         if unknown:
             raise ConfigError(f"unknown camera(s) {unknown}; choose from {list(CAMERAS)}")
@@ -98,8 +99,6 @@ def instruction_for(task: str, split: str, seed: int, tasks_yaml: str | Path = T
     """The paraphrase an episode's operator reads: a training text, or a held-out one for test episodes."""
     texts, _ = _texts(str(tasks_yaml))
     if task not in texts:
-        from any2policy.common.errors import ConfigError
-
         raise ConfigError(f"{tasks_yaml}: no entry for task {task!r}")
     pool = texts[task].for_split(split)
     return pool[stable_hash(task, seed) % len(pool)]
@@ -120,7 +119,8 @@ class SuiteEnv:
         self.mw.max_path_length = max(self.mw.max_path_length, cfg.max_steps * cfg.action_repeat)
         self.model, self.data = self.mw.model, self.mw.data
         mujoco.mj_forward(self.model, self.data)
-        self.upright_fixed = make_cameras_upright(self.model, self.data, [CAMERAS[c] for c in cfg.cameras])
+        # every suite camera, rendered or not, so extrinsics never depend on which cameras a config records
+        self.upright_fixed = make_cameras_upright(self.model, self.data, list(CAMERAS.values()))
         self.renderer = (RGBDRenderer(self.model, RenderConfig(cfg.width, cfg.height))
                          if render and cfg.cameras else None)
         self.K = {c: intrinsics(self.model, CAMERAS[c], cfg.width, cfg.height) for c in cfg.cameras}
@@ -133,7 +133,7 @@ class SuiteEnv:
 
     # -- sensing ---------------------------------------------------------------------------------
     def _t_ns(self) -> int:
-        return int(round((self.data.time - self._t0) * 1e9))
+        return round((self.data.time - self._t0) * 1e9)
 
     def robot_state(self) -> np.ndarray:
         """[16] float32: joint positions then hand pose (x, y, z, qx, qy, qz, qw)."""

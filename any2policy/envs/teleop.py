@@ -15,8 +15,8 @@ turns everything off (the `--clean` flag). Randomness comes only from the episod
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -33,7 +33,7 @@ class TeleopConfig:
     correction_speed: float = 0.3  # drift command magnitude (action units: <= 3.6 cm off course per drift)
 
     @classmethod
-    def clean(cls) -> "TeleopConfig":
+    def clean(cls) -> TeleopConfig:
         return cls(noise_std=0.0, pause_prob=0.0, correction_prob=0.0)
 
     @property
