@@ -259,15 +259,6 @@ def test_online_encoder_matches_cached_samples(synth, built, enc):
     assert torch.allclose(ins["ins.video_demo"][0], cached["ins.video_demo"], atol=1e-5)
 
 
-def test_dataset_without_sidecar_uses_lerobot_task_text(tmp_path, enc):
-    ds = make_dataset(tmp_path / "plain", with_pointcloud=False, with_sidecar=False)
-    c = ensure_cache(ds, "builtin")
-    assert not c.has_pointcloud and c.items(1, "audio") == []
-    s = CachedBCDataset(ds, c, SampleConfig(split=None))[len(CachedBCDataset(ds, c, SampleConfig(split=None))) - 1]
-    assert "obs.pointcloud" not in s and "ins.audio" not in s
-    assert torch.allclose(s["ins.text"], enc.encode_text([EPISODES[2][0]])[0], atol=1e-6)
-
-
 def test_real_so101_frames_line_up_with_lerobot(real_data):
     """The cache's frame reader on the real AV1 dataset (episode 2: a keyframe seek into a shared mp4)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -283,12 +274,20 @@ def test_real_so101_frames_line_up_with_lerobot(real_data):
         assert np.abs(ref.astype(int) - ours[t].astype(int)).max() <= 1
 
 
-def test_sidecar_written_by_the_converter_is_cached(tmp_path, enc):
-    """The instruction assets exactly as `any2policy.data.instructions` writes them (espeak speech, goal
-    PNGs and demo mp4s from the finished dataset) go through the cache and the held-out split."""
+def test_plain_dataset_then_the_converters_sidecar(tmp_path, enc):
+    """A plain LeRobot dataset (no sidecar, no point cloud) caches lerobot's task texts; then the
+    instruction assets exactly as `any2policy.data.instructions` writes them (espeak speech, goal PNGs
+    and demo mp4s from the finished dataset) go through the cache and the held-out split."""
     from any2policy.data.instructions import InstructionAssets, build_instruction_assets, parse_tasks
 
     ds = make_dataset(tmp_path / "ds", with_pointcloud=False, with_sidecar=False)
+    plain = ensure_cache(ds, "builtin")
+    assert not plain.has_pointcloud and plain.items(1, "audio") == []
+    everything = CachedBCDataset(ds, plain, SampleConfig(split=None))
+    s = everything[len(everything) - 1]
+    assert "obs.pointcloud" not in s and "ins.audio" not in s
+    assert torch.allclose(s["ins.text"], enc.encode_text([EPISODES[2][0]])[0], atol=1e-6)
+
     spec = parse_tasks({"voices": ["en-us"], "tasks": {"drawer": {
         "texts": ["open the drawer", "pull the drawer open"], "goal_images": {"episodes": [0, 1]},
         "demo_videos": {"episodes": [0, 1], "max_frames": 4},
@@ -298,6 +297,7 @@ def test_sidecar_written_by_the_converter_is_cached(tmp_path, enc):
             for e, (task, _, split) in enumerate(EPISODES)]
     build_instruction_assets(ds, spec, rows)
     c = ensure_cache(ds, "builtin")
+    assert c.path != plain.path  # new assets: a new fingerprint
     assert [i["split"] for i in c.items(0, "text")] == ["train", "test"]
     assert [i["split"] for i in c.items(0, "video_demo")] == ["train", "test"]
     assert c.items(1, "image_goal") == [] and len(c.items(1, "audio")) == 1  # no tasks.yaml entry: text + speech

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import abc
 import hashlib
+import itertools
 from typing import Sequence
 
 import numpy as np
@@ -52,6 +53,13 @@ def resize_images(images: torch.Tensor, size: int) -> torch.Tensor:
     return x
 
 
+def module_device(m: nn.Module) -> torch.device:
+    """Where a module's weights live (inputs are moved there; tokens always come back on the CPU)."""
+    for t in itertools.chain(m.parameters(), m.buffers()):
+        return t.device
+    return torch.device("cpu")
+
+
 class ImageEncoder(nn.Module, abc.ABC):
     """uint8 `[B, H, W, 3]` -> `[B, grid*grid, dim]` tokens (row-major over the grid, top-left first)."""
 
@@ -68,7 +76,8 @@ class ImageEncoder(nn.Module, abc.ABC):
 
     @torch.inference_mode()
     def forward(self, images) -> torch.Tensor:
-        return self.encode_preprocessed(self.preprocess(as_uint8_images(images)))
+        x = self.preprocess(as_uint8_images(images).to(module_device(self)))
+        return self.encode_preprocessed(x).float().cpu()
 
 
 class PointCloudEncoder(nn.Module):

@@ -22,7 +22,7 @@ from torch import nn
 
 from any2policy.common.errors import ConfigError
 from any2policy.encoders.base import AudioEncoder, ImageEncoder, PointCloudEncoder, TextEncoder, as_float_waves, \
-    resize_images
+    module_device, resize_images
 from any2policy.encoders.pointcloud_groups import group_points
 from any2policy.encoders.seeded import file_digest, seeded_init_, weights_digest
 
@@ -94,7 +94,8 @@ class SeededPointGroupEncoder(PointCloudEncoder):
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if points.ndim != 3 or points.shape[-1] not in (3, 6):
             raise ValueError(f"point cloud must be [B, N, 3|6], got {tuple(points.shape)}")
-        points = points.float()
+        dev = module_device(self)
+        points, mask = points.float().to(dev), mask.to(dev)
         groups, centres, valid = group_points(points[..., :3], mask, self.num_groups, self.group_size)
         local = (points[..., :3].unsqueeze(1).expand(-1, self.num_groups, -1, -1)
                  .gather(2, groups[..., None].expand(-1, -1, -1, 3)) - centres[:, :, None]) * self.local_scale
@@ -104,7 +105,7 @@ class SeededPointGroupEncoder(PointCloudEncoder):
             feats.append(rgb.unsqueeze(1).expand(-1, self.num_groups, -1, -1)
                          .gather(2, groups[..., None].expand(-1, -1, -1, 3)) - 0.5)
         tokens = self.group_net(torch.cat(feats, -1)) + self.pos_net(centres)  # [B, G, dim]
-        return tokens * valid[..., None], valid
+        return (tokens * valid[..., None]).cpu(), valid.cpu()
 
 
 class LogMelConvAudioEncoder(AudioEncoder):
@@ -141,9 +142,9 @@ class LogMelConvAudioEncoder(AudioEncoder):
     def forward(self, audio) -> torch.Tensor:
         out = []
         for w in as_float_waves(audio):  # clips differ in length: one at a time, no padding artefacts
-            f = self.net(self.log_mel(w)[None])  # [1, C, T']
+            f = self.net(self.log_mel(w.to(module_device(self)))[None])  # [1, C, T']
             out.append(torch.cat([f.mean(-1), f.amax(-1)], -1))
-        return torch.stack(out)  # [B, 1, 2C]
+        return torch.stack(out).cpu()  # [B, 1, 2C]
 
 
 def mel_filterbank(sample_rate: int, n_fft: int, n_mels: int, f_min: float = 0.0, f_max: float | None = None) -> np.ndarray:

@@ -75,7 +75,7 @@ class EncoderConfig:
     pointcloud: PointCloudEncoderConfig = field(default_factory=PointCloudEncoderConfig)
     text: TextEncoderConfig = field(default_factory=TextEncoderConfig)
     audio: AudioEncoderConfig = field(default_factory=AudioEncoderConfig)
-    device: str = "cpu"  # torch device the encoders run on (not part of the digest)
+    device: str = "cpu"  # torch device the encoders run on; tokens always return on the CPU (not in the digest)
 
     def __post_init__(self) -> None:
         for name in ("image", "pointcloud", "text", "audio"):

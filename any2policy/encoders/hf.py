@@ -22,7 +22,8 @@ import torch
 import torch.nn.functional as F
 
 from any2policy.common.errors import ConfigError, MissingCheckpoint
-from any2policy.encoders.base import AudioEncoder, ImageEncoder, TextEncoder, as_float_waves, resize_images
+from any2policy.encoders.base import AudioEncoder, ImageEncoder, TextEncoder, as_float_waves, module_device, \
+    resize_images
 from any2policy.encoders.seeded import file_digest
 
 # Per-family pixel normalisation when the directory has no preprocessor_config.json.
@@ -173,8 +174,9 @@ class HFTextEncoder(TextEncoder):
         # SigLIP was trained with max-length padding; the others with dynamic padding + attention masks.
         pad = "max_length" if self.fam == "siglip" else True
         tok = self.tokenizer(list(texts), padding=pad, truncation=True, max_length=self.max_length, return_tensors="pt")
+        tok = {k: v.to(module_device(self)) for k, v in tok.items()}
         e = self._embed(tok)  # [B, D]
-        return F.normalize(e.float(), dim=-1)[:, None]
+        return F.normalize(e.float(), dim=-1)[:, None].cpu()
 
 
 class HFAudioEncoder(AudioEncoder):
@@ -209,16 +211,16 @@ class HFAudioEncoder(AudioEncoder):
 
                 sr = self.features.sampling_rate
                 w48 = resample_poly(w.numpy(), sr, self.sample_rate).astype(np.float32)
-                feats = self.features(w48, sampling_rate=sr, return_tensors="pt")
-                e = self.model.get_audio_features(input_features=feats["input_features"]) if hasattr(self.model, "get_audio_features") \
-                    else self.model(input_features=feats["input_features"]).audio_embeds
+                feats = self.features(w48, sampling_rate=sr, return_tensors="pt")["input_features"].to(module_device(self))
+                e = self.model.get_audio_features(input_features=feats) if hasattr(self.model, "get_audio_features") \
+                    else self.model(input_features=feats).audio_embeds
                 e = F.normalize(_pooled(e).float(), dim=-1)
             else:
                 x = (w - w.mean()) / (w.std() + 1e-7)  # wav2vec2 feature extractors normalise per clip
                 if x.numel() < 400:  # the conv front end needs at least one 25 ms frame
                     x = F.pad(x, (0, 400 - x.numel()))
-                e = self.model(input_values=x[None]).last_hidden_state.mean(1)  # [1, D]
-            out.append(e)
+                e = self.model(input_values=x[None].to(module_device(self))).last_hidden_state.mean(1)  # [1, D]
+            out.append(e.float().cpu())
         return torch.stack(out)  # [B, 1, D]
 
 

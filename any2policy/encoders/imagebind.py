@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F
 
 from any2policy.common.errors import ConfigError, MissingCheckpoint
-from any2policy.encoders.base import AudioEncoder, ImageEncoder, TextEncoder, as_float_waves, resize_images
+from any2policy.encoders.base import AudioEncoder, ImageEncoder, TextEncoder, as_float_waves, module_device, \
+    resize_images
 from any2policy.encoders.seeded import file_digest
 
 INSTALL = ("the imagebind backend needs the `imagebind` package, which is not installed: "
@@ -86,8 +87,8 @@ class ImageBindTextEncoder(TextEncoder):
 
     @torch.inference_mode()
     def forward(self, texts: list[str]) -> torch.Tensor:
-        tokens = self.data.load_and_transform_text(list(texts), "cpu")
-        return self.model({self.mt.TEXT: tokens})[self.mt.TEXT][:, None]
+        tokens = self.data.load_and_transform_text(list(texts), module_device(self))
+        return self.model({self.mt.TEXT: tokens})[self.mt.TEXT][:, None].float().cpu()
 
 
 class ImageBindAudioEncoder(AudioEncoder):
@@ -106,8 +107,8 @@ class ImageBindAudioEncoder(AudioEncoder):
             # ImageBind's own transform: 2 s clips, 128 mel bins x 204 frames, normalised with its statistics.
             mel = self.data.waveform2melspec(w[None], 16000, 128, 204)  # [1, 128, 204]
             mel = (mel - (-4.268)) / 9.138
-            x = mel[None, None]  # [B=1, clips=1, 1, 128, 204]
-            out.append(self.model({self.mt.AUDIO: x})[self.mt.AUDIO])
+            x = mel[None, None].to(module_device(self))  # [B=1, clips=1, 1, 128, 204]
+            out.append(self.model({self.mt.AUDIO: x})[self.mt.AUDIO].float().cpu())
         return torch.stack(out)
 
 
