@@ -182,3 +182,22 @@ def test_family_expert_reaches_the_asked_target(family):
             n += 1
         env.close()
     assert hits / n >= 0.9, f"{family}: {hits}/{n}"
+
+
+def test_ignoring_the_instruction_fails_the_family():
+    """An expert that always reaches the yellow ball succeeds on reach-yellow and never on reach-blue."""
+    wins = {}
+    for task in ("reach-yellow", "reach-blue"):
+        env, wins[task] = make_env(task, 0, render=False), 0
+        for seed in range(4):
+            obs = env.reset(seed=seed)
+            yellow = env.mw.target_positions()[0]
+            while True:
+                fooled = obs.privileged.copy()
+                fooled[36:39] = yellow  # the goal slot the expert steers to
+                obs, _, done = env.step(env._expert.get_action(fooled))
+                if done:
+                    break
+            wins[task] += env.succeeded
+        env.close()
+    assert wins == {"reach-yellow": 4, "reach-blue": 0}
