@@ -155,6 +155,17 @@ def run_demo(cfg: DemoConfig) -> int:
     return _final_report(cfg, seconds)
 
 
+def _image_margin(records) -> str:
+    """The demo's acceptance line: pairings with image observations against the blind control."""
+    mine = [r for r in records if r.policy == "any2policy" and "image" in r.pairing.split(":")[1].split("+")]
+    blind = [r for r in records if r.policy == "blind"]
+    if not mine or not blind:
+        return "image-observation pairings vs blind control: not measured (a stage is missing)"
+    a, b = sum(r.success for r in mine) / len(mine), sum(r.success for r in blind) / len(blind)
+    return (f"image-observation pairings: {100 * a:.0f} % of {len(mine)} episodes vs blind control "
+            f"{100 * b:.0f} % of {len(blind)} -> margin {100 * (a - b):+.0f} points")
+
+
 def _final_report(cfg: DemoConfig, seconds: float) -> int:
     from any2policy.eval.records import read_records
     from any2policy.eval.report import render_markdown, summary_lines, write_report
@@ -167,6 +178,7 @@ def _final_report(cfg: DemoConfig, seconds: float) -> int:
     table1 = md.split("### Table 4")[0].split("### Table 1", 1)[-1]
     print("\nTable 1 layout (success % [95 % Wilson CI] (margin over the controls)):\n### Table 1" + table1)
     print("\n".join(summary_lines(records)))
+    print(_image_margin(records))
     print("\nWhere things are:")
     for label, p in [("dataset (LeRobot v3)", out / "dataset"), ("dataset card", out / "dataset" / "README.md"),
                      ("training run", out / "run"), ("model card", out / "run" / "README.md"),
