@@ -143,9 +143,20 @@ def test_cli_missing_checkpoint_is_one_line(tmp_path, capsys):
 
     cfg = tmp_path / "enc.yaml"
     cfg.write_text(f"image: {{backend: hf, path: {tmp_path / 'nope'}}}\n")
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "info.json").write_text('{"codebase_version": "v3.0", "fps": 10, "features": {}}')
+    (tmp_path / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({"episode_index": [0], "length": [1]}), tmp_path / "meta/episodes/chunk-000/file-000.parquet")
+    pq.write_table(pa.table({"task_index": [0]}), tmp_path / "meta" / "tasks.parquet")
     assert main(["cache", str(tmp_path), "--encoders", str(cfg)]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 1 and "encoders.image.path" in err[0] and str(tmp_path / "nope") in err[0]
+    assert main(["cache", str(tmp_path / "missing")]) == 2  # not a dataset: one line naming it
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "meta/info.json" in err[0] and str(tmp_path / "missing") in err[0]
 
 
 # -- the hf backend on tiny randomly initialised models saved locally -------------------------------------

@@ -343,9 +343,9 @@ def build_cache(root: str | Path, encoders: EncoderConfig | str | dict | None = 
         raise ConfigError(f"--dtype {dtype!r}: choose from {', '.join(DTYPES)}")
     if batch_size < 1 or workers < 1:
         raise ConfigError("--batch-size and --workers must be >= 1")
+    meta = load_meta(root)  # first: a wrong path fails before any encoder is loaded
     cfg = EncoderConfig.load(encoders)
     enc = create_encoders(cfg)
-    meta = load_meta(root)
     fp = fingerprint(root)
     path = root / "cache" / f"{fp}-{cache_key(enc.digest(), dtype)}"
     if (path / "index.json").is_file():
