@@ -242,6 +242,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=60, help="length of the main recording")
     ap.add_argument("--long", type=float, default=240, help="length of the RSS-growth recording (0 = skip)")
     ap.add_argument("--depth-codec", choices=("hevc", "image"), default="image")
+    ap.add_argument("--skip-default-baseline", action="store_true",
+                    help="skip lerobot's default (PNG then encode) writer baseline")
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp dir, removed)")
     args = ap.parse_args(argv)
 
@@ -249,8 +251,9 @@ def main(argv=None) -> int:
 
     setup_mujoco()  # torch._dynamo first, as everywhere (lerobot imports torch)
     import lerobot.datasets  # noqa: F401  (import once in the parent: children inherit it)
-    import any2policy.data.convert  # noqa: F401
-    import any2policy.data.pointcloud  # noqa: F401
+
+    import any2policy.data.convert
+    import any2policy.data.pointcloud
     import any2policy.data.readers.mcap_reader  # noqa: F401
 
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_convert_"))
@@ -274,9 +277,10 @@ def main(argv=None) -> int:
         lr = inner_time()
         print(f"lerobot add_frame/save_episode alone, aligned frames, same settings (streaming encoder): "
               f"{lr:7.1f} s   ours / lerobot = {wall / lr:4.2f}x")
-        in_child(stage_lerobot_alone, rec, work / "lerobot_default", args.depth_codec, False)
-        lr_d = inner_time()
-        print(f"lerobot add_frame/save_episode alone, aligned frames, lerobot defaults (PNG frames, then encode): "
+        if not args.skip_default_baseline:
+            in_child(stage_lerobot_alone, rec, work / "lerobot_default", args.depth_codec, False)
+            lr_d = inner_time()
+            print(f"lerobot add_frame/save_episode alone, aligned frames, lerobot defaults (PNG frames, then encode): "
               f"{lr_d:7.1f} s   ours / lerobot = {wall / lr_d:4.2f}x")
         _, _ = in_child(stage_floor, rec, work / "floor", args.depth_codec)
         fl = inner_time()

@@ -20,9 +20,9 @@ K_TINY = np.array([[40.0, 0, 16.0], [0, 40.0, 12.0], [0, 0, 1]])
 def ticks(rate_hz: float, t0_s: float, t1_s: float, jitter_s: float = 0.0, seed: int = 0) -> list[int]:
     """Sample times in ns at `rate_hz` over [t0, t1), with optional uniform jitter."""
     rng = np.random.default_rng(seed)
-    n = int(round((t1_s - t0_s) * rate_hz))
+    n = round((t1_s - t0_s) * rate_hz)
     t = t0_s + np.arange(n) / rate_hz + (rng.uniform(-jitter_s, jitter_s, n) if jitter_s else 0.0)
-    return [int(round(x * S)) for x in t]
+    return [round(x * S) for x in t]
 
 
 def scene_rgb(k: int, h: int = 24, w: int = 32) -> np.ndarray:

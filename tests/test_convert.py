@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from _synth_convert import assert_same_dataset, dataset_contents, rig_recipe, write_rig_mcap
+
 from any2policy.data.convert import ConvertOptions, convert, stable_id
 from any2policy.data.recipe import Recipe
 
@@ -79,7 +79,7 @@ def test_loads_in_lerobot_with_every_feature(converted):
 
 def test_images_and_state_match_the_recording(converted):
     """Frame k of episode 0 is the camera frame nearest to t0 + k/fps, state interpolated at that time."""
-    from _synth_convert import S, T0_S, scene_rgb
+    from _synth_convert import T0_S, S, scene_rgb
 
     out, _, contents = converted
     side = json.loads((out / "meta/any2policy/episodes.json").read_text())
@@ -87,7 +87,7 @@ def test_images_and_state_match_the_recording(converted):
     items = [it for it in contents["items"] if int(it["episode_index"]) == 0]
     for k, it in enumerate(items):
         t = (t0 + k * S // 10) / S
-        cam_k = int(round((t - T0_S) * 30))
+        cam_k = round((t - T0_S) * 30)
         img = (it["observation.images.scene"].transpose(1, 2, 0) * 255)
         err = np.abs(img - scene_rgb(cam_k).astype(float)).mean()
         assert err < 12, (k, err)  # AV1 crf 30 on a 32x24 frame: close, not exact

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
-
 from _synth_convert import rig_recipe, write_rig_mcap
+
 from any2policy.cli import main
 from any2policy.data.convert import ConvertOptions, convert
 from any2policy.data.recipe import Recipe
 
 pytestmark = pytest.mark.xdist_group("convert")
 
-FAST = dict(write_mcap=False, write_assets=False)
+FAST = {"write_mcap": False, "write_assets": False}
 
 
 def _convert(paths, out, recipe=None, **kw):

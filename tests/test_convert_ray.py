@@ -6,8 +6,8 @@ Slow by nature (a Ray worker is a fresh interpreter that imports lerobot), so on
 from __future__ import annotations
 
 import pytest
-
 from _synth_convert import assert_same_dataset, dataset_contents, rig_recipe, write_rig_mcap
+
 from any2policy.data.convert import ConvertOptions, convert
 from any2policy.data.recipe import Recipe
 

@@ -13,8 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from _synth_convert import rig_recipe, write_rig_mcap
+
 from any2policy.data.convert import ConvertOptions, convert
 from any2policy.data.recipe import Recipe
 
@@ -40,7 +40,7 @@ def test_lerobot_train_act_runs_on_a_converted_dataset(tmp_path):
            "--wandb.enable=false", "--steps=2", "--batch_size=2", "--num_workers=0", "--log_freq=1",
            "--save_checkpoint=false", f"--output_dir={tmp_path / 'train'}"]
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, check=False)
     tail = (p.stdout + p.stderr)[-3000:]
     assert p.returncode == 0, tail
     assert "step:2" in tail.replace(" ", "") or "End of training" in tail, tail

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _synth_convert import S, image, joint, merge, text, vec
+
 from any2policy.common.errors import DataError
+from any2policy.data.messages import VectorMsg
 from any2policy.data.recipe import Recipe
 from any2policy.data.sync import align_recording, slerp
-from any2policy.data.messages import VectorMsg
 
 
 def recipe(**streams_over) -> Recipe:
@@ -22,8 +22,8 @@ def recipe(**streams_over) -> Recipe:
 
 
 def states(rate=100, t0=0.0, t1=1.0, f=lambda t: [t, 2 * t]):
-    return [("/state", int(round((t0 + i / rate) * S)), joint(f(t0 + i / rate)))
-            for i in range(int(round((t1 - t0) * rate)))]
+    return [("/state", round((t0 + i / rate) * S), joint(f(t0 + i / rate)))
+            for i in range(round((t1 - t0) * rate))]
 
 
 def test_hold_never_uses_the_future():

@@ -100,8 +100,8 @@ class ConvertSummary:
 
     def text(self) -> str:
         ok = [r for r in self.results if not r.error]
-        lines = [f"converted {len(ok)}/{len(self.results)} recordings -> {self.episodes} episodes, "
-                 f"{self.frames} frames in {self.seconds:.1f} s -> {self.out}"]
+        lines = [(f"converted {len(ok)}/{len(self.results)} recordings -> {self.episodes} episodes, "
+                 f"{self.frames} frames in {self.seconds:.1f} s -> {self.out}")]
         reused = sum(r.reused for r in ok)
         if reused:
             lines.append(f"  reused {reused} finished shard(s) (--resume)")
@@ -246,7 +246,7 @@ def convert_recording(path: str, recipe: Recipe, staging: str, on_error: str = "
         result = _convert_recording(path_p, recipe, Path(staging), name, on_error, write_mcap, result)
     except Any2PolicyError as e:
         result.error = e.at(file=str(path)).__str__() if isinstance(e, DataError) else str(e)
-    except Exception as e:  # a bug or a library failure: still one line, the traceback at debug level
+    except Exception as e:  # noqa: BLE001 - a bug or library failure: still one line, traceback at debug level
         log.debug("converting %s failed:\n%s", path, traceback.format_exc())
         result.error = f"{path}: internal error while converting: {type(e).__name__}: {e}"
     result.seconds = time.time() - t_start
@@ -317,7 +317,7 @@ def _write_audio(folder: Path, seg: int, ep: AlignedEpisode) -> dict:
         folder.mkdir(parents=True, exist_ok=True)
         p = folder / f"seg_{seg:04d}.{feat.split('.')[-1]}.wav"
         sf.write(p, np.asarray(a.samples, np.int16), int(a.sample_rate), subtype="PCM_16")
-        out[feat] = {"file": p.name, "sample_rate": int(a.sample_rate), "samples": int(len(a.samples))}
+        out[feat] = {"file": p.name, "sample_rate": int(a.sample_rate), "samples": len(a.samples)}
     return out
 
 
@@ -547,10 +547,10 @@ def _publish(merged: Path, out: Path) -> None:
 
 def _write_assets(out: Path, recipe: Recipe) -> None:
     """Instruction assets (tasks.yaml texts / speech / goal images / demo videos) and the dataset card."""
+    import pandas as pd
+
     from any2policy.data.instructions import build_instruction_assets, load_tasks_yaml
     from any2policy.data.writers.card import write_dataset_card
-
-    import pandas as pd
 
     episodes = json.loads((out / SIDECAR / "episodes.json").read_text())
     tasks = pd.read_parquet(out / "meta" / "tasks.parquet")

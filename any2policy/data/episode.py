@@ -6,6 +6,7 @@ resample; they only encode.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,7 +95,7 @@ class SpillArray:
         self._len = min(self._len, n)
         os.ftruncate(self._fd, self._len * self._frame_bytes)
 
-    def select(self, rows: list[int], path: str | Path) -> "SpillArray":
+    def select(self, rows: list[int], path: str | Path) -> SpillArray:
         """A new SpillArray at `path` holding frames `rows` (in that order); this one is left as is."""
         out = SpillArray(path, self.frame_shape, self.dtype)
         for k in rows:
@@ -129,7 +130,5 @@ class SpillArray:
             self.path.unlink(missing_ok=True)
 
     def __del__(self):
-        try:
+        with contextlib.suppress(OSError):
             self.close()
-        except Exception:
-            pass

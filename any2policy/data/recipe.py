@@ -100,7 +100,7 @@ class Recipe:
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path) -> "Recipe":
+    def load(cls, path: str | Path) -> Recipe:
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"{path}: recipe file not found")
@@ -111,14 +111,14 @@ class Recipe:
         return cls.from_dict(data, source=str(path), base_dir=path.parent)
 
     @classmethod
-    def from_auto(cls, recording: str | Path) -> "Recipe":
+    def from_auto(cls, recording: str | Path) -> Recipe:
         """The readers' auto recipe for `recording` (topics classified by type)."""
         from any2policy.data.autorecipe import auto_recipe
 
         return cls.from_dict(auto_recipe(Path(recording)), source=f"auto recipe of {recording}")
 
     @classmethod
-    def from_dict(cls, data: Any, *, source: str = "<recipe>", base_dir: Path | None = None) -> "Recipe":
+    def from_dict(cls, data: Any, *, source: str = "<recipe>", base_dir: Path | None = None) -> Recipe:
         v = _Validator(source)
         if not isinstance(data, dict):
             raise v.err("", "the recipe must be a mapping")
@@ -163,7 +163,7 @@ class Recipe:
                                        tolerance_s=max(0.05, 0.5 / self.fps)))
 
     @staticmethod
-    def _stream(v: "_Validator", topic: str, spec: Any) -> StreamSpec:
+    def _stream(v: _Validator, topic: str, spec: Any) -> StreamSpec:
         key = f"streams.{topic}"
         if not isinstance(spec, dict):
             raise v.err(key, "must be a mapping like {feature: observation.state, sync: interpolate}")
@@ -192,7 +192,7 @@ class Recipe:
         )
 
     @staticmethod
-    def _episodes(v: "_Validator", raw: Any) -> EpisodeSplit:
+    def _episodes(v: _Validator, raw: Any) -> EpisodeSplit:
         if not isinstance(raw, dict) or "split" not in raw:
             raise v.err("episodes", "must be {split: file} | {split: {marker: /topic}} | {split: {gap_s: 1.0}}")
         split = raw["split"]
@@ -205,7 +205,7 @@ class Recipe:
         raise v.err("episodes.split", f"{split!r}: expected file, {{marker: /topic}} or {{gap_s: seconds}}")
 
     @staticmethod
-    def _action(v: "_Validator", raw: Any) -> ActionFrom | None:
+    def _action(v: _Validator, raw: Any) -> ActionFrom | None:
         if raw is None:
             return None
         if not isinstance(raw, dict) or "from" not in raw:
@@ -217,7 +217,7 @@ class Recipe:
         return ActionFrom(source=v.get(raw, "from", str, key="action"), shift=shift)
 
     @staticmethod
-    def _pointcloud(v: "_Validator", raw: Any) -> PointCloudSpec | None:
+    def _pointcloud(v: _Validator, raw: Any) -> PointCloudSpec | None:
         if raw is None:
             return None
         key = "pointcloud"
@@ -248,7 +248,7 @@ class Recipe:
             seed=int(raw.get("seed", 0)),
         )
 
-    def _check_features(self, v: "_Validator") -> None:
+    def _check_features(self, v: _Validator) -> None:
         by_feature: dict[str, list[StreamSpec]] = {}
         for s in self.streams:
             by_feature.setdefault(s.feature, []).append(s)

@@ -28,17 +28,28 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
 from any2policy.common.errors import DataError
 from any2policy.common.log import get_logger
 from any2policy.data.episode import AlignedEpisode, SpillArray
-from any2policy.data.messages import (AudioInfoMsg, AudioMsg, CameraInfoMsg, DepthMsg, ImageMsg, JointStateMsg,
-                                      PointCloudMsg, TextMsg, TransformMsg, UnknownMsg, VectorMsg)
+from any2policy.data.messages import (
+    AudioInfoMsg,
+    AudioMsg,
+    CameraInfoMsg,
+    DepthMsg,
+    ImageMsg,
+    JointStateMsg,
+    PointCloudMsg,
+    TextMsg,
+    TransformMsg,
+    UnknownMsg,
+    VectorMsg,
+)
 from any2policy.data.recipe import AUDIO_FEATURES, TEXT_FEATURES, Recipe, StreamSpec
 
 log = get_logger(__name__)
@@ -71,7 +82,7 @@ class _Value:
 
 def to_value(spec: StreamSpec, msg, file: str, t_ns: int) -> _Value:
     """Turn a normalised message into the value of `spec.feature`; raises DataError on bad content."""
-    where = dict(file=file, topic=spec.topic, t_ns=t_ns)
+    where = {"file": file, "topic": spec.topic, "t_ns": t_ns}
     feat = spec.feature
     if feat in TEXT_FEATURES:
         if not isinstance(msg, TextMsg):
@@ -231,7 +242,7 @@ class _EpisodeAligner:
                  spill_dir: Path | None, hook: FrameHook | None, camera_info: dict[str, CameraInfoMsg],
                  missing_text: list[str]):
         self.recipe, self.file, self.index = recipe, file, index
-        self.dt = int(round(1e9 / recipe.fps))
+        self.dt = round(1e9 / recipe.fps)
         self.streams = {s.topic: _Stream(s) for s in specs if s.per_frame}
         self.grid_streams = list(self.streams.values())
         self.spill_dir, self.hook = spill_dir, hook

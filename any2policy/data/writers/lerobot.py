@@ -25,6 +25,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 
@@ -99,7 +100,7 @@ class LeRobotWriter:
         from lerobot.datasets import LeRobotDataset
 
         self.root, self.cfg, self.features = Path(root), cfg, features
-        fps = int(round(cfg.fps))
+        fps = round(cfg.fps)
         if abs(fps - cfg.fps) > 1e-9:
             raise DataError(f"lerobot stores an integer fps; the recipe asks for {cfg.fps}")
         self.ds = LeRobotDataset.create(
@@ -151,7 +152,7 @@ class LeRobotWriter:
     def finalize(self) -> None:
         self.ds.finalize()
 
-    def __enter__(self) -> "LeRobotWriter":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -175,11 +176,12 @@ def merge_datasets(roots: list[Path], repo_id: str, out_root: Path) -> None:
         shutil.copytree(roots[0], out_root, copy_function=os.link)
         drop_bool_stats(out_root)
         return
-    import datasets as hf_datasets
     from lerobot.datasets import aggregate
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.feature_utils import get_hf_features_from_features
     from lerobot.datasets.io_utils import write_table_one_row_group_per_episode
+
+    import datasets as hf_datasets
 
     features = LeRobotDatasetMetadata(repo_id, root=roots[0]).features
     # pandas cannot concatenate the HF Array2D extension column either: keep one data file per shard
