@@ -8,23 +8,27 @@ import numpy as np
 import pytest
 
 from any2policy.data.convert import ConvertOptions, convert
+from any2policy.data.recipe import Recipe
 
 pytestmark = pytest.mark.xdist_group("convert")
 
 
-def _convert(path, out):
-    return convert(ConvertOptions(inputs=[path], out=out, write_mcap=False, write_assets=False))
+def _convert(path, out, fps=None):
+    recipe = Recipe.from_auto(path)
+    if fps is not None:  # fewer frames keep the test fast; the alignment is the same
+        recipe.fps = fps
+    return convert(ConvertOptions(inputs=[path], out=out, recipe=recipe, write_mcap=False, write_assets=False))
 
 
 def test_kuka_bag_state_only_with_derived_actions(real_data, tmp_path):
     from lerobot.datasets import LeRobotDataset
 
-    s = _convert(real_data / "kuka_lwr_joint_states_ros1" / "kuka_lwr.bag", tmp_path / "kuka")
+    s = _convert(real_data / "kuka_lwr_joint_states_ros1" / "kuka_lwr.bag", tmp_path / "kuka", fps=10)
     assert s.exit_code == 0 and s.episodes == 1, s.text()
     ds = LeRobotDataset("local/kuka_lwr", root=tmp_path / "kuka")
     f = ds.meta.features
     assert f["observation.state"]["shape"] in ([7], (7,)) and f["action"]["names"] == f["observation.state"]["names"]
-    assert 30 * 40 <= len(ds) <= 30 * 41  # 41 s of 100 Hz joint states on a 30 fps grid, last frame dropped
+    assert 10 * 40 <= len(ds) <= 10 * 41  # 41 s of 100 Hz joint states on a 10 fps grid, last frame dropped
     st = np.stack([ds[i]["observation.state"].numpy() for i in (10, 11)])
     np.testing.assert_allclose(ds[10]["action"].numpy(), st[1], atol=1e-6)  # action = next state
     sync = json.loads((tmp_path / "kuka/meta/any2policy/sync.json").read_text())["0"]["topics"]["/joint_states"]
