@@ -56,3 +56,14 @@ def test_talker_bags_have_no_observation_stream(real_data, tmp_path):
         assert s.exit_code == 1 and s.episodes == 0
         err, = [r.error for r in s.skipped]
         assert err.startswith(str(real_data / "rosbag2_talker" / storage)) and "no observation stream" in err
+
+
+def test_inspect_and_recipe_commands(real_data, tmp_path, capsys):
+    from any2policy.cli import main
+
+    bag = real_data / "kuka_lwr_joint_states_ros1" / "kuka_lwr.bag"
+    assert main(["inspect", str(bag)]) == 0
+    assert "/joint_states" in capsys.readouterr().out
+    assert main(["recipe", str(bag), "-o", str(tmp_path / "recipe.yaml")]) == 0
+    r = Recipe.load(tmp_path / "recipe.yaml")  # what `recipe` writes, `convert --recipe` reads
+    assert r.features() == ["observation.state"] and r.action is not None
