@@ -134,3 +134,11 @@ def test_exported_policy_acts_through_the_control_api(reference):
     assert not np.allclose(a1, a2)  # the second step sees a previous action and a 2-frame video window
     assert len(calls) == 1  # the instruction was encoded once for the episode
     assert agent.encoder._frames and len(agent.encoder._frames) == 2
+    seen = []
+    predict = agent.policy.predict_action
+    agent.policy.predict_action = lambda b, instruction=None: seen.append(set(b)) or predict(b, instruction)
+    agent.use_observations(("video", "state"))  # one pairing's view: the image only feeds the video window
+    assert np.isfinite(agent.act(obs)).all()
+    assert {"obs.video", "obs.video_mask", "obs.state"} <= seen[-1]
+    assert not {"obs.image", "obs.pointcloud"} & seen[-1]
+    assert len(agent.encoder._frames) == 2  # the window kept growing (maxlen 2) from the hidden image

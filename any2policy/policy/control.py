@@ -43,9 +43,19 @@ class Any2PolicyAgent:
         sample_cfg = sample_cfg or SampleConfig(video_frames=cfg.video_frames, demo_frames=cfg.demo_frames)
         self.encoder = OnlineEncoder(encoders, sample_cfg)
         self._wanted_obs = {RAW_FOR[m] for m in cfg.observations}
-        self._obs_keys = {f"obs.{m}" for m in cfg.observations} | {MASK_KEY[m] for m in cfg.observations if m in MASK_KEY}
+        self.use_observations(None)
         self._instruction: InstructionCache | None = None
         self._prev_action: torch.Tensor | None = None
+
+    def use_observations(self, modalities: tuple[str, ...] | None = None) -> None:
+        """Feed only these observation modalities to the policy from now on (None: all it was trained on).
+
+        An evaluation of one pairing (e.g. text -> video) hides the current image *as an image* while the
+        video window still needs the frame, so raw inputs are still encoded; only the policy's view narrows.
+        """
+        mods = self.policy.cfg.observations if modalities is None else \
+            tuple(m for m in self.policy.cfg.observations if m in modalities)
+        self._obs_keys = {f"obs.{m}" for m in mods} | {MASK_KEY[m] for m in mods if m in MASK_KEY}
 
     def _to_device(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return {k: v.to(self.device) for k, v in batch.items()}
