@@ -18,9 +18,9 @@ import shlex
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from any2policy.common.errors import Any2PolicyError, ConfigError
 from any2policy.common.io import atomic_write_json, atomic_write_text
@@ -63,7 +63,7 @@ def _cli(*args: str) -> None:
     cmd = [sys.executable, "-m", "any2policy.cli", *args]
     log.info("$ any2policy %s", " ".join(shlex.quote(a) for a in args))
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
-    rc = subprocess.run(cmd, env=env).returncode
+    rc = subprocess.run(cmd, env=env, check=False).returncode
     if rc != 0:
         raise Any2PolicyError(f"stage command failed (exit {rc}): any2policy {' '.join(args)}")
 

@@ -28,9 +28,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from any2policy.common.io import atomic_write_json, atomic_write_text  # noqa: E402
-from any2policy.demo import Stage, _cli  # noqa: E402
-from any2policy.eval.pairings import INSTRUCTIONS, OBSERVATIONS, Pairing, parse_pairings  # noqa: E402
+from any2policy.common.io import atomic_write_json, atomic_write_text
+from any2policy.demo import Stage, _cli
+from any2policy.eval.pairings import Pairing, parse_pairings
 
 
 @dataclass
@@ -72,7 +72,7 @@ def lerobot_view(ds: Path) -> Path:
            f"--new_repo_id=local/{view.name}", f"--new_root={view}", "--operation.type=remove_feature",
            f"--operation.feature_names={NOT_FOR_LEROBOT}"]
     print("$", " ".join(cmd), flush=True)
-    if subprocess.run(cmd, env={**os.environ, "HF_HUB_OFFLINE": "1"}).returncode != 0:
+    if subprocess.run(cmd, env={**os.environ, "HF_HUB_OFFLINE": "1"}, check=False).returncode != 0:
         raise RuntimeError("lerobot-edit-dataset failed")
     return view
 
@@ -98,12 +98,13 @@ def _lerobot_train(ds: Path, out: Path, policy: str, steps: int) -> None:
 
         shutil.rmtree(out)  # lerobot-train refuses an existing output dir; a finished run is never re-entered
     print("$", " ".join(cmd), flush=True)
-    if subprocess.run(cmd, env={**os.environ, "HF_HUB_OFFLINE": "1"}).returncode != 0:
+    if subprocess.run(cmd, env={**os.environ, "HF_HUB_OFFLINE": "1"}, check=False).returncode != 0:
         raise RuntimeError(f"lerobot-train --policy.type={policy} failed")
 
 
 def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[Stage], dict]:
-    from any2policy.demo import DemoConfig, build_stages as demo_stages
+    from any2policy.demo import DemoConfig
+    from any2policy.demo import build_stages as demo_stages
 
     demo = DemoConfig(out=str(out), size=size.suite, workers=workers, train_steps=size.steps, batch_size=BATCH,
                       control_steps=size.control_steps, seed=seed)
@@ -163,7 +164,7 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
             st.run()
             status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": True}
             atomic_write_json(mark, status[st.name])
-        except Exception as e:  # noqa: BLE001  (a model that does not train is a result to report)
+        except Exception as e:
             status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": False,
                                "error": str(e).splitlines()[0] if str(e) else type(e).__name__}
             print(f"    FAILED: {status[st.name]['error']}", flush=True)
@@ -237,8 +238,9 @@ def main(argv=None) -> int:
     stages, _ = build_stages(size, out, args.workers, args.seed)
     status = run_stages(stages, out, args.keep_going)
     records = read_records([out / "eval" / "episodes.jsonl"])
-    notes = "\n".join([f"Size `{args.size}`: suite `{size.suite}`, {size.steps} steps per model (batch {BATCH}, "
-                       f"preset sim, seed {args.seed}), {size.episodes} test episodes per task x pairing.", "",
+    header = (f"Size `{args.size}`: suite `{size.suite}`, {size.steps} steps per model (batch {BATCH}, "
+              f"preset sim, seed {args.seed}), {size.episodes} test episodes per task x pairing.")
+    notes = "\n".join([header, "",
                        "| run | status | wall time (s) |", "|---|---|---|"]
                       + [f"| {k} | {'ok' if v.get('ok', True) else 'FAILED: ' + v.get('error', '')} | "
                          f"{v['seconds']:.0f} |" for k, v in status.items()])

@@ -32,7 +32,8 @@ def test_wilson_properties():
             lo, hi = wilson_interval(k, n)
             assert 0.0 <= lo <= k / n <= hi <= 1.0
     # Narrower with more trials at the same rate.
-    assert (lambda a, b: a[1] - a[0] > b[1] - b[0])(wilson_interval(5, 10), wilson_interval(50, 100))
+    small, large = wilson_interval(5, 10), wilson_interval(50, 100)
+    assert small[1] - small[0] > large[1] - large[0]
     with pytest.raises(ValueError):
         wilson_interval(3, 2)
     assert math.isclose(sum(wilson_interval(3, 10)) / 2, (3 / 10 + 1.96 ** 2 / 20) / (1 + 1.96 ** 2 / 10), rel_tol=1e-3)

@@ -34,7 +34,7 @@ def test_report_recomputed_from_log(tmp_path):
     truth = _synthetic_log(log)
     recs = read_records([log])
     paths = write_report(recs, tmp_path)
-    rows = {(r["policy"], r["pairing"], r["scope"]): r for r in csv.DictReader(open(paths["csv"]))}
+    rows = {(r["policy"], r["pairing"], r["scope"]): r for r in csv.DictReader(paths["csv"].read_text().splitlines())}
     blind = sum(truth[("blind", "text:image")]) / len(truth[("blind", "text:image")])
     for (policy, pairing), oks in truth.items():
         row = rows[(policy, pairing, "all")]
@@ -63,11 +63,11 @@ def test_report_follows_the_log(tmp_path):
     _synthetic_log(log, seed=1)
     recs = read_records([log])
     before = {(r["policy"], r["pairing"], r["scope"]): int(r["successes"])
-              for r in csv.DictReader(open(write_report(recs, tmp_path / "a")["csv"]))}
+              for r in csv.DictReader(write_report(recs, tmp_path / "a")["csv"].read_text().splitlines())}
     target = next(r for r in recs if r.policy == "any2policy" and r.pairing == "text:image" and not r.success)
     target.success = True
     after = {(r["policy"], r["pairing"], r["scope"]): int(r["successes"])
-             for r in csv.DictReader(open(write_report(recs, tmp_path / "b")["csv"]))}
+             for r in csv.DictReader(write_report(recs, tmp_path / "b")["csv"].read_text().splitlines())}
     changed = {k for k in before if before[k] != after[k]}
     assert changed == {("any2policy", "text:image", s) for s in ("all", target.group, f"task:{target.task}")}
 

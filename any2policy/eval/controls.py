@@ -138,7 +138,7 @@ def train_control(dataset: str | Path, out: str | Path, cfg: ControlConfig, enco
     meta = {"kind": cfg.kind, "config": asdict(cfg), "stats": stats, "state_dim": int(state.shape[1]),
             "action_dim": int(action.shape[1]), "image_shape": list(image.shape[1:]) if image is not None else None,
             "encoders": encoder_spec if isinstance(encoder_spec, str) else str(encoder_spec),
-            "dataset": str(root), "frames": int(len(s)), "final_loss": float(loss.item()),
+            "dataset": str(root), "frames": len(s), "final_loss": float(loss.item()),
             "train_seconds": round(time.perf_counter() - t0, 1)}
     out.mkdir(parents=True, exist_ok=True)
     with atomic_path(out / "model.safetensors") as tmp:

@@ -1,6 +1,8 @@
 """Identifiability metrics for skill discovery (Reizinger et al., "identifiability of MISL", §5, Appx. C-D).
 
-* **R²** of a linear probe ``s ≈ A φ(o) + b`` fitted on some rollouts and scored on held-out ones;
+* **R²** of a linear probe ``s ≈ A φ(o) + b`` fitted on some rollouts and scored on held-out ones
+  (``r2_phi``; ``r2_phi_pos`` probes only the planar position, all a 2-D φ can hold linearly — the
+  paper matches the feature dimension to the state dimension for its R² experiments);
   state dimensions whose variance is below 1e-8 are dropped first (Appx. C.3.1: they make R²
   numerically meaningless). The same for feature differences ``φ(o_{t+k}) − φ(o_t)`` against
   ``s_{t+k} − s_t``, with ``k > 1`` where single steps are numerically tiny.
@@ -16,8 +18,8 @@ Arrays: ``N`` rollouts, ``T`` steps, ``S`` state width, ``d`` feature width.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -55,7 +57,7 @@ def differences(x: np.ndarray, horizon: int = 1) -> np.ndarray:
 def state_coverage(states: np.ndarray, dims: tuple[int, ...]) -> int:
     """Unique floored ``states[..., dims]`` over all rollouts (Zheng et al. 2025's coverage)."""
     pts = np.floor(np.asarray(states)[..., list(dims)].reshape(-1, len(dims)))
-    return int(len(np.unique(pts, axis=0)))
+    return len(np.unique(pts, axis=0))
 
 
 def cdr2(coverage: float, max_coverage: float, r2: float) -> float:
@@ -108,6 +110,10 @@ def identifiability(features: np.ndarray, states: np.ndarray, rewards: np.ndarra
         "coverage": float(state_coverage(states, coverage_dims)) if coverage_dims else float("nan"),
         "oracle_return": oracle_return(rewards, gamma),
     }
+    if coverage_dims:  # the planar position alone: what a 2-D skill space can identify linearly
+        pos = list(coverage_dims)
+        out["r2_phi_pos"] = linear_probe_r2(features[tr].reshape(-1, d), states[tr][..., pos].reshape(-1, len(pos)),
+                                            features[te].reshape(-1, d), states[te][..., pos].reshape(-1, len(pos)))
     if max_coverage:
         out["cdr2_phi"] = cdr2(out["coverage"], max_coverage, out["r2_phi"])
         out["cdr2_delta"] = cdr2(out["coverage"], max_coverage, out["r2_delta"])

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -115,7 +115,7 @@ class InstructionProvider:
     speech exist: the task's held-out paraphrase from tasks.yaml, spoken by espeak-ng.
     """
 
-    KEYS = {"text": "texts", "audio": "audio", "image_goal": "goal_images", "video_demo": "demo_videos"}
+    KEYS: ClassVar[dict[str, str]] = {"text": "texts", "audio": "audio", "image_goal": "goal_images", "video_demo": "demo_videos"}
 
     def __init__(self, dataset: Path | None, assets: dict[str, dict[str, list]] | None = None):
         self.dataset = dataset  # dataset root with meta/any2policy/instructions.json, or None
@@ -240,6 +240,6 @@ def build_context(cfg) -> dict[str, Any]:
         "builder": ObservationBuilder(dataset_recipe(dataset), camera=sim.cameras[0]),
         "make_env": lambda task, seed: make_env(task, seed, sim, split="test"),
         "max_steps": max_steps,
-        "fps": int(round(sim.control_hz)),
+        "fps": round(sim.control_hz),
         "family_of": family_of,
     }

@@ -52,7 +52,7 @@ class Pairing:
         return "+".join(names[m] for m in self.instructions) + " -> " + "+".join(names[m] for m in self.observations)
 
     @classmethod
-    def parse(cls, text: str) -> "Pairing":
+    def parse(cls, text: str) -> Pairing:
         """`text:image` -> Pairing(('text',), ('image',)); order-insensitive, canonicalised."""
         if text.count(":") != 1:
             raise ConfigError(f"--pairs: {text!r} is not INSTRUCTIONS:OBSERVATIONS (e.g. text:image)")

@@ -13,9 +13,9 @@ from __future__ import annotations
 import csv
 import io
 from collections import defaultdict
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
 
 from any2policy.common.io import atomic_path, atomic_write_text
 from any2policy.eval.pairings import INSTRUCTIONS, OBSERVATIONS, Pairing, table4_pairings

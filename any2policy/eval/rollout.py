@@ -120,15 +120,14 @@ def write_video(path, frames: list[np.ndarray], fps: int = 20) -> None:
     from any2policy.common.io import atomic_path
 
     h, w = frames[0].shape[:2]
-    with atomic_path(path) as tmp:
-        with av.open(str(tmp), mode="w", format="mp4") as container:
-            stream = container.add_stream("libx264", rate=fps)
-            stream.width, stream.height = w + (w % 2), h + (h % 2)  # yuv420p needs even sizes
-            stream.pix_fmt = "yuv420p"
-            for f in frames:
-                if f.shape[0] != stream.height or f.shape[1] != stream.width:
-                    f = np.pad(f, ((0, stream.height - h), (0, stream.width - w), (0, 0)), mode="edge")
-                for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
-                    container.mux(packet)
-            for packet in stream.encode():
+    with atomic_path(path) as tmp, av.open(str(tmp), mode="w", format="mp4") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height = w + (w % 2), h + (h % 2)  # yuv420p needs even sizes
+        stream.pix_fmt = "yuv420p"
+        for f in frames:
+            if f.shape[0] != stream.height or f.shape[1] != stream.width:
+                f = np.pad(f, ((0, stream.height - h), (0, stream.width - w), (0, 0)), mode="edge")
+            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
                 container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
