@@ -11,10 +11,16 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 os.environ.setdefault("ANY2POLICY_NO_PROGRESS", "1")
+# Each xdist worker gets one core: more torch threads than cores made small steps 60x slower here.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from any2policy.common.mujoco_setup import setup_mujoco  # noqa: E402
 
 setup_mujoco()  # torch._dynamo before any mujoco import (segfault otherwise)
+
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
