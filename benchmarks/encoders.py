@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("ANY2POLICY_NO_PROGRESS", "1")
 
-from any2policy.encoders import CachedBCDataset, SampleConfig, create_encoders, ensure_cache  # noqa: E402
+from any2policy.encoders import CachedBCDataset, SampleConfig, create_encoders, ensure_cache
 
 REAL = ROOT.parent / "shared" / "data" / "real" / "so101_lerobot_v30"
 
@@ -52,7 +52,7 @@ def encode_throughput(enc, label: str, rows: list, batch: int = 32) -> None:
     batch = 8 if small else batch
     for h, w in ((128, 128), (360, 640)):
         img = rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8)
-        rows.append((label, f"image {w}x{h} -> 81 x {enc.dims['image']}", rate(lambda: enc.encode_image(img), batch)))
+        rows.append((label, f"image {w}x{h} -> 81 x {enc.dims['image']}", rate(lambda img=img: enc.encode_image(img), batch)))
     vid = rng.integers(0, 256, (1 if small else 4, 8, 128, 128, 3), dtype=np.uint8)
     rows.append((label, "video 8 x 128x128 (frames/s)", rate(lambda: enc.encode_video(vid), vid.shape[0] * 8)))
     if label.startswith("builtin"):
@@ -147,7 +147,7 @@ def main() -> int:
         print(f"cache size: {cache.size_bytes / 1e6:.1f} MB = {cache.size_bytes / frames / 1e3:.1f} kB per frame "
               f"(float32; --dtype float16 halves it)")
         cached, fly = sample_throughput(root, cache)
-        print(f"\ntraining samples/s, batch 64 (obs.image + obs.video t=4 + text + actions):")
+        print("\ntraining samples/s, batch 64 (obs.image + obs.video t=4 + text + actions):")
         print(f"  from the cache:                  {cached:9.1f}")
         print(f"  decode video + encode on the fly:{fly:9.1f}")
         print(f"  speed-up: {cached / fly:.0f}x (target >= 20x)")

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from _synth_encoders import EPISODES, TEXTS, make_dataset
+
 from any2policy.encoders import CachedBCDataset, OnlineEncoder, SampleConfig, create_encoders, ensure_cache
 from any2policy.encoders.cache import POINTCLOUD, CacheIndex, StaleCache, build_cache
 from any2policy.encoders.dataset_io import iter_camera_frames, load_meta, read_columns
@@ -139,7 +139,7 @@ def test_resume_after_kill(synth, built, tmp_path):
     (cache_path / "obs" / CAM / ".episode_000002.npy.x.tmp").write_bytes(b"half")
     if (cache_path / "index.json").exists():  # the build finished first: drop the marker and one shard
         (cache_path / "index.json").unlink()
-        victim = sorted(done_before)[-1]
+        victim = max(done_before)
         victim.unlink()
         done_before.pop(victim)
     resumed = build_cache(ds, "builtin")
@@ -223,7 +223,7 @@ def test_split_filtering_and_held_out_instructions(synth, built, enc):
 def test_instruction_draws_are_seeded(synth, built):
     a = CachedBCDataset(synth, built, SampleConfig(seed=1))
     b = CachedBCDataset(synth, built, SampleConfig(seed=1))
-    draws = lambda ds: [ds[i]["ins.text"].sum().item() for i in range(len(ds))]  # noqa: E731
+    draws = lambda ds: [ds[i]["ins.text"].sum().item() for i in range(len(ds))]
     assert draws(a) == draws(b)
     first = draws(a)
     seen = {round(x, 5) for x in first}

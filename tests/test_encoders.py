@@ -71,7 +71,7 @@ def test_fps_never_picks_padding_and_spreads_centres():
     idx, valid = farthest_point_sample(xyz, mask, 16)
     assert (idx < 90).all() and valid.all()
     assert (xyz[0, idx[0, :2], 0] > 5).tolist() in ([False, True], [True, False])  # first two centres: both clusters
-    nbr, centres, valid = group_points(xyz, mask, 120, 8)  # more groups than real points
+    nbr, _, valid = group_points(xyz, mask, 120, 8)  # more groups than real points
     assert valid.sum() == 90 and (nbr < 90).all()
     assert len(set(idx[0].tolist())) == 16
 
@@ -165,7 +165,7 @@ def hf_models(tmp_path_factory):
     import transformers as tf
 
     d = tmp_path_factory.mktemp("hf")
-    small = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2)
+    small = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2}
     vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
     for suffix in ("", "</w>"):
         for c in "abcdefghijklmnopqrstuvwxyz":

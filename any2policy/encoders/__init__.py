@@ -12,8 +12,17 @@ from any2policy.encoders.base import Encoders
 from any2policy.encoders.config import EncoderConfig
 from any2policy.encoders.factory import create_encoders, register_backend
 
-__all__ = ["EncoderConfig", "Encoders", "create_encoders", "register_backend", "ensure_cache", "CacheIndex",
-           "CachedBCDataset", "SampleConfig", "OnlineEncoder"]
+__all__ = [
+    "CacheIndex",
+    "CachedBCDataset",
+    "EncoderConfig",
+    "Encoders",
+    "OnlineEncoder",
+    "SampleConfig",
+    "create_encoders",
+    "ensure_cache",
+    "register_backend",
+]
 
 
 def __getattr__(name):  # cache/dataset modules import pyarrow and av: load them only when used

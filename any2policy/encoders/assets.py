@@ -81,7 +81,7 @@ def read_audio(path: Path, sample_rate: int = 16000) -> np.ndarray:
 
     try:
         data, sr = sf.read(path, dtype="int16", always_2d=True)
-    except Exception as e:  # soundfile raises LibsndfileError / RuntimeError
+    except (RuntimeError, OSError) as e:  # soundfile's LibsndfileError is a RuntimeError
         raise DataError(f"cannot read audio ({e})", file=str(path)) from None
     data = data.mean(1).astype(np.int16) if data.shape[1] > 1 else data[:, 0]
     if sr != sample_rate:
@@ -97,5 +97,5 @@ def read_image(path: Path) -> np.ndarray:
 
     try:
         return np.asarray(Image.open(path).convert("RGB"))
-    except Exception as e:  # PIL raises UnidentifiedImageError / OSError
+    except OSError as e:  # PIL's UnidentifiedImageError is an OSError
         raise DataError(f"cannot read image ({e})", file=str(path)) from None

@@ -20,7 +20,7 @@ from __future__ import annotations
 import abc
 import hashlib
 import itertools
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

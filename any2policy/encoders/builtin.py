@@ -21,8 +21,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from any2policy.common.errors import ConfigError
-from any2policy.encoders.base import AudioEncoder, ImageEncoder, PointCloudEncoder, TextEncoder, as_float_waves, \
-    module_device, resize_images
+from any2policy.encoders.base import (
+    AudioEncoder,
+    ImageEncoder,
+    PointCloudEncoder,
+    TextEncoder,
+    as_float_waves,
+    module_device,
+    resize_images,
+)
 from any2policy.encoders.pointcloud_groups import group_points
 from any2policy.encoders.seeded import file_digest, seeded_init_, weights_digest
 
@@ -150,8 +157,8 @@ class LogMelConvAudioEncoder(AudioEncoder):
 def mel_filterbank(sample_rate: int, n_fft: int, n_mels: int, f_min: float = 0.0, f_max: float | None = None) -> np.ndarray:
     """Triangular HTK-mel filters, `[n_mels, n_fft // 2 + 1]` float32, each normalised to unit area (Slaney)."""
     f_max = f_max or sample_rate / 2
-    hz_to_mel = lambda f: 2595.0 * np.log10(1.0 + np.asarray(f) / 700.0)  # noqa: E731
-    mel_to_hz = lambda m: 700.0 * (10.0 ** (np.asarray(m) / 2595.0) - 1.0)  # noqa: E731
+    hz_to_mel = lambda f: 2595.0 * np.log10(1.0 + np.asarray(f) / 700.0)
+    mel_to_hz = lambda m: 700.0 * (10.0 ** (np.asarray(m) / 2595.0) - 1.0)
     edges = mel_to_hz(np.linspace(hz_to_mel(f_min), hz_to_mel(f_max), n_mels + 2))  # [n_mels + 2] Hz
     freqs = np.linspace(0, sample_rate / 2, n_fft // 2 + 1)
     lo, mid, hi = edges[:-2, None], edges[1:-1, None], edges[2:, None]
@@ -173,7 +180,7 @@ class WordLlamaTextEncoder(TextEncoder):
         # lookup, so the package folder itself is the cache and downloads are disabled.
         try:
             self.wl = WordLlama.load(config=model, cache_dir=pkg, disable_download=True)
-        except Exception as e:  # wordllama raises FileNotFoundError / ValueError variants
+        except (OSError, ValueError, KeyError) as e:  # wordllama: FileNotFoundError / ValueError variants
             raise ConfigError(f"encoders.text.model: wordllama model {model!r} is not bundled with the wheel ({e})") from None
         self.dim = 256
         weights = sorted((pkg / "weights").glob(f"{model}*256*.safetensors")) or sorted((pkg / "weights").glob(f"{model}*"))

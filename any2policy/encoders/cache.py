@@ -34,8 +34,14 @@ from any2policy.common.io import atomic_path, atomic_write_json, clean_stale_tmp
 from any2policy.common.log import get_logger, progress
 from any2policy.encoders.assets import MODALITIES, load_task_assets, read_audio, read_image
 from any2policy.encoders.config import EncoderConfig
-from any2policy.encoders.dataset_io import DatasetMeta, fingerprint, iter_camera_frames, load_meta, read_columns, \
-    read_video_file
+from any2policy.encoders.dataset_io import (
+    DatasetMeta,
+    fingerprint,
+    iter_camera_frames,
+    load_meta,
+    read_columns,
+    read_video_file,
+)
 
 log = get_logger(__name__)
 
@@ -126,7 +132,7 @@ class CacheIndex:
     def size_bytes(self) -> int:
         return int(self.index["total_bytes"])
 
-    def check(self, root: str | Path | None = None, encoders_digest: str | None = None) -> "CacheIndex":
+    def check(self, root: str | Path | None = None, encoders_digest: str | None = None) -> CacheIndex:
         """Refuse (StaleCache) if the dataset changed since the build or other encoders are meant."""
         if root is not None and (fp := fingerprint(root)) != self.fingerprint:
             raise StaleCache(f"{self.path}: built for dataset fingerprint {self.fingerprint}, but {root} is now {fp} "

@@ -101,11 +101,11 @@ class EncoderConfig:
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = "encoders") -> "EncoderConfig":
+    def from_dict(cls, d: dict[str, Any], source: str = "encoders") -> EncoderConfig:
         return _build(cls, d, source)
 
     @classmethod
-    def load(cls, spec: "str | Path | EncoderConfig | dict | None") -> "EncoderConfig":
+    def load(cls, spec: str | Path | EncoderConfig | dict | None) -> EncoderConfig:
         """A preset name (`builtin`), a YAML/JSON file path, a dict, or a config (returned as is)."""
         if spec is None:
             return cls()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from any2policy.common.log import get_logger
 from any2policy.encoders.base import Encoders

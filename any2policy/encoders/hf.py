@@ -22,8 +22,14 @@ import torch
 import torch.nn.functional as F
 
 from any2policy.common.errors import ConfigError, MissingCheckpoint
-from any2policy.encoders.base import AudioEncoder, ImageEncoder, TextEncoder, as_float_waves, module_device, \
-    resize_images
+from any2policy.encoders.base import (
+    AudioEncoder,
+    ImageEncoder,
+    TextEncoder,
+    as_float_waves,
+    module_device,
+    resize_images,
+)
 from any2policy.encoders.seeded import file_digest
 
 # Per-family pixel normalisation when the directory has no preprocessor_config.json.

@@ -19,8 +19,14 @@ import torch
 import torch.nn.functional as F
 
 from any2policy.common.errors import ConfigError, MissingCheckpoint
-from any2policy.encoders.base import AudioEncoder, ImageEncoder, TextEncoder, as_float_waves, module_device, \
-    resize_images
+from any2policy.encoders.base import (
+    AudioEncoder,
+    ImageEncoder,
+    TextEncoder,
+    as_float_waves,
+    module_device,
+    resize_images,
+)
 from any2policy.encoders.seeded import file_digest
 
 INSTALL = ("the imagebind backend needs the `imagebind` package, which is not installed: "
@@ -32,7 +38,7 @@ _MODELS: dict[str, torch.nn.Module] = {}  # one trunk set per checkpoint, shared
 
 def _import():
     try:
-        from imagebind.models import imagebind_model  # noqa: F401
+        from imagebind.models import imagebind_model
         from imagebind.models.imagebind_model import ModalityType
     except ImportError:
         raise ConfigError(INSTALL) from None
@@ -71,7 +77,7 @@ class ImageBindVisionEncoder(ImageEncoder):
     def encode_preprocessed(self, x: torch.Tensor) -> torch.Tensor:
         inputs = self.model.modality_preprocessors[self.mt.VISION](**{self.mt.VISION: x})
         h = self.model.modality_trunks[self.mt.VISION](**inputs["trunk"])  # [B, 1 + 256, 1280]
-        side = int(round((h.shape[1] - 1) ** 0.5))
+        side = round((h.shape[1] - 1) ** 0.5)
         g = h[:, -side * side:].transpose(1, 2).reshape(len(x), h.shape[-1], side, side)
         return F.adaptive_avg_pool2d(g, self.grid).flatten(2).transpose(1, 2).contiguous()
 
