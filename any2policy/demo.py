@@ -109,8 +109,10 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
                            *(["--episodes", str(cfg.record_episodes)] if cfg.record_episodes else [])),
               [rec / "suite.json"]),
         Stage("convert", "convert the recordings into a LeRobot v3 dataset + instruction assets",
+              # Depth as raw 16-bit images: lossless like HEVC, several times faster to write; the point
+              # clouds are made from the depth before either codec, so the policy sees the same clouds.
               lambda: _cli("convert", str(rec), "--out", str(ds), "--recipe", str(recipe), "--workers", w,
-                           "--resume"), [ds / "meta" / "info.json"]),
+                           "--resume", "--depth-codec", "image"), [ds / "meta" / "info.json"]),
         Stage("cache", "encode every frame and instruction asset with the frozen builtin encoders",
               lambda: _cli("cache", str(ds), "--encoders", "builtin", "--workers", w), [ds / "cache"]),
         Stage("train", "train Any2Policy on all modalities (behaviour cloning)", train, [run / "pretrained_model"]),
