@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"any2policy {name}: error: {e}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
-        print(f"any2policy {name}: interrupted; finished work is kept (run again with --resume)", file=sys.stderr)
+        print(f"any2policy {name}: interrupted; finished work is kept (run the same command again to continue; some commands take --resume)", file=sys.stderr)
         return 130
 
 
