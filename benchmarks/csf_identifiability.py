@@ -49,7 +49,7 @@ def main() -> None:
         agent = SkillAgent(env.obs_shape[0], env.action_dim, SkillAgentConfig(hidden=args.hidden, skill_dim=args.skill_dim))
         skills = sample_skills(np.random.default_rng(12345), 48, args.skill_dim)
         rng = np.random.default_rng(args.seed)
-        roll = ident.rollout_skills(env, lambda o, z: rng.uniform(-1, 1, env.action_dim), skills)
+        roll = ident.rollout_skills(env, lambda o, z, rng=rng, a=env.action_dim: rng.uniform(-1, 1, a), skills)
         with torch.no_grad():
             obs = torch.as_tensor(roll["obs"])
             feats = agent.phi(obs.reshape(-1, obs.shape[-1])).reshape(*obs.shape[:2], -1).numpy().astype(np.float64)
@@ -62,8 +62,8 @@ def main() -> None:
                                update_every=args.update_every, eval_every=max(1, args.steps // 5),
                                log_every=max(1, args.steps // 20), ckpt_every=max(1, args.steps // 4))
             t = time.perf_counter()
-            trainer, evaluator = train_skills(cfg, Path(args.out) / f"{env_name.replace(':', '_')}_{method}",
-                                              resume=True)
+            _, evaluator = train_skills(cfg, Path(args.out) / f"{env_name.replace(':', '_')}_{method}",
+                                        resume=True)
             if not evaluator.last:  # the run had finished before: evaluate its final weights
                 evaluator.evaluate()
             rows.append({"env": env_name, "method": method, "steps": args.steps,
@@ -76,10 +76,11 @@ def main() -> None:
                 r["cdr2_delta"] = ident.cdr2(r["coverage"], cmax, r["r2_delta"])
     print(f"\nSkill discovery, {args.steps} env steps, seed {args.seed}, skill dim {args.skill_dim}, hidden "
           f"{args.hidden}, 48 evaluation skills × 200 steps (C_max = best coverage per env in this table)\n")
-    print("| env | method | R² φ(o) | R² Δφ | coverage | CDR² φ | CDR² Δφ | oracle return (γ 0.99) | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| env | method | R² φ(o) | R² Δφ | R² φ→position | coverage | CDR² φ | CDR² Δφ | oracle return (γ 0.99) | wall s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['env']} | {r['method']} | {r['r2_phi']:.3f} | {r['r2_delta']:.3f} | {r['coverage']:.0f} | "
+        print(f"| {r['env']} | {r['method']} | {r['r2_phi']:.3f} | {r['r2_delta']:.3f} | "
+              f"{r.get('r2_phi_pos', float('nan')):.3f} | {r['coverage']:.0f} | "
               f"{r['cdr2_phi']:.3f} | {r['cdr2_delta']:.3f} | {r['oracle_return']:.1f} | {r['wall_s']:.0f} |")
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "results.json").write_text(json.dumps(rows, indent=2))

@@ -61,6 +61,7 @@ def test_identifiability_on_rollouts_and_differences(tmp_path):
     feats = states @ np.array([[2.0, 1.0], [0.0, 1.0]])
     m = ident.identifiability(feats, states, rng.normal(size=(8, 20)), (0, 1), horizon=2, max_coverage=500)
     assert m["r2_phi"] == pytest.approx(1.0) and m["r2_delta"] == pytest.approx(1.0)
+    assert m["r2_phi_pos"] == pytest.approx(1.0)
     assert m["coverage"] == ident.state_coverage(states, (0, 1))
     assert m["cdr2_phi"] == pytest.approx(ident.cdr2(m["coverage"], 500, 1.0))
     assert ident.differences(states, 2).shape == (8 * 19, 2)

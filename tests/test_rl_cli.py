@@ -18,7 +18,8 @@ def test_rl_command_runs_and_resumes_to_a_longer_total(tmp_path, capsys):
               "-q"]
     assert main(common + ["--steps", "100"]) == 0
     assert main(common + ["--steps", "150", "--resume"]) == 0
-    rows = list(csv.DictReader(open(tmp_path / "sac" / "metrics.csv")))
+    with open(tmp_path / "sac" / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
     assert [int(r["step"]) for r in rows] == [50, 100, 150]
     assert all(r["eval/return"] != "" for r in rows) and rows[-1]["loss/critic"] != ""
     assert "SAC on toy:pointmass" in (tmp_path / "sac" / "README.md").read_text()

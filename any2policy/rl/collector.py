@@ -13,8 +13,9 @@ the same batches as one that was never stopped.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -91,7 +92,7 @@ class OnlineCollector:
                 self.finished.append((self.step, self.ep_return, self.ep_len))
                 self.obs = None
             ready = self.step > self.cfg.seed_steps and self.step % self.cfg.update_every == 0
-            ready = ready and len(self.replay) > 0 and (not self.cfg.seq_len or self._has_windows())
+            ready = ready and (not self.cfg.seq_len or self._has_windows())  # a transition exists: just added
             yield self._batch() if ready else None
 
     def _has_windows(self) -> bool:

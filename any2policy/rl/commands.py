@@ -77,7 +77,7 @@ def run_skills(args: argparse.Namespace) -> int:
                        steps=args.steps, seed=args.seed, seed_steps=args.seed_steps, update_every=args.update_every,
                        eval_every=args.eval_every, eval_skills=args.eval_skills, log_every=args.log_every,
                        ckpt_every=args.ckpt_every, device=args.device)
-    trainer, evaluator = train_skills(cfg, args.out, resume=args.resume)
+    _, evaluator = train_skills(cfg, args.out, resume=args.resume)
     m = evaluator.last.get("metrics", {})
     if m:
         log.info("done: R² φ %.3f, R² Δφ %.3f, coverage %.0f, oracle return %.1f (%s/identifiability.json)",

@@ -79,7 +79,7 @@ class DrQV2Agent(nn.Module):
         self.aug = RandomShiftsAug(cfg.pad)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        adam = lambda params: torch.optim.Adam(params, lr=self.cfg.lr, foreach=False)  # noqa: E731
+        adam = lambda params: torch.optim.Adam(params, lr=self.cfg.lr, foreach=False)
         # Adam is per-parameter, so one optimiser over encoder + critic equals DrQ-v2's two at the same lr
         return {"critic": adam(list(self.encoder.parameters()) + list(self.critic.parameters())),
                 "actor": adam(self.actor.parameters())}

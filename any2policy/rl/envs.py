@@ -192,9 +192,9 @@ class DMCEnv(Env):
 
 # Gymnasium's own position-excluding defaults drop x (and y): skill discovery needs them in the state.
 _FULL_STATE_KWARGS = {
-    "Ant-v5": dict(exclude_current_positions_from_observation=False, include_cfrc_ext_in_observation=False,
-                   terminate_when_unhealthy=False),
-    "HalfCheetah-v5": dict(exclude_current_positions_from_observation=False),
+    "Ant-v5": {"exclude_current_positions_from_observation": False, "include_cfrc_ext_in_observation": False,
+               "terminate_when_unhealthy": False},
+    "HalfCheetah-v5": {"exclude_current_positions_from_observation": False},
 }
 _COVERAGE_DIMS = {"Ant-v5": (0, 1), "HalfCheetah-v5": (0,), "Humanoid-v5": (0, 1), "Hopper-v5": (0,),
                   "Walker2d-v5": (0,), "Swimmer-v5": (0, 1)}

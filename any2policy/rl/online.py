@@ -11,9 +11,10 @@ finished since the previous row), ``eval/return`` (deterministic policy, fixed s
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -156,8 +157,9 @@ def train_config(cfg: RLConfig) -> TrainConfig:
     log_every = math.ceil(cfg.log_every / every) * every  # every row then falls on an update
     return TrainConfig(steps=cfg.steps, batch_size=cfg.collector.batch_size, seed=cfg.seed, log_every=log_every,
                        ckpt_every=cfg.ckpt_every, keep_last=cfg.keep_last, device=cfg.device,
-                       optim=OptimConfig(name="adam", lr=1e-4, weight_decay=0.0, schedule="constant",
-                                         warmup_frac=0.0, grad_clip=0.0))
+                       optim=OptimConfig(name="adam", lr=cfg.drqv2.lr if cfg.agent == "drqv2" else cfg.sac.lr,
+                                         weight_decay=0.0, schedule="constant",
+                                         warmup_frac=0.0, grad_clip=0.0))  # shown on the card
 
 
 def train_rl(cfg: RLConfig, out: str | Path, *, resume: bool = False, card: dict | None = None) -> Trainer:

@@ -73,7 +73,7 @@ class SACAgent(nn.Module):
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         """One Adam per loss, stepped in the update's order (foreach=False: reproducible resumes)."""
-        adam = lambda params, lr=self.cfg.lr: torch.optim.Adam(params, lr=lr, foreach=False)  # noqa: E731
+        adam = lambda params, lr=self.cfg.lr: torch.optim.Adam(params, lr=lr, foreach=False)
         critic = list(self.critic.parameters()) + list(self.encoder.parameters()) + list(self.action_encoder.parameters())
         opts = {"critic": adam(critic), "actor": adam(self.actor.parameters()), "alpha": adam([self.log_alpha])}
         if self.tsar is not None:
@@ -82,7 +82,8 @@ class SACAgent(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
-        a, _, mean = self.actor(self.encoder(obs))
+        # deterministic draws no noise: evaluating must not advance the RNG that training (and resume) replays
+        a, _, mean = self.actor(self.encoder(obs), deterministic=deterministic)
         return mean if deterministic else a
 
     # -- the losses, one function each ---------------------------------------------------------------

@@ -79,13 +79,13 @@ class SkillAgent(nn.Module):
         self.target_entropy = -cfg.target_entropy_scale * action_dim
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        adam = lambda params: torch.optim.Adam(params, lr=self.cfg.lr, foreach=False)  # noqa: E731
+        adam = lambda params: torch.optim.Adam(params, lr=self.cfg.lr, foreach=False)
         return {"phi": adam(self.phi.parameters()), "psi": adam(self.psi.parameters()),
                 "actor": adam(self.actor.parameters()), "alpha": adam([self.log_alpha])}
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, z: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
-        a, _, mean = self.actor(torch.cat([obs, z], dim=-1))
+        a, _, mean = self.actor(torch.cat([obs, z], dim=-1), deterministic=deterministic)  # no RNG draw when deterministic
         return mean if deterministic else a
 
     def delta(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
