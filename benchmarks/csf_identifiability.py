@@ -61,11 +61,14 @@ def main() -> None:
                                steps=args.steps, seed=args.seed, seed_steps=args.seed_steps,
                                update_every=args.update_every, eval_every=max(1, args.steps // 5),
                                log_every=max(1, args.steps // 20), ckpt_every=max(1, args.steps // 4))
+            run = Path(args.out) / f"{env_name.replace(':', '_')}_{method}"
+            done = run / "identifiability.json"
+            if done.is_file() and json.loads(done.read_text())["step"] == args.steps:  # finished earlier
+                m = {k: v for k, v in json.loads(done.read_text()).items() if k != "step"}
+                rows.append({"env": env_name, "method": method, "steps": args.steps, "wall_s": float("nan"), **m})
+                continue
             t = time.perf_counter()
-            _, evaluator = train_skills(cfg, Path(args.out) / f"{env_name.replace(':', '_')}_{method}",
-                                        resume=True)
-            if not evaluator.last:  # the run had finished before: evaluate its final weights
-                evaluator.evaluate()
+            _, evaluator = train_skills(cfg, run, resume=True)
             rows.append({"env": env_name, "method": method, "steps": args.steps,
                          "wall_s": time.perf_counter() - t, **evaluator.last["metrics"]})
     for env_name in args.envs:

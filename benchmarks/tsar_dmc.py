@@ -11,6 +11,7 @@ so an interrupted benchmark resumes: finished runs are read back, not re-trained
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import statistics
 import time
@@ -86,10 +87,16 @@ def main() -> None:
                 cfg.collector.batch_size = cfg.sac.batch_size = args.batch_size
                 cfg.collector.seq_batch_size = cfg.tsar.batch_size = args.batch_size
                 cfg.sac.hidden = args.hidden
-                t = time.perf_counter()
-                trainer = train_rl(cfg, run, resume=True)
-                walls.append(time.perf_counter() - t)
-                last = [r for r in trainer.logger.rows() if r.get("eval/return") not in (None, "")]
+                final = run / "checkpoints" / f"step_{args.steps:08d}.safetensors"
+                if final.is_file():  # finished earlier: read its log back
+                    with open(run / "metrics.csv", newline="") as f:
+                        rows = list(csv.DictReader(f))
+                    walls.append(float(rows[-1]["wall_s"]))
+                else:
+                    t = time.perf_counter()
+                    rows = train_rl(cfg, run, resume=True).logger.rows()
+                    walls.append(time.perf_counter() - t)
+                last = [r for r in rows if r.get("eval/return") not in (None, "")]
                 returns.append(float(last[-1]["eval/return"]))
             sec = update_seconds(aux, env.obs_shape[0], env.action_dim, args.batch_size, args.hidden)
             results.append({"task": task, "agent": "sac" + ("+tsar" if aux == "tsar" else ""), "steps": args.steps,
