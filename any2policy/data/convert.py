@@ -449,6 +449,9 @@ def _run_ray(args: list[tuple], indices: list[int], workers: int, bar):
         raise ConfigError("--backend ray needs the `ray` package") from None
     started = not ray.is_initialized()
     if started:
+        # A local Ray node on a busy 2-core machine can take over a minute to register its raylet;
+        # Ray's 60 s default then aborts the run ("node timed out during startup").
+        os.environ.setdefault("RAY_raylet_start_wait_time_s", "300")
         ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False,
                  ignore_reinit_error=True)
     try:
