@@ -1,4 +1,4 @@
-"""Reader throughput and memory: ``python -m any2policy.data.readers.benchmark [--seconds 10 40]``.
+"""Reader throughput and memory: ``python benchmarks/readers.py [--seconds 10 40]``.
 
 Synthesises a ROS 2 MCAP like a real rig (two 640x480 RGB cameras and one 16UC1 depth camera at 30 Hz,
 joint states at 100 Hz, commands at 30 Hz; textured moving images with sensor noise), then reads it
@@ -75,7 +75,7 @@ def read_all(path: Path) -> dict:
 
 def _child(*args: str) -> dict:
     """Run one phase in a fresh process so its peak RSS is its own."""
-    out = subprocess.run([sys.executable, "-m", __spec__.name, *args], check=True, capture_output=True, text=True)
+    out = subprocess.run([sys.executable, __file__, *args], check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
