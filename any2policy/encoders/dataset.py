@@ -66,8 +66,11 @@ def episode_splits(root: Path) -> dict[int, str]:
     if not p.is_file():
         return {}
     data = json.loads(p.read_text())
-    rows = data.values() if isinstance(data, dict) else data
-    return {int(r["episode_index"]): str(r.get("split", "train")) for r in rows}
+    # The converter writes a dict keyed by episode index (docs/contracts.md §3); a list of rows that
+    # carry `episode_index` is accepted too.
+    if isinstance(data, dict):
+        return {int(k): str(r.get("split", "train")) for k, r in data.items()}
+    return {int(r["episode_index"]): str(r.get("split", "train")) for r in data}
 
 
 def subsample_demo(tokens: np.ndarray, t_d: int) -> tuple[np.ndarray, np.ndarray]:
