@@ -21,7 +21,7 @@ def setup_logging(verbosity: int = 0) -> None:
         root.propagate = False
         _CONFIGURED = True
     root.setLevel(level)
-    for noisy in ("datasets", "huggingface_hub", "urllib3", "PIL", "matplotlib", "absl"):
+    for noisy in ("datasets", "huggingface_hub", "urllib3", "PIL", "matplotlib", "absl", "OpenGL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
