@@ -18,6 +18,8 @@ def test_rl_command_runs_and_resumes_to_a_longer_total(tmp_path, capsys):
               "-q"]
     assert main(common + ["--steps", "100"]) == 0
     assert main(common + ["--steps", "150", "--resume"]) == 0
+    assert main(common + ["--steps", "150", "--resume"]) == 2  # nothing left to do: a one-line error
+    assert "already trained to step 150" in capsys.readouterr().err
     with open(tmp_path / "sac" / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["step"]) for r in rows] == [50, 100, 150]

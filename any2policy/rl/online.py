@@ -27,6 +27,7 @@ from any2policy.rl.drqv2 import DrQV2Agent, DrQV2Config
 from any2policy.rl.envs import Env, EnvConfig, make_env
 from any2policy.rl.replay import ReplayBuffer, ReplayConfig
 from any2policy.rl.sac import SACAgent, SACConfig
+from any2policy.train.checkpoint import CheckpointDir
 from any2policy.train.config import OptimConfig, TrainConfig
 from any2policy.train.trainer import Trainer, seed_everything
 
@@ -162,8 +163,18 @@ def train_config(cfg: RLConfig) -> TrainConfig:
                                          warmup_frac=0.0, grad_clip=0.0))  # shown on the card
 
 
+def check_not_finished(out: str | Path, steps: int) -> None:
+    """A resumed run that already reached ``steps`` is a one-line user error, not a silent no-op."""
+    latest = CheckpointDir(out).latest()
+    done = int(latest.stem.split("_")[1]) if latest is not None else 0
+    if done >= steps:
+        raise ConfigError(f"{out}: already trained to step {done}; pass a larger --steps than {steps} to continue")
+
+
 def train_rl(cfg: RLConfig, out: str | Path, *, resume: bool = False, card: dict | None = None) -> Trainer:
     """Train (or resume) one online RL run into ``out``; returns the finished trainer."""
+    if resume:
+        check_not_finished(out, cfg.steps)
     tcfg = train_config(cfg)
     if cfg.eval_every:  # evaluations land on metric rows, or they would not be logged
         cfg.eval_every = math.ceil(cfg.eval_every / tcfg.log_every) * tcfg.log_every

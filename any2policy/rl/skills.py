@@ -37,6 +37,7 @@ from any2policy.objectives import csf
 from any2policy.rl.collector import CollectorConfig, OnlineCollector, sample_skills
 from any2policy.rl.envs import Env, EnvConfig, make_env
 from any2policy.rl.nets import TanhGaussianActor, TwinQ, mlp, soft_update
+from any2policy.rl.online import check_not_finished
 from any2policy.rl.replay import ReplayBuffer, ReplayConfig
 from any2policy.train.config import OptimConfig, TrainConfig
 from any2policy.train.trainer import Trainer, seed_everything
@@ -196,6 +197,8 @@ class _CurvesAtEnd:
 
 def train_skills(cfg: SkillsConfig, out: str | Path, *, resume: bool = False) -> tuple[Trainer, IdentifiabilityEval]:
     """Train (or resume) a CSF / DIAYN-style run into ``out`` on the shared trainer."""
+    if resume:
+        check_not_finished(out, cfg.steps)
     every = cfg.update_every
     tcfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, seed=cfg.seed,
                        log_every=math.ceil(cfg.log_every / every) * every, ckpt_every=cfg.ckpt_every, keep_last=2,
