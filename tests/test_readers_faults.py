@@ -50,6 +50,94 @@ def test_truncated_mcap_salvages_prefix_then_raises(tmp_path, keep):
     assert len(list(open_recording(full).messages(["/joint_states"]))) == N
 
 
+def _cut_at(tmp_path, data: bytes, keep: float):
+    cut = tmp_path / f"cut_{int(keep * 100)}.mcap"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    return cut
+
+
+@pytest.mark.parametrize("keep", [0.1, 0.2, 0.45, 0.7, 0.95])
+def test_truncated_mcap_without_summary_is_scanned_at_every_cut(tmp_path, keep):
+    """No summary to count from: streams() counts the readable prefix, and messages() yields exactly that."""
+    full = tmp_path / "full.mcap"
+    _write_many(full)
+    cut = _cut_at(tmp_path, full.read_bytes(), keep)
+    rec = open_recording(cut)
+    assert rec.damaged
+    counts = {s.name: s.count for s in rec.streams()}
+    assert 0 < counts["/joint_states"] <= N
+    got = []
+    with pytest.raises(TruncatedRecording):
+        for topic, _, m in rec.messages():
+            got.append((topic, m))  # noqa: PERF401  (collect until the generator raises)
+    js = [m.position[0] for topic, m in got if topic == "/joint_states"]
+    assert js == list(range(counts["/joint_states"]))
+    assert sum(topic == "/marker" for topic, _ in got) == counts["/marker"]
+
+
+M = 3000  # ~340 KiB of joint states: one chunk of three compressed blocks (zstd/lz4 blocks are <= 128 KiB)
+
+
+@pytest.fixture(scope="module")
+def one_chunk(tmp_path_factory):
+    """{compression: bytes of a file whose every message sits in one chunk}."""
+    out = {}
+    for comp in ("zstd", "lz4", "none"):
+        p = tmp_path_factory.mktemp("one") / f"{comp}.mcap"
+        with Ros2McapWriter(p, chunk_size=8 << 20, compression=comp) as w:
+            for i in range(M):
+                w.joint_state("/joint_states", T0 + i * 10_000_000, JOINTS, [i, 2 * i, 3 * i])
+        out[comp] = p.read_bytes()
+    return out
+
+
+def _chunk_span(data: bytes) -> tuple[int, int]:
+    """(start, end) byte offsets of the first Chunk record (opcode 0x06): top-level records are opcode u8, length u64, body."""
+    import struct
+
+    pos = 8
+    while True:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x06:
+            return pos, pos + 9 + length
+        pos += 9 + length
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+@pytest.mark.parametrize("frac", [0.5, 0.9])
+def test_cut_single_chunk_recovers_complete_records(tmp_path, one_chunk, compression, frac):
+    """The file is one chunk, cut inside it: the complete records of its decodable prefix come out."""
+    data = one_chunk[compression]
+    start, end = _chunk_span(data)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: start + int((end - start) * frac)])
+    rec = open_recording(cut)
+    n = {s.name: s.count for s in rec.streams()}["/joint_states"]
+    # the decoded prefix ends at the last complete compressed block (none for the raw chunk)
+    assert (M // 4 if compression != "none" else int(M * frac) - 20) < n < M
+    assert "first chunk" in rec.damaged and f"{n} messages recovered" in rec.damaged
+    got = []
+    with pytest.raises(TruncatedRecording) as e:
+        for _, t, m in rec.messages(["/joint_states"]):
+            got.append((t, m.position.copy()))
+    assert [p[0] for _, p in got] == list(range(n))
+    np.testing.assert_array_equal(got[-1][1], [n - 1, 2 * (n - 1), 3 * (n - 1)])
+    assert e.value.t_ns == got[-1][0] and "messages recovered" in str(e.value)
+
+
+def test_cut_single_chunk_with_nothing_decodable_says_so(tmp_path, one_chunk):
+    """Cut before zstd's first block is complete: one clear TruncatedRecording, not "topic missing"."""
+    data = one_chunk["zstd"]
+    start, _ = _chunk_span(data)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: start + 2000])
+    rec = open_recording(cut)
+    with pytest.raises(TruncatedRecording) as e:
+        rec.streams()
+    msg = str(e.value)
+    assert "cut.mcap" in msg and "first chunk" in msg and "no message survives" in msg and "\n" not in msg
+
+
 def test_out_of_order_log_times_come_out_sorted(tmp_path):
     rng = np.random.default_rng(0)
     order = np.arange(N)

@@ -5,7 +5,9 @@ costs a footer read plus the message indexes, and ``messages()`` decompresses on
 log-time order (the library's index-driven merge). A file without a usable footer/summary (recording
 killed, copy cut short) is read linearly with ``StreamReader``, through a bounded reorder buffer
 (:mod:`.ordering`), yielding every message before the damage and then raising
-:class:`TruncatedRecording` with the last good log time.
+:class:`TruncatedRecording` with the last good log time. A chunk cut by the end of the file is
+decoded as a stream (zstd/lz4 frames) and its complete records are kept, so a one-chunk recording cut
+short still yields what was written before the cut's last compressed block.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from any2policy.data.readers.ordering import ReorderBuffer, ReorderConfig
 log = logging.getLogger(__name__)
 
 MESSAGE_INDEX_OPCODE = int(Opcode.MESSAGE_INDEX)
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # What a damaged file raises while being read: the library's errors and those of its decompressors
 # (zstd raises ZstdError, lz4 RuntimeError, a cut record struct.error / EOF).
@@ -72,6 +75,55 @@ def _message_index_times(blob: bytes) -> Iterator[tuple[int, np.ndarray]]:
             if len(pairs):
                 yield channel_id, pairs[:, 0]
         pos = body + length
+
+
+def _cut_chunk_records(f, start: int, first: bool) -> tuple[list, str] | None:
+    """The complete records inside a Chunk cut short by the end of the file, at byte ``start``.
+
+    A cut chunk cannot be decompressed whole, but zstd and lz4 frames decode as a stream: everything
+    up to the last complete compressed block comes out, and every record wholly inside that prefix is
+    intact. ``first``: no chunk before this one was read. Returns (records, what happened) or None when
+    the record at ``start`` is not a chunk.
+    """
+    f.seek(start)
+    blob = f.read()
+    # opcode u8, length u64, start/end time u64 x2, uncompressed size u64, crc u32, compression str, data u64
+    if len(blob) < 41 or blob[0] != int(Opcode.CHUNK):
+        return None
+    (uncompressed_size,) = struct.unpack_from("<Q", blob, 25)
+    (n_name,) = struct.unpack_from("<I", blob, 37)
+    compression = blob[41:41 + n_name].decode("utf-8", "replace")
+    data = blob[41 + n_name + 8:]
+    try:
+        if compression == "zstd":
+            plain = zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        elif compression == "lz4":
+            import lz4.frame
+
+            plain = lz4.frame.LZ4FrameDecompressor().decompress(data)
+        elif compression == "":
+            plain = data
+        else:
+            return [], f"the cut chunk at byte {start} uses {compression!r} and was dropped"
+    except (zstandard.ZstdError, RuntimeError) as e:
+        return [], f"the cut chunk at byte {start} could not be decompressed ({type(e).__name__}: {e})"
+    # Keep only the records that end inside the decoded prefix (opcode u8, length u64, body).
+    pos = 0
+    while pos + 9 <= len(plain):
+        (length,) = struct.unpack_from("<Q", plain, pos + 1)
+        if pos + 9 + length > len(plain):
+            break
+        pos += 9 + length
+    records = breakup_chunk(Chunk(compression="", data=plain[:pos], message_end_time=0, message_start_time=0,
+                                  uncompressed_crc=0, uncompressed_size=pos))
+    n_msg = sum(isinstance(r, Message) for r in records)
+    which = "the first chunk" if first else "the last chunk"
+    note = (f"{which} (byte {start}) is cut: {n_msg} messages recovered from the first {pos} of its "
+            f"{uncompressed_size} uncompressed bytes")
+    if first and n_msg == 0:
+        # zstd/lz4 emit nothing before a whole compressed block (up to 128 KiB) has arrived.
+        note += "; it holds everything before the cut, so no message survives"
+    return records, note
 
 
 class McapRecording(Recording):
@@ -195,6 +247,10 @@ class McapRecording(Recording):
                 st[0] += 1
                 st[1] = b.log_time if st[1] is None else min(st[1], b.log_time)
                 st[2] = b.log_time if st[2] is None else max(st[2], b.log_time)
+        if not chans and self._damaged:
+            # Say "truncated" here: an empty topic list would surface later as "required topic missing".
+            raise TruncatedRecording(f"recording is damaged ({self._damaged}); no channel is readable before "
+                                     "the damage", file=str(self.path))
         return [self._stream_info(schema, ch, *stats.get(cid, [0, None, None])) for cid, (schema, ch) in sorted(chans.items())]
 
     def metadata(self) -> dict:
@@ -215,18 +271,32 @@ class McapRecording(Recording):
         """Yield ("channel", schema, channel) | ("message", channel, message) | ("metadata", m, None)
         | ("chunk_end", None, None) from a linear read; stops quietly at the first damaged record."""
         schemas: dict[int, Schema] = {}
+        n_chunks = 0
         with open(self.path, "rb") as f:
-            reader = StreamReader(f, skip_magic=False, emit_chunks=True)
-            try:
-                for rec in reader.records:
-                    if isinstance(rec, Chunk):
-                        for inner in breakup_chunk(rec):
-                            yield from self._record(inner, schemas)
-                        yield "chunk_end", None, None
-                    else:
-                        yield from self._record(rec, schemas)
-            except _READ_ERRORS as e:
-                self._damaged = self._damaged or f"{type(e).__name__}: {e}"
+            records = StreamReader(f, skip_magic=False, emit_chunks=True).records
+            while True:
+                # The reader is lazy and suspends after each record, so this is where the next one starts.
+                start = max(f.tell(), len(MCAP_MAGIC))
+                try:
+                    rec = next(records)
+                    inner = breakup_chunk(rec) if isinstance(rec, Chunk) else [rec]
+                except StopIteration:
+                    return
+                except _READ_ERRORS as e:
+                    why = f"{type(e).__name__}: {e}" if str(e) else f"{type(e).__name__}: the file ends mid-record"
+                    salvaged = _cut_chunk_records(f, start, first=n_chunks == 0)
+                    if salvaged is not None:
+                        inner, note = salvaged
+                        why = f"{why}; {note}"
+                        for r in inner:
+                            yield from self._record(r, schemas)
+                    self._damaged = self._damaged if self._damaged and salvaged is None else why
+                    return
+                for r in inner:
+                    yield from self._record(r, schemas)
+                if isinstance(rec, Chunk):
+                    n_chunks += 1
+                    yield "chunk_end", None, None
 
     @staticmethod
     def _record(rec, schemas):
