@@ -37,6 +37,7 @@ from any2policy.common.errors import Any2PolicyError, ConfigError, DataError, Tr
 from any2policy.common.io import atomic_dir, atomic_write_json, clean_stale_tmp
 from any2policy.common.log import get_logger, progress
 from any2policy.data.episode import AlignedEpisode
+from any2policy.data.messages import TransformMsg
 from any2policy.data.recipe import Recipe
 
 log = get_logger(__name__)
@@ -220,6 +221,88 @@ def load_task_texts(recipe: Recipe) -> dict[str, list[str]]:
     return {name: list(t.texts) for name, t in spec.tasks.items()}
 
 
+def is_static_tf_topic(topic: str) -> bool:
+    """``/tf_static`` (also namespaced, ``/robot/tf_static``): transforms latched once, valid for the whole recording."""
+    return topic.rstrip("/").endswith("tf_static")
+
+
+class _StaticTransforms:
+    """Wrap a message iterator: TransformMsg on tf_static topics are collected (child frame -> latest
+    transform) and only the aligner's own topics are passed on (a recipe may also map /tf_static)."""
+
+    def __init__(self, it, aligner_topics: set[str]):
+        self.it, self.aligner_topics = it, aligner_topics
+        self.by_child: dict[str, dict] = {}
+
+    def __iter__(self):
+        for topic, t, msg in self.it:
+            if is_static_tf_topic(topic) and isinstance(msg, TransformMsg):
+                self.by_child[msg.child] = transform_entry(msg.parent, msg.child, msg.translation, msg.rotation_xyzw)
+            if topic in self.aligner_topics:
+                yield topic, t, msg
+
+
+def transform_entry(parent: str, child: str, translation, rotation_xyzw) -> dict:
+    """One ``episode.metadata["transforms"]`` entry: the pose of `child` in `parent` (ROS tf convention)."""
+    return {"parent": str(parent), "child": str(child),
+            "translation": [float(x) for x in np.asarray(translation, float).ravel()[:3]],
+            "rotation_xyzw": [float(x) for x in np.asarray(rotation_xyzw, float).ravel()[:4]]}
+
+
+def camera_frame(ep: AlignedEpisode, feature: str) -> str:
+    """The optical frame of an image feature: its CameraInfo frame_id, else the feature's last name part
+    (the episode MCAP labels images the same way, so /tf and the images agree)."""
+    info = ep.camera_info.get(feature)
+    return info.frame_id if info is not None and info.frame_id else feature.rsplit(".", 1)[-1]
+
+
+def recipe_transforms(ep: AlignedEpisode, recipe: Recipe) -> list[dict]:
+    """The recipe's camera extrinsics (``pointcloud.extrinsics``, camera optical frame -> world) as a transform."""
+    pc = recipe.pointcloud
+    if pc is None or pc.extrinsics is None or pc.source not in ep.frames:
+        return []
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(pc.extrinsics, np.float64)
+    return [transform_entry("world", camera_frame(ep, pc.source), T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat())]
+
+
+def pair_camera_info(ep: AlignedEpisode, recipe: Recipe) -> None:
+    """Give an RGB feature without intrinsics those of the depth camera it is registered to: the recipe's
+    ``pointcloud.rgb_from`` pairing, or the same camera namespace (``/camera/scene/image_raw`` and
+    ``/camera/scene/depth``). Only when both have the same resolution (else the intrinsics would be wrong)."""
+    topic_of = {s.feature: s.topic for s in recipe.streams}
+    depths = [f for f in ep.camera_info if f.startswith("observation.images.") and f.endswith("_depth")]
+    pc = recipe.pointcloud
+    for rgb in [f for f in ep.frames if f.startswith("observation.images.") and not f.endswith("_depth")]:
+        if rgb in ep.camera_info:
+            continue
+        ns = topic_of.get(rgb, "").rsplit("/", 1)[0]
+        partner = next((d for d in depths if (pc is not None and pc.rgb_from == rgb and pc.source == d)
+                        or (ns and topic_of.get(d, "").rsplit("/", 1)[0] == ns)), None)
+        if partner is not None and tuple(ep.frames[rgb].shape[1:3]) == tuple(ep.frames[partner].shape[1:3]):
+            ep.camera_info[rgb] = ep.camera_info[partner]
+
+
+def attach_calibration(ep: AlignedEpisode, recipe: Recipe, static_tf: dict[str, dict]) -> None:
+    """What the episode MCAP needs beyond the frames: RGB intrinsics from the paired depth camera and
+    ``metadata["transforms"]`` = the recording's tf_static + the recipe's extrinsics (the recipe wins for a
+    frame both give: it is what the point clouds were computed with)."""
+    pair_camera_info(ep, recipe)
+    by_child = dict(static_tf)
+    by_child.update({tf["child"]: tf for tf in recipe_transforms(ep, recipe)})
+    if by_child:
+        ep.metadata["transforms"] = list(by_child.values())
+
+
+def mcap_config(recipe: Recipe):
+    """Episode MCAP options from the recipe: world-frame clouds are labelled ``world``, not the camera's frame."""
+    from any2policy.data.writers.mcap_episode import McapEpisodeConfig
+
+    pc = recipe.pointcloud
+    return McapEpisodeConfig(pointcloud_frame="world" if pc is not None and pc.frame == "world" else None)
+
+
 class _Salvage:
     """Wrap a message iterator: a TruncatedRecording ends it cleanly (prefix kept) and is remembered."""
 
@@ -268,9 +351,13 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
         metadata = rec.metadata()
         aligner = Aligner(recipe, path, available_topics=available, spill_dir=tmp / "spill",
                           hook=pointcloud_hook(recipe), metadata=metadata)
-        messages = _Salvage(rec.messages(streams=sorted(aligner.topics() & available)), on_error == "fail")
+        tf_topics = {t for t in available if is_static_tf_topic(t)}
+        messages = _Salvage(rec.messages(streams=sorted((aligner.topics() & available) | tf_topics)),
+                            on_error == "fail")
+        static_tf = _StaticTransforms(messages, aligner.topics())
         writer = None
-        for ep in aligner.episodes(iter(messages)):
+        for ep in aligner.episodes(iter(static_tf)):
+            attach_calibration(ep, recipe, static_tf.by_child)
             if writer is None:
                 features = lerobot_features(ep, cfg)
                 writer = LeRobotWriter(tmp / "ds", cfg, features)
@@ -288,7 +375,7 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
 
                 ep.task = task
                 ep.task_name = task_name
-                write_episode_mcap(tmp / "mcap" / f"seg_{seg:04d}.mcap", ep)
+                write_episode_mcap(tmp / "mcap" / f"seg_{seg:04d}.mcap", ep, mcap_config(recipe))
             rows.append(row)
             for arr in ep.frames.values():
                 if hasattr(arr, "close"):

@@ -483,7 +483,11 @@ class Aligner:
         if available_topics is not None:
             self.specs = self._check_topics(set(available_topics))
         self.by_topic: dict[str, StreamSpec] = {s.topic: s for s in self.specs}
-        self.info_topics = {s.camera_info: s.feature for s in self.specs if s.camera_info}
+        # CameraInfo topic -> every feature it calibrates (a registered RGB + depth pair shares one topic)
+        self.info_topics: dict[str, list[str]] = {}
+        for s in self.specs:
+            if s.camera_info:
+                self.info_topics.setdefault(s.camera_info, []).append(s.feature)
         self.skew_ns = int(recipe.max_stamp_skew_s * 1e9) if recipe.time_base == "header" else 0
         self.missing_text = [f for f in TEXT_FEATURES if f in recipe.features()
                              and not any(s.feature == f for s in self.specs)]
@@ -556,7 +560,8 @@ class Aligner:
                     self._new_episode(index, camera_info)
                 continue
             if topic in self.info_topics and isinstance(msg, CameraInfoMsg):
-                camera_info[self.info_topics[topic]] = msg
+                for feature in self.info_topics[topic]:
+                    camera_info[feature] = msg
             spec = self.by_topic.get(topic)
             if spec is not None and ep is not None:
                 t = self._time(spec, log_t, msg, repairs[topic])
