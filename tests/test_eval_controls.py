@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _synth_encoders import ACTION_DIM, EPISODES, STATE_DIM, H, W, make_dataset
 
-from _synth_encoders import ACTION_DIM, EPISODES, H, STATE_DIM, W, make_dataset
 from any2policy.eval.controls import ControlConfig, ControlPolicy, train_control
 
 pytestmark = pytest.mark.xdist_group("eval_controls")

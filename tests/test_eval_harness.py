@@ -40,7 +40,7 @@ def test_random_policy_near_zero_and_workers_deterministic(tmp_path):
     assert len(again) == 6 == len(read_records([tmp_path / "w2" / "episodes.jsonl"]))
     # One worker gives the same episodes as two (seeds are per episode, not per worker).
     one = evaluate(dataclasses.replace(cfg, out=str(tmp_path / "w1"), workers=1))
-    key = lambda r: (r.task, r.seed)  # noqa: E731
+    key = lambda r: (r.task, r.seed)
     assert [(r.success, r.steps, round(r.ret, 6)) for r in sorted(one, key=key)] == \
            [(r.success, r.steps, round(r.ret, 6)) for r in sorted(two, key=key)]
 

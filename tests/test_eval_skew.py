@@ -36,11 +36,11 @@ def _first(path, topic):
 
 def test_first_frame_equals_recording(recording):
     from any2policy.data.convert import pointcloud_hook
-    from any2policy.eval.loading import dataset_recipe
     from any2policy.envs.suite import SimConfig, make_env
     from any2policy.eval.harness import _env_for
-    from any2policy.eval.rollout import ObservationBuilder, run_episode
+    from any2policy.eval.loading import dataset_recipe
     from any2policy.eval.policies import RandomPolicy
+    from any2policy.eval.rollout import ObservationBuilder, run_episode
 
     path, job = recording
     sim = SimConfig()
