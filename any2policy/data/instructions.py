@@ -281,11 +281,14 @@ def write_mp4(path: Path, frames: np.ndarray, fps: float, crf: int = 18) -> None
     pad_h, pad_w = h % 2, w % 2  # yuv420p needs even sizes
     if pad_h or pad_w:
         frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
+    from any2policy.data.writers.mcap_episode import quiet_libav
+
+    quiet_libav()  # libx264 would print its statistics to stderr on close
     with atomic_path(path) as tmp, av.open(str(tmp), "w", format="mp4") as container:
         stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
         stream.width, stream.height = w + pad_w, h + pad_h
         stream.pix_fmt = "yuv420p"
-        stream.options = {"crf": str(crf), "preset": "veryfast"}
+        stream.options = {"crf": str(crf), "preset": "veryfast", "x264-params": "log-level=error"}
         for img in frames:
             container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")))
         container.mux(stream.encode())

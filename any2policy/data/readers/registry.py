@@ -46,6 +46,11 @@ def open_recording(path: Path) -> Recording:
     path = Path(path)
     if not path.exists():
         raise DataError("no such file or folder", file=str(path))
+    # Readers decode video with PyAV, and a conversion encodes through lerobot right after opening:
+    # FFmpeg's terminal log (libx264 statistics, decoder chatter) is off before either starts.
+    from any2policy.data.writers.mcap_episode import quiet_libav
+
+    quiet_libav()
     kind = kind_of(path)
     if kind == "mcap":
         from any2policy.data.readers.mcap_reader import McapRecording

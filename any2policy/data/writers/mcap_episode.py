@@ -131,12 +131,26 @@ class _Channels:
                                 data=json.dumps(obj, separators=(",", ":")).encode())
 
 
+def quiet_libav() -> None:
+    """Turn FFmpeg's own terminal log down to errors, process-wide.
+
+    libx264 prints pages of per-frame statistics at INFO when an encoder closes. PyAV's log callback
+    alone does not hold: lerobot's video writer calls ``av.logging.restore_default_callback()`` after
+    each video, which puts FFmpeg's printing callback back; that callback obeys libav's level, set here.
+    Failures still reach the user, as PyAV exceptions turned into DataError.
+    """
+    import av.logging
+
+    av.logging.set_libav_level(av.logging.ERROR)
+
+
 class _H264Stream:
     """Annex-B H.264 for ``foxglove.CompressedVideo``: no B-frames, one packet per frame, SPS/PPS on keyframes."""
 
     def __init__(self, width: int, height: int, fps: float, cfg: McapEpisodeConfig):
         import av
 
+        quiet_libav()
         self.codec = av.CodecContext.create("libx264", "w")
         self.codec.width, self.codec.height = width + width % 2, height + height % 2  # yuv420p: even sizes
         self.codec.pix_fmt = "yuv420p"
@@ -147,7 +161,7 @@ class _H264Stream:
         # zerolatency = no lookahead/frame threads: every frame comes out as its own packet at once;
         # repeat-headers puts SPS/PPS before each keyframe so Foxglove can start decoding at any seek.
         self.codec.options = {"bf": "0", "tune": "zerolatency", "preset": "veryfast", "crf": str(cfg.h264_crf),
-                              "g": str(gop), "x264-params": "repeat-headers=1"}
+                              "g": str(gop), "x264-params": "repeat-headers=1:log-level=error"}
         self.pad = (height % 2, width % 2)
         self.k = 0
 
