@@ -69,7 +69,7 @@ def test_truncated_mcap_without_summary_is_scanned_at_every_cut(tmp_path, keep):
     got = []
     with pytest.raises(TruncatedRecording):
         for topic, _, m in rec.messages():
-            got.append((topic, m))  # noqa: PERF401  (collect until the generator raises)
+            got.append((topic, m))
     js = [m.position[0] for topic, m in got if topic == "/joint_states"]
     assert js == list(range(counts["/joint_states"]))
     assert sum(topic == "/marker" for topic, _ in got) == counts["/marker"]
