@@ -36,16 +36,20 @@ class DemoConfig:
 
     out: str = "runs/demo"  # everything goes under here
     size: str = "small"  # simulated suite size (record-sim --size)
-    record_episodes: int = 0  # episodes per task (0 = the size's default; small: 20)
+    record_episodes: int = 10  # episodes per task (0 = the size's default; small: 20)
     workers: int = 2  # processes for record / convert / cache / eval
-    train_steps: int = 3000  # Any2Policy optimiser steps
-    batch_size: int = 64  # training batch
+    # Measured on 2 cores: 0.23 s per step at batch 32 with one torch thread (~5 s with two threads
+    # beside other processes: oversubscription), a 2-frame video window and 4-frame demos.
+    train_steps: int = 2000  # Any2Policy optimiser steps
+    batch_size: int = 32  # training batch
+    video_frames: int = 2  # observation video window (current + 1 past frame)
+    demo_frames: int = 4  # frames sampled from an instruction demo video
     d_model: int = 128  # policy width: a CPU-sized model (the paper-sized default is 256 x 4 blocks)
     n_layer: int = 2  # policy transformer blocks
-    control_steps: int = 3000  # steps for each control MLP
-    episodes: int = 5  # test episodes per task x pairing for Any2Policy
-    control_episodes: int = 5  # test episodes per task for each control (on text:image)
-    pairs: str = "all"  # pairings evaluated
+    control_steps: int = 1500  # steps for each control MLP
+    episodes: int = 2  # test episodes per task x pairing for Any2Policy
+    control_episodes: int = 4  # test episodes per task for each control (on text:image)
+    pairs: str = "table1"  # pairings evaluated (the 12 of Table 1; `all` adds Table 4's combinations)
     seed: int = 0  # one seed for recording, training and evaluation
     eval_seed: int = 10_000  # first test seed (episode i uses eval_seed + i)
 
@@ -62,7 +66,9 @@ def _cli(*args: str) -> None:
     """Run `any2policy ARGS` in a fresh process (own GL contexts, memory returned after each stage)."""
     cmd = [sys.executable, "-m", "any2policy.cli", *args]
     log.info("$ any2policy %s", " ".join(shlex.quote(a) for a in args))
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
+    # One torch thread per process: the stages run 2 worker processes on 2 cores, and more threads than
+    # cores made a training step 20x slower here.
+    env = {"OMP_NUM_THREADS": "1", **os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
     rc = subprocess.run(cmd, env=env, check=False).returncode
     if rc != 0:
         raise Any2PolicyError(f"stage command failed (exit {rc}): any2policy {' '.join(args)}")
@@ -81,9 +87,11 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
         atomic_write_text(yaml_path, "policy:\n"
                           "  observations: [image, video, pointcloud, state]\n"
                           "  instructions: [text, audio, image_goal, video_demo]\n"
-                          f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n")
+                          f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n"
+                          f"  video_frames: {cfg.video_frames}\n  demo_frames: {cfg.demo_frames}\n")
         _cli("train", "--dataset", str(ds), "--out", str(run), "--config", str(yaml_path), "--steps",
              str(cfg.train_steps), "--batch-size", str(cfg.batch_size), "--preset", "sim", "--seed", str(cfg.seed),
+             "--threads", "1",
              *(["--resume"] if (run / "config.yaml").exists() else []))
 
     def train_controls() -> None:
