@@ -160,3 +160,11 @@ def test_schedules_follow_the_paper():
 def test_offline_data_rejects_tiny_dataset():
     with pytest.raises(ConfigError, match="fewer than train.batch_size"):
         OfflineData(Toy(4), 8)
+
+
+def test_model_card_skips_metrics_a_step_did_not_log(tmp_path):
+    """RL runs log evaluation returns only every few steps: blank CSV cells must not break the card."""
+    t = run(tmp_path / "r", cfg(steps=4))
+    t.final_metrics = lambda: {"step": "4", "loss": "0.5", "eval_return": ""}
+    card = t.write_card().read_text()
+    assert "| loss | 0.5 |" in card and "eval_return" not in card

@@ -366,7 +366,9 @@ class Trainer:
 
     def write_card(self, template: str | Path = CARD_TEMPLATE) -> Path:
         last = self.final_metrics()
-        metrics = "\n".join(f"| {k} | {float(v):.6g} |" for k, v in last.items() if k != "step") or "| n/a | |"
+        # CSV cells of metrics a step did not log are blank: leave them out of the card.
+        metrics = "\n".join(f"| {k} | {float(v):.6g} |" for k, v in last.items()
+                            if k != "step" and v not in (None, "")) or "| n/a | |"
         fields = {"steps": self.state.step, "batch_size": self.cfg.batch_size, "processes": self.dist.world,
                   "optimizer": f"{self.cfg.optim.name}, lr {self.cfg.optim.lr:g}, wd {self.cfg.optim.weight_decay:g}, "
                                f"{self.cfg.optim.schedule} decay, {self.cfg.optim.warmup_frac:.0%} warm-up, "
