@@ -50,7 +50,7 @@ def instruction_assets(rollouts) -> dict[str, dict[str, list]]:
                 "demo_videos": [np.stack([o.images["scene"] for o in seq])]} for t, (seq, _) in rollouts.items()}
 
 
-def train_tiny_policy(out_dir, steps: int = 120, seed: int = 0):
+def train_tiny_policy(out_dir, steps: int = 300, seed: int = 0):
     """Fit a small Any2Policy (all modalities) to the rollouts; saved like `any2policy train` exports it."""
     from any2policy.encoders import EncoderConfig, OnlineEncoder, SampleConfig, create_encoders
     from any2policy.eval.loading import dataset_recipe
