@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -114,20 +115,7 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
 
 
 def write_video(path, frames: list[np.ndarray], fps: int = 20) -> None:
-    """An mp4 (h264, yuv420p) of uint8 [H, W, 3] frames, written atomically."""
-    import av
+    """A rollout mp4 (h264, yuv420p) of uint8 [H, W, 3] frames: the same writer as the demo-video assets."""
+    from any2policy.data.instructions import write_mp4
 
-    from any2policy.common.io import atomic_path
-
-    h, w = frames[0].shape[:2]
-    with atomic_path(path) as tmp, av.open(str(tmp), mode="w", format="mp4") as container:
-        stream = container.add_stream("libx264", rate=fps)
-        stream.width, stream.height = w + (w % 2), h + (h % 2)  # yuv420p needs even sizes
-        stream.pix_fmt = "yuv420p"
-        for f in frames:
-            if f.shape[0] != stream.height or f.shape[1] != stream.width:
-                f = np.pad(f, ((0, stream.height - h), (0, stream.width - w), (0, 0)), mode="edge")
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+    write_mp4(Path(path), np.stack(frames), fps=fps)
