@@ -137,6 +137,13 @@ def plot_phi_trajectories(features: np.ndarray, skills: np.ndarray, path: str | 
     ax.set_ylabel("φ₂" if features.shape[-1] > 1 else "t")
     ax.set_title(title or "φ trajectories, coloured by skill", fontsize=9)
     ax.grid(alpha=0.3)
+    return _save_png(fig, path)
+
+
+def _save_png(fig, path: str | Path) -> Path:
+    """Write a matplotlib figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     with atomic_path(path) as tmp:
@@ -162,9 +169,4 @@ def plot_identifiability_curves(rows: list[dict], path: str | Path) -> Path:
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("step", fontsize=8)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    return _save_png(fig, path)
