@@ -12,6 +12,7 @@ from typing import Mapping
 
 import torch
 
+from any2policy.objectives.tsar import TSARObjective
 from any2policy.policy.modeling_any2policy import Any2Policy
 
 
@@ -34,12 +35,26 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor]) -> tuple[torc
     return loss, {"loss": loss.detach(), "l1_next_action": first}
 
 
-def bc_update(policy: Any2Policy):
-    """The trainer's update function for BC: one loss, one optimiser."""
+def bc_update(policy: Any2Policy, tsar: TSARObjective | None = None, tsar_weight: float = 0.0, key: str = "tsar"):
+    """The trainer's update function for BC: one loss, one optimiser.
+
+    With ``tsar``, ``batch[key]`` holds K+1-frame windows (``train.sequences``) and the step minimises
+    ``L_BC + tsar_weight · L_TSAR`` (actions normalised like BC's targets), then moves TSAR's EMA
+    target. ``loss`` stays the BC term, so BC and BC + TSAR curves compare directly.
+    """
 
     def update(batch, ctx):
         loss, metrics = bc_loss(policy, batch)
-        ctx.optimize(loss)
-        return metrics
+        if tsar is None:
+            ctx.optimize(loss)
+            return metrics
+        seq = dict(batch[key])
+        seq["action"] = policy.normalize_action(seq["action"])
+        obs = {k: v for k, v in seq.items() if k.startswith("obs.")}
+        loss_tsar, tsar_metrics = tsar.loss({"obs": obs, "action": seq["action"], "reward": seq["reward"]})
+        total = loss + tsar_weight * loss_tsar
+        if ctx.optimize(total):
+            tsar.update_target()
+        return {**metrics, **tsar_metrics, "loss_total": total.detach()}
 
     return update

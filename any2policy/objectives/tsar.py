@@ -32,6 +32,7 @@ as a sparse reward (see ``docs/rl.md``).
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -39,6 +40,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from any2policy.rl.nets import soft_update
+
+# One frame tensor `[B, T, *O]`, or several (one per observation modality) that the state encoder reads together.
+Observation = torch.Tensor | Mapping[str, torch.Tensor]
 
 
 @dataclass
@@ -74,7 +78,8 @@ class TSARObjective(nn.Module):
     """The TSAR loss around a state encoder ``f_s: obs [B, *O] -> h [B, D]`` (shared with the agent).
 
     ``loss(batch) -> (loss, metrics)`` with ``batch`` = ``obs [B, K+1, *O]`` (K works too: the last
-    inverse-dynamics pair is then dropped), ``action [B, K, A]``, ``reward [B, K]``. Call
+    inverse-dynamics pair is then dropped; a dict of such tensors is handed to the encoder as one dict
+    per frame), ``action [B, K, A]``, ``reward [B, K]``. Call
     :meth:`update_target` after each optimiser step (EMA of f_s).
     """
 
@@ -101,8 +106,11 @@ class TSARObjective(nn.Module):
         n = cfg.reward_steps
         self.predict_reward = nn.Sequential(nn.Linear(feature_dim + n * da, 256), nn.ReLU(), nn.Linear(256, 1))
 
-    def encode_states(self, obs: torch.Tensor, encoder: nn.Module) -> torch.Tensor:
-        """``[B, T, *O] -> [B, T, D]`` by folding time into the batch."""
+    def encode_states(self, obs: Observation, encoder: nn.Module) -> torch.Tensor:
+        """``[B, T, *O] -> [B, T, D]`` by folding time into the batch (each tensor, for a dict of them)."""
+        if isinstance(obs, Mapping):  # e.g. BC's per-modality cached tokens, {key: [B, T, ...]}
+            b, t = next(iter(obs.values())).shape[:2]
+            return encoder({k: v.reshape(b * t, *v.shape[2:]) for k, v in obs.items()}).reshape(b, t, -1)
         b, t = obs.shape[:2]
         return encoder(obs.reshape(b * t, *obs.shape[2:])).reshape(b, t, -1)
 
@@ -121,7 +129,8 @@ class TSARObjective(nn.Module):
         h_all = self.encode_states(obs, self.state_encoder)  # [B, T, D], T = K or K+1
         h = h_all[:, :k]
         with torch.no_grad():
-            h_bar = self.encode_states(obs[:, :k], self.target_encoder)  # [B, K, D]
+            first_k = {n: v[:, :k] for n, v in obs.items()} if isinstance(obs, Mapping) else obs[:, :k]
+            h_bar = self.encode_states(first_k, self.target_encoder)  # [B, K, D]
         e = self.action_encoder(action)  # [B, K, Da]
 
         # -- state prediction from the masked sequence ------------------------------------------------

@@ -21,8 +21,11 @@ from any2policy.common.log import get_logger
 from any2policy.objectives.bc import bc_update
 from any2policy.policy.configuration_any2policy import Any2PolicyConfig
 from any2policy.policy.modeling_any2policy import Any2Policy
-from any2policy.train.config import TrainConfig, from_dict
-from any2policy.train.trainer import Dist, OfflineData, TrainState, Trainer, init_distributed, seed_everything
+from any2policy.train.auxiliary import build_tsar, unique_parameters
+from any2policy.train.config import AuxConfig, TrainConfig, from_dict
+from any2policy.train.optim import build_optimizer
+from any2policy.train.sequences import SequenceSampler, WithSequences
+from any2policy.train.trainer import Dist, OfflineData, Trainer, TrainState, init_distributed, seed_everything
 
 log = get_logger(__name__)
 
@@ -46,9 +49,11 @@ class BCRunConfig:
     data: DataConfig = field(default_factory=DataConfig)  # sample selection
     policy: Any2PolicyConfig = field(default_factory=Any2PolicyConfig)  # architecture (dims filled from the data)
     train: TrainConfig = field(default_factory=TrainConfig)  # loop, optimiser, schedule
+    aux: AuxConfig = field(default_factory=AuxConfig)  # auxiliary objective beside BC (none | tsar)
 
     def __post_init__(self) -> None:
-        for name, cls in (("data", DataConfig), ("policy", Any2PolicyConfig), ("train", TrainConfig)):
+        for name, cls in (("data", DataConfig), ("policy", Any2PolicyConfig), ("train", TrainConfig),
+                          ("aux", AuxConfig)):
             if isinstance(getattr(self, name), dict):
                 setattr(self, name, from_dict(cls, getattr(self, name), where=name))
 
@@ -79,6 +84,17 @@ class ExportPretrained:
         self.model.save_pretrained(trainer.run_dir / "pretrained_model", {**self.extra, "step": step})
 
 
+def _aux_line(aux: AuxConfig) -> str:
+    if aux.name == "none":
+        return "- Auxiliary objective: none (behaviour cloning only)"
+    t = aux.tsar
+    return (f"- Auxiliary objective: TSAR (masked state-action-reward prediction), loss = L_BC + {aux.weight:g} · L_TSAR "
+            f"on {aux.batch_size} windows of K = {t.seq_len} steps per batch; f_s = the policy's observation "
+            f"projections, pooled per frame; {t.mask_ratio:.0%} of state tokens masked, {t.n_layers}-layer "
+            f"transformer, InfoNCE to an EMA target (τ = {t.ema_decay:g}), inverse-dynamics and {t.reward_steps}-step "
+            f"reward heads (reward 1 on a successful episode's last frame); `tsar/*` in metrics.csv")
+
+
 def _card(cfg: BCRunConfig, model: Any2Policy, cache, n_samples: int) -> dict[str, Any]:
     p = cfg.policy
     align = {"a": "(a) queries attend to the instruction, then to the observation",
@@ -98,7 +114,8 @@ def _card(cfg: BCRunConfig, model: Any2Policy, cache, n_samples: int) -> dict[st
             f"one transformer block",
             f"- Embodied alignment: {p.n_queries} learnable queries, reading {align}",
             f"- History-action token: {'on' if p.history_action else 'off'}; action chunk H = {p.chunk_size}; "
-            f"BC MSE on per-dimension normalised actions (stats from meta/stats.json, stored with the weights)"]),
+            f"BC MSE on per-dimension normalised actions (stats from meta/stats.json, stored with the weights)",
+            _aux_line(cfg.aux)]),
         "encoders": f"`{enc.name}` (backend `{enc.backend}`), token widths {cache.dims}, digest `{cache.encoder_digest}`",
         "dataset": cfg.dataset, "num_samples": n_samples,
         "instructions": ", ".join(p.instructions) or "none",
@@ -150,11 +167,21 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
     model = Any2Policy(p)
     model.set_stats(**{k: torch.from_numpy(v) for k, v in load_stats(root, dataset).items()})
     data = OfflineData(dataset, cfg.train.batch_size, seed=cfg.train.seed, dist_=d, num_workers=cfg.train.num_workers)
+    modules, optimizers, tsar = {"policy": model}, None, None
+    if cfg.aux.name == "tsar":
+        tsar = build_tsar(cfg.aux, model)
+        data = WithSequences(data, SequenceSampler(dataset, cfg.aux.tsar.seq_len, cfg.aux.batch_size,
+                                                   seed=cfg.train.seed, dist_=d))
+        # The TSAR module holds the target encoder and mask token (checkpointed with it) and *shares* the
+        # policy's projections: one optimiser over the union, each parameter once.
+        modules["tsar"] = tsar
+        optimizers = {"main": build_optimizer(unique_parameters(model, tsar), cfg.train.optim)}
     extra = {"encoders": cache.encoder_config.to_dict(), "encoder_digest": cache.encoder_digest,
              "sample": dataclasses.asdict(sample), "dataset": str(root)}
     log.info("training on %d samples (%s -> %s), %d parameters", len(dataset), ",".join(instructions) or "-",
              ",".join(observations), model.num_params())
-    trainer = Trainer(run_dir, cfg.train, modules={"policy": model}, update=bc_update(model), data=data,
+    trainer = Trainer(run_dir, cfg.train, modules=modules, update=bc_update(model, tsar, cfg.aux.weight), data=data,
+                      optimizers=optimizers,
                       run_config=cfg, card=_card(cfg, model, cache, len(dataset)),
                       callbacks=[ExportPretrained(model, extra)], resume=resume, dist_=d)
     return trainer.fit()

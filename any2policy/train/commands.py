@@ -2,6 +2,7 @@
 
     any2policy train --dataset DIR --out RUN [--config YAML] [--steps N] [--resume] [--batch-size B]
                      [--preset paper|sim] [--observations image,pointcloud] [--instructions text,audio,...]
+                     [--aux tsar [--aux-weight λ] [--aux-seq-len K]]
 
 Config precedence: defaults < `RUN/config.yaml` (with --resume) < `--config YAML` < flags. `--steps` is
 the total; `--resume` continues the run in RUN up to it.
@@ -22,7 +23,7 @@ def _csv(text: str) -> tuple[str, ...]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", help="converted LeRobot v3 dataset root")
     p.add_argument("--out", required=True, help="run directory (config, logs, checkpoints, pretrained_model/)")
-    p.add_argument("--config", help="YAML with any of: dataset, encoders, data, policy, train")
+    p.add_argument("--config", help="YAML with any of: dataset, encoders, data, policy, train, aux")
     p.add_argument("--steps", type=int, help="total optimiser steps")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
     p.add_argument("--batch-size", type=int, help="global batch size (split over torchrun processes)")
@@ -39,13 +40,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
     p.add_argument("--workers", type=int, help="DataLoader worker processes")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = torch default)")
+    p.add_argument("--aux", choices=("none", "tsar"), help="auxiliary objective beside BC: tsar (masked "
+                   "state-action-reward prediction on K+1-frame windows of the training episodes)")
+    p.add_argument("--aux-weight", type=float, help="λ in L_BC + λ·L_aux (default 0.1)")
+    p.add_argument("--aux-seq-len", type=int, help="TSAR's K: steps per window (default 16)")
 
 
 def build_config(args: argparse.Namespace):
     """Merge defaults, the run's saved config (resume), --config and flags into a BCRunConfig."""
     from any2policy.encoders import EncoderConfig
     from any2policy.train.bc import BCRunConfig
-    from any2policy.train.config import OptimConfig, from_dict, load_yaml, to_dict
+    from any2policy.train.config import AuxConfig, OptimConfig, from_dict, load_yaml, to_dict
 
     data: dict = {}
     saved = Path(args.out) / "config.yaml"
@@ -82,6 +87,13 @@ def build_config(args: argparse.Namespace):
 
     cfg.policy = from_dict(Any2PolicyConfig, policy, where="policy")
     cfg.train = from_dict(type(t), to_dict(t), where="train")  # re-validate after the flags
+    aux = to_dict(cfg.aux)
+    for flag, name in (("aux", "name"), ("aux_weight", "weight")):
+        if getattr(args, flag) is not None:
+            aux[name] = getattr(args, flag)
+    if args.aux_seq_len is not None:
+        aux["tsar"]["seq_len"] = args.aux_seq_len
+    cfg.aux = from_dict(AuxConfig, aux, where="aux")
     return cfg
 
 

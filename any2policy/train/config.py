@@ -20,6 +20,7 @@ import yaml
 
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_text
+from any2policy.objectives.tsar import TSARConfig
 
 T = TypeVar("T")
 
@@ -92,6 +93,37 @@ class TrainConfig:
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_last"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"train.{name} must be >= 1 (got {getattr(self, name)})")
+
+
+AUX_OBJECTIVES = ("none", "tsar")
+
+
+@dataclass
+class AuxConfig:
+    """An auxiliary representation objective beside behaviour cloning (`any2policy train --aux tsar`).
+
+    One loss, one optimiser: ``L = L_BC + weight · L_aux``. The auxiliary loss shapes parameters the
+    BC loss also trains (the policy's observation projections); with a second optimiser they would be
+    stepped by two Adam states at two learning rates per step. In one sum, ``weight`` is simply the
+    ratio of the two gradients, and one clip and one LR schedule cover both (docs/rl.md).
+    """
+
+    name: str = "none"  # none | tsar
+    weight: float = 0.1  # λ of the auxiliary loss (ours: BC's normalised MSE stays the larger term)
+    batch_size: int = 8  # global sequences of K+1 frames per step, split over processes like train.batch_size
+    tsar: TSARConfig = field(default_factory=TSARConfig)  # K (seq_len), masking, EMA τ, heads; its batch_size
+    #                                                       and lr are the RL loop's (here: batch_size above, optim)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.tsar, dict):
+            self.tsar = from_dict(TSARConfig, self.tsar, where="aux.tsar")
+        if self.name not in AUX_OBJECTIVES:
+            raise ConfigError(f"aux.name: {self.name!r} is not one of {', '.join(AUX_OBJECTIVES)}")
+        if not (self.weight >= 0 and self.batch_size >= 1 and self.tsar.seq_len >= 1
+                and 1 <= self.tsar.reward_steps <= self.tsar.seq_len):
+            raise ConfigError(f"aux: weight >= 0, batch_size >= 1, 1 <= tsar.reward_steps <= tsar.seq_len (got "
+                              f"weight={self.weight}, batch_size={self.batch_size}, seq_len={self.tsar.seq_len}, "
+                              f"reward_steps={self.tsar.reward_steps})")
 
 
 # ---------------------------------------------------------------------------------------------------

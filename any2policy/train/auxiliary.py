@@ -1,0 +1,74 @@
+"""TSAR as an auxiliary loss of behaviour cloning (`any2policy train --aux tsar`, docs/rl.md).
+
+TSAR needs a state encoder ``f_s: frame -> h``. In BC it is the part of Any2Policy the paper trains
+on top of the frozen encoders: each observation modality's learnable projection
+(``policy.tokenizers[m].proj``, shared, not copied), applied to one frame's cached tokens and averaged
+over the real tokens; the modalities' vectors are concatenated (so no modality can cancel another):
+
+    h = [mean_n W_m x_{m,n} + b_m  for m in the policy's observations]        [N, M·d]
+
+The TSAR loss thus pulls on exactly the weights that turn frozen tokens into the policy's tokens,
+with sequences of dataset frames (and the task success as a sparse reward) as the signal. The EMA
+target of TSAR is a deep copy of this module: its own projections, no gradient.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import nn
+
+from any2policy.objectives.tsar import TSARObjective
+from any2policy.policy.modeling_any2policy import Any2Policy, masked_mean
+from any2policy.train.config import AuxConfig
+
+# the frame key each observation projection reads; video's projection sees the current frame's image tokens
+FRAME_KEY = {"image": "obs.image", "video": "obs.image", "pointcloud": "obs.pointcloud", "state": "obs.state"}
+
+
+class ProjectedFrames(nn.Module):
+    """``frames -> h [N, M·d]``: the policy's observation projections, pooled per frame.
+
+    ``frames``: ``obs.image [N, 81, D_img]``, ``obs.pointcloud [N, 256, D_pc]`` + ``obs.pointcloud_mask
+    [N, 256]``, ``obs.state [N, S]`` (the keys the policy's modalities need).
+    """
+
+    def __init__(self, policy: Any2Policy):
+        super().__init__()
+        self.modalities = tuple(policy.cfg.observations)
+        self.proj = nn.ModuleDict({m: policy.tokenizers[m].proj for m in self.modalities})
+        # The policy normalises state with the dataset's statistics before projecting; they are fixed
+        # before training starts (set_stats), and not part of this module's state (the policy saves them).
+        self.register_buffer("state_mean", policy.state_mean.detach().clone(), persistent=False)
+        self.register_buffer("state_std", policy.state_std.detach().clone(), persistent=False)
+        self.out_dim = len(self.modalities) * policy.cfg.d_model
+
+    def forward(self, frames: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        parts = []
+        for m in self.modalities:
+            x = frames[FRAME_KEY[m]]
+            if m == "state":
+                parts.append(self.proj[m]((x - self.state_mean) / self.state_std))  # [N, d]
+                continue
+            tokens = self.proj[m](x)  # [N, n, d]
+            mask = frames["obs.pointcloud_mask"] if m == "pointcloud" else None
+            parts.append(tokens.mean(1) if mask is None else masked_mean(tokens, mask.bool()))
+        return torch.cat(parts, dim=-1)
+
+
+def build_tsar(cfg: AuxConfig, policy: Any2Policy) -> TSARObjective:
+    """The TSAR objective around the policy's projections (call after `policy.set_stats`)."""
+    encoder = ProjectedFrames(policy)
+    return TSARObjective(cfg.tsar, encoder, encoder.out_dim, policy.cfg.action_dim)
+
+
+def unique_parameters(*modules: nn.Module) -> list[nn.Parameter]:
+    """Trainable parameters of several modules that share some (the projections), each once, in order."""
+    seen, out = set(), []
+    for m in modules:
+        for p in m.parameters():  # the EMA target has requires_grad False
+            if id(p) not in seen and p.requires_grad:
+                seen.add(id(p))
+                out.append(p)
+    return out
