@@ -38,6 +38,8 @@ def dataset(tmp_path_factory):
     episodes = root / "meta" / "any2policy" / "episodes.json"
     rows = json.loads(episodes.read_text())
     rows[str(FAILED)]["success"] = False
+    for r in rows.values():  # the converter's rows are keyed by episode index and do not repeat it
+        del r["episode_index"]
     episodes.write_text(json.dumps(rows, indent=2))
     return root
 

@@ -47,8 +47,9 @@ def episode_success(root: str | Path) -> dict[int, bool]:
     if not p.is_file():
         return {}
     data = json.loads(p.read_text())
-    rows = data.values() if isinstance(data, dict) else data  # dict keyed by index (§3), or a list of rows
-    return {int(r["episode_index"]): bool(r["success"]) for r in rows if r.get("success") is not None}
+    # The converter writes a dict keyed by episode index (§3; rows need not repeat it); a row list carries it.
+    rows = data.items() if isinstance(data, dict) else ((r["episode_index"], r) for r in data)
+    return {int(e): bool(r["success"]) for e, r in rows if r.get("success") is not None}
 
 
 class SequenceSampler:
