@@ -201,3 +201,15 @@ def test_zero_weight_leaves_behaviour_cloning_unchanged(dataset, tmp_path):
     assert "tsar/loss" not in rows(runs["plain"])[0] and "tsar/loss" in rows(runs["zero"])[0]
     assert curve(runs["zero"], "step", "loss") == curve(runs["plain"], "step", "loss")
     assert curve(runs["half"], "loss")[1:] != curve(runs["plain"], "loss")[1:]  # while λ = 0.5 changes the policy
+
+
+def test_aux_off_keeps_the_config_hash_of_runs_from_before_aux():
+    from any2policy.train.bc import BCRunConfig
+    from any2policy.train.config import config_hash, to_dict
+
+    cfg = BCRunConfig(dataset="d")
+    before_aux = {k: v for k, v in to_dict(cfg).items() if k != "aux"}  # what such a run hashed
+    assert config_hash(cfg) == config_hash(before_aux)
+    assert config_hash(BCRunConfig(dataset="d", aux={"name": "tsar"})) != config_hash(cfg)
+    assert config_hash(BCRunConfig(dataset="d", aux={"name": "tsar", "weight": 0.2})) != \
+        config_hash(BCRunConfig(dataset="d", aux={"name": "tsar"}))

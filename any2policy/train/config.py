@@ -207,7 +207,7 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
 
 
 def config_hash(config: Any) -> str:
-    """sha256 (16 hex) of the fields that change the math; see :data:`NON_HASHED_FIELDS`."""
+    """sha256 (16 hex) of the fields that change the math; see :data:`NON_HASHED_FIELDS` (and `aux: none`)."""
 
     def strip(d: Any) -> Any:
         if isinstance(d, dict):
@@ -216,5 +216,10 @@ def config_hash(config: Any) -> str:
             return [strip(v) for v in d]
         return d
 
-    blob = json.dumps(strip(to_dict(config)), sort_keys=True, default=str)
+    d = to_dict(config)
+    if isinstance(d, dict) and isinstance(d.get("aux"), dict) and d["aux"].get("name") == "none":
+        # An auxiliary objective that is off changes nothing: leaving it out keeps the hash of runs
+        # started before `aux` existed, so their checkpoints still resume.
+        d = {k: v for k, v in d.items() if k != "aux"}
+    blob = json.dumps(strip(d), sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
