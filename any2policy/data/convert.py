@@ -21,6 +21,7 @@ converted, with a warning) unless ``--on-error fail``.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -199,11 +200,30 @@ def pointcloud_hook(recipe: Recipe):
 
 def resolve_task(ep: AlignedEpisode, recipe: Recipe, tasks: dict[str, list[str]]) -> tuple[str, str | None]:
     """(lerobot task text, task name): tasks.yaml texts[0] > recorded instruction > metadata task > name."""
-    meta = ep.metadata.get("episode", ep.metadata) if isinstance(ep.metadata, dict) else {}
-    name = meta.get("task") if isinstance(meta, dict) else None
+    spoken = next((t for t in ep.texts.get("instruction.text", []) if t), "")
+    return task_for(ep.metadata, spoken, recipe, tasks)
+
+
+def early_task(live, metadata: dict, recipe: Recipe, tasks: dict[str, list[str]]) -> tuple[str, str | None] | None:
+    """:func:`resolve_task` of the episode being aligned (`live`, sync's episode in progress) as soon as
+    its frames so far decide it; None while a later recorded instruction could still change it."""
+    name = _task_name(metadata)
     if name and name in tasks and tasks[name]:
         return tasks[name][0], name
-    spoken = next((t for t in ep.texts.get("instruction.text", []) if t), "")
+    spoken = live.first_text("instruction.text")
+    return None if spoken is None else task_for(metadata, spoken, recipe, tasks)
+
+
+def _task_name(metadata) -> str | None:
+    meta = metadata.get("episode", metadata) if isinstance(metadata, dict) else {}
+    return meta.get("task") if isinstance(meta, dict) else None
+
+
+def task_for(metadata, spoken: str, recipe: Recipe, tasks: dict[str, list[str]]) -> tuple[str, str | None]:
+    """The task rule of :func:`resolve_task`, given the episode's first recorded instruction (or "")."""
+    name = _task_name(metadata)
+    if name and name in tasks and tasks[name]:
+        return tasks[name][0], name
     if spoken:
         return spoken, name
     if name:
@@ -336,50 +356,131 @@ def convert_recording(path: str, recipe: Recipe, staging: str, on_error: str = "
     return result
 
 
+class _Stopped(Exception):
+    """Raised inside the aligner thread when the writer gave up (its error is the one reported)."""
+
+
+class _AlignThread:
+    """Run the aligner -- read, decode, align, point clouds, spill -- in a producer thread, so that it
+    overlaps lerobot's writer (``add_frame`` and its encoder threads) in the calling thread.
+
+    ``events()`` yields, in order, ``("frame", live)`` after each stored frame (`live` = the episode in
+    progress; its frames ``< live.ready`` are final) and ``("episode", AlignedEpisode)`` when an episode
+    is complete, and re-raises the aligner's exception in the caller. The frames themselves stay in the
+    aligner's spill, so a writer that lags behind (or waits for the episode's task) costs no memory.
+    """
+
+    def __init__(self):
+        import queue
+        import threading
+
+        self._events: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def frame_ready(self, live) -> None:
+        """The aligner's ``on_frame`` listener (runs in the producer thread)."""
+        if self._stop.is_set():
+            raise _Stopped
+        self._events.put(("frame", live))
+
+    def watch(self, messages):
+        """Wrap the message iterator so a stopped pipeline ends the read at the next message."""
+        for m in messages:
+            if self._stop.is_set():
+                raise _Stopped
+            yield m
+
+    def start(self, episodes) -> None:
+        import threading
+
+        def run():
+            try:
+                for ep in episodes:
+                    self._events.put(("episode", ep))
+                self._events.put(("end", None))
+            except _Stopped:
+                pass
+            except BaseException as e:  # noqa: BLE001 - handed to the caller, which reports it
+                self._events.put(("error", e))
+
+        self._thread = threading.Thread(target=run, name="any2policy-align", daemon=True)
+        self._thread.start()
+
+    def events(self):
+        while True:
+            kind, obj = self._events.get()
+            if kind == "end":
+                return
+            if kind == "error":
+                raise obj
+            yield kind, obj
+
+    def close(self) -> None:
+        """Stop the producer (if it still runs) and wait for it: the recording is closed after this."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+
+
 def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_error: str,
                        write_mcap: bool, result: ShardResult) -> ShardResult:
     from any2policy.data.readers.base import open_recording
     from any2policy.data.sync import Aligner
-    from any2policy.data.writers.lerobot import LeRobotWriter, LeRobotWriterConfig, lerobot_features
+    from any2policy.data.writers.lerobot import LeRobotWriter, LeRobotWriterConfig, frame_features
 
     tasks = load_task_texts(recipe)
     cfg = LeRobotWriterConfig(repo_id=recipe.repo_id, fps=recipe.fps, robot_type=recipe.robot_type,
                               depth_codec=recipe.depth_codec, video_codec=recipe.video_codec)
     rows: list[dict] = []
+    writer: LeRobotWriter | None = None
+    pipe = _AlignThread()
     with atomic_dir(staging / name) as tmp, open_recording(path) as rec:
         available = {s.name for s in rec.streams()}
         metadata = rec.metadata()
         aligner = Aligner(recipe, path, available_topics=available, spill_dir=tmp / "spill",
-                          hook=pointcloud_hook(recipe), metadata=metadata)
+                          hook=pointcloud_hook(recipe), metadata=metadata, on_frame=pipe.frame_ready)
         tf_topics = {t for t in available if is_static_tf_topic(t)}
         messages = _Salvage(rec.messages(streams=sorted((aligner.topics() & available) | tf_topics)),
                             on_error == "fail")
-        static_tf = _StaticTransforms(messages, aligner.topics())
-        writer = None
-        for ep in aligner.episodes(iter(static_tf)):
-            attach_calibration(ep, recipe, static_tf.by_child)
-            if writer is None:
-                features = lerobot_features(ep, cfg)
-                writer = LeRobotWriter(tmp / "ds", cfg, features)
-            task, task_name = resolve_task(ep, recipe, tasks)
-            n = writer.write(ep, task)
-            seg = len(rows)
-            row = {"source": str(path), "index_in_source": ep.index_in_source, "frames": n, "task": task,
-                   "task_name": task_name, "t0_ns": ep.t0_ns, "metadata": _jsonable(ep.metadata),
-                   "diagnostics": ep.diagnostics,
-                   "camera_info": {f: _camera_info_json(ci) for f, ci in ep.camera_info.items()}}
-            if ep.audio:
-                row["audio"] = _write_audio(tmp / "audio", seg, ep)
-            if write_mcap:
-                from any2policy.data.writers.mcap_episode import write_episode_mcap
-
-                ep.task = task
-                ep.task_name = task_name
-                write_episode_mcap(tmp / "mcap" / f"seg_{seg:04d}.mcap", ep, mcap_config(recipe))
-            rows.append(row)
-            for arr in ep.frames.values():
-                if hasattr(arr, "close"):
-                    arr.close(delete=True)
+        static_tf = _StaticTransforms(pipe.watch(messages), aligner.topics())
+        live, written, task = None, 0, None  # the episode being streamed into lerobot
+        try:
+            pipe.start(aligner.episodes(iter(static_tf)))
+            for kind, obj in pipe.events():
+                if kind == "frame":
+                    if obj is not live:  # an episode's first frame: the dataset's features are known now
+                        live, written, task = obj, 0, None
+                        first = live.frame(0)
+                        if writer is None:
+                            features = frame_features(first, live.names, cfg)
+                            writer = LeRobotWriter(tmp / "ds", cfg, features)
+                        writer.check_features(first, path)
+                    task = task or early_task(live, metadata, recipe, tasks)
+                    if task is not None:  # else: wait in the spill until the recorded instruction says
+                        ready = live.ready  # one snapshot: the aligner thread keeps adding frames
+                        for k in range(written, ready):
+                            writer.add_frame(live.frame(k), task[0])
+                        written = ready
+                    continue
+                ep = obj
+                attach_calibration(ep, recipe, static_tf.by_child)
+                final = resolve_task(ep, recipe, tasks)
+                if task is not None and task != final:
+                    raise RuntimeError(f"episode {ep.index_in_source}: task {task} decided early, {final} at the end")
+                task_text, task_name = final
+                for k in range(written, live.ready):
+                    writer.add_frame(live.frame(k), task_text)
+                n = writer.save_episode(ep.source)
+                live = None
+                rows.append(_episode_row(path, ep, n, task_text, task_name, tmp, len(rows), write_mcap, recipe))
+        except BaseException:
+            if writer is not None:
+                with contextlib.suppress(Exception):  # the original error is the one to report
+                    writer.abort()
+            raise
+        finally:
+            pipe.close()
         result.warnings.extend(aligner.warnings)
         if messages.error is not None:
             result.warnings.append(f"{messages.error} -- salvaged the readable prefix "
@@ -393,6 +494,27 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
             "episodes": rows, "warnings": result.warnings, "features": _jsonable(features)})
     result.shard, result.episodes, result.frames = name, len(rows), sum(r["frames"] for r in rows)
     return result
+
+
+def _episode_row(path: Path, ep: AlignedEpisode, n: int, task: str, task_name: str | None, tmp: Path, seg: int,
+                 write_mcap: bool, recipe: Recipe) -> dict:
+    """shard.json's row of a written episode; writes its recorded audio and (optionally) its MCAP."""
+    row = {"source": str(path), "index_in_source": ep.index_in_source, "frames": n, "task": task,
+           "task_name": task_name, "t0_ns": ep.t0_ns, "metadata": _jsonable(ep.metadata),
+           "diagnostics": ep.diagnostics,
+           "camera_info": {f: _camera_info_json(ci) for f, ci in ep.camera_info.items()}}
+    if ep.audio:
+        row["audio"] = _write_audio(tmp / "audio", seg, ep)
+    if write_mcap:
+        from any2policy.data.writers.mcap_episode import write_episode_mcap
+
+        ep.task = task
+        ep.task_name = task_name
+        write_episode_mcap(tmp / "mcap" / f"seg_{seg:04d}.mcap", ep, mcap_config(recipe))
+    for arr in ep.frames.values():
+        if hasattr(arr, "close"):
+            arr.close(delete=True)
+    return row
 
 
 def _write_audio(folder: Path, seg: int, ep: AlignedEpisode) -> dict:

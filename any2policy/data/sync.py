@@ -57,7 +57,13 @@ log = get_logger(__name__)
 FrameHook = Callable[[dict, int, dict], dict]
 """``hook(frame, t_ns, camera_info) -> extra features`` called on every filled frame (point clouds)."""
 
-SPILL_MIN_BYTES = 64 * 1024  # per-frame values at least this large go to a SpillArray on disk
+FrameListener = Callable[["_EpisodeAligner"], None]
+"""``on_frame(episode)`` called after every stored frame with the episode in progress, which a writer
+may read while the aligner goes on (``episode.index``, ``.ready``, ``.frame(k)``, ``.names``)."""
+
+# Per-frame values at least this large go to a SpillArray on disk. 16 KiB sends the point cloud
+# ([1024, 6] float32 = 24 KiB) there too: kept in lists it was the aligner's memory growth per frame.
+SPILL_MIN_BYTES = 16 * 1024
 
 
 # ---------------------------------------------------------------------------------------------
@@ -240,8 +246,12 @@ class _EpisodeAligner:
 
     def __init__(self, recipe: Recipe, specs: list[StreamSpec], file: str, index: int,
                  spill_dir: Path | None, hook: FrameHook | None, camera_info: dict[str, CameraInfoMsg],
-                 missing_text: list[str]):
+                 missing_text: list[str], action_from=None, on_frame: FrameListener | None = None):
         self.recipe, self.file, self.index = recipe, file, index
+        self.action_from, self.on_frame = action_from, on_frame
+        # Frames waiting for the grid point `action_from.shift` ahead (at most shift + 1 of them): a
+        # frame is stored only once it is final, so a writer may read it while alignment goes on.
+        self.pending: deque[tuple[int, dict]] = deque()
         self.dt = round(1e9 / recipe.fps)
         self.streams = {s.topic: _Stream(s) for s in specs if s.per_frame}
         self.grid_streams = list(self.streams.values())
@@ -253,6 +263,7 @@ class _EpisodeAligner:
         self.grid_idx: list[int] = []   # grid index of every stored frame
         self.store: dict[str, list | SpillArray] = {}
         self.texts: dict[str, list[str]] = {f: [] for f in missing_text}
+        self._text_scan: dict[str, int] = {}  # first_text: frames already looked at
         self.names: dict[str, list[str]] = {}
         self.audio: dict[str, list[np.ndarray]] = {}
         self.audio_rate: dict[str, int] = {}
@@ -332,8 +343,50 @@ class _EpisodeAligner:
             frame[feat] = ""
         if self.hook is not None:
             frame.update(self.hook(frame, t, self.camera_info))
+        if self.action_from is None:
+            self._store_final(self.k, frame)
+            return
+        # action[k] = source at grid point k + shift; a frame whose target grid point was dropped goes
+        self.pending.append((self.k, frame))
+        shift, src = self.action_from.shift, self.action_from.source
+        while self.pending and self.pending[0][0] + shift <= self.k:
+            g, head = self.pending.popleft()
+            target = next((f for gf, f in self.pending if gf == g + shift), None)
+            if target is not None:
+                head["action"] = np.asarray(target[src], np.float32)
+                self._store_final(g, head)
+
+    def _store_final(self, grid_k: int, frame: dict) -> None:
         self._store(frame)
-        self.grid_idx.append(self.k)
+        if "action" not in self.names and self.action_from is not None and "action" in frame:
+            self.names["action"] = list(self.names.get(self.action_from.source, []))
+        self.grid_idx.append(grid_k)
+        if self.on_frame is not None:
+            self.on_frame(self)
+
+    # -- the episode in progress, read by a writer in another thread ------------------------
+    @property
+    def ready(self) -> int:
+        """Frames stored so far; frames ``0 .. ready - 1`` never change again."""
+        return len(self.grid_idx)
+
+    def frame(self, k: int) -> dict[str, object]:
+        """Stored frame `k` (< ready): feature -> array (dataset dtype) or str."""
+        out: dict[str, object] = {feat: slot[k] for feat, slot in self.store.items()}
+        out.update({feat: texts[k] for feat, texts in self.texts.items()})
+        return out
+
+    def first_text(self, feature: str) -> str | None:
+        """The first non-empty `feature` text of the stored frames; "" when none can come any more (the
+        episode does not record that feature); None while a later frame may still bring one."""
+        if feature not in self.texts or feature in self.missing_text:
+            return ""
+        texts, start = self.texts[feature], self._text_scan.get(feature, 0)
+        for j in range(start, min(len(texts), self.ready)):
+            if texts[j]:
+                return texts[j]
+        self._text_scan[feature] = min(len(texts), self.ready)
+        return None
 
     def _sample(self, s: _Stream, t: int) -> tuple[_Value, str, float] | None:
         lo, hi = s.bracket(t)
@@ -390,50 +443,16 @@ class _EpisodeAligner:
             slot.append(arr)
 
     # -- output ----------------------------------------------------------------------------
-    def finish(self, source: Path, repairs: dict[str, _TimeRepair], metadata: dict,
-               action_from=None) -> AlignedEpisode | None:
+    def finish(self, source: Path, repairs: dict[str, _TimeRepair], metadata: dict) -> AlignedEpisode | None:
         self.advance(horizon=2**62, final=True)
-        n = len(self.grid_idx)
-        if n == 0:
+        self.pending.clear()  # their action's grid point never came: dropped (counted in dropped_frames)
+        if not self.grid_idx:
             return None
         frames: dict[str, np.ndarray | SpillArray] = {}
         for feat, slot in self.store.items():
             frames[feat] = slot if isinstance(slot, SpillArray) else np.stack(slot)
-        texts = dict(self.texts)
+        texts = {f: list(v) for f, v in self.texts.items()}
         names = dict(self.names)
-        keep = None
-        if action_from is not None:
-            # action[j] = source at grid index grid[j] + shift; frames without that future grid point go
-            pos = {g: j for j, g in enumerate(self.grid_idx)}
-            src = frames[action_from.source]
-            target = [pos.get(g + action_from.shift) for g in self.grid_idx]
-            keep = [j for j, tj in enumerate(target) if tj is not None]
-            frames["action"] = np.stack([np.asarray(src[target[j]]) for j in keep]).astype(np.float32) \
-                if keep else np.zeros((0,) + tuple(np.asarray(src[0]).shape), np.float32)
-            names["action"] = list(names.get(action_from.source, []))
-        if keep is not None and len(keep) < n:
-            if keep != list(range(len(keep))):  # a hole in the middle: select rows (vectors only)
-                for feat, arr in list(frames.items()):
-                    if feat == "action":
-                        continue
-                    if isinstance(arr, SpillArray):
-                        frames[feat] = arr.select(keep, arr.path.with_suffix(".kept.raw"))
-                        arr.close(delete=True)
-                    else:
-                        frames[feat] = arr[keep]
-                texts = {f: [v[j] for j in keep] for f, v in texts.items()}
-            else:
-                for feat, arr in list(frames.items()):
-                    if feat == "action":
-                        continue
-                    if isinstance(arr, SpillArray):
-                        arr.truncate(len(keep))
-                    else:
-                        frames[feat] = arr[: len(keep)]
-                texts = {f: v[: len(keep)] for f, v in texts.items()}
-            self.grid_idx = [self.grid_idx[j] for j in keep]
-        if not self.grid_idx:
-            return None
         audio = {f: AudioMsg(np.concatenate(chunks), self.audio_rate.get(f, 16000))
                  for f, chunks in self.audio.items() if chunks}
         ep = AlignedEpisode(
@@ -474,9 +493,10 @@ class Aligner:
     """
 
     def __init__(self, recipe: Recipe, file: str | Path, *, available_topics: Iterable[str] | None = None,
-                 spill_dir: Path | None = None, hook: FrameHook | None = None, metadata: dict | None = None):
+                 spill_dir: Path | None = None, hook: FrameHook | None = None, metadata: dict | None = None,
+                 on_frame: FrameListener | None = None):
         self.recipe, self.file = recipe, Path(file)
-        self.spill_dir, self.hook = spill_dir, hook
+        self.spill_dir, self.hook, self.on_frame = spill_dir, hook, on_frame
         self.metadata = metadata or {}
         self.warnings: list[str] = []
         self.specs = list(recipe.streams)
@@ -492,6 +512,8 @@ class Aligner:
         self.missing_text = [f for f in TEXT_FEATURES if f in recipe.features()
                              and not any(s.feature == f for s in self.specs)]
         self.has_action = any(s.feature == "action" for s in self.specs) or recipe.action is not None
+        # a command stream wins over `action: {from: ...}`
+        self.action_from = recipe.action if not any(s.feature == "action" for s in self.specs) else None
         if not self.has_action:
             self.warnings.append("no command stream and no `action: {from: ...}`: converting state only "
                                  "(the dataset has no `action` feature)")
@@ -590,7 +612,7 @@ class Aligner:
 
     def _new_episode(self, index: int, camera_info: dict) -> _EpisodeAligner:
         return _EpisodeAligner(self.recipe, self.specs, str(self.file), index, self.spill_dir, self.hook,
-                               camera_info, self.missing_text)
+                               camera_info, self.missing_text, self.action_from, self.on_frame)
 
     def _close(self, ep: _EpisodeAligner, repairs: dict[str, _TimeRepair]) -> AlignedEpisode | None:
         self._release_until(ep, repairs, 2**62)
@@ -599,9 +621,7 @@ class Aligner:
                 raise DataError("depth without CameraInfo: " + (f"no message on {s.camera_info}" if s.camera_info
                                 else "the recipe names no `camera_info` topic for it"),
                                 file=str(self.file), topic=s.topic)
-        done = ep.finish(self.file, repairs, dict(self.metadata),
-                         action_from=self.recipe.action if not any(s.feature == "action" for s in self.specs)
-                         else None)
+        done = ep.finish(self.file, repairs, dict(self.metadata))
         if done is None:
             self.warnings.append(f"episode {ep.index}: empty (no span where every stream has data)")
             return None

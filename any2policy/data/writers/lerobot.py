@@ -53,9 +53,19 @@ class LeRobotWriterConfig:
 
 def lerobot_features(episode: AlignedEpisode, cfg: LeRobotWriterConfig) -> dict:
     """The lerobot feature spec for episodes shaped like `episode`."""
+    first = {key: arr[0] for key, arr in episode.frames.items()}
+    first.update({key: texts[0] for key, texts in episode.texts.items()})
+    return frame_features(first, episode.feature_names, cfg)
+
+
+def frame_features(frame: dict, feature_names: dict[str, list[str]], cfg: LeRobotWriterConfig) -> dict:
+    """The lerobot feature spec for frames like `frame` (feature -> one frame's array, or str for text),
+    known from an episode's first frame: the converter creates the dataset before the episode ends."""
     feats: dict[str, dict] = {}
-    for key, arr in episode.frames.items():
-        shape = tuple(arr.shape[1:])
+    for key, value in frame.items():
+        if isinstance(value, str):
+            continue
+        shape = tuple(np.shape(value))
         if key.startswith("observation.images.") and key.endswith("_depth"):
             info = {"is_depth_map": True}
             feats[key] = {"dtype": "video" if cfg.depth_codec == "hevc" else "image",
@@ -67,12 +77,12 @@ def lerobot_features(episode: AlignedEpisode, cfg: LeRobotWriterConfig) -> dict:
         elif key == "observation.pointcloud_mask":
             feats[key] = {"dtype": "bool", "shape": shape, "names": None}
         else:
-            names = episode.feature_names.get(key) or [f"{key.split('.')[-1]}_{i}" for i in range(shape[0])]
+            names = feature_names.get(key) or [f"{key.split('.')[-1]}_{i}" for i in range(shape[0])]
             if len(names) != shape[0]:
                 names = [f"{key.split('.')[-1]}_{i}" for i in range(shape[0])]
             feats[key] = {"dtype": "float32", "shape": shape, "names": list(names)}
-    for key in episode.texts:
-        if key in TEXT_FEATURES:
+    for key, value in frame.items():
+        if isinstance(value, str) and key in TEXT_FEATURES:
             feats[key] = {"dtype": "string", "shape": (1,), "names": None}
     return feats
 
@@ -115,32 +125,58 @@ class LeRobotWriter:
         self._encoder = getattr(self.ds.writer, "_streaming_encoder", None)
         self.episodes_written = 0
         self.frames_written = 0
+        self._episode_frames = 0  # frames added to the episode lerobot is buffering
 
-    def write(self, episode: AlignedEpisode, task: str) -> int:
-        """add_frame every frame of `episode` with lerobot `task`, then save_episode. Returns the frame count."""
-        n = episode.num_frames
-        missing = [k for k in self.features if k not in episode.frames and k not in episode.texts]
-        extra = [k for k in episode.frames if k not in self.features]
+    def check_features(self, keys, source) -> None:
+        """An episode with feature (and text) `keys` fits this dataset, else one DataError line."""
+        keys = set(keys)
+        missing = [k for k in self.features if k not in keys]
+        extra = sorted(k for k in keys if k not in self.features and k not in TEXT_FEATURES)
         if missing or extra:
             raise DataError(f"episode features differ from the dataset's (missing {missing}, extra {extra})",
-                            file=str(episode.source))
-        for k in range(n):
-            frame = {key: _frame_value(key, episode.frames[key][k], self.features[key])
-                     for key in episode.frames}
-            for key, texts in episode.texts.items():
-                if key in self.features:
-                    frame[key] = texts[k]
-            frame["task"] = task
-            self._wait_for_encoder_room()
-            self.ds.add_frame(frame)
+                            file=str(source))
+
+    def add_frame(self, frame: dict, task: str) -> None:
+        """One frame (feature -> array, or str for text features) through lerobot's ``add_frame``."""
+        values = {}
+        for key, value in frame.items():
+            feature = self.features.get(key)
+            if isinstance(value, str):
+                if feature is not None:  # a text feature the dataset does not declare is not stored
+                    values[key] = value
+            else:
+                values[key] = _frame_value(key, value, feature)
+        values["task"] = task
+        self._wait_for_encoder_room()
+        self.ds.add_frame(values)
+        self._episode_frames += 1
+
+    def save_episode(self, source) -> int:
+        """lerobot's ``save_episode`` for the frames added since the last one. Returns their count."""
         dropped = dict(getattr(self._encoder, "_dropped_frames", {}) or {})
         self.ds.save_episode(parallel_encoding=self.cfg.parallel_encoding)
         if any(dropped.values()):
             raise DataError(f"lerobot's streaming encoder dropped frames {dropped}; rerun with a larger "
-                            "encoder queue or without streaming encoding", file=str(episode.source))
+                            "encoder queue or without streaming encoding", file=str(source))
+        n, self._episode_frames = self._episode_frames, 0
         self.episodes_written += 1
         self.frames_written += n
         return n
+
+    def write(self, episode: AlignedEpisode, task: str) -> int:
+        """add_frame every frame of `episode` with lerobot `task`, then save_episode. Returns the frame count."""
+        self.check_features([*episode.frames, *episode.texts], episode.source)
+        for k in range(episode.num_frames):
+            frame = {key: arr[k] for key, arr in episode.frames.items()}
+            frame.update({key: texts[k] for key, texts in episode.texts.items()})
+            self.add_frame(frame, task)
+        return self.save_episode(episode.source)
+
+    def abort(self) -> None:
+        """Stop lerobot's encoder threads of an unfinished episode (the shard folder is thrown away)."""
+        if self._episode_frames:
+            self.ds.clear_episode_buffer()
+            self._episode_frames = 0
 
     def _wait_for_encoder_room(self) -> None:
         queues = getattr(self._encoder, "_frame_queues", None)
