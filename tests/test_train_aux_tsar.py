@@ -213,3 +213,25 @@ def test_aux_off_keeps_the_config_hash_of_runs_from_before_aux():
     assert config_hash(BCRunConfig(dataset="d", aux={"name": "tsar"})) != config_hash(cfg)
     assert config_hash(BCRunConfig(dataset="d", aux={"name": "tsar", "weight": 0.2})) != \
         config_hash(BCRunConfig(dataset="d", aux={"name": "tsar"}))
+
+
+def test_frame_vector_is_the_mean_of_the_projected_tokens(cached):
+    from any2policy.policy import Any2PolicyConfig
+    from any2policy.policy.modeling_any2policy import Any2Policy, masked_mean
+    from any2policy.train.auxiliary import ProjectedFrames
+    from any2policy.train.sequences import SequenceSampler
+
+    torch.manual_seed(0)
+    policy = Any2Policy(Any2PolicyConfig(observations=("image", "pointcloud", "state"), instructions=(),
+                                         feature_dims=dict(cached.cache.dims), state_dim=4, action_dim=3, d_model=16,
+                                         n_head=2, n_layer=1, tokenlearner_hidden=8))
+    policy.set_stats(torch.zeros(3), torch.ones(3), torch.full((4,), 0.5), torch.full((4,), 2.0))
+    seq = SequenceSampler(cached, K, 2).sample(0)
+    frames = {k: v[:, 0] for k, v in seq.items() if k.startswith("obs.")}  # the first frame of each window
+    h = ProjectedFrames(policy)(frames)
+    t = policy.tokenizers
+    expected = torch.cat([t["image"].proj(frames["obs.image"]).mean(1),
+                          masked_mean(t["pointcloud"].proj(frames["obs.pointcloud"]), frames["obs.pointcloud_mask"]),
+                          t["state"].proj((frames["obs.state"] - 0.5) / 2.0)], dim=-1)
+    assert h.shape == (2, 3 * 16) and not frames["obs.pointcloud_mask"].all()  # some groups are padding
+    torch.testing.assert_close(h, expected, rtol=1e-5, atol=1e-6)

@@ -5,7 +5,8 @@ on top of the frozen encoders: each observation modality's learnable projection
 (``policy.tokenizers[m].proj``, shared, not copied), applied to one frame's cached tokens and averaged
 over the real tokens; the modalities' vectors are concatenated (so no modality can cancel another):
 
-    h = [mean_n W_m x_{m,n} + b_m  for m in the policy's observations]        [N, M·d]
+    h = [mean_n (W_m x_{m,n} + b_m)  for m in the policy's observations]      [N, M·d]
+      = [W_m mean_n x_{m,n} + b_m ...]    (computed this way: the projection is affine)
 
 The TSAR loss thus pulls on exactly the weights that turn frozen tokens into the policy's tokens,
 with sequences of dataset frames (and the task success as a sparse reward) as the signal. The EMA
@@ -49,11 +50,14 @@ class ProjectedFrames(nn.Module):
         for m in self.modalities:
             x = frames[FRAME_KEY[m]]
             if m == "state":
-                parts.append(self.proj[m]((x - self.state_mean) / self.state_std))  # [N, d]
-                continue
-            tokens = self.proj[m](x)  # [N, n, d]
-            mask = frames["obs.pointcloud_mask"] if m == "pointcloud" else None
-            parts.append(tokens.mean(1) if mask is None else masked_mean(tokens, mask.bool()))
+                x = (x - self.state_mean) / self.state_std  # [N, S]
+            elif m == "pointcloud":
+                x = masked_mean(x, frames["obs.pointcloud_mask"].bool())  # [N, D_pc] over real groups
+            else:
+                x = x.mean(1)  # [N, D_img]
+            # The projection is affine, so projecting the mean token IS the mean of the projected tokens
+            # (same value, same gradient) at 1/81 (image) or 1/256 (point cloud) of the multiply-adds.
+            parts.append(self.proj[m](x))  # [N, d]
         return torch.cat(parts, dim=-1)
 
 
