@@ -1,5 +1,6 @@
 """Converter benchmark (printed figures, not a test).
 
+    .venv/bin/python benchmarks/convert.py --seconds 60 --long 240                     # hevc depth (default)
     .venv/bin/python benchmarks/convert.py --seconds 60 --long 240 --depth-codec image
 
 Synthesises a rig recording with realistic content -- a textured scene scrolling past two 640x480
@@ -11,9 +12,12 @@ cameras with a moving object and sensor noise (JPEG CompressedImage @ 30 Hz), a 
 * the same already-aligned frames written by lerobot's own ``add_frame``/``save_episode`` alone
   (our overhead = ours / lerobot);
 * the bare cost of encoding those frames with the same codecs through PyAV (the floor);
-* peak RSS of a conversion of a `--long` recording (memory must not grow with length).
+* peak RSS of a conversion of a `--long` recording (memory must not grow with length) and the slope
+  in MiB per frame between the two lengths.
 
-Every measured stage runs in a forked child, so peak RSS (``wait4`` rusage) is per stage.
+Every measured stage runs in a forked child, so peak RSS and CPU seconds (``wait4`` rusage: user +
+system of the child and its threads) are per stage. CPU seconds are the figure to compare on a busy
+machine: wall time there depends on what else runs, CPU time much less.
 """
 
 from __future__ import annotations
@@ -106,9 +110,11 @@ def synthesise(path: Path, seconds: float) -> float:
     return time.time() - t_start
 
 
-def recipe(depth_codec: str):
+def recipe(depth_codec: str, pointcloud_hz: float = 10):
     from any2policy.data.recipe import Recipe
 
+    pointcloud = {"from": "observation.images.left_depth", "rgb_from": "observation.images.left",
+                  "num_points": 1024, "voxel_size": 0.01, "rate_hz": pointcloud_hz}
     return Recipe.from_dict({
         "name": "bench", "fps": FPS, "robot_type": "synthetic-arm", "time_base": "header",
         "depth_codec": depth_codec,
@@ -120,14 +126,13 @@ def recipe(depth_codec: str):
             "/joint_states": {"feature": "observation.state", "sync": "interpolate"},
             "/cmd": {"feature": "action", "sync": "hold", "max_age_s": 0.1},
         },
-        "pointcloud": {"from": "observation.images.left_depth", "rgb_from": "observation.images.left",
-                       "num_points": 1024, "voxel_size": 0.01, "rate_hz": 10},
+        **({"pointcloud": pointcloud} if pointcloud_hz else {}),
     })
 
 
 # ---- measured stages (each in a forked child) ------------------------------------------------------
-def in_child(fn, *args) -> tuple[float, float]:
-    """Run fn(*args) in a forked child; returns (wall s, peak RSS MiB of the child and its children)."""
+def in_child(fn, *args) -> tuple[float, float, float]:
+    """Run fn(*args) in a forked child; returns (wall s, peak RSS MiB, CPU s) of the child (+ its children)."""
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:
@@ -149,25 +154,27 @@ def in_child(fn, *args) -> tuple[float, float]:
     if status != 0 or not wall:
         raise SystemExit("a benchmark stage failed (see above)")
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return float(wall), max(ru.ru_maxrss, kids) / 1024
+    return float(wall), max(ru.ru_maxrss, kids) / 1024, ru.ru_utime + ru.ru_stime
 
 
-def stage_convert(rec: Path, out: Path, depth_codec: str) -> None:
+def stage_convert(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float) -> None:
     from any2policy.data.convert import ConvertOptions, convert
 
-    s = convert(ConvertOptions(inputs=[rec], out=out, recipe=recipe(depth_codec), write_mcap=False,
+    shutil.rmtree(out, ignore_errors=True)
+    s = convert(ConvertOptions(inputs=[rec], out=out, recipe=recipe(depth_codec, pointcloud_hz), write_mcap=False,
                                write_assets=False))
     if s.exit_code != 0:
         raise RuntimeError(s.text())
 
 
-def align_to_spill(rec: Path, spill: Path, depth_codec: str):
+def align_to_spill(rec: Path, spill: Path, depth_codec: str, pointcloud_hz: float = 10):
     """The aligned episode (frames spilled to disk), produced outside the timed stages."""
     from any2policy.data.convert import pointcloud_hook
     from any2policy.data.readers.base import open_recording
     from any2policy.data.sync import Aligner
 
-    r = recipe(depth_codec)
+    shutil.rmtree(spill, ignore_errors=True)
+    r = recipe(depth_codec, pointcloud_hz)
     with open_recording(rec) as f:
         al = Aligner(r, rec, available_topics={s.name for s in f.streams()}, spill_dir=spill,
                      hook=pointcloud_hook(r))
@@ -175,29 +182,37 @@ def align_to_spill(rec: Path, spill: Path, depth_codec: str):
     return ep
 
 
-def stage_lerobot_alone(rec: Path, out: Path, depth_codec: str, streaming: bool) -> None:
-    """lerobot's own writer on already-aligned frames (alignment + point clouds done before the clock)."""
+def stage_lerobot_alone(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float, streaming: bool) -> None:
+    """lerobot's own writer on already-aligned frames (alignment + point clouds done before the clock),
+    with the settings the converter uses (streaming encoder, depth preset) or lerobot's defaults."""
     from any2policy.data.writers.lerobot import LeRobotWriter, LeRobotWriterConfig, lerobot_features
 
-    ep = align_to_spill(rec, out.parent / f"spill_lr{int(streaming)}", depth_codec)
+    ep = align_to_spill(rec, out.parent / f"spill_lr{int(streaming)}", depth_codec, pointcloud_hz)
     cfg = LeRobotWriterConfig(repo_id="local/bench", fps=FPS, robot_type="synthetic-arm", depth_codec=depth_codec,
                               streaming_encoding=streaming)
-    t = time.time()
+    if not streaming:
+        cfg.depth_preset = None  # lerobot's defaults all the way
+    shutil.rmtree(out, ignore_errors=True)
+    t, c = time.time(), _cpu()
     w = LeRobotWriter(out, cfg, lerobot_features(ep, cfg))
     w.write(ep, "move the arm")
     w.finalize()
-    _report_inner(time.time() - t)
+    _report_inner(time.time() - t, _cpu() - c)
 
 
-def stage_floor(rec: Path, out: Path, depth_codec: str) -> None:
+def stage_floor(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float) -> None:
     """Encode the aligned frames with the same codecs and options, straight through PyAV."""
     import av
     from lerobot.configs.video import DepthEncoderConfig, RGBEncoderConfig
     from lerobot.datasets.depth_utils import quantize_depth
 
-    ep = align_to_spill(rec, out.parent / "spill_floor", depth_codec)
+    from any2policy.data.writers.lerobot import LeRobotWriterConfig
+
+    ep = align_to_spill(rec, out.parent / "spill_floor", depth_codec, pointcloud_hz)
+    shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
-    t = time.time()
+    preset = LeRobotWriterConfig(repo_id="", fps=FPS).depth_preset  # the converter's depth preset
+    t, cpu0 = time.time(), _cpu()
     for key, arr in ep.frames.items():
         if not key.startswith("observation.images."):
             continue
@@ -208,7 +223,7 @@ def stage_floor(rec: Path, out: Path, depth_codec: str) -> None:
                 Image.fromarray(np.rint(arr[k] * 1000).astype(np.uint16)).save(out / f"{k:06d}.tiff",
                                                                                  compression="raw")
             continue
-        enc = DepthEncoderConfig() if depth else RGBEncoderConfig()
+        enc = DepthEncoderConfig(preset=preset) if depth else RGBEncoderConfig()
         with av.open(str(out / f"{key}.mp4"), "w") as c:
             s = c.add_stream(enc.vcodec, FPS, options=enc.get_codec_options(as_strings=True))
             s.pix_fmt, s.width, s.height = enc.pix_fmt, W, H
@@ -222,29 +237,38 @@ def stage_floor(rec: Path, out: Path, depth_codec: str) -> None:
                     c.mux(p)
             for p in s.encode():
                 c.mux(p)
-    _report_inner(time.time() - t)
+    _report_inner(time.time() - t, _cpu() - cpu0)
 
 
 _INNER = Path(tempfile.gettempdir()) / f"bench_inner_{os.getpid()}.txt"
 
 
-def _report_inner(seconds: float) -> None:
+def _cpu() -> float:
+    """CPU seconds (user + system) of this process so far, every thread included."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _report_inner(seconds: float, cpu: float) -> None:
     """The timed part of a stage whose set-up (alignment) must not count."""
-    _INNER.write_text(str(seconds))
+    _INNER.write_text(f"{seconds} {cpu}")
 
 
-def inner_time() -> float:
-    return float(_INNER.read_text())
+def inner_time() -> tuple[float, float]:
+    wall, cpu = _INNER.read_text().split()
+    return float(wall), float(cpu)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60, help="length of the main recording")
     ap.add_argument("--long", type=float, default=240, help="length of the RSS-growth recording (0 = skip)")
-    ap.add_argument("--depth-codec", choices=("hevc", "image"), default="image")
+    ap.add_argument("--depth-codec", choices=("hevc", "image"), default="hevc")
+    ap.add_argument("--pointcloud-hz", type=float, default=10, help="point-cloud rate (0 = no point clouds)")
     ap.add_argument("--skip-default-baseline", action="store_true",
                     help="skip lerobot's default (PNG then encode) writer baseline")
-    ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp dir, removed)")
+    ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp dir, removed); "
+                    "a recording already there is reused")
     args = ap.parse_args(argv)
 
     from any2policy.common.mujoco_setup import setup_mujoco
@@ -258,47 +282,65 @@ def main(argv=None) -> int:
 
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_convert_"))
     work.mkdir(parents=True, exist_ok=True)
+    codec, pc_hz = args.depth_codec, args.pointcloud_hz
     try:
         print(f"cores: {os.cpu_count()}, load average: {os.getloadavg()[0]:.1f} (other work on the machine "
-              "slows every figure alike)")
-        rec = work / f"rec_{args.seconds:g}s.mcap"
-        syn = synthesise(rec, args.seconds)
+              "slows every wall-clock figure alike; CPU seconds are less affected)")
+        rec = _recording(work, args.seconds)
         n = int(args.seconds * FPS)
         print(f"recording: {args.seconds:g} s, 2x RGB {W}x{H} jpeg @ {CAM_HZ} Hz + depth 16UC1 @ {CAM_HZ} Hz + "
               f"CameraInfo, {len(JOINTS)} joints @ {JOINT_HZ} Hz, commands @ {CMD_HZ} Hz: "
-              f"{rec.stat().st_size / 2**20:.0f} MiB, synthesised in {syn:.0f} s")
-        print(f"dataset: {FPS} fps, depth_codec={args.depth_codec}, RGB libsvtav1 (lerobot default), "
-              "point clouds 1024 pts @ 10 Hz")
+              f"{rec.stat().st_size / 2**20:.0f} MiB")
+        from any2policy.data.writers.lerobot import LeRobotWriterConfig
 
-        wall, rss = in_child(stage_convert, rec, work / "ours", args.depth_codec)
+        preset = LeRobotWriterConfig(repo_id="", fps=FPS).depth_preset
+        print(f"dataset: {FPS} fps, depth_codec={codec}"
+              + (f" (lossless HEVC, x265 preset {preset})" if codec == "hevc" else " (uint16 mm images)")
+              + ", RGB libsvtav1 (lerobot default), "
+              + (f"point clouds 1024 pts @ {pc_hz:g} Hz" if pc_hz else "no point clouds"))
+
+        wall, rss, cpu = in_child(stage_convert, rec, work / "ours", codec, pc_hz)
         print(f"ours (any2policy convert):  {wall:7.1f} s  {n / wall:6.1f} frames/s  real-time factor "
-              f"{args.seconds / wall:5.2f}x  peak RSS {rss:6.0f} MiB")
-        in_child(stage_lerobot_alone, rec, work / "lerobot_stream", args.depth_codec, True)
-        lr = inner_time()
+              f"{args.seconds / wall:5.2f}x  peak RSS {rss:6.0f} MiB  CPU {cpu:6.1f} s ({cpu / n * 1000:.0f} ms/frame)")
+        in_child(stage_lerobot_alone, rec, work / "lerobot_stream", codec, pc_hz, True)
+        lr, lr_cpu = inner_time()
         print(f"lerobot add_frame/save_episode alone, aligned frames, same settings (streaming encoder): "
-              f"{lr:7.1f} s   ours / lerobot = {wall / lr:4.2f}x")
+              f"{lr:7.1f} s  CPU {lr_cpu:6.1f} s   ours / lerobot = {wall / lr:4.2f}x wall, {cpu / lr_cpu:4.2f}x CPU")
         if not args.skip_default_baseline:
-            in_child(stage_lerobot_alone, rec, work / "lerobot_default", args.depth_codec, False)
-            lr_d = inner_time()
-            print(f"lerobot add_frame/save_episode alone, aligned frames, lerobot defaults (PNG frames, then encode): "
-              f"{lr_d:7.1f} s   ours / lerobot = {wall / lr_d:4.2f}x")
-        _, _ = in_child(stage_floor, rec, work / "floor", args.depth_codec)
-        fl = inner_time()
-        print(f"floor (PyAV encode of the same frames, same codecs, one process): {fl:7.1f} s   ours / floor = "
-              f"{wall / fl:4.2f}x")
+            in_child(stage_lerobot_alone, rec, work / "lerobot_default", codec, pc_hz, False)
+            lr_d, lr_d_cpu = inner_time()
+            print(f"lerobot add_frame/save_episode alone, aligned frames, lerobot defaults (PNG frames, then "
+                  f"encode; x265 default preset): {lr_d:7.1f} s  CPU {lr_d_cpu:6.1f} s   ours / lerobot = "
+                  f"{wall / lr_d:4.2f}x wall")
+        in_child(stage_floor, rec, work / "floor", codec, pc_hz)
+        fl, fl_cpu = inner_time()
+        print(f"floor (PyAV encode of the same frames, same codecs, one process): {fl:7.1f} s  CPU {fl_cpu:6.1f} s"
+              f"   ours / floor = {wall / fl:4.2f}x wall, {cpu / fl_cpu:4.2f}x CPU")
         if args.long:
-            shutil.rmtree(work / "ours", ignore_errors=True)
-            rec_long = work / f"rec_{args.long:g}s.mcap"
-            synthesise(rec_long, args.long)
-            rec.unlink()
-            wall_l, rss_l = in_child(stage_convert, rec_long, work / "ours_long", args.depth_codec)
+            for stale in ("ours", "lerobot_stream", "lerobot_default", "floor"):
+                shutil.rmtree(work / stale, ignore_errors=True)
+            rec_long = _recording(work, args.long)
+            n_long = int(args.long * FPS)
+            wall_l, rss_l, cpu_l = in_child(stage_convert, rec_long, work / "ours_long", codec, pc_hz)
+            shutil.rmtree(work / "ours_long", ignore_errors=True)
             print(f"long recording {args.long:g} s: {wall_l:7.1f} s, real-time factor {args.long / wall_l:5.2f}x, "
-                  f"peak RSS {rss_l:6.0f} MiB (vs {rss:.0f} MiB for {args.seconds:g} s)")
+                  f"CPU {cpu_l:6.1f} s, peak RSS {rss_l:6.0f} MiB (vs {rss:.0f} MiB for {args.seconds:g} s: "
+                  f"{(rss_l - rss) / max(n_long - n, 1):+.3f} MiB per frame)")
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
         _INNER.unlink(missing_ok=True)
     return 0
+
+
+def _recording(work: Path, seconds: float) -> Path:
+    """The synthetic recording of `seconds` in `work` (reused when an earlier run left it there)."""
+    rec = work / f"rec_{seconds:g}s.mcap"
+    if not rec.is_file():
+        tmp = rec.with_suffix(".tmp")
+        print(f"synthesising {rec.name} ... {synthesise(tmp, seconds):.0f} s")
+        os.replace(tmp, rec)
+    return rec
 
 
 if __name__ == "__main__":

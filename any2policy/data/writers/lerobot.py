@@ -45,6 +45,10 @@ class LeRobotWriterConfig:
     robot_type: str | None = None       # lerobot robot_type
     depth_codec: str = "hevc"           # hevc (depth video) | image (uint16 mm depth images)
     video_codec: str = "libsvtav1"      # RGB video codec (lerobot default: SVT-AV1 crf 30 g 2)
+    # x265 preset of the lossless depth video. lerobot leaves it to x265 ("medium", ~190 ms per 640x480
+    # frame here); lossless output decodes to the same values with any preset, "ultrafast" is 2-4x
+    # faster for ~10 % larger files (docs/convert.md).
+    depth_preset: str | None = "ultrafast"
     image_writer_threads: int = 2       # threads writing per-frame image files (image features, non-streaming video)
     parallel_encoding: bool = True      # non-streaming: encode the cameras of an episode in parallel processes
     streaming_encoding: bool = True     # feed video frames straight to encoder threads (no PNG round trip)
@@ -106,7 +110,7 @@ class LeRobotWriter:
     """
 
     def __init__(self, root: Path, cfg: LeRobotWriterConfig, features: dict):
-        from lerobot.configs.video import RGBEncoderConfig
+        from lerobot.configs.video import DepthEncoderConfig, RGBEncoderConfig
         from lerobot.datasets import LeRobotDataset
 
         self.root, self.cfg, self.features = Path(root), cfg, features
@@ -117,6 +121,7 @@ class LeRobotWriter:
             cfg.repo_id, fps, features, root=self.root, robot_type=cfg.robot_type, use_videos=True,
             image_writer_threads=cfg.image_writer_threads,
             rgb_encoder=RGBEncoderConfig(vcodec=cfg.video_codec) if cfg.video_codec != "libsvtav1" else None,
+            depth_encoder=DepthEncoderConfig(preset=cfg.depth_preset) if cfg.depth_preset else None,
             streaming_encoding=cfg.streaming_encoding, encoder_queue_maxsize=cfg.encoder_queue,
         )
         # lerobot's streaming encoder drops a frame when its queue stays full for 0.1 s (upstream
