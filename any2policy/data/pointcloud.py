@@ -92,9 +92,13 @@ def _unproject_numpy(depth: np.ndarray, K: np.ndarray, rgb: np.ndarray | None, c
     z = depth.reshape(-1)
     # NaN compares False, so NaN/0/out-of-range pixels all drop here.
     valid = np.flatnonzero((z > cfg.depth_min) & (z <= cfg.depth_max))
-    zv = z[valid]
-    xyz = np.stack([ru[valid] * zv, rv[valid] * zv, zv], axis=1)
-    col = None if rgb is None else np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)[valid]
+    # np.take and writes into one [M, 3] buffer: ~2x faster than boolean/fancy indexing + np.stack
+    zv = np.take(z, valid)
+    xyz = np.empty((len(valid), 3), np.float32)
+    np.multiply(np.take(ru, valid), zv, out=xyz[:, 0])
+    np.multiply(np.take(rv, valid), zv, out=xyz[:, 1])
+    xyz[:, 2] = zv
+    col = None if rgb is None else np.take(np.asarray(rgb, dtype=np.uint8).reshape(-1, 3), valid, axis=0)
     return xyz, col
 
 
@@ -151,8 +155,10 @@ def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray | None, voxel_size: float)
     out_xyz = np.add.reduceat(np.take(xyz, order, axis=0), starts, axis=0) / count
     out_rgb = None
     if rgb is not None:
-        mean_rgb = np.add.reduceat(np.take(rgb, order, axis=0).astype(np.float32), starts, axis=0) / count
-        out_rgb = np.clip(np.round(mean_rgb), 0, 255).astype(np.uint8)
+        # Integer sums are exact (and skip a float copy of [M, 3]); as float32 they equal the float32
+        # sums of the same uint8 values while below 2**24, i.e. for any voxel of < 65793 points.
+        sums = np.add.reduceat(np.take(rgb, order, axis=0), starts, axis=0, dtype=np.uint32)
+        out_rgb = np.clip(np.round(sums.astype(np.float32) / count), 0, 255).astype(np.uint8)
     return out_xyz, out_rgb
 
 
@@ -186,12 +192,13 @@ def _transform(xyz: np.ndarray, extrinsics: np.ndarray | None) -> np.ndarray:
 
 
 def process_points(xyz: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfig,
-                   extrinsics: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   extrinsics: np.ndarray | None = None, *, finite: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Crop, voxel-downsample and farthest-point-sample a cloud to exactly ``cfg.num_points``.
 
     xyz ``[M, 3]`` metres (non-finite rows are dropped), rgb ``[M, 3]`` uint8 or None, extrinsics
-    optional 4x4 camera->world applied before the crop. Returns points ``[N, 6]`` float32
-    (xyz, rgb/255) and mask ``[N]`` bool (False = zero padding).
+    optional 4x4 camera->world applied before the crop; `finite` = the caller guarantees finite xyz
+    (unprojected depth), which skips that check. Returns points ``[N, 6]`` float32 (xyz, rgb/255)
+    and mask ``[N]`` bool (False = zero padding).
     """
     xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     if rgb is not None:
@@ -199,9 +206,10 @@ def process_points(xyz: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfi
         if rgb.shape != xyz.shape:
             raise DataError(f"point colours shape {tuple(rgb.shape)} does not match xyz {tuple(xyz.shape)}")
         rgb = rgb.astype(np.uint8, copy=False)
-    finite = np.isfinite(xyz).all(axis=1)
-    if not finite.all():
-        xyz, rgb = xyz[finite], None if rgb is None else rgb[finite]
+    if not finite:
+        ok = np.isfinite(xyz).all(axis=1)
+        if not ok.all():
+            xyz, rgb = xyz[ok], None if rgb is None else rgb[ok]
     xyz = _transform(xyz, extrinsics)
     if cfg.crop_min is not None:
         inside = np.all((xyz >= np.asarray(cfg.crop_min, np.float32)) & (xyz <= np.asarray(cfg.crop_max, np.float32)), axis=1)
@@ -233,7 +241,8 @@ def depth_to_points(depth_m: np.ndarray, K: np.ndarray, rgb: np.ndarray | None =
     depth, K = _check_inputs(depth_m, K, rgb)
     unproject = _unproject_open3d if cfg.method == "open3d" else _unproject_numpy
     xyz, col = unproject(depth, K, rgb, cfg)
-    return process_points(xyz, col, cfg, extrinsics)
+    # numpy unprojection keeps finite depths in (depth_min, depth_max] only; Open3D's output is checked
+    return process_points(xyz, col, cfg, extrinsics, finite=cfg.method == "numpy")
 
 
 def unproject(depth_m: np.ndarray, K: np.ndarray, rgb: np.ndarray | None = None,
