@@ -172,10 +172,12 @@ def test_cli_run_logs_tsar_metrics_and_checkpoints_its_state(reference):
                for r in log)
     assert list((reference / "tb").iterdir())
     tensors, _ = read_checkpoint(reference / "checkpoints" / "step_00000030.safetensors")
+    earlier, _ = read_checkpoint(reference / "checkpoints" / "step_00000010.safetensors")
     assert "module/tsar/mask_token" in tensors and "module/tsar/target_encoder.proj.image.weight" in tensors
-    # the EMA target moved away from its initial copy but lags the online projection
-    online, target = tensors["module/policy/tokenizers.image.proj.weight"], tensors["module/tsar/target_encoder.proj.image.weight"]
-    assert not torch.equal(online, target)
+    # the EMA target moves with training but lags the online projection
+    target = "module/tsar/target_encoder.proj.image.weight"
+    assert not torch.equal(tensors[target], earlier[target])
+    assert not torch.equal(tensors["module/policy/tokenizers.image.proj.weight"], tensors[target])
     card = (reference / "README.md").read_text()
     assert "Auxiliary objective: TSAR" in card and "L_BC + 0.5 · L_TSAR" in card and "K = 4" in card
     assert "name: tsar" in (reference / "config.yaml").read_text()
