@@ -3,6 +3,8 @@
 `train_bc(cfg, run_dir)`: feature cache (built when missing or stale) -> `CachedBCDataset` -> policy
 with the dataset's action / state statistics -> the shared :class:`~any2policy.train.Trainer` ->
 `RUN/pretrained_model/{config.json, model.safetensors}` (exported at every checkpoint and at the end).
+With `aux.name: tsar` each step also trains TSAR on K+1-frame cache windows (`train/sequences.py`,
+`train/auxiliary.py`): one loss `L_BC + λ·L_TSAR`, one optimiser, the TSAR state checkpointed with the policy.
 """
 
 from __future__ import annotations
