@@ -153,8 +153,9 @@ def in_child(fn, *args) -> tuple[float, float, float]:
     os.close(r)
     if status != 0 or not wall:
         raise SystemExit("a benchmark stage failed (see above)")
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return float(wall), max(ru.ru_maxrss, kids) / 1024, ru.ru_utime + ru.ru_stime
+    # wait4's own rusage: this child (and what it waited for). RUSAGE_CHILDREN would be the largest of
+    # every stage run so far, which once reported an earlier stage's peak as the long run's.
+    return float(wall), ru.ru_maxrss / 1024, ru.ru_utime + ru.ru_stime
 
 
 def stage_convert(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float) -> None:
@@ -244,9 +245,10 @@ _INNER = Path(tempfile.gettempdir()) / f"bench_inner_{os.getpid()}.txt"
 
 
 def _cpu() -> float:
-    """CPU seconds (user + system) of this process so far, every thread included."""
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
+    """CPU seconds (user + system) of this process so far, every thread and every finished child process
+    included (lerobot's default writer encodes the cameras in a process pool)."""
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
 def _report_inner(seconds: float, cpu: float) -> None:

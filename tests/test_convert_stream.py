@@ -100,4 +100,4 @@ def test_fault_after_frames_were_streamed_is_one_line_and_leaves_no_thread(tmp_p
     assert s.exit_code == 0 and s.episodes == 1
     (skipped,) = s.skipped
     assert "bad.mcap: /joint_states @ 1.800000000 s: NaN/inf value in observation.state (j1)" in skipped.error
-    assert not [t for t in threading.enumerate() if t.name == "any2policy-align"]
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("any2policy-")]  # reader, aligner

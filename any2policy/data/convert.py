@@ -361,8 +361,9 @@ class _Stopped(Exception):
 
 
 class _AlignThread:
-    """Run the aligner -- read, decode, align, point clouds, spill -- in a producer thread, so that it
-    overlaps lerobot's writer (``add_frame`` and its encoder threads) in the calling thread.
+    """Run the aligner -- align, point clouds, spill -- in a producer thread fed by a reader thread
+    (MCAP chunks, CDR, JPEG decoding: :meth:`read_ahead`), so that both overlap lerobot's writer
+    (``add_frame`` and its encoder threads) in the calling thread.
 
     ``events()`` yields, in order, ``("frame", live)`` after each stored frame (`live` = the episode in
     progress; its frames ``< live.ready`` are final) and ``("episode", AlignedEpisode)`` when an episode
@@ -376,7 +377,7 @@ class _AlignThread:
 
         self._events: queue.Queue = queue.Queue()
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
 
     def frame_ready(self, live) -> None:
         """The aligner's ``on_frame`` listener (runs in the producer thread)."""
@@ -384,12 +385,50 @@ class _AlignThread:
             raise _Stopped
         self._events.put(("frame", live))
 
-    def watch(self, messages):
-        """Wrap the message iterator so a stopped pipeline ends the read at the next message."""
-        for m in messages:
+    def read_ahead(self, messages, maxsize: int = 16):
+        """Iterate `messages` in a reader thread, at most `maxsize` messages ahead of the aligner (a
+        bounded queue: ~20 MB of decoded 640x480 frames); the reader's exception (a truncated recording)
+        is raised at its place in the stream. A stopped pipeline ends both at the next message."""
+        import queue
+        import threading
+
+        q: queue.Queue = queue.Queue(maxsize=maxsize)
+
+        def put(item) -> bool:
+            while not self._stop.is_set():
+                try:
+                    q.put(item, timeout=0.1)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def run():
+            try:
+                for m in messages:
+                    if not put(("message", m)):
+                        return
+                put(("end", None))
+            except BaseException as e:  # noqa: BLE001 - re-raised in the aligner thread
+                put(("error", e))
+
+        reader = threading.Thread(target=run, name="any2policy-read", daemon=True)
+        self._threads.append(reader)
+        reader.start()
+        while True:
+            try:
+                kind, obj = q.get(timeout=0.1)
+            except queue.Empty:
+                if self._stop.is_set():
+                    raise _Stopped from None
+                continue
+            if kind == "end":
+                return
+            if kind == "error":
+                raise obj
             if self._stop.is_set():
                 raise _Stopped
-            yield m
+            yield obj
 
     def start(self, episodes) -> None:
         import threading
@@ -404,8 +443,9 @@ class _AlignThread:
             except BaseException as e:  # noqa: BLE001 - handed to the caller, which reports it
                 self._events.put(("error", e))
 
-        self._thread = threading.Thread(target=run, name="any2policy-align", daemon=True)
-        self._thread.start()
+        aligner = threading.Thread(target=run, name="any2policy-align", daemon=True)
+        self._threads.append(aligner)
+        aligner.start()
 
     def events(self):
         while True:
@@ -417,10 +457,11 @@ class _AlignThread:
             yield kind, obj
 
     def close(self) -> None:
-        """Stop the producer (if it still runs) and wait for it: the recording is closed after this."""
+        """Stop the reader and the aligner (if they still run) and wait for them: the recording is
+        closed after this."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
+        for t in self._threads:
+            t.join()
 
 
 def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_error: str,
@@ -441,9 +482,9 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
         aligner = Aligner(recipe, path, available_topics=available, spill_dir=tmp / "spill",
                           hook=pointcloud_hook(recipe), metadata=metadata, on_frame=pipe.frame_ready)
         tf_topics = {t for t in available if is_static_tf_topic(t)}
-        messages = _Salvage(rec.messages(streams=sorted((aligner.topics() & available) | tf_topics)),
-                            on_error == "fail")
-        static_tf = _StaticTransforms(pipe.watch(messages), aligner.topics())
+        topics = sorted((aligner.topics() & available) | tf_topics)
+        messages = _Salvage(pipe.read_ahead(rec.messages(streams=topics)), on_error == "fail")
+        static_tf = _StaticTransforms(messages, aligner.topics())
         live, written, task = None, 0, None  # the episode being streamed into lerobot
         try:
             pipe.start(aligner.episodes(iter(static_tf)))
