@@ -241,6 +241,42 @@ def stage_floor(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float) ->
     _report_inner(time.time() - t, _cpu() - cpu0)
 
 
+def stage_lerobot_pointcloud_rss(out: Path, frames: int) -> None:
+    """lerobot alone, no video: one episode of `frames` [1024, 6] float32 clouds (+ mask, state). Reports
+    RSS growth during add_frame (its episode buffer) and the peak inside save_episode, per frame."""
+    import threading
+
+    from lerobot.datasets import LeRobotDataset
+
+    def rss() -> float:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+    feats = {"observation.pointcloud": {"dtype": "float32", "shape": (1024, 6), "names": ["points", "xyzrgb"]},
+             "observation.pointcloud_mask": {"dtype": "bool", "shape": (1024,), "names": None},
+             "observation.state": {"dtype": "float32", "shape": (7,), "names": list(JOINTS)}}
+    shutil.rmtree(out, ignore_errors=True)
+    ds = LeRobotDataset.create("local/rss", FPS, feats, root=out, use_videos=False)
+    cloud = np.random.default_rng(0).random((1024, 6), dtype=np.float32)
+    base = rss()
+    for _ in range(frames):
+        ds.add_frame({"observation.pointcloud": cloud.copy(), "observation.pointcloud_mask": np.ones(1024, bool),
+                      "observation.state": np.zeros(7, np.float32), "task": "t"})
+    buffered, peak, done = rss(), [0.0], threading.Event()
+
+    def sample():
+        while not done.is_set():
+            peak[0] = max(peak[0], rss())
+            time.sleep(0.02)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    ds.save_episode()
+    done.set()
+    sampler.join()
+    _INNER.write_text(f"{(buffered - base) * 1024 / frames} {(peak[0] - buffered) * 1024 / frames}")
+
+
 _INNER = Path(tempfile.gettempdir()) / f"bench_inner_{os.getpid()}.txt"
 
 
@@ -269,6 +305,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pointcloud-hz", type=float, default=10, help="point-cloud rate (0 = no point clouds)")
     ap.add_argument("--skip-default-baseline", action="store_true",
                     help="skip lerobot's default (PNG then encode) writer baseline")
+    ap.add_argument("--lerobot-rss", type=str, default="600,2400", metavar="N1,N2",
+                    help="episode lengths (frames) for the lerobot-only point-cloud RSS check ('' = skip)")
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp dir, removed); "
                     "a recording already there is reused")
     args = ap.parse_args(argv)
@@ -328,6 +366,12 @@ def main(argv=None) -> int:
             print(f"long recording {args.long:g} s: {wall_l:7.1f} s, real-time factor {args.long / wall_l:5.2f}x, "
                   f"CPU {cpu_l:6.1f} s, peak RSS {rss_l:6.0f} MiB (vs {rss:.0f} MiB for {args.seconds:g} s: "
                   f"{(rss_l - rss) / max(n_long - n, 1):+.3f} MiB per frame)")
+        for frames in [int(x) for x in args.lerobot_rss.split(",") if x]:
+            in_child(stage_lerobot_pointcloud_rss, work / "lerobot_rss", frames)
+            buffered, save_peak = inner_time()
+            print(f"lerobot alone, {frames} frames of [1024, 6] float32 point clouds, no video: episode buffer "
+                  f"{buffered:+.1f} KiB/frame, save_episode peak {save_peak:+.1f} KiB/frame more "
+                  "(the cloud is 24 KiB)")
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
