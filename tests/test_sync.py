@@ -243,3 +243,27 @@ def test_action_from_state_with_a_dropped_frame_inside_spilled_episode(tmp_path)
     np.testing.assert_allclose(act[:, 0], [0.1, 0.2, 0.3, 0.4, 0.7, 0.8, 0.9], atol=1e-6)
     from _synth_convert import scene_rgb
     np.testing.assert_array_equal(img[4], scene_rgb(18, 4, 4))  # the 0.6 s frame
+
+
+def test_depth_nan_is_no_return_and_inf_is_a_data_error():
+    from _synth_convert import depth
+
+    from any2policy.data.messages import CameraInfoMsg, DepthMsg
+
+    def rec(bad: float):
+        cam = [("/depth", int(k / 30 * S), DepthMsg(depth(k).depth_m, "32FC1")) for k in range(30)]  # NaN-able
+        d = depth(12).depth_m.copy()
+        d[1, 2] = bad
+        cam[12] = ("/depth", cam[12][1], DepthMsg(d, "32FC1"))
+        info = [("/info", int(k / 30 * S), CameraInfoMsg(4, 4, np.eye(3))) for k in range(30)]
+        cmds = [("/cmd", int(t * S), vec([0])) for t in np.arange(0, 1.0, 0.05)]
+        r = recipe(streams={"/depth": {"feature": "observation.images.cam_depth", "camera_info": "/info",
+                                       "tolerance_s": 0.02}})
+        return align_recording(r, "rec.mcap", merge(states(), cam, info, cmds))
+
+    (ep,) = rec(float("nan"))
+    frames = np.asarray(ep.frames["observation.images.cam_depth"])
+    assert np.isfinite(frames).all() and frames[4][1, 2] == 0.0  # frame 4 (0.4 s) is depth message 12
+    assert (frames[4] > 0).sum() == 15
+    with pytest.raises(DataError, match=r"rec.mcap: /depth @ 0\.400000000 s: depth contains inf values"):
+        rec(float("inf"))

@@ -98,9 +98,11 @@ def to_value(spec: StreamSpec, msg, file: str, t_ns: int) -> _Value:
         if not isinstance(msg, DepthMsg):
             raise DataError(f"{feat} needs a depth image (16UC1 / 32FC1), got {_describe(msg)}", **where)
         d = np.asarray(msg.depth_m, dtype=np.float32)
-        if np.isinf(d).any():
-            raise DataError("depth contains inf values", **where)
-        return _Value(np.nan_to_num(d, nan=0.0))  # NaN = no return = 0, the ROS convention
+        if not np.isfinite(d).all():  # one pass for the common all-finite frame (16UC1 always is)
+            if np.isinf(d).any():
+                raise DataError("depth contains inf values", **where)
+            d = np.nan_to_num(d, nan=0.0)  # NaN = no return = 0, the ROS convention
+        return _Value(d)
     if is_image_feature(feat):
         if not isinstance(msg, ImageMsg):
             raise DataError(f"{feat} needs a colour/mono image, got {_describe(msg)}", **where)
