@@ -178,6 +178,11 @@ class ModalityTokens(nn.Module):
         if self.frames:
             self.time_emb = nn.Parameter(torch.zeros(self.frames, 1, d))  # which frame a token came from
         raw = {"image": 81, "image_goal": 81, "pointcloud": 256, "video": 81, "video_demo": 81}.get(modality, 1)
+        # Where on the 9x9 grid a token sits. TokenLearner's outputs are weighted *sums* over positions, so
+        # without this an image token says what it saw but not where (conv features are translation
+        # equivariant): the policy could not tell the left cube from the right one. Point-cloud tokens
+        # need none: their encoder embeds each group's centre.
+        self.space_emb = nn.Parameter(torch.randn(raw, d) * 0.02) if raw == 81 else None
         per = per_input if self.learner is not None else raw
         self.n_tokens = per if self.per_clip else per * max(1, self.frames)
 
@@ -187,6 +192,8 @@ class ModalityTokens(nn.Module):
             t = self.proj(x)[:, None]  # [B, 1, d]
             return t, torch.ones(B, 1, dtype=torch.bool, device=x.device)
         t = self.proj(x)
+        if self.space_emb is not None:
+            t = t + self.space_emb  # [.., 81, d]: broadcast over batch (and frames)
         if not self.frames:  # image / point cloud / text / audio: [B, N, d]
             if self.learner is not None:
                 t = self.learner(t, mask)  # [B, S, d]
