@@ -109,7 +109,7 @@ def test_instruction_and_history_change_the_output(models):
 
 def test_modality_dropout_keeps_one_instruction_and_one_observation():
     torch.manual_seed(0)
-    cfg = tiny_config(modality_dropout={m: 0.9 for m in MODALITY_KEYS if m != "state"})
+    cfg = tiny_config(modality_sampling="independent", modality_dropout={m: 0.9 for m in MODALITY_KEYS if m != "state"})
     model = Any2Policy(cfg).train()
     torch.set_grad_enabled(True)
     batch = synth_batch(64)
@@ -121,6 +121,34 @@ def test_modality_dropout_keeps_one_instruction_and_one_observation():
     assert kept < 0.5  # dropout really drops
     model.eval()
     assert all(v.all() for v in model.presence(batch, cfg.instructions, 64, torch.device("cpu")).values())
+
+
+def test_subset_sampling_trains_every_single_modality_and_pairing():
+    """Default `modality_sampling: subset`: k ~ U{1..n} modalities per group, so single modalities (what a
+    per-pairing evaluation feeds) are common, never an empty group, and state is always kept."""
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    assert cfg.modality_sampling == "subset"
+    model = Any2Policy(cfg).train()
+    B = 4000
+    batch = synth_batch(B)
+    for mod in ("image_mask", "video_mask", "pointcloud_mask", "video_demo_mask"):  # every modality really there
+        key = next((k for k in batch if k.endswith(mod)), None)
+        if key is not None:
+            batch[key] = torch.ones_like(batch[key])
+    for group, n in ((cfg.instructions, 4), (("image", "video", "pointcloud", "state"), 3)):
+        got = model.presence(batch, group, B, torch.device("cpu"))
+        P = torch.stack([got[m] for m in group if m != "state"], 1)
+        k = P.sum(1)
+        assert (k >= 1).all() and (k <= n).all()
+        for size in range(1, n + 1):  # subset size uniform on 1..n
+            assert abs((k == size).float().mean().item() - 1 / n) < 0.04
+        singles = P[k == 1].float().mean(0)  # which modality a single-modality sample keeps: uniform
+        assert torch.allclose(singles, torch.full_like(singles, 1 / n), atol=0.05)
+        if "state" in got:
+            assert got["state"].all()
+    model.eval()
+    assert all(v.all() for v in model.presence(batch, cfg.instructions, B, torch.device("cpu")).values())
 
 
 def test_chunking_predicts_h_actions():

@@ -24,7 +24,7 @@ FAILED = 1  # episode 1 is marked unsuccessful below
 # Constant LR without warm-up: a run stopped at step 20 and extended to 30 follows the same schedule as
 # one run of 30 steps, so the extension must equal it exactly.
 TINY = ("policy: {d_model: 32, n_head: 2, n_layer: 1, tokenlearner_hidden: 16, dropout: 0.0, video_frames: 2,\n"
-        "         modality_dropout: {}}\n"
+        "         modality_sampling: none}\n"
         "train: {optim: {name: adam, lr: 0.001, schedule: constant, warmup_frac: 0.0}}\n"
         "aux: {batch_size: 6, tsar: {d_model: 32, action_feature_dim: 8}}\n")
 

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.xdist_group("train_cli")
 torch.set_num_threads(1)  # as the subprocesses (--threads 1): identical kernels, and no oversubscription
 ROOT = Path(__file__).resolve().parents[1]
 TINY = "policy: {d_model: 32, n_head: 2, n_layer: 1, tokenlearner_hidden: 16, dropout: 0.0, video_frames: 2,\n" \
-       "         modality_dropout: {}}\n"
+       "         modality_sampling: none}\n"
 STEPS = 300
 
 

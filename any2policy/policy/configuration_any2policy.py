@@ -55,10 +55,16 @@ class Any2PolicyConfig:
     history_action: bool = True  # one history-action token from the previous action (VIMA)
     chunk_size: int = 1  # H future actions predicted per step (1 = the paper's single action)
     # -- training ---------------------------------------------------------------------------------
+    modality_sampling: str = "subset"  # which modalities a training sample keeps, per group (instructions,
+    #                       observations; state always): subset: k ~ U{1..n} of its n modalities, a random
+    #                       k of them, so every single modality and every pairing is trained on (the
+    #                       per-pairing evaluation feeds exactly one of each) | independent: drop each with
+    #                       `modality_dropout` | none: keep all
     modality_dropout: dict[str, float] = field(default_factory=lambda: {
         "image": 0.2, "video": 0.2, "pointcloud": 0.2, "state": 0.0,
         "text": 0.3, "audio": 0.3, "image_goal": 0.3, "video_demo": 0.3})  # per-sample drop probability
-    #                       in training; at least one instruction and one non-state observation stay
+    #                       in training (modality_sampling: independent); at least one instruction and
+    #                       one non-state observation stay
 
     def __post_init__(self) -> None:
         self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
@@ -71,6 +77,8 @@ class Any2PolicyConfig:
             raise ConfigError("policy.observations: needs at least one of image, video, pointcloud")
         if self.alignment not in ALIGNMENTS:
             raise ConfigError(f"policy.alignment: {self.alignment!r} is not one of {', '.join(ALIGNMENTS)}")
+        if self.modality_sampling not in ("subset", "independent", "none"):
+            raise ConfigError(f"policy.modality_sampling: {self.modality_sampling!r} is not subset, independent or none")
         if self.video_tokens_per not in ("frame", "clip"):
             raise ConfigError(f"policy.video_tokens_per: {self.video_tokens_per!r} is not frame or clip")
         if self.d_model % self.n_head:

@@ -421,7 +421,19 @@ class Any2Policy(nn.Module):
             if f"{batch_key(m)}_present" in batch:  # e.g. ins.audio_present: the task has no speech
                 p = p & batch[f"{batch_key(m)}_present"].bool().to(device).reshape(B)
             present[m] = p
-        if self.training:
+        mode = self.cfg.modality_sampling
+        if self.training and mode == "subset":
+            droppable = [m for m in present if m != "state"]
+            if droppable:
+                P = torch.stack([present[m] for m in droppable], 1)  # [B, M]
+                # k ~ U{1..n} per sample, then the k modalities with the smallest random keys among those present
+                r = torch.rand(P.shape, device=device).masked_fill(~P, 2.0)
+                rank = r.argsort(1).argsort(1)  # [B, M]: 0 = smallest key
+                n = P.sum(1)
+                k = (torch.rand(B, device=device) * n).floor().long() + 1
+                K = P & (rank < k[:, None])
+                present.update({m: K[:, i] for i, m in enumerate(droppable)})
+        elif self.training and mode == "independent":
             droppable = [m for m in present if m != "state"]
             if droppable:
                 P = torch.stack([present[m] for m in droppable], 1)  # [B, M]
@@ -431,8 +443,8 @@ class Any2Policy(nn.Module):
                 pick = (torch.rand(P.shape, device=device) * P).argmax(1)
                 K = K | (lost[:, None] & F.one_hot(pick, len(droppable)).bool())
                 present.update({m: K[:, i] for i, m in enumerate(droppable)})
-            if "state" in present and self.cfg.modality_dropout.get("state", 0.0) > 0:
-                present["state"] = present["state"] & (torch.rand(B, device=device) >= self.cfg.modality_dropout["state"])
+        if self.training and mode != "none" and "state" in present and self.cfg.modality_dropout.get("state", 0.0) > 0:
+            present["state"] = present["state"] & (torch.rand(B, device=device) >= self.cfg.modality_dropout["state"])
         return present
 
     def _tokens(self, batch, modalities, B, device) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
