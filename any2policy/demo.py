@@ -36,16 +36,22 @@ class DemoConfig:
 
     out: str = "runs/demo"  # everything goes under here
     size: str = "small"  # simulated suite size (record-sim --size)
-    record_episodes: int = 10  # episodes per task (0 = the size's default; small: 20)
+    record_episodes: int = 0  # episodes per task (0 = the size's default; small: 20, i.e. 14 train episodes)
     workers: int = 2  # processes for record / convert / cache / eval
-    # Measured on 2 cores: 0.23 s per step at batch 32 with one torch thread (~5 s with two threads
-    # beside other processes: oversubscription), a 2-frame video window and 4-frame demos.
-    train_steps: int = 2000  # Any2Policy optimiser steps
-    batch_size: int = 32  # training batch
+    # Measured on 2 cores: 0.26 s per step at global batch 64 over 2 torchrun processes with one torch
+    # thread each (two threads per process oversubscribe the cores: 20x slower), a 2-frame video
+    # window and 4-frame demos.
+    train_steps: int = 1500  # Any2Policy optimiser steps
+    batch_size: int = 64  # global training batch (split over the torchrun processes)
     video_frames: int = 2  # observation video window (current + 1 past frame)
     demo_frames: int = 4  # frames sampled from an instruction demo video
     d_model: int = 128  # policy width: a CPU-sized model (the paper-sized default is 256 x 4 blocks)
     n_layer: int = 2  # policy transformer blocks
+    # The paper's history-action token is off here: on the noisy teleop data (pauses, corrections)
+    # the policy with it learnt to repeat its own previous action and stalled in closed loop (measured:
+    # a constant action after 3 steps on a training seed), the copycat failure of behaviour cloning.
+    history_action: bool = False
+    train_procs: int = 2  # torchrun processes for training (data parallel, one per core, 1 thread each)
     control_steps: int = 1500  # steps for each control MLP
     episodes: int = 2  # test episodes per task x pairing for Any2Policy
     control_episodes: int = 4  # test episodes per task for each control (on text:image)
@@ -62,10 +68,15 @@ class Stage:
     outputs: list[Path] = field(default_factory=list)  # must exist for a finished stage to be skipped
 
 
-def _cli(*args: str) -> None:
-    """Run `any2policy ARGS` in a fresh process (own GL contexts, memory returned after each stage)."""
-    cmd = [sys.executable, "-m", "any2policy.cli", *args]
-    log.info("$ any2policy %s", " ".join(shlex.quote(a) for a in args))
+def _cli(*args: str, procs: int = 1) -> None:
+    """Run `any2policy ARGS` in a fresh process (own GL contexts, memory returned after each stage).
+
+    procs > 1 launches it under torchrun (data parallel, one process per core: what training uses).
+    """
+    launch = ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}"] if procs > 1 else []
+    cmd = [sys.executable, *launch, "-m", "any2policy.cli", *args]
+    log.info("$ %sany2policy %s", f"torchrun --nproc_per_node {procs} -m " if procs > 1 else "",
+             " ".join(shlex.quote(a) for a in args))
     # One torch thread per process: the stages run 2 worker processes on 2 cores, and more threads than
     # cores made a training step 20x slower here.
     env = {"OMP_NUM_THREADS": "1", **os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
@@ -88,11 +99,12 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
                           "  observations: [image, video, pointcloud, state]\n"
                           "  instructions: [text, audio, image_goal, video_demo]\n"
                           f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n"
-                          f"  video_frames: {cfg.video_frames}\n  demo_frames: {cfg.demo_frames}\n")
+                          f"  video_frames: {cfg.video_frames}\n  demo_frames: {cfg.demo_frames}\n"
+                          f"  history_action: {str(cfg.history_action).lower()}\n")
         _cli("train", "--dataset", str(ds), "--out", str(run), "--config", str(yaml_path), "--steps",
              str(cfg.train_steps), "--batch-size", str(cfg.batch_size), "--preset", "sim", "--seed", str(cfg.seed),
              "--threads", "1",
-             *(["--resume"] if (run / "config.yaml").exists() else []))
+             *(["--resume"] if (run / "config.yaml").exists() else []), procs=cfg.train_procs)
 
     def train_controls() -> None:
         from any2policy.eval.controls import ControlConfig, train_control
@@ -215,14 +227,17 @@ def add_arguments(p) -> None:
                    help="test episodes per task for each control (default: %(default)s)")
     p.add_argument("--pairs", default=d.pairs, help="pairings to evaluate (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed for recording and training (default: %(default)s)")
+    p.add_argument("--train-procs", type=int, default=d.train_procs,
+                   help="torchrun processes for training, one per core (default: %(default)s)")
 
 
 def run(args) -> int:
     cfg = DemoConfig(out=args.out, size=args.size, record_episodes=args.record_episodes, workers=args.workers, train_steps=args.train_steps,
                      batch_size=args.batch_size, control_steps=args.control_steps, episodes=args.episodes,
-                     control_episodes=args.control_episodes, pairs=args.pairs, seed=args.seed)
-    if cfg.workers < 1 or cfg.train_steps < 1 or cfg.episodes < 1:
-        raise ConfigError("--workers, --train-steps and --episodes must be >= 1")
+                     control_episodes=args.control_episodes, pairs=args.pairs, seed=args.seed,
+                     train_procs=args.train_procs)
+    if cfg.workers < 1 or cfg.train_steps < 1 or cfg.episodes < 1 or cfg.train_procs < 1:
+        raise ConfigError("--workers, --train-steps, --episodes and --train-procs must be >= 1")
     return run_demo(cfg)
 
 
