@@ -51,6 +51,9 @@ class DemoConfig:
     # the policy with it learnt to repeat its own previous action and stalled in closed loop (measured:
     # a constant action after 3 steps on a training seed), the copycat failure of behaviour cloning.
     history_action: bool = False
+    # Action chunks of 8 (ACT-style targets; the agent executes the first action of each chunk):
+    # measured on this suite, text -> image 5/18 with chunks vs 1/18 with single actions, same steps.
+    chunk_size: int = 8
     train_procs: int = 2  # torchrun processes for training (data parallel, one per core, 1 thread each)
     control_steps: int = 1500  # steps for each control MLP
     episodes: int = 2  # test episodes per task x pairing for Any2Policy
@@ -100,7 +103,7 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
                           "  instructions: [text, audio, image_goal, video_demo]\n"
                           f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n"
                           f"  video_frames: {cfg.video_frames}\n  demo_frames: {cfg.demo_frames}\n"
-                          f"  history_action: {str(cfg.history_action).lower()}\n")
+                          f"  history_action: {str(cfg.history_action).lower()}\n  chunk_size: {cfg.chunk_size}\n")
         _cli("train", "--dataset", str(ds), "--out", str(run), "--config", str(yaml_path), "--steps",
              str(cfg.train_steps), "--batch-size", str(cfg.batch_size), "--preset", "sim", "--seed", str(cfg.seed),
              "--threads", "1",
