@@ -87,7 +87,8 @@ class SpillArray:
         frame = np.ascontiguousarray(frame, dtype=self.dtype)
         if frame.shape != self.frame_shape:
             raise ValueError(f"{self.path.name}: frame shape {frame.shape} != {self.frame_shape}")
-        os.pwrite(self._fd, frame.tobytes(), self._len * self._frame_bytes)
+        # the array itself as the buffer: tobytes() copied every frame (14-17 % of the aligner thread)
+        os.pwrite(self._fd, frame.data, self._len * self._frame_bytes)
         self._len += 1
 
     def truncate(self, n: int) -> None:
