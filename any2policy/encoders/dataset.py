@@ -60,8 +60,8 @@ class SampleConfig:
             raise ConfigError("video_frames, video_stride, demo_frames and chunk_size must be >= 1")
 
 
-def episode_splits(root: Path) -> dict[int, str]:
-    """episode_index -> split from meta/any2policy/episodes.json ({} when the dataset has none)."""
+def episode_rows(root: str | Path) -> dict[int, dict]:
+    """episode_index -> its row of meta/any2policy/episodes.json ({} when the dataset has none)."""
     p = Path(root) / "meta" / "any2policy" / "episodes.json"
     if not p.is_file():
         return {}
@@ -69,8 +69,13 @@ def episode_splits(root: Path) -> dict[int, str]:
     # The converter writes a dict keyed by episode index (docs/contracts.md §3); a list of rows that
     # carry `episode_index` is accepted too.
     if isinstance(data, dict):
-        return {int(k): str(r.get("split", "train")) for k, r in data.items()}
-    return {int(r["episode_index"]): str(r.get("split", "train")) for r in data}
+        return {int(k): r for k, r in data.items()}
+    return {int(r["episode_index"]): r for r in data}
+
+
+def episode_splits(root: Path) -> dict[int, str]:
+    """episode_index -> split from meta/any2policy/episodes.json ({} when the dataset has none)."""
+    return {e: str(r.get("split", "train")) for e, r in episode_rows(root).items()}
 
 
 def subsample_demo(tokens: np.ndarray, t_d: int) -> tuple[np.ndarray, np.ndarray]:

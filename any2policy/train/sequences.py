@@ -25,7 +25,6 @@ one drew, and W data-parallel processes each take their 1/W slice of the same gl
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ import torch
 from any2policy.common.errors import ConfigError
 from any2policy.common.log import get_logger
 from any2policy.encoders.cache import POINTCLOUD
+from any2policy.encoders.dataset import episode_rows
 from any2policy.train.trainer import DataSource, Dist
 
 log = get_logger(__name__)
@@ -43,13 +43,7 @@ log = get_logger(__name__)
 
 def episode_success(root: str | Path) -> dict[int, bool]:
     """episode_index -> success flag from meta/any2policy/episodes.json (episodes without one are left out)."""
-    p = Path(root) / "meta" / "any2policy" / "episodes.json"
-    if not p.is_file():
-        return {}
-    data = json.loads(p.read_text())
-    # The converter writes a dict keyed by episode index (§3; rows need not repeat it); a row list carries it.
-    rows = data.items() if isinstance(data, dict) else ((r["episode_index"], r) for r in data)
-    return {int(e): bool(r["success"]) for e, r in rows if r.get("success") is not None}
+    return {e: bool(r["success"]) for e, r in episode_rows(root).items() if r.get("success") is not None}
 
 
 class SequenceSampler:
