@@ -422,27 +422,22 @@ class Any2Policy(nn.Module):
                 p = p & batch[f"{batch_key(m)}_present"].bool().to(device).reshape(B)
             present[m] = p
         mode = self.cfg.modality_sampling
-        if self.training and mode == "subset":
-            droppable = [m for m in present if m != "state"]
-            if droppable:
-                P = torch.stack([present[m] for m in droppable], 1)  # [B, M]
+        droppable = [m for m in present if m != "state"]
+        if self.training and mode != "none" and droppable:
+            P = torch.stack([present[m] for m in droppable], 1)  # [B, M]
+            if mode == "subset":
                 # k ~ U{1..n} per sample, then the k modalities with the smallest random keys among those present
                 r = torch.rand(P.shape, device=device).masked_fill(~P, 2.0)
                 rank = r.argsort(1).argsort(1)  # [B, M]: 0 = smallest key
-                n = P.sum(1)
-                k = (torch.rand(B, device=device) * n).floor().long() + 1
+                k = (torch.rand(B, device=device) * P.sum(1)).floor().long() + 1
                 K = P & (rank < k[:, None])
-                present.update({m: K[:, i] for i, m in enumerate(droppable)})
-        elif self.training and mode == "independent":
-            droppable = [m for m in present if m != "state"]
-            if droppable:
-                P = torch.stack([present[m] for m in droppable], 1)  # [B, M]
+            else:  # independent
                 prob = torch.tensor([float(self.cfg.modality_dropout.get(m, 0.0)) for m in droppable], device=device)
                 K = P & (torch.rand(P.shape, device=device) >= prob)
                 lost = P.any(1) & ~K.any(1)  # every modality dropped: put back one of those it had
                 pick = (torch.rand(P.shape, device=device) * P).argmax(1)
                 K = K | (lost[:, None] & F.one_hot(pick, len(droppable)).bool())
-                present.update({m: K[:, i] for i, m in enumerate(droppable)})
+            present.update({m: K[:, i] for i, m in enumerate(droppable)})
         if self.training and mode != "none" and "state" in present and self.cfg.modality_dropout.get("state", 0.0) > 0:
             present["state"] = present["state"] & (torch.rand(B, device=device) >= self.cfg.modality_dropout["state"])
         return present
