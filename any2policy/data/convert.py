@@ -207,11 +207,10 @@ def resolve_task(ep: AlignedEpisode, recipe: Recipe, tasks: dict[str, list[str]]
 def early_task(live, metadata: dict, recipe: Recipe, tasks: dict[str, list[str]]) -> tuple[str, str | None] | None:
     """:func:`resolve_task` of the episode being aligned (`live`, sync's episode in progress) as soon as
     its frames so far decide it; None while a later recorded instruction could still change it."""
-    name = _task_name(metadata)
-    if name and name in tasks and tasks[name]:
-        return tasks[name][0], name
     spoken = live.first_text("instruction.text")
-    return None if spoken is None else task_for(metadata, spoken, recipe, tasks)
+    if spoken is None and not tasks.get(_task_name(metadata) or ""):  # the rule still waits for the instruction
+        return None
+    return task_for(metadata, spoken or "", recipe, tasks)
 
 
 def _task_name(metadata) -> str | None:
