@@ -32,3 +32,20 @@ def test_control_fits_train_split_and_acts(dataset, tmp_path, kind):
     if kind == "blind":  # the blind control cannot depend on the image
         obs2 = {**obs, "images": {"observation.images.scene": np.zeros((H, W, 3), np.uint8)}}
         assert np.array_equal(a, policy.act(obs2))
+
+
+def test_controls_leave_out_failed_demos_like_the_policy(dataset, tmp_path):
+    import json
+    import shutil
+
+    from any2policy.eval.controls import load_state_actions
+
+    root = tmp_path / "ds"
+    shutil.copytree(dataset, root, ignore=shutil.ignore_patterns("cache"))
+    eps_file = root / "meta" / "any2policy" / "episodes.json"
+    eps = json.loads(eps_file.read_text())
+    eps["1"]["success"] = False
+    eps_file.write_text(json.dumps(eps))
+    state, action = load_state_actions(root)
+    assert len(state) == len(action) == EPISODES[0][1]  # train episodes 0 and 1; 1 failed
+    assert len(load_state_actions(root, skip_failed=False)[0]) == EPISODES[0][1] + EPISODES[1][1]

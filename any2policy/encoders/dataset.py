@@ -50,6 +50,13 @@ class SampleConfig:
     split: str | None = "train"  # episodes of this split (meta/any2policy/episodes.json); None = all
     instruction_split: str = "train"  # which instruction assets to draw: train | test (held out)
     seed: int = 0  # instruction draw seed
+    # Goal images / demo videos drawn from the split's episodes of the same task (hindsight: the last
+    # scene frame / the scene video of a successful episode, its own included) besides the task's k assets. With
+    # k = 5 designated assets a task has 4 training goal images: the policy learnt those 4 pictures,
+    # not what a goal looks like. Episodes that are the source of a held-out asset are never drawn,
+    # and instruction_split "test" always uses the assets alone.
+    episode_instructions: bool = False
+    skip_failed: bool = False  # leave out episodes flagged `success: false` in episodes.json (failed demos)
 
     def __post_init__(self):
         self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
@@ -118,8 +125,12 @@ class CachedBCDataset(torch.utils.data.Dataset):
         eps = [int(r["episode_index"]) for r in meta.episodes]
         if self.cfg.split is not None:
             eps = [e for e in eps if splits.get(e, "train") == self.cfg.split]
-            if not eps:
-                raise ConfigError(f"{self.root}: no episodes in split {self.cfg.split!r}")
+        if self.cfg.skip_failed:  # an episode with no flag is kept
+            rows = episode_rows(self.root)
+            eps = [e for e in eps if rows.get(e, {}).get("success") is not False]
+        if not eps:
+            raise ConfigError(f"{self.root}: no episodes in split {self.cfg.split!r}"
+                              + (" that succeeded (skip_failed)" if self.cfg.skip_failed else ""))
         # Per-frame arrays in memory (small): state, action, task, episode/frame index.
         cols = ["action", "task_index"] + (["observation.state"] if "observation.state" in meta.features else [])
         per_ep = {e: read_columns(meta, e, cols) for e in eps}
@@ -130,7 +141,26 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
         self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
         self._choices = {(t, m): self._split_items(t, m) for t in set(self.task_of.values()) for m in self.instructions}
+        self._pool = self._episode_pool() if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
         self.epoch = 0
+
+    def _episode_pool(self) -> dict[int, list[int]]:
+        """task -> successful episodes of this split whose scene frames may serve as goal / demo.
+
+        Excluded: every episode a held-out (non-train) goal image or demo video was taken from, so the
+        evaluation's assets stay unseen, and failed demos (their last frame is not the goal).
+        """
+        if self.camera is None or not any(m in self.instructions for m in ("image_goal", "video_demo")):
+            return {}
+        rows = episode_rows(self.root)
+        held = {int(i["episode_index"]) for t in set(self.task_of.values()) for m in ("image_goal", "video_demo")
+                if m in self.instructions for i in self.cache.items(t, m)
+                if i.get("split") != "train" and "episode_index" in i}
+        pool: dict[int, list[int]] = {}
+        for e in self.episodes:
+            if e not in held and rows.get(e, {}).get("success") is not False:
+                pool.setdefault(self.task_of[e], []).append(e)
+        return pool
 
     def _split_items(self, task: int, modality: str) -> list[dict]:
         items = self.cache.items(task, modality)
@@ -193,6 +223,15 @@ class CachedBCDataset(torch.utils.data.Dataset):
     def _instruction(self, task: int, m: str, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         items = self._choices.get((task, m), [])
         key = f"ins.{m}"
+        pool = self._pool.get(task, []) if m in ("image_goal", "video_demo") else []
+        k = int(rng.integers(len(items) + len(pool))) if items or pool else -1
+        if k >= len(items):  # an episode of the pool: its last scene frame, or its whole scene video
+            frames = self.cache.obs(self.camera, pool[k - len(items)])
+            if m == "image_goal":
+                return {key: torch.from_numpy(frames[-1]), f"{key}_present": torch.tensor(True)}
+            tok, mask = subsample_demo(frames, self.cfg.demo_frames)
+            return {key: torch.from_numpy(tok), "ins.video_demo_mask": torch.from_numpy(mask),
+                    f"{key}_present": torch.tensor(True)}
         d = self.cache.dims["text" if m == "text" else "audio" if m == "audio" else "image"]
         if not items:  # this task lacks the modality: fixed-shape zeros, flagged absent
             shape = {"text": (1, d), "audio": (1, d), "image_goal": (81, d), "video_demo": (self.cfg.demo_frames, 81, d)}[m]
@@ -200,7 +239,7 @@ class CachedBCDataset(torch.utils.data.Dataset):
             if m == "video_demo":
                 out["ins.video_demo_mask"] = torch.zeros(self.cfg.demo_frames, dtype=torch.bool)
             return out
-        it = items[int(rng.integers(len(items)))]
+        it = items[k]
         arr = self.cache.ins(task, m)
         if m == "video_demo":
             tok, mask = subsample_demo(arr[it["offset"]:it["offset"] + it["length"]], self.cfg.demo_frames)

@@ -45,6 +45,7 @@ class ControlConfig:
     token_dim: int = 16  # instruction-blind: per-image-token projection width before flattening
     seed: int = 0  # init + batch order
     camera: str = "scene"  # instruction-blind: which camera's tokens (observation.images.<camera>)
+    skip_failed: bool = True  # leave out failed demos (episodes.json success: false), as the policy's training does
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -72,11 +73,11 @@ class ControlNet(nn.Module):
 # ------------------------------------------------------------------------------------------------
 # data
 
-def load_state_actions(root: Path) -> tuple[np.ndarray, np.ndarray]:
+def load_state_actions(root: Path, skip_failed: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(state [F, S], action [F, A]) of the train-split frames, from the dataset's parquet files."""
     import pyarrow.parquet as pq
 
-    from any2policy.encoders.dataset import episode_splits
+    from any2policy.encoders.dataset import episode_rows
 
     files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     if not files:
@@ -85,8 +86,9 @@ def load_state_actions(root: Path) -> tuple[np.ndarray, np.ndarray]:
     state = np.concatenate([np.stack(t.column("observation.state").to_numpy(zero_copy_only=False)) for t in tables])
     action = np.concatenate([np.stack(t.column("action").to_numpy(zero_copy_only=False)) for t in tables])
     ep = np.concatenate([t.column("episode_index").to_numpy() for t in tables])
-    splits = episode_splits(root)
-    keep = np.array([splits.get(int(e), "train") == "train" for e in ep])
+    rows = episode_rows(root)
+    keep = np.array([rows.get(int(e), {}).get("split", "train") == "train"
+                     and not (skip_failed and rows.get(int(e), {}).get("success") is False) for e in ep])
     return state[keep].astype(np.float32), action[keep].astype(np.float32)
 
 
@@ -97,7 +99,7 @@ def load_image_state_actions(root: Path, cfg: ControlConfig, encoder_spec: Any):
 
     ds = CachedBCDataset(root, ensure_cache(root, encoder_spec),
                          SampleConfig(camera=f"observation.images.{cfg.camera}", observations=("image", "state"),
-                                      instructions=(), split="train"))
+                                      instructions=(), split="train", skip_failed=cfg.skip_failed))
     samples = [ds[i] for i in progress(range(len(ds)), desc="control features", leave=False)]
     return tuple(np.stack([x[k].numpy() for x in samples]) for k in ("obs.image", "obs.state", "action"))
 
@@ -114,7 +116,7 @@ def train_control(dataset: str | Path, out: str | Path, cfg: ControlConfig, enco
     if cfg.kind == "instruction-blind":
         image, state, action = load_image_state_actions(root, cfg, encoder_spec)
     else:
-        (state, action), image = load_state_actions(root), None
+        (state, action), image = load_state_actions(root, cfg.skip_failed), None
     stats = {k: {"mean": v.mean(0).tolist(), "std": (v.std(0) + 1e-6).tolist()}
              for k, v in (("state", state), ("action", action))}
     g = torch.Generator().manual_seed(cfg.seed)

@@ -40,6 +40,13 @@ class DataConfig:
     video_stride: int = 1  # dataset frames between consecutive video-window frames
     split: str = "train"  # episodes of this split (meta/any2policy/episodes.json)
     instruction_split: str = "train"  # instruction assets drawn: train (seen) | test (held out)
+    # Goal images / demo videos also from the training episodes of the same task, not only the task's
+    # k designated assets (SampleConfig.episode_instructions; held-out assets' episodes never used).
+    # Off: on the demo's data it did not help (docs/results.md, session 3).
+    episode_instructions: bool = False
+    # Failed demos (episodes.json `success: false`, e.g. the operator knocked the puck away) teach the
+    # wrong motion; they are left out, as robomimic's filter keys do. Episodes without the flag are kept.
+    skip_failed: bool = True
 
 
 @dataclass
@@ -151,7 +158,8 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
     sample = SampleConfig(camera=cfg.data.camera, observations=p.observations, instructions=p.instructions,
                           video_frames=p.video_frames, video_stride=cfg.data.video_stride, demo_frames=p.demo_frames,
                           chunk_size=p.chunk_size, split=cfg.data.split, instruction_split=cfg.data.instruction_split,
-                          seed=cfg.train.seed)
+                          episode_instructions=cfg.data.episode_instructions,
+                          skip_failed=cfg.data.skip_failed, seed=cfg.train.seed)
     dataset = CachedBCDataset(root, cache, sample)
     # Modality-specific training (Table 1) and datasets lacking a modality: train on what is there.
     observations = tuple(m for m in p.observations if m in dataset.observations)
