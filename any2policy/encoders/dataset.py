@@ -85,6 +85,11 @@ def episode_splits(root: Path) -> dict[int, str]:
     return {e: str(r.get("split", "train")) for e, r in episode_rows(root).items()}
 
 
+def failed_episodes(root: Path) -> set[int]:
+    """Episodes flagged `success: false` in meta/any2policy/episodes.json (no flag: not failed)."""
+    return {e for e, r in episode_rows(root).items() if r.get("success") is False}
+
+
 def subsample_demo(tokens: np.ndarray, t_d: int) -> tuple[np.ndarray, np.ndarray]:
     """A demo's per-frame tokens `[L, 81, D]` -> `[t_d, 81, D]` uniformly over time + mask `[t_d]`.
 
@@ -125,9 +130,9 @@ class CachedBCDataset(torch.utils.data.Dataset):
         eps = [int(r["episode_index"]) for r in meta.episodes]
         if self.cfg.split is not None:
             eps = [e for e in eps if splits.get(e, "train") == self.cfg.split]
-        if self.cfg.skip_failed:  # an episode with no flag is kept
-            rows = episode_rows(self.root)
-            eps = [e for e in eps if rows.get(e, {}).get("success") is not False]
+        failed = failed_episodes(self.root) if self.cfg.skip_failed or self.cfg.episode_instructions else set()
+        if self.cfg.skip_failed:
+            eps = [e for e in eps if e not in failed]
         if not eps:
             raise ConfigError(f"{self.root}: no episodes in split {self.cfg.split!r}"
                               + (" that succeeded (skip_failed)" if self.cfg.skip_failed else ""))
@@ -141,10 +146,10 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
         self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
         self._choices = {(t, m): self._split_items(t, m) for t in set(self.task_of.values()) for m in self.instructions}
-        self._pool = self._episode_pool() if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
+        self._pool = self._episode_pool(failed) if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
         self.epoch = 0
 
-    def _episode_pool(self) -> dict[int, list[int]]:
+    def _episode_pool(self, failed: set[int]) -> dict[int, list[int]]:
         """task -> successful episodes of this split whose scene frames may serve as goal / demo.
 
         Excluded: every episode a held-out (non-train) goal image or demo video was taken from, so the
@@ -152,13 +157,12 @@ class CachedBCDataset(torch.utils.data.Dataset):
         """
         if self.camera is None or not any(m in self.instructions for m in ("image_goal", "video_demo")):
             return {}
-        rows = episode_rows(self.root)
         held = {int(i["episode_index"]) for t in set(self.task_of.values()) for m in ("image_goal", "video_demo")
                 if m in self.instructions for i in self.cache.items(t, m)
                 if i.get("split") != "train" and "episode_index" in i}
         pool: dict[int, list[int]] = {}
         for e in self.episodes:
-            if e not in held and rows.get(e, {}).get("success") is not False:
+            if e not in held and e not in failed:
                 pool.setdefault(self.task_of[e], []).append(e)
         return pool
 

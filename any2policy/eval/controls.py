@@ -77,7 +77,7 @@ def load_state_actions(root: Path, skip_failed: bool = True) -> tuple[np.ndarray
     """(state [F, S], action [F, A]) of the train-split frames, from the dataset's parquet files."""
     import pyarrow.parquet as pq
 
-    from any2policy.encoders.dataset import episode_rows
+    from any2policy.encoders.dataset import episode_splits, failed_episodes
 
     files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     if not files:
@@ -86,9 +86,9 @@ def load_state_actions(root: Path, skip_failed: bool = True) -> tuple[np.ndarray
     state = np.concatenate([np.stack(t.column("observation.state").to_numpy(zero_copy_only=False)) for t in tables])
     action = np.concatenate([np.stack(t.column("action").to_numpy(zero_copy_only=False)) for t in tables])
     ep = np.concatenate([t.column("episode_index").to_numpy() for t in tables])
-    rows = episode_rows(root)
-    keep = np.array([rows.get(int(e), {}).get("split", "train") == "train"
-                     and not (skip_failed and rows.get(int(e), {}).get("success") is False) for e in ep])
+    splits = episode_splits(root)
+    failed = failed_episodes(root) if skip_failed else set()
+    keep = np.array([splits.get(int(e), "train") == "train" and int(e) not in failed for e in ep])
     return state[keep].astype(np.float32), action[keep].astype(np.float32)
 
 
