@@ -1,7 +1,7 @@
 """A tiny multi-task Any2Policy trained in seconds on expert rollouts of one multi-goal scene.
 
-The three reach-colors goals share their layout for a given seed (only the instruction says which
-target), so the training frames of the three tasks start identical and only the instruction can
+The three reach-colors goals share their layout for a given test-split seed (only the instruction says
+which target), so the training frames of the three tasks start identical and only the instruction can
 explain the different expert actions. The observation tokens come from the real builtin encoders via
 `OnlineEncoder` and the evaluator's `ObservationBuilder` (the path the agent uses at test time); the
 instruction assets are made as the dataset makes them: held-out paraphrase, its speech, the episode's
@@ -27,7 +27,7 @@ def expert_rollouts(max_steps: int = 14):
 
     out = {}
     for task in FAMILY:
-        env = make_env(task, SEED, SimConfig(), split="train")
+        env = make_env(task, SEED, SimConfig(), split="test")  # test layouts: shared per seed
         obs, seq, acts = env.reset(), [], []
         for _ in range(max_steps):
             a = env.expert_action(obs)

@@ -147,20 +147,23 @@ def test_positions_are_fresh_per_seed_and_split_disjoint():
 
 
 def test_family_scenes_do_not_leak_the_goal():
-    """Same seed: the same first frame whichever goal is asked; every seed shows all target colours."""
+    """Test episodes: the same first frame whichever goal is asked (one layout per seed). Training
+    episodes draw a layout per task (three times the scenes to learn from). Every seed shows all targets."""
     fam = FAMILIES["push-colors"]
-    firsts = {}
+    firsts = {"test": [], "train": []}
     for task in family_tasks("push-colors"):
         env = make_env(task, 21, SMALL)
-        firsts[task] = env.reset().images["scene"]
+        for split in firsts:
+            firsts[split].append(env.reset(seed=21, split=split).images["scene"])
         if task.endswith("yellow"):
             for seed in (22, 23, 24):
-                rgb = env.reset(seed=seed).images["scene"]
+                rgb = env.reset(seed=seed, split="test").images["scene"]
                 assert all(_blob_centroid(rgb, t) is not None for t in fam.targets), seed
         env.close()
-    imgs = list(firsts.values())
-    for img in imgs[1:]:
-        np.testing.assert_array_equal(imgs[0], img)
+    for img in firsts["test"][1:]:
+        np.testing.assert_array_equal(firsts["test"][0], img)
+    train = firsts["train"]
+    assert all(not np.array_equal(train[i], train[j]) for i in range(3) for j in range(i + 1, 3))
 
 
 @pytest.mark.parametrize("family", list(FAMILIES))

@@ -95,6 +95,18 @@ class Observation:
         return self.state[len(JOINT_NAMES):]
 
 
+def layout_key(task: TaskSpec, split: str) -> str:
+    """Which stream a reset's positions are drawn from: the task's own, or its family's.
+
+    Evaluation episodes (val / test) of a family share one layout per seed whichever goal is asked,
+    so the same first frame differs only in the instruction. Training episodes draw per task: a
+    family's goals then bring three times as many distinct layouts (with one layout per seed the
+    60 demos of a family held 20 scenes, too few to learn where a target is from pixels).
+    """
+    fam = task.family_spec
+    return fam.name if fam is not None and split != "train" else task.name
+
+
 def instruction_for(task: str, split: str, seed: int, tasks_yaml: str | Path = TASKS_YAML) -> str:
     """The paraphrase an episode's operator reads: a training text, or a held-out one for test episodes."""
     texts, _ = _texts(str(tasks_yaml))
@@ -171,10 +183,8 @@ class SuiteEnv:
             self.seed = int(seed)
         if split is not None:
             self.split = split
-        fam = self.task.family_spec
-        key = fam.name if fam is not None else self.task.name  # one layout per seed across a family's goals
         low, high = self.mw.reset_space()
-        self.mw.set_sampler(PositionSampler(low, high, self.split, key, self.seed))
+        self.mw.set_sampler(PositionSampler(low, high, self.split, layout_key(self.task, self.split), self.seed))
         self.mw.substep_hook = None
         obs, _ = self.mw.reset()
         self._t0 = self.data.time

@@ -60,12 +60,17 @@ class FamilySpec:
 
 _YELLOW, _BLUE, _GREEN = (0.95, 0.8, 0.05, 1.0), (0.1, 0.3, 0.95, 1.0), (0.1, 0.75, 0.2, 1.0)
 # Colours avoid red (the Sawyer arm and Meta-World's puck are red); shapes differ too, so a target is
-# identifiable by either cue.
+# identifiable by either cue. Air targets are ~7 cm across (~8 px in the 128 px scene camera): at the
+# stock 4-5 cm they were 3-4 px, and a linear probe on the frozen image tokens could not place them
+# (MAE x 5 cm vs 2 cm at this size, 200 layouts; docs/sim_suite.md). Visual only, so size changes no physics.
 _AIR_TARGETS = (
-    TargetSpec("yellow", "ball", "sphere", (0.025,), _YELLOW),
-    TargetSpec("blue", "cube", "box", (0.022, 0.022, 0.022), _BLUE),
-    TargetSpec("green", "cylinder", "cylinder", (0.02, 0.025), _GREEN),
+    TargetSpec("yellow", "ball", "sphere", (0.04,), _YELLOW),
+    TargetSpec("blue", "cube", "box", (0.035, 0.035, 0.035), _BLUE),
+    TargetSpec("green", "cylinder", "cylinder", (0.035, 0.04), _GREEN),
 )
+# Air targets float at one height: one camera cannot tell a target's height from its depth along the
+# view ray, so a goal drawn over z in [0.08, 0.3] was ambiguous from pixels by ~5 cm, the success radius.
+_AIR_Z = 0.15
 _PAD_TARGETS = (
     TargetSpec("yellow", "disc", "cylinder", (0.045, 0.002), _YELLOW),
     TargetSpec("blue", "square", "box", (0.04, 0.04, 0.002), _BLUE),
@@ -73,9 +78,9 @@ _PAD_TARGETS = (
 )
 
 FAMILIES: dict[str, FamilySpec] = {f.name: f for f in (
-    FamilySpec("reach-colors", "reach", _AIR_TARGETS, (-0.2, 0.75, 0.08), (0.2, 0.9, 0.3), on_table=False),
+    FamilySpec("reach-colors", "reach", _AIR_TARGETS, (-0.2, 0.75, _AIR_Z), (0.2, 0.9, _AIR_Z), on_table=False),
     FamilySpec("push-colors", "push", _PAD_TARGETS, (-0.2, 0.75, 0.0), (0.2, 0.9, 0.0), on_table=True),
-    FamilySpec("pick-place-colors", "pick-place", _AIR_TARGETS, (-0.2, 0.75, 0.1), (0.2, 0.9, 0.3),
+    FamilySpec("pick-place-colors", "pick-place", _AIR_TARGETS, (-0.2, 0.75, _AIR_Z), (0.2, 0.9, _AIR_Z),
                on_table=False),
 )}
 
