@@ -51,8 +51,10 @@ class DemoConfig:
     # the policy with it learnt to repeat its own previous action and stalled in closed loop (measured:
     # a constant action after 3 steps on a training seed), the copycat failure of behaviour cloning.
     history_action: bool = False
-    # Action chunks of 8 (ACT-style targets; the agent executes the first action of each chunk):
-    # measured on this suite, text -> image 5/18 with chunks vs 1/18 with single actions, same steps.
+    # Action chunks of 8 (ACT-style targets; the agent executes the first action of each chunk). The
+    # evidence is weak either way (docs/results.md): this all-modality model scored text -> image 10/54
+    # with chunks vs 4/54 with single actions (session 4), a text + image model 12 % vs 22 % of 90
+    # (session 3). ACT's temporal ensembling of the chunks scored 5/54 (`any2policy eval --temporal-ensemble`).
     chunk_size: int = 8
     train_procs: int = 2  # torchrun processes for training (data parallel, one per core, 1 thread each)
     control_steps: int = 1500  # steps for each control MLP

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import numpy as np
 import pytest
 import torch
 
@@ -204,3 +205,73 @@ def test_save_and_load_pretrained_round_trip(tmp_path):
     assert meta["note"] == "x" and meta["policy"]["alignment"] == "c"
     with pytest.raises(ConfigError, match="no config.json"):
         Any2Policy.from_pretrained(tmp_path / "missing")
+
+
+def test_temporal_ensemble_averages_every_chunks_prediction_for_the_current_step():
+    from any2policy.policy.control import TemporalEnsemble
+
+    # Chunks that agree (chunk t = [a_t, a_t+1, a_t+2]) ensemble to exactly a_t at every step.
+    traj = np.arange(20, dtype=np.float64)[:, None] * np.array([[1.0, -2.0]])
+    te = TemporalEnsemble(0.3)
+    for t in range(10):
+        np.testing.assert_allclose(te(traj[t:t + 3]), traj[t])
+    # Disagreeing chunks: weights exp(-coeff * i), i = 0 the oldest kept chunk; only the last H are kept.
+    te = TemporalEnsemble(0.5)
+    c = [np.full((3, 1), v, dtype=np.float64) + np.arange(3)[:, None] * 10 for v in (0.0, 1.0, 2.0, 3.0)]
+    assert te(c[0])[0] == 0.0
+    w = np.exp(-0.5 * np.arange(2))
+    np.testing.assert_allclose(te(c[1])[0], (w[0] * 10.0 + w[1] * 1.0) / w.sum())  # c0[1], c1[0]
+    te(c[2])
+    w = np.exp(-0.5 * np.arange(3))
+    np.testing.assert_allclose(te(c[3])[0], (w[0] * 21.0 + w[1] * 12.0 + w[2] * 3.0) / w.sum())  # c0 dropped
+    te.reset()
+    assert te(c[2])[0] == 2.0  # a new episode forgets the old chunks
+    plain = TemporalEnsemble(0.0)
+    plain(c[0])
+    np.testing.assert_allclose(plain(c[1])[0], 5.5)  # coeff 0: the plain mean
+    with pytest.raises(ConfigError, match="temporal_ensemble_coeff"):
+        tiny_config(temporal_ensemble_coeff=-1.0)
+
+
+def test_feature_statistics_standardise_the_frozen_tokens(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from any2policy.policy.modeling_any2policy import feature_stats
+
+    cfg = tiny_config()
+    batch = synth_batch(64, cfg)
+    # A static scene: image tokens = a large per-position constant + a small per-frame change.
+    scene = torch.randn(81, 12) * 3.0
+    for k in ("obs.image", "ins.image_goal"):
+        batch[k] = scene + 0.05 * torch.randn(64, 81, 12)
+    batch["obs.video"] = scene + 0.05 * torch.randn(64, cfg.video_frames, 81, 12)
+    batch["obs.video"][0, 0] = 1e4  # a padded frame (mask False) must not count
+    batch["ins.video_demo"] = scene + 0.05 * torch.randn(64, cfg.demo_frames, 81, 12)
+    stats = feature_stats(batch, cfg.observations + cfg.instructions)
+    assert set(stats) == {"image", "pointcloud", "text", "audio"}
+    mean, std = stats["image"]
+    assert mean.shape == std.shape == (81, 12)  # per grid position and channel
+    torch.testing.assert_close(mean, scene, atol=0.02, rtol=0)
+    assert float(std.max()) < 0.1 and stats["text"][0].shape == (9,)
+    pc = batch["obs.pointcloud"][batch["obs.pointcloud_mask"]]  # padded groups (mask False) are left out
+    torch.testing.assert_close(stats["pointcloud"][0], pc.mean(0))
+
+    torch.manual_seed(0)
+    model = randomised(Any2Policy(cfg))
+    base = model(batch)
+    model.set_feature_stats(stats)
+    assert not torch.allclose(model(batch), base)
+    # Standardised, the small per-frame change is what the projection sees: centred, spread ~1 (the stats
+    # pool image, video, goal and demo tokens; the std floor shrinks it a little), where the raw tokens'
+    # mean was 60x their spread.
+    z = (batch["obs.image"] - model.feat_image_mean) / model.feat_image_std
+    assert float(z.mean(0).abs().mean()) < 0.3 and 0.7 < float(z.std(0).mean()) < 1.1
+    # Saved with the weights; a checkpoint from before the statistics existed loads with identity stats.
+    model.save_pretrained(tmp_path / "pm")
+    loaded, _ = Any2Policy.from_pretrained(tmp_path / "pm")
+    torch.testing.assert_close(loaded(batch), model(batch))
+    weights = {k: v for k, v in load_file(str(tmp_path / "pm" / "model.safetensors")).items() if not k.startswith("feat_")}
+    save_file(weights, str(tmp_path / "pm" / "model.safetensors"))
+    old, _ = Any2Policy.from_pretrained(tmp_path / "pm")
+    assert float(old.feat_image_std.min()) == 1.0 and float(old.feat_image_mean.abs().max()) == 0.0
+    torch.testing.assert_close(old(batch), base)

@@ -142,3 +142,21 @@ def test_exported_policy_acts_through_the_control_api(reference):
     assert {"obs.video", "obs.video_mask", "obs.state"} <= seen[-1]
     assert not {"obs.image", "obs.pointcloud"} & seen[-1]
     assert len(agent.encoder._frames) == 2  # the window kept growing (maxlen 2) from the hidden image
+
+
+def test_agent_executes_the_temporal_ensemble_of_its_chunks(reference):
+    import torch
+
+    from any2policy.policy.control import TemporalEnsemble, load_agent
+
+    assert load_agent(reference, temporal_ensemble=0.0).ensemble is None  # single actions: nothing to ensemble
+    agent = load_agent(reference)
+    assert agent.ensemble is None  # the run's config asks for none
+    chunks = iter([torch.tensor([[[0.0, 0.0, 0.0], [4.0, 4.0, 4.0]]]), torch.tensor([[[2.0, 2.0, 2.0], [9.0, 9.0, 9.0]]])])
+    agent.policy.predict_action = lambda b, instruction=None: next(chunks)  # a chunked policy, H = 2
+    agent.ensemble = TemporalEnsemble(0.0)
+    agent.reset({"text": "open the drawer"})
+    obs = {"image": np.zeros((32, 32, 3), np.uint8), "state": np.zeros(4, np.float32)}
+    np.testing.assert_allclose(agent.act(obs), 0.0)
+    np.testing.assert_allclose(agent.act(obs), 3.0)  # mean of the first chunk's 4 and the second's 2
+    np.testing.assert_allclose(agent._prev_action.numpy(), 3.0)  # the history token sees what was executed

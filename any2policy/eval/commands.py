@@ -28,6 +28,9 @@ def add_arguments(p) -> None:
     p.add_argument("--dataset", default="", help="dataset root with the instruction assets (default: the run's)")
     p.add_argument("--label", default="", help="policy label in the log and report (default: from the policy)")
     p.add_argument("--device", default=d.device, help="torch device (default: %(default)s)")
+    p.add_argument("--temporal-ensemble", type=float, default=None, metavar="COEFF",
+                   help="Any2Policy runs with action chunks: execute ACT's temporal ensemble of the chunks "
+                   "(weights exp(-COEFF * i), oldest first; default: the run's policy.temporal_ensemble_coeff)")
     p.add_argument("--no-report", action="store_true", help="only append to episodes.jsonl (several policies, one report)")
 
 
@@ -39,7 +42,8 @@ def run(args) -> int:
                      tasks=[t.strip() for t in args.tasks.split(",") if t.strip()], size=args.size,
                      pairings=[p.name for p in parse_pairings(args.pairs)], episodes=args.episodes, seed=args.seed,
                      workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
-                     dataset=args.dataset, label=args.label, device=args.device)
+                     dataset=args.dataset, label=args.label, device=args.device,
+                     temporal_ensemble=args.temporal_ensemble)
     mine = evaluate(cfg)
     for line in summary_lines(mine):
         print(line)

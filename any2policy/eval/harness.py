@@ -45,6 +45,7 @@ class EvalConfig:
     dataset: str = ""  # dataset root for instruction assets + recipe ("" = the one the run trained on)
     label: str = ""  # policy label in the log/report ("" = derived from the policy)
     device: str = "cpu"  # torch device for learned policies
+    temporal_ensemble: float | None = None  # Any2Policy runs: ACT temporal-ensembling coeff (None = the run's config)
 
 
 @dataclass(frozen=True)

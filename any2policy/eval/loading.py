@@ -202,7 +202,8 @@ def load_policy(cfg) -> Any:
         return LeRobotPolicy(cfg.policy, name=cfg.label or None, device=cfg.device)
     from any2policy.eval.agent_policy import Any2PolicyPolicy
 
-    return Any2PolicyPolicy(cfg.policy, name=cfg.label or None, device=cfg.device)
+    return Any2PolicyPolicy(cfg.policy, name=cfg.label or None, device=cfg.device,
+                            temporal_ensemble=cfg.temporal_ensemble)
 
 
 def dataset_recipe(dataset: Path | None):

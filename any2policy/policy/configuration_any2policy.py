@@ -54,6 +54,17 @@ class Any2PolicyConfig:
     # -- policy -----------------------------------------------------------------------------------
     history_action: bool = True  # one history-action token from the previous action (VIMA)
     chunk_size: int = 1  # H future actions predicted per step (1 = the paper's single action)
+    # ACT's temporal ensembling at inference (chunk_size > 1): the executed action is the weighted mean
+    # of every chunk's prediction for this step, weight exp(-coeff * i), i = 0 the oldest prediction.
+    # None executes the first action of the newest chunk (receding horizon).
+    temporal_ensemble_coeff: float | None = None
+    # -- input scaling ----------------------------------------------------------------------------
+    # Standardise every frozen-encoder token with training-set statistics before its projection (stored
+    # with the weights, like the state's): image tokens per grid position and channel, the others per
+    # channel. Measured on the demo's data, an image token varies ~10x less across frames than its mean
+    # (the static scene), while the normalised state varies ~1: without this the trained policy's output
+    # did not change at all when the image was swapped for another frame's (docs/policy.md).
+    normalize_features: bool = True
     # -- training ---------------------------------------------------------------------------------
     modality_sampling: str = "subset"  # which modalities a training sample keeps, per group (instructions,
     #                       observations; state always): subset: k ~ U{1..n} of its n modalities, a random
@@ -90,6 +101,8 @@ class Any2PolicyConfig:
         for k, p in self.modality_dropout.items():
             if k not in OBSERVATIONS + INSTRUCTIONS or not 0.0 <= float(p) < 1.0:
                 raise ConfigError(f"policy.modality_dropout.{k}: must be a modality with 0 <= p < 1 (got {p})")
+        if self.temporal_ensemble_coeff is not None and float(self.temporal_ensemble_coeff) < 0:
+            raise ConfigError(f"policy.temporal_ensemble_coeff must be >= 0 or null (got {self.temporal_ensemble_coeff})")
         for k in ("state_dim", "action_dim", "video_frames", "demo_frames", "n_layer", "chunk_size",
                   "image_tokens", "video_tokens", "pointcloud_tokens", "n_queries"):
             if int(getattr(self, k)) < 1:

@@ -24,6 +24,31 @@ from any2policy.policy.modeling_any2policy import MASK_KEY, Any2Policy, Instruct
 RAW_FOR = {"image": "image", "video": "image", "pointcloud": "pointcloud", "state": "state"}
 
 
+class TemporalEnsemble:
+    """ACT's temporal ensembling over action chunks (Zhao et al. 2023, Sec. 3.3).
+
+    Every step the policy predicts a chunk `[H, A]` of actions for this step and the H-1 next ones; the
+    action executed now is the mean of every kept chunk's prediction for *this* step, weighted
+    `exp(-coeff * i)` with i = 0 the oldest chunk (coeff 0: plain mean). It smooths the switches between
+    chunks that executing only the newest chunk's first action makes at every step.
+    """
+
+    def __init__(self, coeff: float):
+        self.coeff = float(coeff)
+        self._chunks: list[np.ndarray] = []  # newest last; chunk j (of n) was predicted n-1-j steps ago
+
+    def reset(self) -> None:
+        self._chunks = []
+
+    def __call__(self, chunk: np.ndarray) -> np.ndarray:
+        """chunk `[H, A]` predicted now -> the action `[A]` to execute now."""
+        self._chunks = (self._chunks + [np.asarray(chunk, np.float64)])[-len(chunk):]
+        n = len(self._chunks)
+        preds = np.stack([c[n - 1 - j] for j, c in enumerate(self._chunks)])  # [n, A], oldest first
+        w = np.exp(-self.coeff * np.arange(n))
+        return (w[:, None] * preds).sum(0) / w.sum()
+
+
 class Any2PolicyAgent:
     """`reset(instruction)` / `act(observation)` around a trained :class:`Any2Policy` and its encoders.
 
@@ -31,10 +56,13 @@ class Any2PolicyAgent:
     "video_demo": uint8 [T, H, W, 3]}` (any subset; modalities the policy was not trained on are ignored).
     observation: `{"image": uint8 [H, W, 3], "pointcloud": float32 [N, 6], "pointcloud_mask": bool [N],
     "state": float32 [S]}` (any subset the policy reads).
-    With action chunking (H > 1) the first action of each predicted chunk is executed (receding horizon).
+    With action chunking (H > 1) the first action of each predicted chunk is executed (receding horizon),
+    or, with `temporal_ensemble` (default: the policy config's `temporal_ensemble_coeff`), the
+    :class:`TemporalEnsemble` of every chunk's prediction for this step.
     """
 
-    def __init__(self, policy: Any2Policy, encoders, sample_cfg=None, device: str | torch.device = "cpu"):
+    def __init__(self, policy: Any2Policy, encoders, sample_cfg=None, device: str | torch.device = "cpu",
+                 temporal_ensemble: float | None = None):
         from any2policy.encoders import OnlineEncoder, SampleConfig
 
         cfg = policy.cfg
@@ -46,6 +74,8 @@ class Any2PolicyAgent:
         self.use_observations(None)
         self._instruction: InstructionCache | None = None
         self._prev_action: torch.Tensor | None = None
+        coeff = cfg.temporal_ensemble_coeff if temporal_ensemble is None else temporal_ensemble
+        self.ensemble = TemporalEnsemble(coeff) if coeff is not None and cfg.chunk_size > 1 else None
 
     def use_observations(self, modalities: tuple[str, ...] | None = None) -> None:
         """Feed only these observation modalities to the policy from now on (None: all it was trained on).
@@ -66,6 +96,8 @@ class Any2PolicyAgent:
         used = set(self.policy.cfg.instructions)
         raw = {k: v for k, v in (instruction or {}).items() if k in used and v is not None}
         self.encoder.reset()
+        if self.ensemble is not None:
+            self.ensemble.reset()
         self._instruction = self.policy.encode_instruction(
             {**self._to_device(self.encoder.encode_instruction(raw)),
              "prev_action": torch.zeros(1, self.policy.cfg.action_dim, device=self.device)})
@@ -82,13 +114,21 @@ class Any2PolicyAgent:
         A = self.policy.cfg.action_dim
         batch["prev_action"] = self._prev_action if self._prev_action is not None else torch.zeros(1, A, device=self.device)
         batch["prev_action_valid"] = torch.tensor([self._prev_action is not None], device=self.device)
-        action = self.policy.predict_action(batch, instruction=self._instruction)[:, 0]  # [1, A]
-        self._prev_action = action
+        chunk = self.policy.predict_action(batch, instruction=self._instruction)  # [1, H, A]
+        if self.ensemble is None:
+            action = chunk[:, 0]  # [1, A]
+        else:
+            action = torch.as_tensor(self.ensemble(chunk[0].float().cpu().numpy()), dtype=chunk.dtype,
+                                     device=self.device)[None]
+        self._prev_action = action  # the history token sees the action executed, not the chunk's first
         return action[0].float().cpu().numpy()
 
 
-def load_agent(pretrained: str | Path, device: str = "cpu") -> Any2PolicyAgent:
-    """An agent from `RUN/pretrained_model` (or RUN): the policy plus the encoders its cache was built with."""
+def load_agent(pretrained: str | Path, device: str = "cpu", temporal_ensemble: float | None = None) -> Any2PolicyAgent:
+    """An agent from `RUN/pretrained_model` (or RUN): the policy plus the encoders its cache was built with.
+
+    `temporal_ensemble` overrides the policy config's `temporal_ensemble_coeff` (None: keep it).
+    """
     from any2policy.encoders import EncoderConfig, SampleConfig, create_encoders
     from any2policy.train.config import from_dict
 
@@ -105,4 +145,4 @@ def load_agent(pretrained: str | Path, device: str = "cpu") -> Any2PolicyAgent:
         raise ConfigError(f"{path}: the encoders built here (digest {encoders.digest()}) differ from those the policy "
                           f"was trained on ({meta['encoder_digest']}); the policy would see different tokens")
     sample = from_dict(SampleConfig, meta["sample"], where=f"{path}/config.json:sample") if "sample" in meta else None
-    return Any2PolicyAgent(policy, encoders, sample, device=device)
+    return Any2PolicyAgent(policy, encoders, sample, device=device, temporal_ensemble=temporal_ensemble)

@@ -39,6 +39,36 @@ def batch_key(m: str) -> str:
     return f"{'ins' if m in ('text', 'audio', 'image_goal', 'video_demo') else 'obs'}.{m}"
 
 
+def feature_stats(batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """`{encoder: (mean, std)}` of the frozen tokens in a collated batch of training samples.
+
+    Only real tokens count: valid video / demo frames, real point-cloud groups, present text / speech.
+    Image-encoder tokens (image, video, goal, demo) are pooled per grid position -> `[81, D]`; the
+    others per channel -> `[D]`.
+    """
+    rows: dict[str, list[torch.Tensor]] = {}
+    for m in modalities:
+        enc, key = ENCODER_OF.get(m), batch_key(m)
+        if enc is None or key not in batch:
+            continue
+        x = batch[key].float()
+        keep = batch[f"{key}_present"].bool().reshape(-1) if f"{key}_present" in batch else torch.ones(len(x), dtype=torch.bool)
+        x, mask = x[keep], batch[MASK_KEY[m]][keep].bool() if m in MASK_KEY else None
+        if m in ("video", "video_demo"):  # [B, t, 81, D] -> valid frames [F, 81, D]
+            x = x[mask] if mask is not None else x.flatten(0, 1)
+        elif m == "pointcloud":  # [B, 256, D] -> real groups [G, D]
+            x = x[mask] if mask is not None else x.flatten(0, 1)
+        elif enc != "image":  # text / audio [B, 1, D] -> [B, D]
+            x = x.flatten(0, -2)
+        rows.setdefault(enc, []).append(x)
+    out = {}
+    for enc, xs in rows.items():
+        x = torch.cat(xs)
+        if len(x) > 1:
+            out[enc] = (x.mean(0), x.std(0))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------
 # building blocks (pre-LayerNorm transformer parts, nanoGPT style)
 
@@ -376,6 +406,12 @@ class Any2Policy(nn.Module):
         for name, n in (("action", cfg.action_dim), ("state", cfg.state_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(n))
             self.register_buffer(f"{name}_std", torch.ones(n))
+        # Frozen-feature statistics per encoder (identity until set_feature_stats): [81, D] for image
+        # tokens (per grid position), [D] for the others.
+        for enc in self.feature_encoders():
+            shape = (81, int(cfg.feature_dims[enc])) if enc == "image" else (int(cfg.feature_dims[enc]),)
+            self.register_buffer(f"feat_{enc}_mean", torch.zeros(shape))
+            self.register_buffer(f"feat_{enc}_std", torch.ones(shape))
         self.apply(self._init_weights)
         for p in (self.obs_slots.pos_emb, self.ins_slots.pos_emb, self.action_queries, self.rollout_pos):
             nn.init.normal_(p, std=0.02)
@@ -396,6 +432,22 @@ class Any2Policy(nn.Module):
             std = torch.as_tensor(std, dtype=torch.float32).flatten()
             getattr(self, f"{name}_mean").copy_(torch.as_tensor(mean, dtype=torch.float32).flatten())
             getattr(self, f"{name}_std").copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    def feature_encoders(self) -> list[str]:
+        """The frozen encoders whose tokens this policy reads (image serves video, goal and demo too)."""
+        return sorted({ENCODER_OF[m] for m in self.cfg.observations + self.cfg.instructions if m in ENCODER_OF})
+
+    def set_feature_stats(self, stats: Mapping[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
+        """`{encoder: (mean, std)}` of its tokens over training samples (see `feature_stats`).
+
+        The std gets a floor of a tenth of its mean over entries, so a position that never changes (the
+        table) is not amplified from codec noise into a signal.
+        """
+        for enc, (mean, std) in stats.items():
+            buf_mean, buf_std = getattr(self, f"feat_{enc}_mean"), getattr(self, f"feat_{enc}_std")
+            std = torch.as_tensor(std, dtype=torch.float32).reshape(buf_std.shape)
+            buf_mean.copy_(torch.as_tensor(mean, dtype=torch.float32).reshape(buf_mean.shape))
+            buf_std.copy_(std + 0.1 * std.mean().clamp_min(1e-6))
 
     def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
         return (a - self.action_mean) / self.action_std
@@ -445,10 +497,25 @@ class Any2Policy(nn.Module):
     def _tokens(self, batch, modalities, B, device) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         parts = {}
         for m, present in self.presence(batch, modalities, B, device).items():
+            if not bool(present.any()):
+                continue  # no sample of the batch has it: leave it out, as if it were not in the batch
             x = batch[batch_key(m)]
             if m == "state":
                 x = (x - self.state_mean) / self.state_std
-            tok, valid = self.tokenizers[m](x, batch.get(MASK_KEY.get(m, "")))
+            elif self.cfg.normalize_features:  # [.., 81, D] / [.., N, D] against [81, D] / [D] stats
+                enc = ENCODER_OF[m]
+                x = (x - getattr(self, f"feat_{enc}_mean")) / getattr(self, f"feat_{enc}_std")
+            mask = batch.get(MASK_KEY.get(m, ""))
+            if bool(present.all()):
+                tok, valid = self.tokenizers[m](x, mask)
+            else:
+                # Tokenise only the samples that keep the modality; the others' slots are masked out
+                # anyway. Subset sampling keeps ~2/3 of the samples per modality, so this saves about
+                # a third of the projection + TokenLearner work, which dominates a training step.
+                idx = present.nonzero().squeeze(1)
+                tok_p, valid_p = self.tokenizers[m](x[idx], None if mask is None else mask[idx])
+                tok = tok_p.new_zeros(B, *tok_p.shape[1:]).index_copy(0, idx, tok_p)
+                valid = valid_p.new_zeros(B, valid_p.shape[1]).index_copy(0, idx, valid_p)
             parts[m] = (tok, valid, present)
         return parts
 
@@ -525,7 +592,12 @@ class Any2Policy(nn.Module):
             raise MissingCheckpoint(f"{directory}: no config.json + model.safetensors (an exported pretrained_model/)")
         meta = json.loads((directory / "config.json").read_text())
         model = cls(from_dict(Any2PolicyConfig, meta["policy"], where=f"{directory}/config.json:policy"))
-        model.load_state_dict(load_file(str(directory / "model.safetensors")))
+        missing, unexpected = model.load_state_dict(load_file(str(directory / "model.safetensors")), strict=False)
+        # A model saved before feature statistics existed has none: identity stats, the same outputs.
+        missing = [k for k in missing if not k.startswith("feat_")]
+        if missing or unexpected:
+            raise MissingCheckpoint(f"{directory}/model.safetensors does not match its config.json: "
+                                    f"missing {missing[:5]}, unexpected {unexpected[:5]}")
         return model.eval(), meta
 
     def fusion_tokens(self) -> int:

@@ -83,6 +83,16 @@ def load_stats(root: Path, dataset) -> dict[str, np.ndarray]:
     return out
 
 
+def sample_feature_stats(dataset, policy_cfg: Any2PolicyConfig, n: int = 512, seed: int = 0):
+    """Frozen-token statistics (`feature_stats`) over n training samples drawn with a fixed seed, so
+    every torchrun process computes the same ones."""
+    from any2policy.policy.modeling_any2policy import feature_stats
+
+    idx = np.random.default_rng(seed).choice(len(dataset), min(n, len(dataset)), replace=False)
+    batch = torch.utils.data.default_collate([dataset[int(i)] for i in sorted(idx)])
+    return feature_stats(batch, policy_cfg.observations + policy_cfg.instructions)
+
+
 class ExportPretrained:
     """Writes RUN/pretrained_model at every checkpoint, so the newest exported weights always exist."""
 
@@ -176,6 +186,8 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
     seed_everything(cfg.train.seed)
     model = Any2Policy(p)
     model.set_stats(**{k: torch.from_numpy(v) for k, v in load_stats(root, dataset).items()})
+    if p.normalize_features:
+        model.set_feature_stats(sample_feature_stats(dataset, p, seed=cfg.train.seed))
     data = OfflineData(dataset, cfg.train.batch_size, seed=cfg.train.seed, dist_=d, num_workers=cfg.train.num_workers)
     modules, optimizers, tsar = {"policy": model}, None, None
     if cfg.aux.name == "tsar":
