@@ -32,8 +32,6 @@ def test_control_fits_train_split_and_acts(dataset, tmp_path, kind):
     if kind == "blind":  # the blind control cannot depend on the image
         obs2 = {**obs, "images": {"observation.images.scene": np.zeros((H, W, 3), np.uint8)}}
         assert np.array_equal(a, policy.act(obs2))
-    else:  # image tokens standardised per grid position, like the policy's; the stats come back with the weights
-        assert float(policy.net.image_std.min()) < 1.0 and float(policy.net.image_mean.abs().max()) > 0.0
 
 
 def test_controls_leave_out_failed_demos_like_the_policy(dataset, tmp_path):

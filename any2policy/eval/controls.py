@@ -8,10 +8,11 @@ In Meta-World a policy that sees only its own hand position already solves part 
   On a multi-goal family it can do no better than pick a goal, ~1 in 3.
 
 Both are small MLPs trained here by plain MSE on per-dimension normalised actions, from the same
-converted dataset (train split) and, for the image control, the same frozen encoder the policies use,
-its tokens standardised per grid position as the policy's are (`normalize_features`).
+converted dataset (train split) and, for the image control, the same frozen encoder the policies use.
 They are deliberately simple and strong enough to fit the data: a control that underfits would flatter
-every result. Saved as `control.json` (kind, stats, sizes) + `model.safetensors`.
+every result. Their image tokens are *not* standardised as the policy's are (`normalize_features`):
+measured on the demo's data, the standardised MLP memorised its training frames (final loss 0.004 vs
+0.18) and scored 6/72 on text -> image against 15/36 raw, so the raw control is the stronger one. Saved as `control.json` (kind, stats, sizes) + `model.safetensors`.
 """
 
 from __future__ import annotations
@@ -60,9 +61,6 @@ class ControlNet(nn.Module):
                  token_dim: int = 16):
         super().__init__()
         self.token_proj = nn.Linear(image_dim, token_dim) if image_tokens else None
-        if image_tokens:  # image-token stats per grid position, as the policy standardises them (identity until set)
-            self.register_buffer("image_mean", torch.zeros(image_tokens, image_dim))
-            self.register_buffer("image_std", torch.ones(image_tokens, image_dim))
         in_dim = state_dim + image_tokens * token_dim
         self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
                                  nn.Linear(hidden, action_dim))
@@ -70,7 +68,6 @@ class ControlNet(nn.Module):
     def forward(self, state: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
         x = state
         if self.token_proj is not None:
-            image = (image - self.image_mean) / self.image_std
             x = torch.cat([self.token_proj(image).flatten(1), state], dim=-1)  # [B, 81*d + S]
         return self.mlp(x)
 
@@ -131,10 +128,6 @@ def train_control(dataset: str | Path, out: str | Path, cfg: ControlConfig, enco
     s = torch.from_numpy((state - np.array(stats["state"]["mean"])) / np.array(stats["state"]["std"])).float()
     a = torch.from_numpy((action - np.array(stats["action"]["mean"])) / np.array(stats["action"]["std"])).float()
     im = torch.from_numpy(image) if image is not None else None
-    if im is not None:  # the policy's rule (Any2Policy.set_feature_stats): per position, std floored at mean/10
-        std = im.float().std(0)
-        net.image_mean.copy_(im.float().mean(0))
-        net.image_std.copy_(std + 0.1 * std.mean().clamp_min(1e-6))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     bar = progress(range(cfg.steps), desc=f"train {cfg.kind} control", leave=False)
@@ -175,10 +168,7 @@ class ControlPolicy:
         img = self.meta["image_shape"] or (0, 0)
         self.net = ControlNet(self.meta["state_dim"], self.meta["action_dim"], cfg.hidden, img[0], img[1],
                               token_dim=cfg.token_dim)
-        weights = load_file(str(folder / "model.safetensors"))
-        if self.net.token_proj is not None and "image_mean" not in weights:  # saved before image stats existed
-            weights.update(image_mean=self.net.image_mean, image_std=self.net.image_std)
-        self.net.load_state_dict(weights)
+        self.net.load_state_dict(load_file(str(folder / "model.safetensors")))
         self.net.eval()
         st = self.meta["stats"]
         self._s_mean, self._s_std = (np.array(st["state"][k], np.float32) for k in ("mean", "std"))
