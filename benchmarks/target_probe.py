@@ -1,14 +1,15 @@
 """Can a family's targets be located from the frozen builtin image tokens? Prints probe errors.
 
     .venv/bin/python benchmarks/target_probe.py [--family reach-colors] [--layouts 300]
-        [--scale 1.0] [--height none|0.15] [--train 40,200]
+        [--scale 1.0] [--height none|0.15|0.08:0.3] [--train 40,200]
 
 Renders the first scene frame of `--layouts` training-split layouts (no rollouts), encodes it with the
 builtin image encoder (81 tokens x 128, the tokens every policy gets), and fits a ridge regression
 from the flattened tokens to every target's (x, y, z). Errors are mean absolute errors on the last 100
 layouts, with each training-set size of `--train`, next to the error of predicting the mean.
-`--scale` multiplies the targets' sizes and `--height` pins the targets' height (both relative to the
-suite's definition), so a scene change can be measured before anything is recorded. Figures and the
+`--scale` multiplies the targets' sizes and `--height` sets the targets' height, one value or a LOW:HIGH
+range (both relative to the suite's definition), so a scene change can be measured before anything is
+recorded. The suite before session 4 is `--scale 0.625 --height 0.08:0.3`. Figures and the
 decision they led to: docs/sim_suite.md ("Air targets").
 """
 
@@ -32,13 +33,13 @@ from any2policy.envs import tasks as suite_tasks  # noqa: E402
 N_TEST = 100
 
 
-def render_layouts(family: str, n: int, scale: float, height: float | None) -> tuple[np.ndarray, np.ndarray]:
+def render_layouts(family: str, n: int, scale: float, height: tuple[float, float] | None) -> tuple[np.ndarray, np.ndarray]:
     """(first frames [n, H, W, 3] uint8, target positions [n, 3 * n_targets]) of n training layouts."""
     fam = suite_tasks.FAMILIES[family]
     targets = tuple(dataclasses.replace(t, size=tuple(s * scale for s in t.size)) for t in fam.targets)
     low, high = list(fam.target_low), list(fam.target_high)
     if height is not None:
-        low[2] = high[2] = height
+        low[2], high[2] = height
     # The env reads FAMILIES when it is built: patch this process's copy only.
     suite_tasks.FAMILIES[family] = dataclasses.replace(fam, targets=targets, target_low=tuple(low),
                                                         target_high=tuple(high))
@@ -71,14 +72,17 @@ def main() -> None:
     p.add_argument("--family", default="reach-colors", choices=list(suite_tasks.FAMILIES))
     p.add_argument("--layouts", type=int, default=300)
     p.add_argument("--scale", type=float, default=1.0, help="multiply the targets' sizes")
-    p.add_argument("--height", default="none", help="pin the targets' height (m), or none")
+    p.add_argument("--height", default="none", help="targets' height (m): Z or LOW:HIGH, or none (the suite's)")
     p.add_argument("--train", default="40,200", help="training-set sizes (layouts)")
     args = p.parse_args()
     sizes = [int(s) for s in args.train.split(",")]
     if args.layouts < max(sizes) + N_TEST:
         p.error(f"--layouts must be at least max(--train) + {N_TEST}")
     torch.set_num_threads(1)
-    height = None if args.height == "none" else float(args.height)
+    height = None
+    if args.height != "none":
+        lo, _, hi = args.height.partition(":")
+        height = (float(lo), float(hi or lo))
     frames, pos = render_layouts(args.family, args.layouts, args.scale, height)
     from any2policy.encoders import create_encoders
 

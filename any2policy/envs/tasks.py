@@ -61,8 +61,9 @@ class FamilySpec:
 _YELLOW, _BLUE, _GREEN = (0.95, 0.8, 0.05, 1.0), (0.1, 0.3, 0.95, 1.0), (0.1, 0.75, 0.2, 1.0)
 # Colours avoid red (the Sawyer arm and Meta-World's puck are red); shapes differ too, so a target is
 # identifiable by either cue. Air targets are ~7 cm across (~8 px in the 128 px scene camera): at the
-# stock 4-5 cm they were 3-4 px, and a linear probe on the frozen image tokens could not place them
-# (MAE x 5 cm vs 2 cm at this size, 200 layouts; docs/sim_suite.md). Visual only, so size changes no physics.
+# stock 4-5 cm they were 3-4 px, and a ridge probe on the frozen image tokens trained on 40 layouts
+# placed them 5.8 cm off in x vs 3.9 cm now (benchmarks/target_probe.py, docs/sim_suite.md). Visual
+# only, so size changes no physics.
 _AIR_TARGETS = (
     TargetSpec("yellow", "ball", "sphere", (0.04,), _YELLOW),
     TargetSpec("blue", "cube", "box", (0.035, 0.035, 0.035), _BLUE),

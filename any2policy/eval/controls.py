@@ -12,7 +12,8 @@ converted dataset (train split) and, for the image control, the same frozen enco
 They are deliberately simple and strong enough to fit the data: a control that underfits would flatter
 every result. Their image tokens are *not* standardised as the policy's are (`normalize_features`):
 measured on the demo's data, the standardised MLP memorised its training frames (final loss 0.004 vs
-0.18) and scored 6/72 on text -> image against 15/36 raw, so the raw control is the stronger one. Saved as `control.json` (kind, stats, sizes) + `model.safetensors`.
+0.18) and scored 6/72 on text -> image against 15/36 raw, so the raw control is the stronger one.
+Saved as `control.json` (kind, stats, sizes) + `model.safetensors`.
 """
 
 from __future__ import annotations
