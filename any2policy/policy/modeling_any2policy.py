@@ -53,11 +53,10 @@ def feature_stats(batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...]
             continue
         x = batch[key].float()
         keep = batch[f"{key}_present"].bool().reshape(-1) if f"{key}_present" in batch else torch.ones(len(x), dtype=torch.bool)
-        x, mask = x[keep], batch[MASK_KEY[m]][keep].bool() if m in MASK_KEY else None
-        if m in ("video", "video_demo"):  # [B, t, 81, D] -> valid frames [F, 81, D]
-            x = x[mask] if mask is not None else x.flatten(0, 1)
-        elif m == "pointcloud":  # [B, 256, D] -> real groups [G, D]
-            x = x[mask] if mask is not None else x.flatten(0, 1)
+        x = x[keep]
+        mask = batch[MASK_KEY[m]][keep].bool() if MASK_KEY.get(m) in batch else torch.ones(x.shape[:2], dtype=torch.bool)
+        if m in MASK_KEY:  # video / demo [B, t, 81, D] -> valid frames [F, 81, D]; cloud [B, 256, D] -> real groups [G, D]
+            x = x[mask]
         elif enc != "image":  # text / audio [B, 1, D] -> [B, D]
             x = x.flatten(0, -2)
         rows.setdefault(enc, []).append(x)
@@ -499,23 +498,22 @@ class Any2Policy(nn.Module):
         for m, present in self.presence(batch, modalities, B, device).items():
             if not bool(present.any()):
                 continue  # no sample of the batch has it: leave it out, as if it were not in the batch
-            x = batch[batch_key(m)]
+            x, mask = batch[batch_key(m)], batch.get(MASK_KEY.get(m, ""))
+            # Only the samples that keep the modality are normalised and tokenised; the others' slots are
+            # masked out anyway. Subset sampling keeps ~2/3 of the samples per modality, so this saves
+            # about a third of the projection + TokenLearner work, which dominates a training step.
+            idx = None if bool(present.all()) else present.nonzero().squeeze(1)
+            if idx is not None:
+                x, mask = x[idx], None if mask is None else mask[idx]
             if m == "state":
                 x = (x - self.state_mean) / self.state_std
             elif self.cfg.normalize_features:  # [.., 81, D] / [.., N, D] against [81, D] / [D] stats
                 enc = ENCODER_OF[m]
                 x = (x - getattr(self, f"feat_{enc}_mean")) / getattr(self, f"feat_{enc}_std")
-            mask = batch.get(MASK_KEY.get(m, ""))
-            if bool(present.all()):
-                tok, valid = self.tokenizers[m](x, mask)
-            else:
-                # Tokenise only the samples that keep the modality; the others' slots are masked out
-                # anyway. Subset sampling keeps ~2/3 of the samples per modality, so this saves about
-                # a third of the projection + TokenLearner work, which dominates a training step.
-                idx = present.nonzero().squeeze(1)
-                tok_p, valid_p = self.tokenizers[m](x[idx], None if mask is None else mask[idx])
-                tok = tok_p.new_zeros(B, *tok_p.shape[1:]).index_copy(0, idx, tok_p)
-                valid = valid_p.new_zeros(B, valid_p.shape[1]).index_copy(0, idx, valid_p)
+            tok, valid = self.tokenizers[m](x, mask)
+            if idx is not None:  # back to the whole batch: zero tokens, invalid, for the samples without it
+                tok = tok.new_zeros(B, *tok.shape[1:]).index_copy(0, idx, tok)
+                valid = valid.new_zeros(B, valid.shape[1]).index_copy(0, idx, valid)
             parts[m] = (tok, valid, present)
         return parts
 
