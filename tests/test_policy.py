@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 
 import numpy as np
 import pytest
@@ -181,7 +182,8 @@ def test_bad_configs_are_clear_errors():
 
 
 @pytest.mark.parametrize("kw", [dict(video_tokens_per="clip"), dict(use_tokenlearner=False),
-                                dict(history_action=False), dict(alignment="none", chunk_size=3)])
+                                dict(history_action=False), dict(alignment="none", chunk_size=3),
+                                dict(state_token=False)])
 def test_variants_run_and_keep_masking_invariance(kw):
     torch.manual_seed(0)
     cfg = tiny_config(**kw)
@@ -205,6 +207,35 @@ def test_save_and_load_pretrained_round_trip(tmp_path):
     assert meta["note"] == "x" and meta["policy"]["alignment"] == "c"
     with pytest.raises(ConfigError, match="no config.json"):
         Any2Policy.from_pretrained(tmp_path / "missing")
+
+
+def test_the_state_reaches_the_rollout_through_its_own_token(tmp_path):
+    torch.manual_seed(0)
+    model = randomised(Any2Policy(tiny_config(chunk_size=2)))
+    assert model.n_context == 2 and model.rollout_pos.shape[1] == 2 + 2  # [history, state, 2 action queries]
+    batch = synth_batch(2)
+    moved = dict(batch, **{"obs.state": batch["obs.state"] + 1.0})
+    # Cut the fusion path (the alignment sees no observation token): only the rollout token carries the state.
+    with torch.no_grad():
+        model.alignment.obs_stage.attn.v.weight.zero_()
+        model.alignment.obs_stage.attn.v.bias.zero_()
+    assert not torch.allclose(model(batch), model(moved), atol=1e-5)
+    model.state_in = None  # the same cut model without the rollout token: the state no longer matters
+    model.n_context = 1
+    model.rollout_pos = torch.nn.Parameter(model.rollout_pos[:, [0, 2, 3]])
+    torch.testing.assert_close(model(batch), model(moved))
+
+    # A checkpoint from before the token existed (no `state_token` in its config) loads without one.
+    torch.manual_seed(0)
+    old = randomised(Any2Policy(tiny_config(state_token=False)))
+    old.save_pretrained(tmp_path / "pm")
+    cfg_file = tmp_path / "pm" / "config.json"
+    meta = json.loads(cfg_file.read_text())
+    del meta["policy"]["state_token"]
+    cfg_file.write_text(json.dumps(meta))
+    loaded, _ = Any2Policy.from_pretrained(tmp_path / "pm")
+    assert loaded.state_in is None
+    torch.testing.assert_close(loaded(batch), old(batch))
 
 
 def test_temporal_ensemble_averages_every_chunks_prediction_for_the_current_step():

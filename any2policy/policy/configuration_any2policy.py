@@ -54,6 +54,10 @@ class Any2PolicyConfig:
     # -- policy -----------------------------------------------------------------------------------
     history_action: bool = True  # one history-action token from the previous action (VIMA)
     chunk_size: int = 1  # H future actions predicted per step (1 = the paper's single action)
+    # The robot state also enters the policy transformer directly, as one more rollout token beside the
+    # history action (as ACT feeds its decoder the proprioception). Without it the state reaches the action
+    # head only through the fusion block and the alignment queries' attention.
+    state_token: bool = True
     # ACT's temporal ensembling at inference (chunk_size > 1): the executed action is the weighted mean
     # of every chunk's prediction for this step, weight exp(-coeff * i), i = 0 the oldest prediction.
     # None executes the first action of the newest chunk (receding horizon).

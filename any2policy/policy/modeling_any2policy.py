@@ -395,8 +395,12 @@ class Any2Policy(nn.Module):
         # the input rollout sequence: [history action, H action queries]
         self.history = MLP(cfg.action_dim, d, d) if cfg.history_action else None
         self.no_prev_action = nn.Parameter(torch.zeros(1, 1, d))
+        # the state token of the rollout: an MLP over the state's observation token (shared projection)
+        self.state_in = MLP(d, d, d) if cfg.state_token and "state" in cfg.observations else None
+        self.no_state = nn.Parameter(torch.zeros(1, 1, d))
         self.action_queries = nn.Parameter(torch.zeros(1, cfg.chunk_size, d))
-        self.rollout_pos = nn.Parameter(torch.zeros(1, cfg.chunk_size + 1, d))
+        self.n_context = 1 + int(self.state_in is not None)  # rollout tokens before the action queries
+        self.rollout_pos = nn.Parameter(torch.zeros(1, self.n_context + cfg.chunk_size, d))
         self.blocks = nn.ModuleList(PolicyBlock(cfg) for _ in range(cfg.n_layer))
         # residual links from the input rollout sequence into every layer (zero at init: plain stack)
         self.rollout_gate = nn.Parameter(torch.zeros(cfg.n_layer))
@@ -533,26 +537,42 @@ class Any2Policy(nn.Module):
 
     def encode_observation(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Observation tokens -> fused `[B, No, d]` + mask `[B, No]` (one transformer block)."""
+        obs, mask, _ = self._encode_observation(batch)
+        return obs, mask
+
+    def _encode_observation(self, batch):
+        """`encode_observation` + the per-modality tokens it fused (the rollout's state token reads them)."""
         B, device = self._batch_size(batch)
-        x, mask = self.obs_slots(self._tokens(batch, self.cfg.observations, B, device), B, device)
-        return self.ln_obs(self.fusion(self.emb_drop(x), mask)), mask
+        parts = self._tokens(batch, self.cfg.observations, B, device)
+        x, mask = self.obs_slots(parts, B, device)
+        return self.ln_obs(self.fusion(self.emb_drop(x), mask)), mask, parts
+
+    def _state_token(self, parts, B: int) -> torch.Tensor:
+        """`[B, 1, d]`: MLP of the state's observation token, or a learned token where the state is absent."""
+        if "state" not in parts:
+            return self.no_state.expand(B, 1, -1)
+        tok, _, present = parts["state"]
+        return torch.where(present.view(B, 1, 1), self.state_in(tok), self.no_state)
 
     def forward(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:
         B, device = self._batch_size(batch)
-        obs, obs_mask = self.encode_observation(batch)
+        obs, obs_mask, parts = self._encode_observation(batch)
         cache = (instruction or self.encode_instruction(batch)).expand(B)
         memory, memory_mask = self.alignment(obs, obs_mask, cache)  # [B, M, d]
-        # the rollout sequence: one history-action token, then H action queries
+        # the rollout sequence: one history-action token, the state token (`state_token`), H action queries
         first = self.no_prev_action.expand(B, 1, -1)
         if self.history is not None and "prev_action" in batch:
             h = self.history(self.normalize_action(batch["prev_action"]))[:, None]  # [B, 1, d]
             valid = batch.get("prev_action_valid", torch.ones(B, dtype=torch.bool, device=device))
             first = torch.where(valid.bool().view(B, 1, 1), h, first)
-        x0 = torch.cat([first, self.action_queries.expand(B, -1, -1)], 1) + self.rollout_pos  # [B, 1+H, d]
+        context = [first]
+        if self.state_in is not None:
+            context.append(self._state_token(parts, B))
+        x0 = torch.cat([*context, self.action_queries.expand(B, -1, -1)], 1) + self.rollout_pos  # [B, C+H, d]
         x = x0
         for gate, block in zip(self.rollout_gate, self.blocks):
             x = block(x, memory, memory_mask) + gate * x0
-        return self.head(self.ln_f(x[:, 1:]))  # [B, H, A]
+        return self.head(self.ln_f(x[:, self.n_context:]))  # [B, H, A]
 
     @torch.no_grad()
     def predict_action(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:
@@ -589,6 +609,8 @@ class Any2Policy(nn.Module):
         if not (directory / "config.json").is_file() or not (directory / "model.safetensors").is_file():
             raise MissingCheckpoint(f"{directory}: no config.json + model.safetensors (an exported pretrained_model/)")
         meta = json.loads((directory / "config.json").read_text())
+        # A model saved before the rollout state token existed was built without one.
+        meta["policy"].setdefault("state_token", False)
         model = cls(from_dict(Any2PolicyConfig, meta["policy"], where=f"{directory}/config.json:policy"))
         missing, unexpected = model.load_state_dict(load_file(str(directory / "model.safetensors")), strict=False)
         # A model saved before feature statistics existed has none: identity stats, the same outputs.
