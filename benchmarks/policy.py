@@ -15,21 +15,20 @@ without TokenLearner.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from any2policy.objectives.bc import bc_loss  # noqa: E402
-from any2policy.policy import Any2Policy, Any2PolicyConfig  # noqa: E402
-from any2policy.policy.modeling_any2policy import fusion_flops  # noqa: E402
-from any2policy.train.config import OptimConfig  # noqa: E402
-from any2policy.train.optim import build_optimizer  # noqa: E402
+from any2policy.objectives.bc import bc_loss
+from any2policy.policy import Any2Policy, Any2PolicyConfig
+from any2policy.policy.modeling_any2policy import fusion_flops
+from any2policy.train.config import OptimConfig
+from any2policy.train.optim import build_optimizer
 
 DIMS = {"image": 128, "pointcloud": 128, "text": 256, "audio": 256}  # the builtin encoders' token widths
 
@@ -37,7 +36,7 @@ DIMS = {"image": 128, "pointcloud": 128, "text": 256, "audio": 256}  # the built
 def synthetic_batch(cfg: Any2PolicyConfig, B: int) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     d = cfg.feature_dims
-    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+    r = lambda *s: torch.randn(*s, generator=g)
     return {"obs.image": r(B, 81, d["image"]), "obs.video": r(B, cfg.video_frames, 81, d["image"]),
             "obs.video_mask": torch.ones(B, cfg.video_frames, dtype=torch.bool),
             "obs.pointcloud": r(B, 256, d["pointcloud"]), "obs.pointcloud_mask": torch.ones(B, 256, dtype=torch.bool),

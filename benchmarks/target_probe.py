@@ -22,13 +22,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from any2policy.common.mujoco_setup import setup_mujoco  # noqa: E402
+from any2policy.common.mujoco_setup import setup_mujoco
 
 setup_mujoco()
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from any2policy.envs import tasks as suite_tasks  # noqa: E402
+from any2policy.envs import tasks as suite_tasks
 
 N_TEST = 100
 
@@ -89,7 +89,7 @@ def main() -> None:
     with torch.no_grad():
         tokens = create_encoders("builtin").encode_image(frames).reshape(len(frames), -1).numpy()
     base = np.abs(pos[:max(sizes)].mean(0) - pos[-N_TEST:]).reshape(N_TEST, -1, 3).mean(axis=(0, 1))
-    cm = lambda v: " ".join(f"{100 * e:.1f}" for e in v)  # noqa: E731
+    cm = lambda v: " ".join(f"{100 * e:.1f}" for e in v)
     print(f"{args.family}: targets x{args.scale:g}, height {args.height}; {args.layouts} layouts, "
           f"MAE x y z (cm) on {N_TEST} held-out layouts")
     print(f"  predict the mean:        {cm(base)}")

@@ -22,7 +22,7 @@ def synth_batch(B: int = 3, cfg: Any2PolicyConfig | None = None, seed: int = 0) 
     """Random tokens in the contract's shapes, with some padding in every mask."""
     cfg = cfg or tiny_config()
     g = torch.Generator().manual_seed(seed)
-    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+    r = lambda *s: torch.randn(*s, generator=g)
     pc_mask = torch.ones(B, 256, dtype=torch.bool)
     pc_mask[:, 200:] = False  # a cloud with padded groups
     video_mask = torch.ones(B, cfg.video_frames, dtype=torch.bool)

@@ -14,11 +14,11 @@ os.environ.setdefault("ANY2POLICY_NO_PROGRESS", "1")
 # Each xdist worker gets one core: more torch threads than cores made small steps 60x slower here.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from any2policy.common.mujoco_setup import setup_mujoco  # noqa: E402
+from any2policy.common.mujoco_setup import setup_mujoco
 
 setup_mujoco()  # torch._dynamo before any mujoco import (segfault otherwise)
 
-import torch  # noqa: E402
+import torch
 
 torch.set_num_threads(1)
 

@@ -153,8 +153,8 @@ def test_family_scenes_do_not_leak_the_goal():
     firsts = {"test": [], "train": []}
     for task in family_tasks("push-colors"):
         env = make_env(task, 21, SMALL)
-        for split in firsts:
-            firsts[split].append(env.reset(seed=21, split=split).images["scene"])
+        for split, frames in firsts.items():
+            frames.append(env.reset(seed=21, split=split).images["scene"])
         if task.endswith("yellow"):
             for seed in (22, 23, 24):
                 rgb = env.reset(seed=seed, split="test").images["scene"]

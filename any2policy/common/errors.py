@@ -51,7 +51,7 @@ class DataError(Any2PolicyError):
             where.append(f"@ {format_time_ns(self.t_ns)}")
         return ": ".join(where + [self.message])
 
-    def at(self, *, file: str | None = None, topic: str | None = None, t_ns: int | None = None) -> "DataError":
+    def at(self, *, file: str | None = None, topic: str | None = None, t_ns: int | None = None) -> DataError:
         """Fill in location fields that the raiser did not know (the caller often knows the file)."""
         self.file = self.file or file
         self.topic = self.topic or topic

@@ -8,7 +8,7 @@ every action dimension weighs the same whatever its units (metres, radians, grip
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import torch
 

@@ -15,9 +15,10 @@ from __future__ import annotations
 import json
 import random
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -119,8 +120,8 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     try:
         with safe_open(str(path), framework="pt") as f:
             raw = (f.metadata() or {}).get("any2policy")
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as e:  # safetensors raises its own error types for damaged headers
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no __iter__)
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own error types for damaged headers
         raise ConfigError(f"{path}: not a readable safetensors checkpoint ({e})") from None
     if raw is None or json.loads(raw).get("format") != FORMAT:
         raise ConfigError(f"{path}: not an any2policy training checkpoint (format {FORMAT!r} expected)")

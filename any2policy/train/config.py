@@ -14,15 +14,13 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import yaml
 
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_text
 from any2policy.objectives.tsar import TSARConfig
-
-T = TypeVar("T")
 
 # Fields that only change *how often we look*, not what is computed; a resumed run may change them.
 # `steps` is here too: `--steps` is the total, and extending a finished run is a normal request.
@@ -56,7 +54,7 @@ class OptimConfig:
                               f"final_lr_frac={self.final_lr_frac}, grad_clip={self.grad_clip})")
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "OptimConfig":
+    def preset(cls, name: str, **overrides: Any) -> OptimConfig:
         """`paper`: AdamW 3e-5, wd 1e-6, linear decay, 2 % warm-up, clip 1.0 (real robot).
         `sim`: Adam 1e-3, wd 1e-6, cosine, 2 % warm-up, clip 1.0 (the paper's Franka-Kitchen setting;
         it used 3e-4 for ManiSkill-2: pass `lr=3e-4`)."""
@@ -175,7 +173,7 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
-def from_dict(cls: type[T], data: dict[str, Any], *, where: str = "config") -> T:
+def from_dict[T](cls: type[T], data: dict[str, Any], *, where: str = "config") -> T:
     """Build dataclass `cls` from a mapping; an unknown key or a wrong type is a ConfigError naming it."""
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")

@@ -11,8 +11,9 @@ from __future__ import annotations
 import csv
 import math
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from any2policy.common.io import atomic_path, atomic_write_text
 from any2policy.common.log import progress
@@ -50,11 +51,10 @@ class RunLogger:
             self.bar = progress(total=total_steps, initial=start_step, desc="train", unit="step")
 
     def _rewrite(self) -> None:
-        with atomic_path(self.csv_path) as tmp:
-            with open(tmp, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=self._keys, extrasaction="ignore")
-                w.writeheader()
-                w.writerows(self._rows)
+        with atomic_path(self.csv_path) as tmp, open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._keys, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(self._rows)
 
     def log(self, step: int, metrics: Mapping[str, float], *, samples_seen: int, lr: float) -> dict[str, Any]:
         """Record one row. samples/s is measured since the previous row (the bar shows it live)."""

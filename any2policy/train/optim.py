@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Iterable
+from collections.abc import Iterable
 
 import torch
 from torch import nn
@@ -31,7 +31,7 @@ def build_optimizer(modules: nn.Module | Iterable[nn.Parameter], cfg: OptimConfi
 
 def lr_factor(step: int, total_steps: int, cfg: OptimConfig) -> float:
     """Multiplier of the peak lr at `step` (0-based): linear warm-up, then linear / cosine / constant."""
-    warmup = int(round(cfg.warmup_frac * total_steps))
+    warmup = round(cfg.warmup_frac * total_steps)
     if step < warmup:
         return (step + 1) / warmup
     if cfg.schedule == "constant":

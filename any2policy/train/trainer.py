@@ -23,9 +23,10 @@ from __future__ import annotations
 import os
 import random
 import warnings
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -166,7 +167,7 @@ class OfflineData:
 class StepContext:
     """What an update function sees: the step index and `optimize(loss, name)`."""
 
-    def __init__(self, trainer: "Trainer", step: int):
+    def __init__(self, trainer: Trainer, step: int):
         self.trainer, self.step = trainer, step
         self.nonfinite = False  # set when any loss/gradient of this step was NaN/inf (the update was skipped)
         self.grad_norms: dict[str, float] = {}
@@ -200,7 +201,7 @@ class StepContext:
                 n = p.numel()
                 p.grad.copy_(flat[offset:offset + n].view_as(p))
                 offset += n
-        clip = t.cfg.optim.grad_clip if name not in t.grad_clip else t.grad_clip[name]
+        clip = t.grad_clip.get(name, t.cfg.optim.grad_clip)
         norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else float("inf"))
         bad = bad or not bool(torch.isfinite(norm))
         self.grad_norms[name] = float(norm)
@@ -218,9 +219,9 @@ UpdateFn = Callable[[Any, StepContext], Mapping[str, Any]]
 class Callback(Protocol):
     """Optional hooks; implement any subset. `after_step` may return extra metrics to log."""
 
-    def after_step(self, trainer: "Trainer", step: int, metrics: dict) -> Mapping[str, float] | None: ...
-    def on_checkpoint(self, trainer: "Trainer", step: int) -> None: ...
-    def on_end(self, trainer: "Trainer") -> None: ...
+    def after_step(self, trainer: Trainer, step: int, metrics: dict) -> Mapping[str, float] | None: ...
+    def on_checkpoint(self, trainer: Trainer, step: int) -> None: ...
+    def on_end(self, trainer: Trainer) -> None: ...
 
 
 # ---------------------------------------------------------------------------------------------------
