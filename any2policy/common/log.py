@@ -38,3 +38,16 @@ def progress(iterable=None, **kwargs):
     kwargs.setdefault("dynamic_ncols", True)
     kwargs.setdefault("disable", None if not os.environ.get("ANY2POLICY_NO_PROGRESS") else True)
     return tqdm(iterable, **kwargs)
+
+
+def quiet_libav() -> None:
+    """Turn FFmpeg's own terminal log down to errors, process-wide.
+
+    libx264 prints pages of per-frame statistics at INFO when an encoder closes. PyAV's log callback
+    alone does not hold: lerobot's video writer calls ``av.logging.restore_default_callback()`` after
+    each video, which puts FFmpeg's printing callback back; that callback obeys libav's level, set here.
+    Failures still reach the user, as PyAV exceptions turned into DataError.
+    """
+    import av.logging
+
+    av.logging.set_libav_level(av.logging.ERROR)

@@ -281,7 +281,7 @@ def write_mp4(path: Path, frames: np.ndarray, fps: float, crf: int = 18) -> None
     pad_h, pad_w = h % 2, w % 2  # yuv420p needs even sizes
     if pad_h or pad_w:
         frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
-    from any2policy.data.writers.mcap_episode import quiet_libav
+    from any2policy.common.log import quiet_libav
 
     quiet_libav()  # libx264 would print its statistics to stderr on close
     with atomic_path(path) as tmp, av.open(str(tmp), "w", format="mp4") as container:

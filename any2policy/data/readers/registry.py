@@ -48,7 +48,7 @@ def open_recording(path: Path) -> Recording:
         raise DataError("no such file or folder", file=str(path))
     # Readers decode video with PyAV, and a conversion encodes through lerobot right after opening:
     # FFmpeg's terminal log (libx264 statistics, decoder chatter) is off before either starts.
-    from any2policy.data.writers.mcap_episode import quiet_libav
+    from any2policy.common.log import quiet_libav
 
     quiet_libav()
     kind = kind_of(path)

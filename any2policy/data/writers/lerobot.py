@@ -238,6 +238,11 @@ def merge_datasets(roots: list[Path], repo_id: str, out_root: Path) -> None:
         write_table_one_row_group_per_episode(table, path)
 
     aggregate.to_parquet_one_row_group_per_episode = typed_writer
+    # The stream copies remux with movflags=faststart, and FFmpeg's mp4 muxer announces every
+    # "second pass" at info level: 180 lines on the terminal for the demo's merge.
+    from any2policy.common.log import quiet_libav
+
+    quiet_libav()
     try:
         aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=list(roots), aggr_root=out_root,
                                      concatenate_data=concatenate_data)

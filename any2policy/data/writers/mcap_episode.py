@@ -33,7 +33,7 @@ import numpy as np
 
 from any2policy.common.errors import ConfigError, DataError
 from any2policy.common.io import atomic_path
-from any2policy.common.log import get_logger
+from any2policy.common.log import get_logger, quiet_libav
 from any2policy.data.episode import AlignedEpisode
 
 log = get_logger(__name__)
@@ -129,19 +129,6 @@ class _Channels:
             cid = self._channel(topic, schema["title"], "jsonschema", json.dumps(schema).encode(), "json")
         self.writer.add_message(cid, log_time=t_ns, publish_time=t_ns,
                                 data=json.dumps(obj, separators=(",", ":")).encode())
-
-
-def quiet_libav() -> None:
-    """Turn FFmpeg's own terminal log down to errors, process-wide.
-
-    libx264 prints pages of per-frame statistics at INFO when an encoder closes. PyAV's log callback
-    alone does not hold: lerobot's video writer calls ``av.logging.restore_default_callback()`` after
-    each video, which puts FFmpeg's printing callback back; that callback obeys libav's level, set here.
-    Failures still reach the user, as PyAV exceptions turned into DataError.
-    """
-    import av.logging
-
-    av.logging.set_libav_level(av.logging.ERROR)
 
 
 class _H264Stream:
