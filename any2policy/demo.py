@@ -7,7 +7,7 @@
 Each stage runs the public command a user would type (so the demo exercises the real CLI), in its
 own process, and writes `OUT/stages/<stage>.json` when it finished. A rerun skips finished stages and
 passes `--resume` to the ones that can continue half-done work, so an interrupted demo picks up where
-it stopped. Budget on 2 CPU cores: <= 30 minutes in total (see `docs/evaluation.md` for measured times).
+it stopped. Budget on 2 CPU cores: <= 30 minutes in total (measured times per stage: `docs/results.md`).
 """
 
 from __future__ import annotations
@@ -90,6 +90,18 @@ def _cli(*args: str, procs: int = 1) -> None:
         raise Any2PolicyError(f"stage command failed (exit {rc}): any2policy {' '.join(args)}")
 
 
+def policy_config_yaml(cfg: DemoConfig) -> str:
+    """The demo's policy as a `--config` file: every observation modality (video included) and every
+    instruction modality, the paper's "any" model, at the CPU-sized width and depth of `cfg`; the rest
+    is the policy's default. benchmarks/paper_tables.py trains every one of its models from it too."""
+    return ("policy:\n"
+            "  observations: [image, video, pointcloud, state]\n"
+            "  instructions: [text, audio, image_goal, video_demo]\n"
+            f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n"
+            f"  video_frames: {cfg.video_frames}\n  demo_frames: {cfg.demo_frames}\n"
+            f"  history_action: {str(cfg.history_action).lower()}\n  chunk_size: {cfg.chunk_size}\n")
+
+
 def build_stages(cfg: DemoConfig) -> list[Stage]:
     out = Path(cfg.out)
     rec, ds, run, ev, ctl = out / "recordings", out / "dataset", out / "run", out / "eval", out / "controls"
@@ -97,15 +109,8 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
     w = str(cfg.workers)
 
     def train() -> None:
-        # Every observation modality (video included) and every instruction modality: the paper's
-        # "any" model. The width/depth are CPU-sized; everything else is the policy's default.
         yaml_path = out / "train_config.yaml"
-        atomic_write_text(yaml_path, "policy:\n"
-                          "  observations: [image, video, pointcloud, state]\n"
-                          "  instructions: [text, audio, image_goal, video_demo]\n"
-                          f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n"
-                          f"  video_frames: {cfg.video_frames}\n  demo_frames: {cfg.demo_frames}\n"
-                          f"  history_action: {str(cfg.history_action).lower()}\n  chunk_size: {cfg.chunk_size}\n")
+        atomic_write_text(yaml_path, policy_config_yaml(cfg))
         _cli("train", "--dataset", str(ds), "--out", str(run), "--config", str(yaml_path), "--steps",
              str(cfg.train_steps), "--batch-size", str(cfg.batch_size), "--preset", "sim", "--seed", str(cfg.seed),
              "--threads", "1",

@@ -53,9 +53,9 @@ ALIGNMENTS = ("a", "b", "c")  # the readings of the paper's alignment sentence (
 BATCH = 64
 
 
-def _train(ds: Path, out: Path, steps: int, *extra: str) -> None:
+def _train(ds: Path, out: Path, steps: int, config: Path, *extra: str) -> None:
     _cli("train", "--dataset", str(ds), "--out", str(out), "--steps", str(steps), "--batch-size", str(BATCH),
-         "--preset", "sim", "--resume", *extra)
+         "--preset", "sim", "--config", str(config), "--resume", *extra)
 
 
 # Features LeRobot's image policies cannot take: a bool mask is normalised like robot state (it crashes
@@ -103,7 +103,7 @@ def _lerobot_train(ds: Path, out: Path, policy: str, steps: int) -> None:
 
 
 def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[Stage], dict]:
-    from any2policy.demo import DemoConfig
+    from any2policy.demo import DemoConfig, policy_config_yaml
     from any2policy.demo import build_stages as demo_stages
 
     demo = DemoConfig(out=str(out), size=size.suite, workers=workers, train_steps=size.steps, batch_size=BATCH,
@@ -111,6 +111,13 @@ def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[S
     base = {s.name: s for s in demo_stages(demo)}
     stages = [base["record"], base["convert"], base["cache"]]
     ds, models, ev = out / "dataset", out / "models", out / "eval"
+    # Every model starts from the demo's policy config (all modalities, CPU-sized); the flags below only
+    # narrow the modalities (modality-specific) or swap the alignment (Table 2).
+    config = out / "policy.yaml"
+
+    def train(folder: Path, *extra: str) -> None:
+        atomic_write_text(config, policy_config_yaml(demo))
+        _train(ds, folder, size.steps, config, *extra)
     evals: dict[str, tuple[Path, str]] = {}  # label -> (policy folder, pairings)
     single = [p.name for p in parse_pairings("table1")]
 
@@ -118,17 +125,18 @@ def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[S
         stages.append(Stage(f"train-{label}", f"train {label}", fn, [folder]))
         evals[label] = (folder, pairs)
 
-    add_train("any2policy", models / "any2policy", lambda: _train(ds, models / "any2policy", size.steps), "all")
+    add_train("any2policy", models / "any2policy", lambda: train(models / "any2policy"), "all")
     for pname in single:
         p = Pairing.parse(pname)
         folder = models / f"specific-{pname.replace(':', '__')}"
         add_train(f"modality-specific[{pname}]", folder,
-                  lambda f=folder, p=p: _train(ds, f, size.steps, "--instructions", ",".join(p.instructions),
-                                               "--observations", ",".join(p.observations)), pname)
+                  # the robot state stays: Any2Policy always has it, so the comparison is about modalities
+                  lambda f=folder, p=p: train(f, "--instructions", ",".join(p.instructions),
+                                              "--observations", ",".join((*p.observations, "state"))), pname)
     for reading in ("none", *ALIGNMENTS):
         folder = models / f"alignment-{reading}"
         add_train("no-alignment" if reading == "none" else f"alignment-{reading}", folder,
-                  lambda folder=folder, reading=reading: _train(ds, folder, size.steps, "--alignment", reading),
+                  lambda folder=folder, reading=reading: train(folder, "--alignment", reading),
                   "table1" if reading == "none" else "text:image,audio:image,image_goal:image,video_demo:image")
     add_train("lerobot-act", models / "lerobot-act",
               lambda: _lerobot_train(ds, models / "lerobot-act", "act", size.act_steps), "text:image")

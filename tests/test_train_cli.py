@@ -41,8 +41,8 @@ def train_args(dataset: Path, out: Path, cfg: Path, *extra: str) -> list[str]:
 
 
 def run_in_process(argv: list[str]) -> int:
-    from any2policy.train.commands import build_config
     from any2policy.train.bc import train_bc
+    from any2policy.train.commands import build_config
 
     parser, _ = build_command_parser("train")
     args = parser.parse_args(argv)
@@ -61,6 +61,19 @@ def reference(dataset, tmp_path_factory):
     out = tmp / "run"
     assert run_in_process(train_args(dataset, out, tmp / "tiny.yaml")) == STEPS
     return out
+
+
+def test_a_policy_without_the_robot_state_trains(dataset, tmp_path):
+    """--observations image: the dataset's state statistics are not forced into a policy that has no
+    state input (its state buffers keep the configured size, 7 here, not the dataset's)."""
+    from any2policy.policy import Any2Policy
+
+    (tmp_path / "tiny.yaml").write_text(TINY.replace("modality_sampling: none}", "modality_sampling: none, state_dim: 7}"))
+    out = tmp_path / "run"
+    assert run_in_process(train_args(dataset, out, tmp_path / "tiny.yaml", "--observations", "image",
+                                     "--steps", "3")) == 3
+    model, _ = Any2Policy.from_pretrained(out / "pretrained_model")
+    assert model.cfg.observations == ("image",) and model.state_in is None
 
 
 def test_tiny_dataset_is_overfitted(reference):

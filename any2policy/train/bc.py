@@ -126,14 +126,14 @@ def _card(cfg: BCRunConfig, model: Any2Policy, cache, n_samples: int) -> dict[st
         "summary": "A multimodal behaviour-cloning policy (Any2Policy, Sec. 3) trained with `any2policy train`: "
                    "any subset of the instruction and observation modalities below in, continuous actions out.",
         "architecture": "\n".join([
-            f"- {model.num_params():,} trainable parameters; d_model {p.d_model}, {p.n_head} heads, "
-            f"L = {p.n_layer} policy blocks, dropout {p.dropout}",
-            f"- TokenLearner v1.1: image -> {p.image_tokens}, video -> {p.video_tokens} per {p.video_tokens_per}, "
-            f"point cloud -> {p.pointcloud_tokens}; fused observation sequence of {model.fusion_tokens()} slots, "
-            f"one transformer block",
+            (f"- {model.num_params():,} trainable parameters; d_model {p.d_model}, {p.n_head} heads, "
+             f"L = {p.n_layer} policy blocks, dropout {p.dropout}"),
+            (f"- TokenLearner v1.1: image -> {p.image_tokens}, video -> {p.video_tokens} per "
+             f"{p.video_tokens_per}, point cloud -> {p.pointcloud_tokens}; fused observation sequence of "
+             f"{model.fusion_tokens()} slots, one transformer block"),
             f"- Embodied alignment: {p.n_queries} learnable queries, reading {align}",
-            f"- History-action token: {'on' if p.history_action else 'off'}; action chunk H = {p.chunk_size}; "
-            f"BC MSE on per-dimension normalised actions (stats from meta/stats.json, stored with the weights)",
+            (f"- History-action token: {'on' if p.history_action else 'off'}; action chunk H = {p.chunk_size}; "
+             f"BC MSE on per-dimension normalised actions (stats from meta/stats.json, stored with the weights)"),
             _aux_line(cfg.aux)]),
         "encoders": f"`{enc.name}` (backend `{enc.backend}`), token widths {cache.dims}, digest `{cache.encoder_digest}`",
         "dataset": cfg.dataset, "num_samples": n_samples,
@@ -185,7 +185,10 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
 
     seed_everything(cfg.train.seed)
     model = Any2Policy(p)
-    model.set_stats(**{k: torch.from_numpy(v) for k, v in load_stats(root, dataset).items()})
+    stats = load_stats(root, dataset)
+    if "state" not in p.observations:  # the policy never reads the state (its buffers keep the default size)
+        stats = {k: v for k, v in stats.items() if not k.startswith("state_")}
+    model.set_stats(**{k: torch.from_numpy(v) for k, v in stats.items()})
     if p.normalize_features:
         model.set_feature_stats(sample_feature_stats(dataset, p, seed=cfg.train.seed))
     data = OfflineData(dataset, cfg.train.batch_size, seed=cfg.train.seed, dist_=d, num_workers=cfg.train.num_workers)
