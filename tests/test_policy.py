@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from _synth_policy import MODALITY_KEYS, synth_batch, tiny_config, without
+
 from any2policy.common.errors import ConfigError
 from any2policy.policy import INSTRUCTIONS, OBSERVATIONS, Any2Policy
 
@@ -183,7 +183,7 @@ def test_bad_configs_are_clear_errors():
 
 @pytest.mark.parametrize("kw", [dict(video_tokens_per="clip"), dict(use_tokenlearner=False),
                                 dict(history_action=False), dict(alignment="none", chunk_size=3),
-                                dict(state_token=False)])
+                                dict(state_token=False), dict(image_grid_token=3)])
 def test_variants_run_and_keep_masking_invariance(kw):
     torch.manual_seed(0)
     cfg = tiny_config(**kw)
@@ -306,3 +306,48 @@ def test_feature_statistics_standardise_the_frozen_tokens(tmp_path):
     old, _ = Any2Policy.from_pretrained(tmp_path / "pm")
     assert float(old.feat_image_std.min()) == 1.0 and float(old.feat_image_mean.abs().max()) == 0.0
     torch.testing.assert_close(old(batch), base)
+
+
+def test_channel_statistics_pool_the_grid_positions():
+    """image_feature_norm: channel standardises every position by the channel's spread over all 81."""
+    from any2policy.policy.modeling_any2policy import feature_stats
+
+    cfg = tiny_config(image_feature_norm="channel")
+    batch = synth_batch(64, cfg)
+    scene = torch.randn(81, 12) * 3.0  # static background per position, small per-frame change
+    batch["obs.image"] = scene + 0.05 * torch.randn(64, 81, 12)
+    stats = feature_stats(batch, ("image",))
+    model = Any2Policy(cfg)
+    model.set_feature_stats(stats)
+    mean, std = model.feat_image_mean, model.feat_image_std
+    assert torch.equal(mean, mean[:1].expand_as(mean)) and torch.equal(std, std[:1].expand_as(std))
+    tokens = batch["obs.image"].reshape(-1, 12)
+    torch.testing.assert_close(mean[0], tokens.mean(0), atol=1e-4, rtol=0)
+    # pooled std = the spread of all 81 x 64 tokens (n-1 per position vs n overall: within 1 %), plus the floor
+    pooled = tokens.std(0)
+    torch.testing.assert_close(std[0], pooled + 0.1 * pooled.mean(), rtol=0.01, atol=0)
+    # the background contrast between positions survives: per-position means still differ after scaling
+    z = (batch["obs.image"] - mean) / std
+    assert float(z.mean(0).std()) > 0.5 and float(z.std(0).mean()) < 0.1
+    with pytest.raises(ConfigError, match="image_feature_norm"):
+        tiny_config(image_feature_norm="pixel")
+
+
+def test_the_grid_token_reads_where_a_feature_is():
+    """image_grid_token: one extra image token, a linear function of the flattened grid, so moving a
+    feature from one position to another changes it (TokenLearner alone is a weighted sum over positions)."""
+    torch.manual_seed(0)
+    cfg = tiny_config(image_grid_token=4)
+    model = randomised(Any2Policy(cfg))
+    assert model.tokenizers["image"].n_tokens == cfg.image_tokens + 1
+    assert model.tokenizers["image_goal"].n_tokens == cfg.image_tokens + 1
+    assert model.tokenizers["video"].grid is None and model.tokenizers["pointcloud"].grid is None
+    x = torch.zeros(1, 81, 12)
+    x[0, 10] = 1.0
+    y = torch.zeros(1, 81, 12)
+    y[0, 70] = 1.0
+    grid = model.tokenizers["image"].grid
+    assert grid(x).shape == (1, cfg.d_model) and not torch.allclose(grid(x), grid(y))
+    out = model(synth_batch(2, cfg))
+    assert out.shape == (2, cfg.chunk_size, 2) and torch.isfinite(out).all()
+

@@ -69,6 +69,11 @@ class Any2PolicyConfig:
     # (the static scene), while the normalised state varies ~1: without this the trained policy's output
     # did not change at all when the image was swapped for another frame's (docs/policy.md).
     normalize_features: bool = True
+    # Image-token statistics per grid position and channel ("position"), or per channel pooled over the
+    # 81 positions ("channel": a static background position keeps its small variation small instead of
+    # being scaled up to unit variance; where things are in the image stays a contrast between positions).
+    image_feature_norm: str = "position"
+    image_grid_token: int = 0  # image / goal image: + 1 token reading the flattened grid, k channels per position; 0 = off
     # -- training ---------------------------------------------------------------------------------
     modality_sampling: str = "subset"  # which modalities a training sample keeps, per group (instructions,
     #                       observations; state always): subset: k ~ U{1..n} of its n modalities, a random
@@ -92,6 +97,8 @@ class Any2PolicyConfig:
             raise ConfigError("policy.observations: needs at least one of image, video, pointcloud")
         if self.alignment not in ALIGNMENTS:
             raise ConfigError(f"policy.alignment: {self.alignment!r} is not one of {', '.join(ALIGNMENTS)}")
+        if self.image_feature_norm not in ("position", "channel"):
+            raise ConfigError(f"policy.image_feature_norm: {self.image_feature_norm!r} is not position or channel")
         if self.modality_sampling not in ("subset", "independent", "none"):
             raise ConfigError(f"policy.modality_sampling: {self.modality_sampling!r} is not subset, independent or none")
         if self.video_tokens_per not in ("frame", "clip"):

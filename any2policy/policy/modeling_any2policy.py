@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -214,6 +215,13 @@ class ModalityTokens(nn.Module):
         self.space_emb = nn.Parameter(torch.randn(raw, d) * 0.02) if raw == 81 else None
         per = per_input if self.learner is not None else raw
         self.n_tokens = per if self.per_clip else per * max(1, self.frames)
+        # One extra token that reads the whole grid by position (each token squeezed to a few channels,
+        # the 9x9 map flattened, one linear layer), as the instruction-blind MLP control and robomimic's
+        # spatial readouts do: where the object is becomes a linear function of the input.
+        k = cfg.image_grid_token
+        self.grid = nn.Sequential(nn.Linear(in_dim, k), nn.Flatten(-2), nn.Linear(81 * k, d)) \
+            if k and modality in ("image", "image_goal") else None
+        self.n_tokens += int(self.grid is not None)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         B = x.shape[0]
@@ -226,6 +234,8 @@ class ModalityTokens(nn.Module):
         if not self.frames:  # image / point cloud / text / audio: [B, N, d]
             if self.learner is not None:
                 t = self.learner(t, mask)  # [B, S, d]
+            if self.grid is not None:
+                t = torch.cat([t, self.grid(x)[:, None]], dim=1)  # [B, S + 1, d]
             return t, torch.ones(B, t.shape[1], dtype=torch.bool, device=x.device)
         T = t.shape[1]
         if T != self.frames:
@@ -299,11 +309,11 @@ class InstructionCache:
     pooled: torch.Tensor
     queries: torch.Tensor | None = None
 
-    def expand(self, B: int) -> "InstructionCache":
+    def expand(self, B: int) -> InstructionCache:
         """Broadcast a cached batch-1 instruction to B observations."""
         if self.tokens.shape[0] == B:
             return self
-        e = lambda t: None if t is None else t.expand(B, *t.shape[1:])  # noqa: E731
+        e = lambda t: None if t is None else t.expand(B, *t.shape[1:])
         return InstructionCache(e(self.tokens), e(self.mask), e(self.pooled), e(self.queries))
 
 
@@ -449,7 +459,13 @@ class Any2Policy(nn.Module):
         for enc, (mean, std) in stats.items():
             buf_mean, buf_std = getattr(self, f"feat_{enc}_mean"), getattr(self, f"feat_{enc}_std")
             std = torch.as_tensor(std, dtype=torch.float32).reshape(buf_std.shape)
-            buf_mean.copy_(torch.as_tensor(mean, dtype=torch.float32).reshape(buf_mean.shape))
+            mean = torch.as_tensor(mean, dtype=torch.float32).reshape(buf_mean.shape)
+            if enc == "image" and self.cfg.image_feature_norm == "channel":
+                # pooled over positions: the variance of all 81 x F tokens (equal counts per position)
+                pooled = mean.mean(0)
+                std = (std.square() + (mean - pooled).square()).mean(0).sqrt().expand_as(std)
+                mean = pooled.expand_as(mean)
+            buf_mean.copy_(mean)
             buf_std.copy_(std + 0.1 * std.mean().clamp_min(1e-6))
 
     def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
@@ -524,7 +540,7 @@ class Any2Policy(nn.Module):
     @staticmethod
     def _batch_size(batch: Mapping[str, torch.Tensor]) -> tuple[int, torch.device]:
         for k, v in batch.items():
-            if torch.is_tensor(v) and (k.startswith("obs.") or k.startswith("ins.") or k == "prev_action"):
+            if torch.is_tensor(v) and (k.startswith(("obs.", "ins.")) or k == "prev_action"):
                 return v.shape[0], v.device
         raise ValueError("the batch holds no obs.* / ins.* tensor")
 
@@ -598,7 +614,7 @@ class Any2Policy(nn.Module):
         return directory
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> tuple["Any2Policy", dict[str, Any]]:
+    def from_pretrained(cls, directory: str | Path) -> tuple[Any2Policy, dict[str, Any]]:
         """(model in eval mode, the config.json dict) from a `save_pretrained` folder; never unpickles."""
         from safetensors.torch import load_file
 
