@@ -2,7 +2,7 @@
 no-alignment ablation (Table 2), the alignment readings, LeRobot ACT on the same dataset, modality
 combinations (Table 4), and the controls that say what a success rate is worth.
 
-    .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, ~15 min
+    .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, 69 min on 2 cores
     .venv/bin/python benchmarks/paper_tables.py --size small --out runs/paper_tables_small   # hours on 2 cores
     .venv/bin/python benchmarks/paper_tables.py --size paper --out runs/paper_tables         # a day on 2 cores
 
@@ -193,16 +193,19 @@ def claims(records) -> str:
         return (c.rate, c.ci, c.n) if c else None
 
     def compare(a: str, b: str, pairings: list[str], what: str, scope: str = "all") -> str:
-        wins = sep = n = 0
+        wins = losses = sep = n = 0
         for p in pairings:
             ra, rb = rate(a, p, scope), rate(b, p, scope)
             if ra and rb:
                 n += 1
                 wins += ra[0] > rb[0]
+                losses += ra[0] < rb[0]
                 sep += ra[1][0] > rb[1][1]  # a's CI entirely above b's
         if not n:
             return f"- {what}: not measured (a model did not train or was not evaluated)."
-        verdict = "agrees" if wins > n / 2 else "disagrees"
+        # equal rates everywhere (e.g. 0 % for both on a smoke run) say nothing either way
+        verdict = "no verdict (equal on every pairing)" if wins == losses == 0 else \
+            "agrees" if wins > n / 2 else "disagrees"
         return (f"- {what}: {a} is higher on {wins}/{n} pairings ({sep} with non-overlapping 95 % CIs) "
                 f"-> {verdict} with the paper.")
 
@@ -217,9 +220,11 @@ def claims(records) -> str:
         if base:
             better = [p for p in combos if (r := rate("any2policy", p, scope)) and r[0] > base[0]]
             measured = [p for p in combos if rate("any2policy", p, scope)]
+            worse = [p for p in measured if rate("any2policy", p, scope)[0] < base[0]]
+            verdict = "no verdict (all equal)" if not better and not worse else \
+                "agrees" if len(better) > len(measured) / 2 else "disagrees"
             lines.append(f"- Claim 3 (more modalities at inference help): {len(better)}/{len(measured)} "
-                         f"combinations beat text -> image ({100 * base[0]:.0f} %) -> "
-                         f"{'agrees' if len(better) > len(measured) / 2 else 'disagrees'} with the paper.")
+                         f"combinations beat text -> image ({100 * base[0]:.0f} %) -> {verdict} with the paper.")
         lines.append("")
     lines.append("A disagreement is a finding about this suite and these frozen builtin encoders (geometry, "
                  "no web-scale semantics), not a bug hidden by tuning.")

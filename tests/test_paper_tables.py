@@ -83,3 +83,14 @@ def test_claims_are_computed_from_the_log(pt):
     assert f"0/{len(combos)} combinations" in by_claim["- Claim 3"] and "disagrees" in by_claim["- Claim 3"]
     # 9/10 vs 1/10: Wilson intervals [60-98] and [2-40] do not overlap, on every pairing
     assert "(12 with non-overlapping" in by_claim["- Claim 2"]
+
+
+def test_equal_rates_give_no_verdict(pt):
+    """A smoke run where every model scores 0 % neither agrees nor disagrees with the paper."""
+    table1 = [p.name for p in parse_pairings("table1")]
+    records = [r for p in table1 for pol in ("any2policy", "no-alignment", "modality-specific")
+               for r in _episodes(pol, p, 0)]
+    records += [r for p in parse_pairings("table4") for r in _episodes("any2policy", p.name, 0)]
+    claim_lines = [line for line in pt.claims(records).splitlines() if line.startswith("- Claim")]
+    assert claim_lines and all("no verdict" in line for line in claim_lines)
+
