@@ -218,12 +218,12 @@ def claims(records) -> str:
         base = rate("any2policy", "text:image", scope)
         combos = [p.name for p in parse_pairings("table4")]
         if base:
-            better = [p for p in combos if (r := rate("any2policy", p, scope)) and r[0] > base[0]]
-            measured = [p for p in combos if rate("any2policy", p, scope)]
-            worse = [p for p in measured if rate("any2policy", p, scope)[0] < base[0]]
+            measured = {p: r[0] for p in combos if (r := rate("any2policy", p, scope))}  # combination -> rate
+            better = sum(r > base[0] for r in measured.values())
+            worse = sum(r < base[0] for r in measured.values())
             verdict = "no verdict (all equal)" if not better and not worse else \
-                "agrees" if len(better) > len(measured) / 2 else "disagrees"
-            lines.append(f"- Claim 3 (more modalities at inference help): {len(better)}/{len(measured)} "
+                "agrees" if better > len(measured) / 2 else "disagrees"
+            lines.append(f"- Claim 3 (more modalities at inference help): {better}/{len(measured)} "
                          f"combinations beat text -> image ({100 * base[0]:.0f} %) -> {verdict} with the paper.")
         lines.append("")
     lines.append("A disagreement is a finding about this suite and these frozen builtin encoders (geometry, "

@@ -402,12 +402,14 @@ class Any2Policy(nn.Module):
         self.fusion = SelfBlock(cfg)
         self.ln_obs = nn.LayerNorm(d)
         self.alignment = EmbodiedAlignment(cfg)
-        # the input rollout sequence: [history action, H action queries]
+        # the input rollout sequence: [history action, state (state_token), H action queries]
         self.history = MLP(cfg.action_dim, d, d) if cfg.history_action else None
         self.no_prev_action = nn.Parameter(torch.zeros(1, 1, d))
         # the state token of the rollout: an MLP over the state's observation token (shared projection)
         self.state_in = MLP(d, d, d) if cfg.state_token and "state" in cfg.observations else None
-        self.no_state = nn.Parameter(torch.zeros(1, 1, d))
+        # (and a learned token where a sample has no state); neither exists without the option, so a
+        # checkpoint saved before it loads with exactly its own parameters
+        self.no_state = nn.Parameter(torch.zeros(1, 1, d)) if self.state_in is not None else None
         self.action_queries = nn.Parameter(torch.zeros(1, cfg.chunk_size, d))
         self.n_context = 1 + int(self.state_in is not None)  # rollout tokens before the action queries
         self.rollout_pos = nn.Parameter(torch.zeros(1, self.n_context + cfg.chunk_size, d))
@@ -438,7 +440,12 @@ class Any2Policy(nn.Module):
 
     # -- normalisation (stats from meta/stats.json, saved with the weights) -------------------------
     def set_stats(self, action_mean, action_std, state_mean=None, state_std=None) -> None:
-        """Per-dimension mean / std; a constant dimension (std ~ 0) keeps std 1 (it normalises to 0)."""
+        """Per-dimension mean / std; a constant dimension (std ~ 0) keeps std 1 (it normalises to 0).
+
+        State stats are ignored by a policy without a state input: its state buffers keep their
+        configured size whatever the dataset's state is."""
+        if "state" not in self.cfg.observations:
+            state_mean = state_std = None
         for name, mean, std in (("action", action_mean, action_std), ("state", state_mean, state_std)):
             if mean is None:
                 continue

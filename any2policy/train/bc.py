@@ -185,10 +185,7 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
 
     seed_everything(cfg.train.seed)
     model = Any2Policy(p)
-    stats = load_stats(root, dataset)
-    if "state" not in p.observations:  # the policy never reads the state (its buffers keep the default size)
-        stats = {k: v for k, v in stats.items() if not k.startswith("state_")}
-    model.set_stats(**{k: torch.from_numpy(v) for k, v in stats.items()})
+    model.set_stats(**{k: torch.from_numpy(v) for k, v in load_stats(root, dataset).items()})
     if p.normalize_features:
         model.set_feature_stats(sample_feature_stats(dataset, p, seed=cfg.train.seed))
     data = OfflineData(dataset, cfg.train.batch_size, seed=cfg.train.seed, dist_=d, num_workers=cfg.train.num_workers)
