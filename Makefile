@@ -16,10 +16,15 @@ $(STAMP): uv.lock pyproject.toml plugins/lerobot_policy_any2policy/pyproject.tom
 	bash tools/bootstrap.sh
 	touch $@
 
+# Our own modules' bytecode (the environment's is compiled at install; see tools/bootstrap.sh).
+PYC := $(VENV)/bin/python -m compileall -q any2policy benchmarks >/dev/null
+
 demo: $(STAMP)
+	$(PYC)
 	$(VENV)/bin/any2policy demo --out runs/demo
 
 test: $(STAMP)
+	$(PYC)
 	OMP_NUM_THREADS=1 ANY2POLICY_NO_PROGRESS=1 $(VENV)/bin/python -m pytest -n 2 --dist loadgroup -q tests
 
 lint: $(STAMP)

@@ -39,6 +39,9 @@ if [ ! -x .tools/bin/uv ]; then
   .tools/bin/pip install -q "uv>=0.5,<1"
 fi
 
-# 4. The project environment, exactly as locked.
-UV_PYTHON="$PY" .tools/bin/uv sync --frozen
+# 4. The project environment, exactly as locked, with every module compiled to bytecode now: Python
+#    never writes .pyc files where PYTHONDONTWRITEBYTECODE is set (it is on these machines), and then
+#    each new process recompiles torch + lerobot from source: measured 32 s vs 14.5 s (18.8 vs 7.3 CPU-s)
+#    for `import torch, lerobot.datasets.lerobot_dataset`, in every worker, CLI call and test subprocess.
+UV_PYTHON="$PY" .tools/bin/uv sync --frozen --compile-bytecode
 echo "bootstrap: environment ready in .venv (any2policy CLI: .venv/bin/any2policy)"
