@@ -183,7 +183,7 @@ def test_bad_configs_are_clear_errors():
 
 @pytest.mark.parametrize("kw", [dict(video_tokens_per="clip"), dict(use_tokenlearner=False),
                                 dict(history_action=False), dict(alignment="none", chunk_size=3),
-                                dict(state_token=False), dict(image_grid_token=3)])
+                                dict(state_token=False), dict(image_grid_token=3), dict(film_observations=True)])
 def test_variants_run_and_keep_masking_invariance(kw):
     torch.manual_seed(0)
     cfg = tiny_config(**kw)
@@ -351,3 +351,25 @@ def test_the_grid_token_reads_where_a_feature_is():
     out = model(synth_batch(2, cfg))
     assert out.shape == (2, cfg.chunk_size, 2) and torch.isfinite(out).all()
 
+
+
+def test_film_conditions_the_observation_tokens_on_the_instruction():
+    """film_observations: every visual observation token is modulated by the pooled instruction before
+    TokenLearner. Zero-initialised it is the unconditioned model; trained, the observation tokens (not
+    only the alignment) change with the instruction, and the cached instruction gives the same result."""
+    torch.manual_seed(0)
+    cfg = tiny_config(film_observations=True)
+    fresh = Any2Policy(cfg).eval()
+    plain = Any2Policy(tiny_config()).eval()
+    plain.load_state_dict({k: v for k, v in fresh.state_dict().items() if ".film." not in k})
+    batch = synth_batch(2, cfg)
+    torch.testing.assert_close(fresh(batch), plain(batch))
+    assert {m for m, t in fresh.tokenizers.items() if t.film is not None} == {"image", "video", "pointcloud"}
+
+    model = randomised(Any2Policy(cfg))
+    other = dict(batch, **{"ins.text": batch["ins.text"].flip(0)})
+    obs, _ = model.encode_observation(batch)
+    assert not torch.allclose(obs, model.encode_observation(other)[0], atol=1e-5)
+    cache = model.encode_instruction(batch)
+    torch.testing.assert_close(model.encode_observation(batch, cache)[0], obs)
+    torch.testing.assert_close(model(batch, cache), model(batch))

@@ -74,6 +74,11 @@ class Any2PolicyConfig:
     # being scaled up to unit variance; where things are in the image stays a contrast between positions).
     image_feature_norm: str = "position"
     image_grid_token: int = 0  # image / goal image: + 1 token reading the flattened grid, k channels per position; 0 = off
+    # Observation tokens FiLM-modulated by the pooled instruction after their projection, before
+    # TokenLearner (RT-1 conditions its EfficientNet on the instruction the same way): which grid
+    # positions TokenLearner keeps can then depend on what was asked (the blue cube, not the green one).
+    # Zero-initialised, so it starts as the unconditioned model. Image, video and point cloud.
+    film_observations: bool = False
     # -- training ---------------------------------------------------------------------------------
     modality_sampling: str = "subset"  # which modalities a training sample keeps, per group (instructions,
     #                       observations; state always): subset: k ~ U{1..n} of its n modalities, a random

@@ -222,8 +222,19 @@ class ModalityTokens(nn.Module):
         self.grid = nn.Sequential(nn.Linear(in_dim, k), nn.Flatten(-2), nn.Linear(81 * k, d)) \
             if k and modality in ("image", "image_goal") else None
         self.n_tokens += int(self.grid is not None)
+        # FiLM by the pooled instruction (`film_observations`): [B, d] -> gamma, beta [B, d] each
+        self.film = nn.Linear(d, 2 * d) if cfg.film_observations and modality in ("image", "video", "pointcloud") \
+            else None
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def zero_film(self) -> None:
+        """Start FiLM as the identity (gamma = beta = 0); called after the policy's weight init."""
+        if self.film is not None:
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None,
+                cond: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """`cond [B, d]`: the pooled instruction, read only with `film_observations`."""
         B = x.shape[0]
         if self.modality == "state":
             t = self.proj(x)[:, None]  # [B, 1, d]
@@ -231,6 +242,9 @@ class ModalityTokens(nn.Module):
         t = self.proj(x)
         if self.space_emb is not None:
             t = t + self.space_emb  # [.., 81, d]: broadcast over batch (and frames)
+        if self.film is not None and cond is not None:
+            gamma, beta = self.film(cond).view(B, *([1] * (t.dim() - 2)), 2, -1).unbind(-2)  # [B, (1,) 1, d]
+            t = t * (1 + gamma) + beta
         if not self.frames:  # image / point cloud / text / audio: [B, N, d]
             if self.learner is not None:
                 t = self.learner(t, mask)  # [B, S, d]
@@ -430,6 +444,8 @@ class Any2Policy(nn.Module):
         self.apply(self._init_weights)
         for p in (self.obs_slots.pos_emb, self.ins_slots.pos_emb, self.action_queries, self.rollout_pos):
             nn.init.normal_(p, std=0.02)
+        for t in self.tokenizers.values():
+            t.zero_film()
 
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
@@ -520,7 +536,8 @@ class Any2Policy(nn.Module):
             present["state"] = present["state"] & (torch.rand(B, device=device) >= self.cfg.modality_dropout["state"])
         return present
 
-    def _tokens(self, batch, modalities, B, device) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    def _tokens(self, batch, modalities, B, device,
+                cond: torch.Tensor | None = None) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         parts = {}
         for m, present in self.presence(batch, modalities, B, device).items():
             if not bool(present.any()):
@@ -530,14 +547,16 @@ class Any2Policy(nn.Module):
             # masked out anyway. Subset sampling keeps ~2/3 of the samples per modality, so this saves
             # about a third of the projection + TokenLearner work, which dominates a training step.
             idx = None if bool(present.all()) else present.nonzero().squeeze(1)
+            c = cond
             if idx is not None:
                 x, mask = x[idx], None if mask is None else mask[idx]
+                c = None if cond is None else cond[idx]
             if m == "state":
                 x = (x - self.state_mean) / self.state_std
             elif self.cfg.normalize_features:  # [.., 81, D] / [.., N, D] against [81, D] / [D] stats
                 enc = ENCODER_OF[m]
                 x = (x - getattr(self, f"feat_{enc}_mean")) / getattr(self, f"feat_{enc}_std")
-            tok, valid = self.tokenizers[m](x, mask)
+            tok, valid = self.tokenizers[m](x, mask, c)
             if idx is not None:  # back to the whole batch: zero tokens, invalid, for the samples without it
                 tok = tok.new_zeros(B, *tok.shape[1:]).index_copy(0, idx, tok)
                 valid = valid.new_zeros(B, valid.shape[1]).index_copy(0, idx, valid)
@@ -558,15 +577,20 @@ class Any2Policy(nn.Module):
         x, mask = self.ins_slots(self._tokens(batch, self.cfg.instructions, B, device), B, device)
         return self.alignment.prepare(self.emb_drop(x), mask)
 
-    def encode_observation(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Observation tokens -> fused `[B, No, d]` + mask `[B, No]` (one transformer block)."""
-        obs, mask, _ = self._encode_observation(batch)
+    def encode_observation(self, batch: Mapping[str, torch.Tensor],
+                           instruction: InstructionCache | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observation tokens -> fused `[B, No, d]` + mask `[B, No]` (one transformer block). With
+        `film_observations` the tokens are conditioned on `instruction` (encoded from `batch` if None)."""
+        obs, mask, _ = self._encode_observation(batch, instruction)
         return obs, mask
 
-    def _encode_observation(self, batch):
+    def _encode_observation(self, batch, instruction: InstructionCache | None = None):
         """`encode_observation` + the per-modality tokens it fused (the rollout's state token reads them)."""
         B, device = self._batch_size(batch)
-        parts = self._tokens(batch, self.cfg.observations, B, device)
+        cond = None
+        if self.cfg.film_observations:
+            cond = (instruction or self.encode_instruction(batch)).expand(B).pooled  # [B, d]
+        parts = self._tokens(batch, self.cfg.observations, B, device, cond)
         x, mask = self.obs_slots(parts, B, device)
         return self.ln_obs(self.fusion(self.emb_drop(x), mask)), mask, parts
 
@@ -579,7 +603,9 @@ class Any2Policy(nn.Module):
 
     def forward(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:
         B, device = self._batch_size(batch)
-        obs, obs_mask, parts = self._encode_observation(batch)
+        if instruction is None and self.cfg.film_observations:  # the observation tokens read it first
+            instruction = self.encode_instruction(batch)
+        obs, obs_mask, parts = self._encode_observation(batch, instruction)
         cache = (instruction or self.encode_instruction(batch)).expand(B)
         memory, memory_mask = self.alignment(obs, obs_mask, cache)  # [B, M, d]
         # the rollout sequence: one history-action token, the state token (`state_token`), H action queries
