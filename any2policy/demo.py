@@ -56,6 +56,12 @@ class DemoConfig:
     # with chunks vs 4/54 with single actions (session 4), a text + image model 12 % vs 22 % of 90
     # (session 3). ACT's temporal ensembling of the chunks scored 5/54 (`any2policy eval --temporal-ensemble`).
     chunk_size: int = 8
+    # One more image token that reads the flattened 9x9 grid (`policy.image_grid_token`), so where the
+    # button or handle is becomes a linear function of the input, as for the instruction-blind MLP.
+    # Measured on the demo's data (4 image pairings x 9 tasks x 6 episodes, docs/results.md, session 7):
+    # 46/216 with it vs 34/216 without, stock tasks 39/72 vs 25/72 (a second run with FiLM as well:
+    # 48/215, 40/71); the text + image model's stock tasks 24/36 vs 14/36.
+    image_grid_token: int = 16
     train_procs: int = 2  # torchrun processes for training (data parallel, one per core, 1 thread each)
     control_steps: int = 1500  # steps for each control MLP
     episodes: int = 2  # test episodes per task x pairing for Any2Policy
@@ -99,7 +105,8 @@ def policy_config_yaml(cfg: DemoConfig) -> str:
             "  instructions: [text, audio, image_goal, video_demo]\n"
             f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n"
             f"  video_frames: {cfg.video_frames}\n  demo_frames: {cfg.demo_frames}\n"
-            f"  history_action: {str(cfg.history_action).lower()}\n  chunk_size: {cfg.chunk_size}\n")
+            f"  history_action: {str(cfg.history_action).lower()}\n  chunk_size: {cfg.chunk_size}\n"
+            f"  image_grid_token: {cfg.image_grid_token}\n")
 
 
 def build_stages(cfg: DemoConfig) -> list[Stage]:
