@@ -130,7 +130,9 @@ def _card(cfg: BCRunConfig, model: Any2Policy, cache, n_samples: int) -> dict[st
              f"L = {p.n_layer} policy blocks, dropout {p.dropout}"),
             (f"- TokenLearner v1.1: image -> {p.image_tokens}, video -> {p.video_tokens} per "
              f"{p.video_tokens_per}, point cloud -> {p.pointcloud_tokens}; fused observation sequence of "
-             f"{model.fusion_tokens()} slots, one transformer block"),
+             f"{model.fusion_tokens()} slots, one transformer block"
+             + (f"; + 1 grid token per image ({p.image_grid_token} channels per position)" if p.image_grid_token else "")
+             + ("; observation tokens FiLM-conditioned on the pooled instruction" if p.film_observations else "")),
             f"- Embodied alignment: {p.n_queries} learnable queries, reading {align}",
             (f"- History-action token: {'on' if p.history_action else 'off'}; action chunk H = {p.chunk_size}; "
              f"BC MSE on per-dimension normalised actions (stats from meta/stats.json, stored with the weights)"),
