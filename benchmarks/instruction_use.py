@@ -1,0 +1,117 @@
+"""Does a trained policy use the instruction on the multi-goal families? (printed figures, not a test)
+
+    .venv/bin/python benchmarks/instruction_use.py --policy runs/demo/run --dataset runs/demo/dataset
+
+For every test-split frame of a family's goal tasks (e.g. reach-blue / -green / -yellow) the policy
+predicts the next action three times: with the frame's own text instruction and with each sibling
+goal's, everything else unchanged. It prints, per family:
+
+* how much the swap moves the predicted action (mean |delta|, normalised action units);
+* how often the frame's own instruction gives the prediction closest to the demonstrated action
+  (chance: 1 in the number of goals). A policy that reads the goal scores well above chance here;
+* how far apart the goals' text tokens are (cosine within one goal's paraphrases vs between goals).
+
+An instruction the policy ignores moves the action by ~0; one that it reads but cannot ground moves it
+without the own instruction winning more often than chance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch
+
+from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
+from any2policy.eval.loading import dataset_tasks
+from any2policy.policy.modeling_any2policy import Any2Policy
+
+KEEP = ("obs.image", "obs.state", "ins.text", "action", "prev_")
+
+
+def family_figures(policy: Any2Policy, frames: dict[str, list[dict]], goals: list[str]) -> tuple[float, int, int]:
+    """(mean |delta action| on a swap, own-instruction-closest count, frames) over the goals' frames."""
+    texts = {g: frames[g][0]["ins.text"] for g in goals}  # one paraphrase per goal, as a whole-batch swap
+    moved, own_best, total = [], 0, 0
+    for g in goals:
+        batch = {k: v for k, v in torch.utils.data.default_collate(frames[g]).items() if k.startswith(KEEP)}
+        target = policy.normalize_action(batch["action"][:, 0] if batch["action"].dim() == 3 else batch["action"])
+        pred = {}
+        with torch.no_grad():
+            for h in goals:
+                swapped = dict(batch, **{"ins.text": texts[h].expand_as(batch["ins.text"]).clone()})
+                pred[h] = policy(swapped)[:, 0]  # [F, A], normalised
+        err = torch.stack([((pred[h] - target) ** 2).mean(1) for h in goals])  # [goals, F]
+        own_best += int((err.argmin(0) == goals.index(g)).sum())
+        total += len(target)
+        moved += [(pred[h] - pred[g]).abs().mean(1) for h in goals if h != g]
+    return float(torch.cat(moved).mean()), own_best, total
+
+
+def text_separation(dataset: Path, encoders) -> dict[str, torch.Tensor]:
+    """Task name -> its paraphrases' text tokens [k, D], unit length (meta/any2policy/instructions.json)."""
+    import json
+
+    from any2policy.encoders import create_encoders
+
+    enc = create_encoders(encoders)
+    tasks = json.loads((dataset / "meta" / "any2policy" / "instructions.json").read_text())
+    out = {}
+    for t in tasks.values():
+        if len(t.get("texts") or []) > 1:
+            e = torch.as_tensor(enc.encode_text(list(t["texts"]))).reshape(len(t["texts"]), -1).float()
+            out[t["name"]] = torch.nn.functional.normalize(e, dim=-1)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--policy", type=Path, required=True, help="training run (or its pretrained_model)")
+    ap.add_argument("--dataset", type=Path, required=True, help="the converted dataset it was trained on")
+    ap.add_argument("--split", default="test", help="episodes to read (default: the held-out test split)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    path = args.policy / "pretrained_model" if (args.policy / "pretrained_model").is_dir() else args.policy
+    policy, meta = Any2Policy.from_pretrained(path)
+    policy.eval()
+    if "text" not in policy.cfg.instructions:
+        sys.exit(f"{path}: the policy takes no text instruction")
+    cache = ensure_cache(args.dataset, meta.get("encoders", "builtin"))
+    ds = CachedBCDataset(args.dataset, cache, SampleConfig(
+        observations=("image", "state"), instructions=("text",), chunk_size=policy.cfg.chunk_size,
+        video_frames=policy.cfg.video_frames, split=args.split, instruction_split="test"))
+    names = {i: n for n, i in dataset_tasks(args.dataset).items()}
+    frames = collections.defaultdict(list)
+    for i in range(len(ds)):
+        x = ds[i]
+        frames[names[int(x["task_index"])]].append(x)
+    families = collections.defaultdict(list)  # "reach-blue" -> family "reach"
+    for task in sorted(frames):
+        if "-" in task:
+            families[task.rsplit("-", 1)[0]].append(task)
+    paraphrases = text_separation(args.dataset, meta.get("encoders", "builtin"))
+    for fam, goals in families.items():
+        if len(goals) < 2:
+            continue
+        if all(g in paraphrases for g in goals):
+            e = {g: paraphrases[g] for g in goals}
+            within = torch.stack([(e[g] @ e[g].T)[torch.triu_indices(len(e[g]), len(e[g]), 1).unbind()].mean()
+                                  for g in goals]).mean()
+            across = torch.stack([(e[a] @ e[b].T).mean() for a in goals for b in goals if a < b]).mean()
+            print(f"{fam:10s} text tokens: cosine {float(within):.2f} between paraphrases of one goal, "
+                  f"{float(across):.2f} between goals")
+        moved, own, total = family_figures(policy, frames, goals)
+        print(f"{fam:10s} goals {', '.join(goals)}: swapping the instruction moves the action by {moved:.3f} "
+              f"(normalised units); own instruction closest to the demo action {own}/{total} "
+              f"= {own / total:.0%} (chance {1 / len(goals):.0%})")
+
+
+if __name__ == "__main__":
+    main()

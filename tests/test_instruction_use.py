@@ -1,0 +1,52 @@
+"""benchmarks/instruction_use.py: the instruction-swap figures, on a tiny policy with synthetic tokens."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import torch
+from _synth_policy import synth_batch, tiny_config
+
+from any2policy.policy import Any2Policy
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("instruction_use", REPO / "benchmarks" / "instruction_use.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _frames(cfg, goals, n=4):
+    """Per goal, n single-frame samples (image + state + that goal's text), as CachedBCDataset yields them."""
+    out = {}
+    for k, g in enumerate(goals):
+        b = synth_batch(n, cfg, seed=k)
+        text = torch.randn(1, b["ins.text"].shape[-1], generator=torch.Generator().manual_seed(100 + k))
+        out[g] = [{"obs.image": b["obs.image"][i], "obs.state": b["obs.state"][i], "ins.text": text,
+                   "action": b["action"][i]} for i in range(n)]
+    return out
+
+
+def test_swap_figures_measure_whether_the_instruction_moves_the_action():
+    mod = _module()
+    cfg = tiny_config(observations=("image", "state"), instructions=("text",))
+    torch.manual_seed(0)
+    policy = Any2Policy(cfg).eval()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.normal_(0.0, 0.3)
+    goals = ["reach-a", "reach-b", "reach-c"]
+    frames = _frames(cfg, goals)
+    moved, own, total = mod.family_figures(policy, frames, goals)
+    assert total == 12 and 0 <= own <= total and moved > 1e-3
+
+    # Every goal given the same text: swapping changes nothing, and no goal's own instruction can win.
+    same = {g: [dict(x, **{"ins.text": frames[goals[0]][0]["ins.text"]}) for x in fs] for g, fs in frames.items()}
+    moved, own, total = mod.family_figures(policy, same, goals)
+    assert moved == 0.0
+    # ties go to the first goal: only its own frames count as "closest"
+    assert own == len(frames[goals[0]])
