@@ -365,6 +365,8 @@ def test_film_conditions_the_observation_tokens_on_the_instruction():
     batch = synth_batch(2, cfg)
     torch.testing.assert_close(fresh(batch), plain(batch))
     assert {m for m, t in fresh.tokenizers.items() if t.film is not None} == {"image", "video", "pointcloud"}
+    # alignment (c)'s FiLM starts at zero too (the policy's weight init used to overwrite it)
+    assert Any2Policy(tiny_config(alignment="c")).alignment.film.weight.abs().max() == 0
 
     model = randomised(Any2Policy(cfg))
     other = dict(batch, **{"ins.text": batch["ins.text"].flip(0)})

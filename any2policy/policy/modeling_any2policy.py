@@ -73,6 +73,16 @@ def feature_stats(batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...]
 # building blocks (pre-LayerNorm transformer parts, nanoGPT style)
 
 
+def zero_linear(d_in: int, d_out: int) -> nn.Linear:
+    """A Linear that starts at exactly zero (a FiLM head that starts as the identity). The policy's
+    weight init leaves it alone (`Any2Policy._init_weights` skips `zero_init` layers)."""
+    lin = nn.Linear(d_in, d_out)
+    nn.init.zeros_(lin.weight)
+    nn.init.zeros_(lin.bias)
+    lin.zero_init = True
+    return lin
+
+
 class MLP(nn.Module):
     def __init__(self, d_in: int, d_hidden: int, d_out: int, dropout: float = 0.0):
         super().__init__()
@@ -223,14 +233,8 @@ class ModalityTokens(nn.Module):
             if k and modality in ("image", "image_goal") else None
         self.n_tokens += int(self.grid is not None)
         # FiLM by the pooled instruction (`film_observations`): [B, d] -> gamma, beta [B, d] each
-        self.film = nn.Linear(d, 2 * d) if cfg.film_observations and modality in ("image", "video", "pointcloud") \
+        self.film = zero_linear(d, 2 * d) if cfg.film_observations and modality in ("image", "video", "pointcloud") \
             else None
-
-    def zero_film(self) -> None:
-        """Start FiLM as the identity (gamma = beta = 0); called after the policy's weight init."""
-        if self.film is not None:
-            nn.init.zeros_(self.film.weight)
-            nn.init.zeros_(self.film.bias)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None,
                 cond: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -361,9 +365,7 @@ class EmbodiedAlignment(nn.Module):
         elif self.mode == "b":
             self.type_emb = nn.Parameter(torch.zeros(2, d))  # 0 = instruction, 1 = observation
         elif self.mode == "c":
-            self.film = nn.Linear(d, 2 * d)
-            nn.init.zeros_(self.film.weight)  # starts as plain attention over the observation
-            nn.init.zeros_(self.film.bias)
+            self.film = zero_linear(d, 2 * d)  # starts as plain attention over the observation
         else:
             self.ln = nn.LayerNorm(2 * d)
             self.mlp = MLP(2 * d, cfg.mlp_ratio * d, d, cfg.dropout)
@@ -444,12 +446,10 @@ class Any2Policy(nn.Module):
         self.apply(self._init_weights)
         for p in (self.obs_slots.pos_emb, self.ins_slots.pos_emb, self.action_queries, self.rollout_pos):
             nn.init.normal_(p, std=0.02)
-        for t in self.tokenizers.values():
-            t.zero_film()
 
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
-        if isinstance(m, nn.Linear):
+        if isinstance(m, nn.Linear) and not getattr(m, "zero_init", False):
             nn.init.normal_(m.weight, std=0.02)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
