@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import os
 import sys
 from pathlib import Path
@@ -57,8 +58,6 @@ def family_figures(policy: Any2Policy, frames: dict[str, list[dict]], goals: lis
 
 def text_separation(dataset: Path, encoders) -> dict[str, torch.Tensor]:
     """Task name -> its paraphrases' text tokens [k, D], unit length (meta/any2policy/instructions.json)."""
-    import json
-
     from any2policy.encoders import create_encoders
 
     enc = create_encoders(encoders)
@@ -102,7 +101,8 @@ def main() -> None:
             continue
         if all(g in paraphrases for g in goals):
             e = {g: paraphrases[g] for g in goals}
-            within = torch.stack([(e[g] @ e[g].T)[torch.triu_indices(len(e[g]), len(e[g]), 1).unbind()].mean()
+            # mean cosine over distinct pairs of one goal's k paraphrases (unit vectors: the diagonal is k)
+            within = torch.stack([((e[g] @ e[g].T).sum() - len(e[g])) / (len(e[g]) * (len(e[g]) - 1))
                                   for g in goals]).mean()
             across = torch.stack([(e[a] @ e[b].T).mean() for a in goals for b in goals if a < b]).mean()
             print(f"{fam:10s} text tokens: cosine {float(within):.2f} between paraphrases of one goal, "
