@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("any2policy.data.commands", "Convert recordings into a LeRobot v3 dataset + per-episode MCAP."),
     "record-sim": ("any2policy.envs.commands", "Record the simulated Meta-World teleop suite as ROS 2 MCAP files."),
     "cache": ("any2policy.encoders.commands", "Encode a dataset with frozen encoders into a memory-mapped cache."),
+    "fit-speech": ("any2policy.encoders.commands", "Fit a speech encoder into the text space on a dataset's instructions."),
     "train": ("any2policy.train.commands", "Train the Any2Policy policy by behaviour cloning on a dataset."),
     "eval": ("any2policy.eval.commands", "Evaluate a policy per instruction x observation pairing in MuJoCo."),
     "rl": ("any2policy.rl.commands", "Online RL (SAC / DrQ-v2, optional TSAR auxiliary) in MuJoCo."),

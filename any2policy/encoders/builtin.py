@@ -138,12 +138,7 @@ class LogMelConvAudioEncoder(AudioEncoder):
 
     def log_mel(self, wave: torch.Tensor) -> torch.Tensor:
         """`[S]` float -> `[n_mels, frames]` normalised log-mel."""
-        if wave.numel() < self.n_fft:
-            wave = F.pad(wave, (0, self.n_fft - wave.numel()))
-        spec = torch.stft(wave, self.n_fft, self.hop, window=self.window, center=True, return_complex=True)
-        mel = self.mel_fb @ spec.abs().pow(2)  # [n_mels, frames]
-        lm = torch.log(mel + 1e-6)
-        return (lm - lm.mean()) / (lm.std() + 1e-5)
+        return normalised_log_mel(wave, self.mel_fb, self.window, self.n_fft, self.hop)
 
     @torch.inference_mode()
     def forward(self, audio) -> torch.Tensor:
@@ -152,6 +147,15 @@ class LogMelConvAudioEncoder(AudioEncoder):
             f = self.net(self.log_mel(w.to(module_device(self)))[None])  # [1, C, T']
             out.append(torch.cat([f.mean(-1), f.amax(-1)], -1))
         return torch.stack(out).cpu()  # [B, 1, 2C]
+
+
+def normalised_log_mel(wave: torch.Tensor, mel_fb: torch.Tensor, window: torch.Tensor, n_fft: int, hop: int) -> torch.Tensor:
+    """`[S]` float waveform -> `[n_mels, frames]` log-mel, zero mean and unit variance over the clip."""
+    if wave.numel() < n_fft:
+        wave = F.pad(wave, (0, n_fft - wave.numel()))
+    spec = torch.stft(wave, n_fft, hop, window=window, center=True, return_complex=True)
+    lm = torch.log(mel_fb @ spec.abs().pow(2) + 1e-6)  # [n_mels, frames]
+    return (lm - lm.mean()) / (lm.std() + 1e-5)
 
 
 def mel_filterbank(sample_rate: int, n_fft: int, n_mels: int, f_min: float = 0.0, f_max: float | None = None) -> np.ndarray:
@@ -208,6 +212,11 @@ def build_builtin(modality: str, cfg) -> tuple[torch.nn.Module, str]:
         return enc, weights_digest(enc)
     if modality == "audio":
         c = cfg.audio
+        if c.path:  # a speech encoder fitted by `any2policy fit-speech` (any2policy.encoders.speech)
+            from any2policy.encoders.speech import WEIGHTS, SpeechTextEncoder
+
+            enc = SpeechTextEncoder.load(c.path)
+            return enc, file_digest(Path(c.path) / WEIGHTS)
         enc = LogMelConvAudioEncoder(c.sample_rate, c.n_fft, c.hop, c.n_mels, c.channels, c.seed)
         return enc, weights_digest(enc)
     if modality == "text":

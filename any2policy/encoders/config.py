@@ -58,7 +58,9 @@ class TextEncoderConfig:
 @dataclass
 class AudioEncoderConfig:
     backend: str | None = None  # None -> EncoderConfig.backend
-    path: str | None = None  # hf: local wav2vec2 / CLAP directory
+    # hf: local wav2vec2 / CLAP directory; builtin: a speech encoder folder written by `any2policy fit-speech`
+    # (speech mapped into the text encoder's space); None: the seeded log-mel conv
+    path: str | None = None
     sample_rate: int = 16000  # expected input rate (Hz)
     n_fft: int = 400  # builtin log-mel: 25 ms window
     hop: int = 160  # builtin log-mel: 10 ms hop
