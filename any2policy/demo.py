@@ -1,8 +1,9 @@
 """`any2policy demo` (what `make demo` runs): the main job end to end on the embedded simulated suite.
 
     record the `small` Meta-World suite (ROS 2 MCAP)  ->  convert (LeRobot v3 + sidecar)  ->
-    cache frozen features  ->  train Any2Policy  ->  train the blind / instruction-blind controls  ->
-    evaluate every pairing (+ the controls)  ->  print the Table-1 layout and where everything is.
+    fit the speech encoder  ->  cache frozen features  ->  train Any2Policy  ->
+    train the blind / instruction-blind controls  ->  evaluate every pairing (+ the controls)  ->
+    print the Table-1 layout and where everything is.
 
 Each stage runs the public command a user would type (so the demo exercises the real CLI), in its
 own process, and writes `OUT/stages/<stage>.json` when it finished. A rerun skips finished stages and
@@ -37,6 +38,7 @@ class DemoConfig:
     out: str = "runs/demo"  # everything goes under here
     size: str = "small"  # simulated suite size (record-sim --size)
     record_episodes: int = 0  # episodes per task (0 = the size's default; small: 20, i.e. 14 train episodes)
+    train_layouts: str = "task"  # multi-goal training scenes: per goal (task) or shared by the family's goals
     workers: int = 2  # processes for record / convert / cache / eval
     # Measured on 2 cores: 0.26 s per step at global batch 64 over 2 torchrun processes with one torch
     # thread each (two threads per process oversubscribe the cores: 20x slower), a 2-frame video
@@ -62,6 +64,10 @@ class DemoConfig:
     # 46/216 with it vs 34/216 without, stock tasks 39/72 vs 25/72 (a second run with FiLM as well:
     # 48/215, 40/71); the text + image model's stock tasks 24/36 vs 14/36.
     image_grid_token: int = 16
+    # Speech instructions through an encoder fitted into the text space on the dataset's training
+    # instructions (`any2policy fit-speech`, any2policy.encoders.speech; ~2 min) instead of the seeded
+    # log-mel conv, whose tokens carry the sound of a clip but not its words.
+    speech_encoder: bool = True
     train_procs: int = 2  # torchrun processes for training (data parallel, one per core, 1 thread each)
     control_steps: int = 1500  # steps for each control MLP
     episodes: int = 2  # test episodes per task x pairing for Any2Policy
@@ -109,16 +115,22 @@ def policy_config_yaml(cfg: DemoConfig) -> str:
             f"  image_grid_token: {cfg.image_grid_token}\n")
 
 
+def encoders_spec(cfg: DemoConfig) -> str:
+    """The `--encoders` every stage after the speech fit uses: its encoder config, or the builtin preset."""
+    return str(Path(cfg.out) / "speech" / "encoders.yaml") if cfg.speech_encoder else "builtin"
+
+
 def build_stages(cfg: DemoConfig) -> list[Stage]:
     out = Path(cfg.out)
     rec, ds, run, ev, ctl = out / "recordings", out / "dataset", out / "run", out / "eval", out / "controls"
+    speech, encoders = out / "speech", encoders_spec(cfg)
     recipe = REPO / "datasets" / "metaworld-any" / "recipe.yaml"
     w = str(cfg.workers)
 
     def train() -> None:
         yaml_path = out / "train_config.yaml"
         atomic_write_text(yaml_path, policy_config_yaml(cfg))
-        _cli("train", "--dataset", str(ds), "--out", str(run), "--config", str(yaml_path), "--steps",
+        _cli("train", "--dataset", str(ds), "--out", str(run), "--config", str(yaml_path), "--encoders", encoders, "--steps",
              str(cfg.train_steps), "--batch-size", str(cfg.batch_size), "--preset", "sim", "--seed", str(cfg.seed),
              "--threads", "1",
              *(["--resume"] if (run / "config.yaml").exists() else []), procs=cfg.train_procs)
@@ -128,7 +140,7 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
 
         for kind in ("blind", "instruction-blind"):
             if not (ctl / kind / "control.json").exists():
-                train_control(ds, ctl / kind, ControlConfig(kind=kind, steps=cfg.control_steps, seed=cfg.seed))
+                train_control(ds, ctl / kind, ControlConfig(kind=kind, steps=cfg.control_steps, seed=cfg.seed), encoders)
 
     def evaluate() -> None:
         common = ["--suite", "metaworld-any", "--dataset", str(ds), "--workers", w, "--out", str(ev),
@@ -139,10 +151,13 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
         _cli("eval", "--policy", str(run), "--pairs", cfg.pairs, "--episodes", str(cfg.episodes),
              "--label", "any2policy", *common[:-1])
 
+    fit_speech = [Stage("speech", "fit the speech encoder on the dataset's training instructions (espeak-ng voices)",
+                        lambda: _cli("fit-speech", str(ds), "--out", str(speech)), [speech / "encoders.yaml"])] \
+        if cfg.speech_encoder else []
     return [
         Stage("record", f"record the {cfg.size} simulated suite (ROS 2 MCAP, scripted teleop)",
               lambda: _cli("record-sim", "--suite", "metaworld-any", "--size", cfg.size, "--out", str(rec),
-                           "--workers", w, "--seed", str(cfg.seed), "--resume",
+                           "--workers", w, "--seed", str(cfg.seed), "--train-layouts", cfg.train_layouts, "--resume",
                            *(["--episodes", str(cfg.record_episodes)] if cfg.record_episodes else [])),
               [rec / "suite.json"]),
         Stage("convert", "convert the recordings into a LeRobot v3 dataset + instruction assets",
@@ -150,8 +165,9 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
               # clouds are made from the depth before either codec, so the policy sees the same clouds.
               lambda: _cli("convert", str(rec), "--out", str(ds), "--recipe", str(recipe), "--workers", w,
                            "--resume", "--depth-codec", "image"), [ds / "meta" / "info.json"]),
-        Stage("cache", "encode every frame and instruction asset with the frozen builtin encoders",
-              lambda: _cli("cache", str(ds), "--encoders", "builtin", "--workers", w), [ds / "cache"]),
+        *fit_speech,
+        Stage("cache", "encode every frame and instruction asset with the frozen encoders",
+              lambda: _cli("cache", str(ds), "--encoders", encoders, "--workers", w), [ds / "cache"]),
         Stage("train", "train Any2Policy on all modalities (behaviour cloning)", train, [run / "pretrained_model"]),
         Stage("controls", "train the blind (state) and instruction-blind (image + state) controls",
               train_controls, [ctl / "blind" / "control.json", ctl / "instruction-blind" / "control.json"]),
@@ -235,6 +251,8 @@ def add_arguments(p) -> None:
     p.add_argument("--size", default=d.size, help="simulated suite size: tiny | small | paper (default: %(default)s)")
     p.add_argument("--record-episodes", type=int, default=d.record_episodes,
                    help="episodes per task (default: the size's)")
+    p.add_argument("--train-layouts", choices=("task", "family"), default=d.train_layouts,
+                   help="multi-goal training scenes per goal or shared by a family's goals (default: %(default)s)")
     p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default: %(default)s)")
     p.add_argument("--train-steps", type=int, default=d.train_steps, help="Any2Policy steps (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="training batch (default: %(default)s)")
@@ -244,15 +262,18 @@ def add_arguments(p) -> None:
                    help="test episodes per task for each control (default: %(default)s)")
     p.add_argument("--pairs", default=d.pairs, help="pairings to evaluate (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed for recording and training (default: %(default)s)")
+    p.add_argument("--no-speech-encoder", dest="speech_encoder", action="store_false",
+                   help="encode speech with the seeded log-mel conv instead of fitting the speech encoder")
     p.add_argument("--train-procs", type=int, default=d.train_procs,
                    help="torchrun processes for training, one per core (default: %(default)s)")
 
 
 def run(args) -> int:
-    cfg = DemoConfig(out=args.out, size=args.size, record_episodes=args.record_episodes, workers=args.workers, train_steps=args.train_steps,
+    cfg = DemoConfig(out=args.out, size=args.size, record_episodes=args.record_episodes,
+                     train_layouts=args.train_layouts, workers=args.workers, train_steps=args.train_steps,
                      batch_size=args.batch_size, control_steps=args.control_steps, episodes=args.episodes,
                      control_episodes=args.control_episodes, pairs=args.pairs, seed=args.seed,
-                     train_procs=args.train_procs)
+                     train_procs=args.train_procs, speech_encoder=args.speech_encoder)
     if cfg.workers < 1 or cfg.train_steps < 1 or cfg.episodes < 1 or cfg.train_procs < 1:
         raise ConfigError("--workers, --train-steps, --episodes and --train-procs must be >= 1")
     return run_demo(cfg)

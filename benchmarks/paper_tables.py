@@ -53,9 +53,9 @@ ALIGNMENTS = ("a", "b", "c")  # the readings of the paper's alignment sentence (
 BATCH = 64
 
 
-def _train(ds: Path, out: Path, steps: int, config: Path, *extra: str) -> None:
+def _train(ds: Path, out: Path, steps: int, config: Path, encoders: str, *extra: str) -> None:
     _cli("train", "--dataset", str(ds), "--out", str(out), "--steps", str(steps), "--batch-size", str(BATCH),
-         "--preset", "sim", "--config", str(config), "--resume", *extra)
+         "--preset", "sim", "--config", str(config), "--encoders", encoders, "--resume", *extra)
 
 
 # Features LeRobot's image policies cannot take: a bool mask is normalised like robot state (it crashes
@@ -103,13 +103,13 @@ def _lerobot_train(ds: Path, out: Path, policy: str, steps: int) -> None:
 
 
 def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[Stage], dict]:
-    from any2policy.demo import DemoConfig, policy_config_yaml
+    from any2policy.demo import DemoConfig, encoders_spec, policy_config_yaml
     from any2policy.demo import build_stages as demo_stages
 
     demo = DemoConfig(out=str(out), size=size.suite, workers=workers, train_steps=size.steps, batch_size=BATCH,
                       control_steps=size.control_steps, seed=seed)
     base = {s.name: s for s in demo_stages(demo)}
-    stages = [base["record"], base["convert"], base["cache"]]
+    stages = [base[name] for name in ("record", "convert", "speech", "cache") if name in base]
     ds, models, ev = out / "dataset", out / "models", out / "eval"
     # Every model starts from the demo's policy config (all modalities, CPU-sized); the flags below only
     # narrow the modalities (modality-specific) or swap the alignment (Table 2).
@@ -117,7 +117,7 @@ def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[S
 
     def train(folder: Path, *extra: str) -> None:
         atomic_write_text(config, policy_config_yaml(demo))
-        _train(ds, folder, size.steps, config, *extra)
+        _train(ds, folder, size.steps, config, encoders_spec(demo), *extra)
     evals: dict[str, tuple[Path, str]] = {}  # label -> (policy folder, pairings)
     single = [p.name for p in parse_pairings("table1")]
 
@@ -176,7 +176,7 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
             status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": False,
                                "error": str(e).splitlines()[0] if str(e) else type(e).__name__}
             print(f"    FAILED: {status[st.name]['error']}", flush=True)
-            if not keep_going and st.name in ("record", "convert", "cache", "train-any2policy"):
+            if not keep_going and st.name in ("record", "convert", "speech", "cache", "train-any2policy"):
                 raise
     return status
 

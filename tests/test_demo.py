@@ -35,5 +35,22 @@ def test_stages_resume(tmp_path):
 
 def test_demo_pipeline_is_the_public_commands(tmp_path):
     stages = build_stages(DemoConfig(out=str(tmp_path)))
-    assert [s.name for s in stages] == ["record", "convert", "cache", "train", "controls", "eval"]
+    assert [s.name for s in stages] == ["record", "convert", "speech", "cache", "train", "controls", "eval"]
     assert all(s.outputs for s in stages)
+    plain = build_stages(DemoConfig(out=str(tmp_path), speech_encoder=False))
+    assert [s.name for s in plain] == ["record", "convert", "cache", "train", "controls", "eval"]
+
+
+def test_demo_stages_pass_the_layouts_and_the_fitted_speech_encoder(tmp_path, monkeypatch):
+    import any2policy.demo as demo
+
+    calls = []
+    monkeypatch.setattr(demo, "_cli", lambda *args, **kw: calls.append(args))
+    stages = {s.name: s for s in build_stages(DemoConfig(out=str(tmp_path), train_layouts="family"))}
+    for name in ("record", "speech", "cache", "train"):
+        stages[name].run()
+    record, speech, cache, train = calls
+    assert record[record.index("--train-layouts") + 1] == "family"
+    assert speech[:2] == ("fit-speech", str(tmp_path / "dataset"))
+    yaml_path = str(tmp_path / "speech" / "encoders.yaml")
+    assert cache[cache.index("--encoders") + 1] == yaml_path and train[train.index("--encoders") + 1] == yaml_path

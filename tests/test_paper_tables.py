@@ -28,7 +28,7 @@ def test_every_model_is_trained_on_the_same_steps_and_evaluated(pt, tmp_path):
     size = pt.SIZES["tiny"]
     stages, evals = pt.build_stages(size, tmp_path, workers=2, seed=0)
     names = [s.name for s in stages]
-    assert names[:3] == ["record", "convert", "cache"]
+    assert names[:4] == ["record", "convert", "speech", "cache"]
     table1 = [p.name for p in parse_pairings("table1")]
     expected = {"any2policy", "no-alignment", "lerobot-act", "lerobot-diffusion", "blind", "instruction-blind",
                 *(f"modality-specific[{p}]" for p in table1)}
@@ -54,6 +54,8 @@ def test_models_train_from_the_demo_config_and_keep_the_state(pt, tmp_path, monk
     for args in calls:
         assert args[0] == "train" and args[args.index("--steps") + 1] == str(pt.SIZES["tiny"].steps)
         config = Path(args[args.index("--config") + 1])
+        # every model reads the same features: the demo's encoders with the fitted speech encoder
+        assert args[args.index("--encoders") + 1] == str(tmp_path / "speech" / "encoders.yaml")
     assert "observations: [image, video, pointcloud, state]" in config.read_text()
     assert specific[specific.index("--observations") + 1] == "pointcloud,state"
     assert specific[specific.index("--instructions") + 1] == "audio"

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
+from any2policy.common.errors import ConfigError
 from any2policy.common.mujoco_setup import setup_mujoco
 from any2policy.envs.positions import PositionSampler, cell_split
 from any2policy.envs.render import camera_extrinsics
@@ -164,6 +165,28 @@ def test_family_scenes_do_not_leak_the_goal():
         np.testing.assert_array_equal(firsts["test"][0], img)
     train = firsts["train"]
     assert all(not np.array_equal(train[i], train[j]) for i in range(3) for j in range(i + 1, 3))
+
+
+def test_shared_training_layouts_show_each_scene_once_per_goal():
+    """`train_layouts="family"`: a training seed gives one scene for every goal (the demos then differ only
+    in the instruction); the default draws per goal. Test scenes are shared either way."""
+    from dataclasses import replace
+
+    shared = replace(SMALL, train_layouts="family")
+    firsts = {"family": [], "task": [], "test": []}
+    for task in family_tasks("reach-colors"):
+        for cfg, runs in ((shared, (("family", "train"), ("test", "test"))), (SMALL, (("task", "train"),))):
+            env = make_env(task, 5, cfg)
+            for key, split in runs:
+                firsts[key].append(env.reset(seed=5, split=split).images["scene"])
+            env.close()
+    for key in ("family", "test"):
+        for img in firsts[key][1:]:
+            np.testing.assert_array_equal(firsts[key][0], img)
+    assert not np.array_equal(firsts["task"][0], firsts["task"][1])
+    assert not np.array_equal(firsts["family"][0], firsts["test"][0])  # train and test cells never meet
+    with pytest.raises(ConfigError, match="train_layouts"):
+        SimConfig(train_layouts="episode")
 
 
 @pytest.mark.parametrize("family", list(FAMILIES))

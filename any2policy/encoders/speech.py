@@ -16,8 +16,8 @@ downloaded here, so we make the alignment ourselves, the way ImageBind does, on 
 A mean of per-frame vectors can express "a bag of the words heard", which is what a mean of word
 embeddings is. What is held out stays held out: the held-out paraphrases are never spoken, and no
 training voice shares a language+variant or a variant with a held-out voice (the dataset's test-split
-voices). Measured (docs/encoders.md): held-out paraphrase in the held-out voice -> the nearest task's
-text is its own for 19/19 tasks of tasks.yaml, cosine 0.82 to its own text embedding.
+voices). Measured on the demo dataset (docs/encoders.md): each task's held-out paraphrase in the held-out
+voice is nearest its own task's texts for 9/9 tasks, cosine 0.84 to its own text embedding.
 
 `fit_speech_encoder(...)` writes `OUT/model.safetensors` + `OUT/speech_encoder.json`; the builtin backend
 loads the folder when `encoders.audio.path` names it (`SpeechTextEncoder.load`).

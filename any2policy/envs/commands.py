@@ -31,6 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cameras", default="scene,gripper", help="cameras to record (scene first)")
     p.add_argument("--no-depth", action="store_true", help="do not record the scene depth")
     p.add_argument("--no-audio", action="store_true", help="do not record the spoken instruction")
+    p.add_argument("--train-layouts", choices=("task", "family"), default="task",
+                   help="multi-goal families: training scenes drawn per goal (task) or shared by every goal of "
+                        "the family (family: each scene once per goal, so only the instruction tells the demos "
+                        "apart); test scenes are always shared (default: %(default)s)")
     p.add_argument("--resume", action="store_true", help="keep episodes an earlier run of the same command finished")
 
 
@@ -41,7 +45,8 @@ def config_from_args(args) -> RecordConfig:
 
     cams = tuple(c for c in args.cameras.split(",") if c)
     sim = SimConfig(cameras=cams, width=args.resolution, height=args.resolution,
-                    depth_cameras=() if args.no_depth else ("scene",) if "scene" in cams else ())
+                    depth_cameras=() if args.no_depth else ("scene",) if "scene" in cams else (),
+                    train_layouts=args.train_layouts)
     teleop = TeleopConfig.clean() if args.clean else TeleopConfig()
     if args.noise is not None:
         if args.noise < 0:

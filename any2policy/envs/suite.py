@@ -59,6 +59,9 @@ class SimConfig:
     max_steps: int = 100  # control steps (5 s) before an episode ends as failed
     post_success_steps: int = 6  # control steps kept after the first success (0.3 s), then done
     tasks_yaml: str = str(TASKS_YAML)  # paraphrases / voices of the tasks
+    # Where a family's *training* layouts come from (see layout_key): "task" = each goal's own stream, "family"
+    # = one stream per family, so training episode i shows the same scene for every goal of the family.
+    train_layouts: str = "task"
 
     @property
     def control_hz(self) -> float:
@@ -71,6 +74,8 @@ class SimConfig:
         if not set(self.depth_cameras) <= set(self.cameras):
             raise ConfigError(f"depth_cameras {list(self.depth_cameras)} must be among cameras {list(self.cameras)}")
         substep_ns = 2_500_000
+        if self.train_layouts not in ("task", "family"):
+            raise ConfigError(f"train_layouts must be 'task' or 'family', got {self.train_layouts!r}")
         if (1_000_000_000 // self.joint_state_hz) % substep_ns:
             raise ConfigError(f"joint_state_hz={self.joint_state_hz} must divide the 400 Hz physics rate")
 
@@ -95,16 +100,21 @@ class Observation:
         return self.state[len(JOINT_NAMES):]
 
 
-def layout_key(task: TaskSpec, split: str) -> str:
+def layout_key(task: TaskSpec, split: str, train_layouts: str = "task") -> str:
     """Which stream a reset's positions are drawn from: the task's own, or its family's.
 
     Evaluation episodes (val / test) of a family share one layout per seed whichever goal is asked,
-    so the same first frame differs only in the instruction. Training episodes draw per task: a
-    family's goals then bring three times as many distinct layouts (with one layout per seed the
-    60 demos of a family held 20 scenes, too few to learn where a target is from pixels).
+    so the same first frame differs only in the instruction. Training episodes draw per task by default
+    (`train_layouts="task"`): a family's goals then bring three times as many distinct layouts. The
+    price: every training scene is shown with one goal only, so a policy can fit the demos by
+    recognising the scene and never read the instruction (measured: swapping the instruction moved
+    the reach actions by 0.003, benchmarks/instruction_use.py). `train_layouts="family"` shows each
+    training scene once per goal: pairs that differ only in the instruction, which only the
+    instruction can explain.
     """
     fam = task.family_spec
-    return fam.name if fam is not None and split != "train" else task.name
+    shared = split != "train" or train_layouts == "family"
+    return fam.name if fam is not None and shared else task.name
 
 
 def instruction_for(task: str, split: str, seed: int, tasks_yaml: str | Path = TASKS_YAML) -> str:
@@ -184,7 +194,8 @@ class SuiteEnv:
         if split is not None:
             self.split = split
         low, high = self.mw.reset_space()
-        self.mw.set_sampler(PositionSampler(low, high, self.split, layout_key(self.task, self.split), self.seed))
+        key = layout_key(self.task, self.split, self.cfg.train_layouts)
+        self.mw.set_sampler(PositionSampler(low, high, self.split, key, self.seed))
         self.mw.substep_hook = None
         obs, _ = self.mw.reset()
         self._t0 = self.data.time
