@@ -9,7 +9,9 @@ goal's, everything else unchanged. It prints, per family:
 * how much the swap moves the predicted action (mean |delta|, normalised action units);
 * how often the frame's own instruction gives the prediction closest to the demonstrated action
   (chance: 1 in the number of goals). A policy that reads the goal scores well above chance here;
-* how far apart the goals' text tokens are (cosine within one goal's paraphrases vs between goals).
+* how far apart the goals' text tokens are (cosine within one goal's paraphrases vs between goals);
+* the first two again on each episode's opening frames alone (`--opening`), where only the instruction
+  can tell the goal: later, the hand's heading already shows which target the demo goes to.
 
 An instruction the policy ignores moves the action by ~0; one that it reads but cannot ground moves it
 without the own instruction winning more often than chance.
@@ -75,6 +77,9 @@ def main() -> None:
     ap.add_argument("--policy", type=Path, required=True, help="training run (or its pretrained_model)")
     ap.add_argument("--dataset", type=Path, required=True, help="the converted dataset it was trained on")
     ap.add_argument("--split", default="test", help="episodes to read (default: the held-out test split)")
+    ap.add_argument("--opening", type=int, default=5,
+                    help="also report the first N frames of each episode alone, before the hand's heading "
+                         "shows the goal (default: %(default)s; 0: off)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     path = args.policy / "pretrained_model" if (args.policy / "pretrained_model").is_dir() else args.policy
@@ -111,6 +116,12 @@ def main() -> None:
         print(f"{fam:10s} goals {', '.join(goals)}: swapping the instruction moves the action by {moved:.3f} "
               f"(normalised units); own instruction closest to the demo action {own}/{total} "
               f"= {own / total:.0%} (chance {1 / len(goals):.0%})")
+        if args.opening > 0:
+            first = {g: [x for x in frames[g] if int(x["frame_index"]) < args.opening] for g in goals}
+            if all(first.values()):
+                moved, own, total = family_figures(policy, first, goals)
+                print(f"{fam:10s} first {args.opening} frames only: moved by {moved:.3f}; own instruction closest "
+                      f"{own}/{total} = {own / total:.0%}")
 
 
 if __name__ == "__main__":
