@@ -42,7 +42,7 @@ def test_demo_pipeline_is_the_public_commands(tmp_path):
 
 
 def test_demo_stages_pass_the_layouts_and_the_fitted_speech_encoder(tmp_path, monkeypatch):
-    import any2policy.demo as demo
+    from any2policy import demo
 
     calls = []
     monkeypatch.setattr(demo, "_cli", lambda *args, **kw: calls.append(args))

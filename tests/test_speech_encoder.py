@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from any2policy.common.errors import ConfigError
 from any2policy.data.tts import _canonical_voice, speak
 from any2policy.encoders.builtin import WordLlamaTextEncoder
 from any2policy.encoders.factory import create_encoders
@@ -20,7 +21,6 @@ from any2policy.encoders.speech import (
     fit_speech_encoder,
     training_voices,
 )
-from any2policy.common.errors import ConfigError
 
 TASKS = {"drawer-open": ["open the drawer", "pull the drawer open", "slide the drawer out by its handle"],
          "button": ["press the button from the top", "push the button down", "press down on the red button"],
@@ -39,7 +39,7 @@ def fitted(tmp_path_factory, text_encoder):
     out = tmp_path_factory.mktemp("speech")
     cfg = SpeechFitConfig(utterances=300, steps=200, width=64)
     meta = fit_speech_encoder([t for ts in TASKS.values() for t in ts], ["en-gb+f3"], text_encoder, out, cfg,
-                              check=HELD_OUT, progress=False)
+                              check=HELD_OUT, prototypes=TASKS, progress=False)
     return out, meta
 
 

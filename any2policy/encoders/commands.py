@@ -81,7 +81,8 @@ def run_fit_speech(args: argparse.Namespace) -> int:
         log.info("fit-speech: %d training sentences of %d tasks; held-out voices %s are never spoken",
                  len(data.sentences), len(data.train_by_task), ", ".join(data.held_out_voices) or "none")
         text = create_encoders(base).text
-        meta = fit_speech_encoder(data.sentences, data.held_out_voices, text, out, cfg, check=data.test_by_task or None)
+        meta = fit_speech_encoder(data.sentences, data.held_out_voices, text, out, cfg, check=data.test_by_task or None,
+                                  prototypes=data.train_by_task)
         chk = meta.get("check")
         log.info("fitted in %.0f s (speech %.0f s); final loss %.3f, cosine %.3f%s", meta["fit_seconds"],
                  meta["synth_seconds"], meta["curve"][-1][1], meta["curve"][-1][2],

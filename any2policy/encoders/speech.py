@@ -3,7 +3,7 @@
 Why: the paper's audio tower (ImageBind) is aligned to its text tower, so a spoken instruction and its
 transcript give nearby tokens and a policy trained on either can read both. The seeded log-mel conv of
 the builtin backend keeps the *sound* of a clip but not its words: with 4 training clips per task and
-a held-out voice at test, the policy learnt nothing from speech (docs/results.md, sessions 6-7), and no
+a held-out voice at test, speech scored half of what text did (docs/results.md, sessions 6-8), and no
 offline recogniser worked on this audio (pocketsphinx: nonsense). No audio-text checkpoint can be
 downloaded here, so we make the alignment ourselves, the way ImageBind does, on data we can generate:
 
@@ -15,9 +15,9 @@ downloaded here, so we make the alignment ourselves, the way ImageBind does, on 
 
 A mean of per-frame vectors can express "a bag of the words heard", which is what a mean of word
 embeddings is. What is held out stays held out: the held-out paraphrases are never spoken, and no
-training voice shares a language+variant or a variant with a held-out voice (the dataset's test-split
-voices). Measured on the demo dataset (docs/encoders.md): each task's held-out paraphrase in the held-out
-voice is nearest its own task's texts for 9/9 tasks, cosine 0.84 to its own text embedding.
+training voice shares its name or its variant with a held-out voice (a voice only test clips use).
+Measured on the demo dataset (docs/encoders.md): each task's held-out paraphrase in the held-out voice
+is nearest its own task's texts for 9/9 tasks, cosine 0.84 to its own text embedding.
 
 `fit_speech_encoder(...)` writes `OUT/model.safetensors` + `OUT/speech_encoder.json`; the builtin backend
 loads the folder when `encoders.audio.path` names it (`SpeechTextEncoder.load`).
@@ -168,7 +168,7 @@ class Corpus:
     """Texts to speak, drawn from the training instructions: sentences, spans, random word sequences."""
 
     def __init__(self, sentences: Sequence[str], cfg: SpeechFitConfig):
-        self.sentences = sorted(set(s.strip() for s in sentences if s.strip()))
+        self.sentences = sorted({s.strip() for s in sentences if s.strip()})
         if not self.sentences:
             raise ConfigError("fit-speech: the dataset has no training instruction text to speak")
         self.vocab = sorted({w for s in self.sentences for w in re.findall(r"[a-z']+", s.lower())})
@@ -187,11 +187,13 @@ class Corpus:
 
 def fit_speech_encoder(sentences: Sequence[str], held_out_voices: Sequence[str], text_encoder: Callable,
                        out: str | Path, cfg: SpeechFitConfig | None = None,
-                       check: dict[str, Sequence[str]] | None = None, progress: bool = True) -> dict:
+                       check: dict[str, Sequence[str]] | None = None,
+                       prototypes: dict[str, Sequence[str]] | None = None, progress: bool = True) -> dict:
     """Fit the speech encoder on spoken `sentences` and write it to `out`; returns its metadata.
 
     `text_encoder(list[str]) -> [B, 1, D]` gives the targets. `check` ({task: held-out texts}) is spoken
-    in the held-out voices after training, and the nearest task's mean training text is recorded.
+    in the held-out voices after training and compared with each task's mean text embedding of
+    `prototypes` ({task: training texts}; default the checked texts themselves), see `held_out_check`.
     """
     from safetensors.torch import save_file
 
@@ -241,7 +243,7 @@ def fit_speech_encoder(sentences: Sequence[str], held_out_voices: Sequence[str],
         save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp))
     if check:
         meta["check"] = held_out_check(SpeechTextEncoder(net, front, meta), text_encoder, sentences_by_task=check,
-                                       voices=list(held_out_voices) or ["en-us"])
+                                       voices=list(held_out_voices) or ["en-us"], prototypes=prototypes)
     atomic_write_json(out / META, meta)  # written last: its presence marks a finished fit
     return meta
 
@@ -255,8 +257,8 @@ def held_out_check(encoder: SpeechTextEncoder, text_encoder: Callable, sentences
     from any2policy.data.tts import speak
 
     names = list(sentences_by_task)
-    protos = F.normalize(torch.stack([text_encoder(list((prototypes or sentences_by_task)[k]))[:, 0].float().mean(0)
-                                      for k in names]), dim=-1)  # [T, D]
+    ref = prototypes or sentences_by_task
+    protos = F.normalize(torch.stack([text_encoder(list(ref[k]))[:, 0].float().mean(0) for k in names]), dim=-1)  # [T, D]
     right = total = 0
     cosines = []
     for ti, task in enumerate(names):
