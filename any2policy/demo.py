@@ -115,15 +115,20 @@ def policy_config_yaml(cfg: DemoConfig) -> str:
             f"  image_grid_token: {cfg.image_grid_token}\n")
 
 
+def speech_dir(cfg: DemoConfig) -> Path:
+    """Where the demo's `fit-speech` stage writes the speech encoder (and its encoders.yaml)."""
+    return Path(cfg.out) / "speech"
+
+
 def encoders_spec(cfg: DemoConfig) -> str:
     """The `--encoders` every stage after the speech fit uses: its encoder config, or the builtin preset."""
-    return str(Path(cfg.out) / "speech" / "encoders.yaml") if cfg.speech_encoder else "builtin"
+    return str(speech_dir(cfg) / "encoders.yaml") if cfg.speech_encoder else "builtin"
 
 
 def build_stages(cfg: DemoConfig) -> list[Stage]:
     out = Path(cfg.out)
     rec, ds, run, ev, ctl = out / "recordings", out / "dataset", out / "run", out / "eval", out / "controls"
-    speech, encoders = out / "speech", encoders_spec(cfg)
+    speech, encoders = speech_dir(cfg), encoders_spec(cfg)
     recipe = REPO / "datasets" / "metaworld-any" / "recipe.yaml"
     w = str(cfg.workers)
 

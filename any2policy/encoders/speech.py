@@ -42,6 +42,7 @@ from torch import nn
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_path, atomic_write_json
 from any2policy.encoders.base import AudioEncoder, as_float_waves, module_device
+from any2policy.encoders.builtin import mel_filterbank, normalised_log_mel
 
 WEIGHTS, META = "model.safetensors", "speech_encoder.json"
 
@@ -84,15 +85,11 @@ class LogMel(nn.Module):
 
     def __init__(self, sample_rate: int = 16000, n_fft: int = 400, hop: int = 160, n_mels: int = 80):
         super().__init__()
-        from any2policy.encoders.builtin import mel_filterbank
-
         self.n_fft, self.hop, self.n_mels = n_fft, hop, n_mels
         self.register_buffer("mel_fb", torch.from_numpy(mel_filterbank(sample_rate, n_fft, n_mels)), persistent=False)
         self.register_buffer("window", torch.from_numpy(np.hanning(n_fft + 1)[:-1].astype(np.float32)), persistent=False)
 
     def forward(self, wave: torch.Tensor) -> torch.Tensor:
-        from any2policy.encoders.builtin import normalised_log_mel
-
         return normalised_log_mel(wave, self.mel_fb, self.window, self.n_fft, self.hop)
 
 
@@ -203,9 +200,10 @@ def fit_speech_encoder(sentences: Sequence[str], held_out_voices: Sequence[str],
     cfg = cfg or SpeechFitConfig()
     rng, gen = random.Random(cfg.seed), torch.Generator().manual_seed(cfg.seed)
     corpus, voices, front = Corpus(sentences, cfg), training_voices(held_out_voices), LogMel()
+    quiet = {} if progress else {"disable": True}  # else the shared default (off without a terminal / in CI)
     t0 = time.perf_counter()
     texts, mels = [], []
-    for _ in progress_bar(range(cfg.utterances), desc="speak corpus", leave=False, **({} if progress else {"disable": True})):
+    for _ in progress_bar(range(cfg.utterances), desc="speak corpus", leave=False, **quiet):
         text = corpus.draw(rng)
         wave = speak(text, rng.choice(voices), rate_wpm=rng.randint(*cfg.rate_wpm))
         mels.append(front(torch.from_numpy(wave.astype(np.float32) / 32768.0)).half())
@@ -218,7 +216,7 @@ def fit_speech_encoder(sentences: Sequence[str], held_out_voices: Sequence[str],
     opt = torch.optim.AdamW(net.parameters(), cfg.lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     curve, t1 = [], time.perf_counter()
-    bar = progress_bar(range(cfg.steps), desc="fit speech encoder", leave=False, **({} if progress else {"disable": True}))
+    bar = progress_bar(range(cfg.steps), desc="fit speech encoder", leave=False, **quiet)
     for step in bar:
         idx = torch.randint(0, len(mels), (cfg.batch_size,), generator=gen)
         emb = net(*pad_batch([mels[i] for i in idx]))  # [B, D]
