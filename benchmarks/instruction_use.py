@@ -15,6 +15,10 @@ goal's, everything else unchanged. It prints, per family:
 
 An instruction the policy ignores moves the action by ~0; one that it reads but cannot ground moves it
 without the own instruction winning more often than chance.
+
+For a policy trained with the goal head (`train --goal-weight`) it also prints where the head puts the
+asked target: with each goal's instruction in turn, how often the predicted point is nearer that
+goal's target than the family's other targets (chance: 1 in the number of goals), and its error in cm.
 """
 
 from __future__ import annotations
@@ -56,6 +60,42 @@ def family_figures(policy: Any2Policy, frames: dict[str, list[dict]], goals: lis
         total += len(target)
         moved += [(pred[h] - pred[g]).abs().mean(1) for h in goals if h != g]
     return float(torch.cat(moved).mean()), own_best, total
+
+
+def goal_figures(policy: Any2Policy, frames: dict[str, list[dict]], goals: list[str],
+                 targets: dict[int, dict[str, torch.Tensor]]) -> tuple[int, int, float]:
+    """(frames whose predicted target is nearest the named goal's, frames x goals, mean error in m).
+
+    `targets`: episode -> goal task -> that goal's target position [3] in the episode's layout."""
+    texts = {g: frames[g][0]["ins.text"] for g in goals}
+    hit, total, errors = 0, 0, []
+    for g in goals:
+        batch = {k: v for k, v in torch.utils.data.default_collate(frames[g]).items()
+                 if k.startswith(KEEP + ("episode_index",))}  # (the policy reads no episode index)
+        where = torch.stack([torch.stack([targets[int(e)][h] for h in goals]) for e in batch["episode_index"]])
+        for i, h in enumerate(goals):  # ask for goal h in goal g's scenes: the same layout, another target
+            with torch.no_grad():
+                _, pred = policy.forward_with_goal(dict(batch, **{"ins.text": texts[h].expand_as(batch["ins.text"])}))
+            pred = pred * policy.goal_std + policy.goal_mean  # [F, 3] in metres
+            dist = (where - pred[:, None]).norm(dim=-1)  # [F, goals]
+            hit += int((dist.argmin(1) == i).sum())
+            total += len(pred)
+            errors.append(dist[:, i])
+    return hit, total, float(torch.cat(errors).mean())
+
+
+def family_targets(dataset: Path, goals: list[str]) -> dict[int, dict[str, torch.Tensor]]:
+    """episode -> {goal task: its target's xyz} from the recorded layouts (`init_positions.target_<goal>`)."""
+    from any2policy.encoders.dataset import episode_rows, episode_vector
+
+    out = {}
+    for e, row in episode_rows(dataset).items():
+        try:
+            out[e] = {g: torch.from_numpy(episode_vector(row, f"init_positions.target_{g.rsplit('-', 1)[1]}"))
+                      for g in goals}
+        except KeyError:
+            continue
+    return out
 
 
 def text_separation(dataset: Path, encoders) -> dict[str, torch.Tensor]:
@@ -116,12 +156,19 @@ def main() -> None:
         print(f"{fam:10s} goals {', '.join(goals)}: swapping the instruction moves the action by {moved:.3f} "
               f"(normalised units); own instruction closest to the demo action {own}/{total} "
               f"= {own / total:.0%} (chance {1 / len(goals):.0%})")
-        if args.opening > 0:
-            first = {g: [x for x in frames[g] if int(x["frame_index"]) < args.opening] for g in goals}
-            if all(first.values()):
-                moved, own, total = family_figures(policy, first, goals)
-                print(f"{fam:10s} first {args.opening} frames only: moved by {moved:.3f}; own instruction closest "
-                      f"{own}/{total} = {own / total:.0%}")
+        first = {g: [x for x in frames[g] if int(x["frame_index"]) < args.opening] for g in goals}
+        if args.opening > 0 and all(first.values()):
+            moved, own, total = family_figures(policy, first, goals)
+            print(f"{fam:10s} first {args.opening} frames only: moved by {moved:.3f}; own instruction closest "
+                  f"{own}/{total} = {own / total:.0%}")
+        if policy.goal_head is not None:
+            targets = family_targets(args.dataset, goals)
+            for label, part in (("all frames", frames), (f"first {args.opening} frames", first)):
+                if all(part.get(g) for g in goals) and all(int(x["episode_index"]) in targets
+                                                           for g in goals for x in part[g]):
+                    hit, n, err = goal_figures(policy, {g: part[g] for g in goals}, goals, targets)
+                    print(f"{fam:10s} goal head, {label}: predicted target nearest the named goal {hit}/{n} "
+                          f"= {hit / n:.0%} (chance {1 / len(goals):.0%}), error {100 * err:.1f} cm")
 
 
 if __name__ == "__main__":

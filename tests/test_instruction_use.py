@@ -50,3 +50,35 @@ def test_swap_figures_measure_whether_the_instruction_moves_the_action():
     assert moved == 0.0
     # ties go to the first goal: only its own frames count as "closest"
     assert own == len(frames[goals[0]])
+
+
+class _GoalOracle:
+    """Stands in for a goal-head policy: predicts the target of the goal whose text it is given (or,
+    `stuck`, always the first goal's), in metres, from the layouts it was handed."""
+
+    def __init__(self, texts, targets, stuck=False):
+        self.texts, self.targets, self.stuck = texts, targets, stuck
+        self.goal_mean, self.goal_std = torch.zeros(3), torch.ones(3)
+
+    def forward_with_goal(self, batch):
+        asked = next(g for g, t in self.texts.items() if torch.equal(batch["ins.text"][0], t))
+        asked = next(iter(self.texts)) if self.stuck else asked
+        return None, torch.stack([self.targets[int(e)][asked] for e in batch["episode_index"]])
+
+
+def test_goal_figures_score_where_the_head_puts_the_named_target():
+    mod = _module()
+    cfg = tiny_config(observations=("image", "state"), instructions=("text",))
+    goals = ["reach-a", "reach-b", "reach-c"]
+    frames = _frames(cfg, goals)
+    for k, g in enumerate(goals):  # goal k's frames come from episodes 10k.. with their own layouts
+        for i, x in enumerate(frames[g]):
+            x["episode_index"] = torch.tensor(10 * k + i)
+    gen = torch.Generator().manual_seed(5)
+    targets = {int(x["episode_index"]): {h: torch.rand(3, generator=gen) for h in goals}
+               for fs in frames.values() for x in fs}
+    texts = {g: frames[g][0]["ins.text"] for g in goals}
+    hit, total, err = mod.goal_figures(_GoalOracle(texts, targets), frames, goals, targets)
+    assert (hit, total) == (36, 36) and err < 1e-6  # every (scene, asked goal) pair
+    hit, total, err = mod.goal_figures(_GoalOracle(texts, targets, stuck=True), frames, goals, targets)
+    assert (hit, total) == (12, 36) and err > 0.05  # right only when the first goal is the one asked

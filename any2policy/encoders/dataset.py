@@ -57,6 +57,10 @@ class SampleConfig:
     # and instruction_split "test" always uses the assets alone.
     episode_instructions: bool = False
     skip_failed: bool = False  # leave out episodes flagged `success: false` in episodes.json (failed demos)
+    # An episode-level target emitted as `goal` [G] (the auxiliary goal head's label), read from the
+    # episode's recorded metadata by a dotted path, e.g. "init_positions.goal" (the asked target's xyz
+    # in the simulated suite); None = no goal key.
+    goal_key: str | None = None
 
     def __post_init__(self):
         self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
@@ -88,6 +92,38 @@ def episode_splits(root: Path) -> dict[int, str]:
 def failed_episodes(root: Path) -> set[int]:
     """Episodes flagged `success: false` in meta/any2policy/episodes.json (no flag: not failed)."""
     return {e for e, r in episode_rows(root).items() if r.get("success") is False}
+
+
+def _parsed(value):
+    """A JSON string parsed (the recorder's MCAP metadata stores every value as a string), else itself."""
+    if isinstance(value, str):
+        try:
+            return json.loads(value)
+        except json.JSONDecodeError:
+            return value
+    return value
+
+
+def episode_vector(row: dict, key: str) -> np.ndarray:
+    """A float vector `[G]` from an episodes.json row by a dotted path, e.g. "init_positions.goal".
+
+    Looked up in the row's recorded metadata (``metadata.episode``) first, then in the row itself.
+    Raises KeyError naming the path when neither has it or the value is not a finite vector.
+    """
+    for node in (row.get("metadata", {}).get("episode", {}), row):
+        for part in key.split("."):
+            node = _parsed(node)
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is None:
+            continue
+        try:
+            vec = np.asarray(_parsed(node), np.float32).ravel()
+        except (TypeError, ValueError):
+            vec = np.zeros(0, np.float32)
+        if not vec.size or not np.isfinite(vec).all():
+            raise KeyError(f"{key} is {node!r}, not a finite vector")
+        return vec
+    raise KeyError(f"no {key} in the episode's metadata")
 
 
 def subsample_demo(tokens: np.ndarray, t_d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -144,10 +180,24 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.actions = {e: per_ep[e]["action"].astype(np.float32) for e in eps}
         self.states = {e: per_ep[e]["observation.state"].astype(np.float32) for e in eps} if have["state"] else {}
         self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
+        self.goals = self._goals(eps) if self.cfg.goal_key else {}
         self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
         self._choices = {(t, m): self._split_items(t, m) for t in set(self.task_of.values()) for m in self.instructions}
         self._pool = self._episode_pool(failed) if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
         self.epoch = 0
+
+    def _goals(self, eps: list[int]) -> dict[int, np.ndarray]:
+        """episode -> the `goal_key` vector of its episodes.json row (every episode must have one)."""
+        rows, goals = episode_rows(self.root), {}
+        where = self.root / "meta" / "any2policy" / "episodes.json"
+        for e in eps:
+            try:
+                goals[e] = episode_vector(rows.get(e, {}), self.cfg.goal_key)
+            except (KeyError, ValueError, TypeError) as err:
+                raise ConfigError(f"{where}: episode {e}: goal_key {self.cfg.goal_key!r}: {err}") from None
+        if len({g.shape for g in goals.values()}) > 1:
+            raise ConfigError(f"{where}: goal_key {self.cfg.goal_key!r} has different lengths across episodes")
+        return goals
 
     def _episode_pool(self, failed: set[int]) -> dict[int, list[int]]:
         """task -> successful episodes of this split whose scene frames may serve as goal / demo.
@@ -209,6 +259,8 @@ class CachedBCDataset(torch.utils.data.Dataset):
         s["action_is_pad"] = torch.from_numpy(idx >= len(acts))
         chunk = acts[np.minimum(idx, len(acts) - 1)]
         s["action"] = torch.from_numpy(chunk[0].copy() if h == 1 else chunk)
+        if self.goals:
+            s["goal"] = torch.from_numpy(self.goals[ep])
         s["task_index"], s["episode_index"], s["frame_index"] = (torch.tensor(v, dtype=torch.int64) for v in (task, ep, t))
         if cache.manifest["dtype"] != "float32":  # float16 storage: the policy always sees float32
             s = {k: v.float() if v.dtype == torch.float16 else v for k, v in s.items()}

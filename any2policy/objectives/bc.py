@@ -4,6 +4,10 @@
 
 mu, sigma are the dataset's action statistics (meta/stats.json), stored in the policy as buffers, so
 every action dimension weighs the same whatever its units (metres, radians, gripper 0..1).
+
+With a goal head (`policy.goal_dim`, train `aux.goal_weight` λ_g) and a `goal` label `[B, G]` per sample:
+
+    L = L_BC + λ_g · mean_{b, j} [ (g(o_b, ins_b)_j - (goal_{b,j} - mu^g_j) / sigma^g_j)^2 ]
 """
 
 from __future__ import annotations
@@ -16,9 +20,12 @@ from any2policy.objectives.tsar import TSARObjective
 from any2policy.policy.modeling_any2policy import Any2Policy
 
 
-def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """`batch["action"]` `[B, A]` or `[B, H, A]` (+ `action_is_pad [B, H]`) -> (loss, metrics)."""
-    pred = policy(batch)  # [B, H, A], normalised
+def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor],
+            goal_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """`batch["action"]` `[B, A]` or `[B, H, A]` (+ `action_is_pad [B, H]`, `goal [B, G]`) -> (loss, metrics).
+
+    `metrics["loss"]` is always the BC term, so runs with and without the goal head compare directly."""
+    pred, goal = policy.forward_with_goal(batch)  # [B, H, A], [B, G] or None; normalised
     target = batch["action"]
     if target.dim() == 2:
         target = target[:, None]
@@ -32,11 +39,19 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor]) -> tuple[torc
     loss = (err * real).sum() / real.sum().clamp_min(1)
     with torch.no_grad():
         first = (pred[:, 0] - target[:, 0]).abs().mean()  # L1 of the action executed next, normalised units
-    return loss, {"loss": loss.detach(), "l1_next_action": first}
+    metrics = {"loss": loss.detach(), "l1_next_action": first}
+    if goal_weight > 0:
+        if goal is None or "goal" not in batch:
+            raise ValueError("aux.goal_weight > 0 needs a policy with a goal head and `goal` labels in the batch")
+        goal_loss = (goal - policy.normalize_goal(batch["goal"])).pow(2).mean()
+        loss = loss + goal_weight * goal_loss
+        metrics.update(goal_mse=goal_loss.detach(), loss_total=loss.detach())
+    return loss, metrics
 
 
-def bc_update(policy: Any2Policy, tsar: TSARObjective | None = None, tsar_weight: float = 0.0, key: str = "tsar"):
-    """The trainer's update function for BC: one loss, one optimiser.
+def bc_update(policy: Any2Policy, tsar: TSARObjective | None = None, tsar_weight: float = 0.0, key: str = "tsar",
+              goal_weight: float = 0.0):
+    """The trainer's update function for BC: one loss, one optimiser (+ the goal head's term, `bc_loss`).
 
     With ``tsar``, ``batch[key]`` holds K+1-frame windows (``train.sequences``) and the step minimises
     ``L_BC + tsar_weight · L_TSAR`` (actions normalised like BC's targets), then moves TSAR's EMA
@@ -44,7 +59,7 @@ def bc_update(policy: Any2Policy, tsar: TSARObjective | None = None, tsar_weight
     """
 
     def update(batch, ctx):
-        loss, metrics = bc_loss(policy, batch)
+        loss, metrics = bc_loss(policy, batch, goal_weight)
         if tsar is None:
             ctx.optimize(loss)
             return metrics
@@ -55,6 +70,6 @@ def bc_update(policy: Any2Policy, tsar: TSARObjective | None = None, tsar_weight
         total = loss + tsar_weight * loss_tsar
         if ctx.optimize(total):
             tsar.update_target()
-        return {**metrics, **tsar_metrics, "loss_total": total.detach()}
+        return {**metrics, **tsar_metrics, "loss_total": total.detach()}  # total incl. the goal term
 
     return update

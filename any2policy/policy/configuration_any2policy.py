@@ -62,6 +62,11 @@ class Any2PolicyConfig:
     # of every chunk's prediction for this step, weight exp(-coeff * i), i = 0 the oldest prediction.
     # None executes the first action of the newest chunk (receding horizon).
     temporal_ensemble_coeff: float | None = None
+    # An auxiliary head reading the aligned memory (the alignment queries' outputs, pooled) to predict an
+    # episode-level goal vector of this size, e.g. the asked target's xyz (train `aux.goal_weight`). It
+    # is a training signal only: actions never read it. Where the scene alone cannot tell the goal, its
+    # loss can only fall by tying what was asked to where that is in the observation. 0 = no head.
+    goal_dim: int = 0
     # -- input scaling ----------------------------------------------------------------------------
     # Standardise every frozen-encoder token with training-set statistics before its projection (stored
     # with the weights, like the state's): image tokens per grid position and channel, the others per
@@ -119,6 +124,8 @@ class Any2PolicyConfig:
                 raise ConfigError(f"policy.modality_dropout.{k}: must be a modality with 0 <= p < 1 (got {p})")
         if self.temporal_ensemble_coeff is not None and float(self.temporal_ensemble_coeff) < 0:
             raise ConfigError(f"policy.temporal_ensemble_coeff must be >= 0 or null (got {self.temporal_ensemble_coeff})")
+        if int(self.goal_dim) < 0:
+            raise ConfigError(f"policy.goal_dim must be >= 0 (got {self.goal_dim})")
         for k in ("state_dim", "action_dim", "video_frames", "demo_frames", "n_layer", "chunk_size",
                   "image_tokens", "video_tokens", "pointcloud_tokens", "n_queries"):
             if int(getattr(self, k)) < 1:

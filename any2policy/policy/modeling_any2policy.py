@@ -434,7 +434,11 @@ class Any2Policy(nn.Module):
         self.rollout_gate = nn.Parameter(torch.zeros(cfg.n_layer))
         self.ln_f = nn.LayerNorm(d)
         self.head = MLP(d, d, cfg.action_dim)
-        for name, n in (("action", cfg.action_dim), ("state", cfg.state_dim)):
+        # training-only auxiliary head: pooled aligned memory -> normalised goal vector (goal_dim)
+        self.goal_head = MLP(d, d, cfg.goal_dim) if cfg.goal_dim else None
+        for name, n in (("action", cfg.action_dim), ("state", cfg.state_dim), ("goal", cfg.goal_dim)):
+            if not n:  # no goal head: no goal buffers (older checkpoints load unchanged)
+                continue
             self.register_buffer(f"{name}_mean", torch.zeros(n))
             self.register_buffer(f"{name}_std", torch.ones(n))
         # Frozen-feature statistics per encoder (identity until set_feature_stats): [81, D] for image
@@ -455,14 +459,17 @@ class Any2Policy(nn.Module):
                 nn.init.zeros_(m.bias)
 
     # -- normalisation (stats from meta/stats.json, saved with the weights) -------------------------
-    def set_stats(self, action_mean, action_std, state_mean=None, state_std=None) -> None:
+    def set_stats(self, action_mean, action_std, state_mean=None, state_std=None, goal_mean=None, goal_std=None) -> None:
         """Per-dimension mean / std; a constant dimension (std ~ 0) keeps std 1 (it normalises to 0).
 
         State stats are ignored by a policy without a state input: its state buffers keep their
         configured size whatever the dataset's state is."""
         if "state" not in self.cfg.observations:
             state_mean = state_std = None
-        for name, mean, std in (("action", action_mean, action_std), ("state", state_mean, state_std)):
+        if self.goal_head is None:
+            goal_mean = goal_std = None
+        for name, mean, std in (("action", action_mean, action_std), ("state", state_mean, state_std),
+                                ("goal", goal_mean, goal_std)):
             if mean is None:
                 continue
             std = torch.as_tensor(std, dtype=torch.float32).flatten()
@@ -496,6 +503,9 @@ class Any2Policy(nn.Module):
 
     def unnormalize_action(self, a: torch.Tensor) -> torch.Tensor:
         return a * self.action_std + self.action_mean
+
+    def normalize_goal(self, g: torch.Tensor) -> torch.Tensor:
+        return (g - self.goal_mean) / self.goal_std
 
     # -- which modalities each sample has -------------------------------------------------------------
     def presence(self, batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...], B: int,
@@ -602,6 +612,11 @@ class Any2Policy(nn.Module):
         return torch.where(present.view(B, 1, 1), self.state_in(tok), self.no_state)
 
     def forward(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:
+        return self.forward_with_goal(batch, instruction)[0]
+
+    def forward_with_goal(self, batch: Mapping[str, torch.Tensor],
+                          instruction: InstructionCache | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """`(actions [B, H, A], goal [B, G] or None)`, both normalised; goal from the `goal_dim` head."""
         B, device = self._batch_size(batch)
         if instruction is None and self.cfg.film_observations:  # the observation tokens read it first
             instruction = self.encode_instruction(batch)
@@ -621,7 +636,8 @@ class Any2Policy(nn.Module):
         x = x0
         for gate, block in zip(self.rollout_gate, self.blocks):
             x = block(x, memory, memory_mask) + gate * x0
-        return self.head(self.ln_f(x[:, self.n_context:]))  # [B, H, A]
+        goal = self.goal_head(masked_mean(memory, memory_mask)) if self.goal_head is not None else None
+        return self.head(self.ln_f(x[:, self.n_context:])), goal  # [B, H, A], [B, G]
 
     @torch.no_grad()
     def predict_action(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:

@@ -68,7 +68,8 @@ class BCRunConfig:
 
 
 def load_stats(root: Path, dataset) -> dict[str, np.ndarray]:
-    """Action / state mean and std from meta/stats.json; recomputed from the training frames if absent."""
+    """Action / state mean and std from meta/stats.json (recomputed from the training frames if absent),
+    and the goal labels' over the training episodes when the dataset yields them."""
     stats_file = root / "meta" / "stats.json"
     stats = json.loads(stats_file.read_text()) if stats_file.is_file() else {}
     out = {}
@@ -80,6 +81,10 @@ def load_stats(root: Path, dataset) -> dict[str, np.ndarray]:
         elif arrays:
             x = np.concatenate(list(arrays.values()))
             out[f"{name}_mean"], out[f"{name}_std"] = x.mean(0), x.std(0)
+    goals = getattr(dataset, "goals", {})
+    if goals:  # the goal head's label statistics, over the training episodes (not in stats.json)
+        g = np.stack([goals[e] for e in sorted(goals)])
+        out["goal_mean"], out["goal_std"] = g.mean(0), g.std(0)
     return out
 
 
@@ -104,14 +109,16 @@ class ExportPretrained:
 
 
 def _aux_line(aux: AuxConfig) -> str:
+    goal = (f"; goal head: + {aux.goal_weight:g} · MSE of the episode's `{aux.goal_key}` (normalised) predicted from "
+            f"the pooled aligned memory (training only; `goal_mse` in metrics.csv)" if aux.goal_weight > 0 else "")
     if aux.name == "none":
-        return "- Auxiliary objective: none (behaviour cloning only)"
+        return "- Auxiliary objective: none (behaviour cloning only)" + goal
     t = aux.tsar
     return (f"- Auxiliary objective: TSAR (masked state-action-reward prediction), loss = L_BC + {aux.weight:g} · L_TSAR "
             f"on {aux.batch_size} windows of K = {t.seq_len} steps per batch; f_s = the policy's observation "
             f"projections, pooled per frame; {t.mask_ratio:.0%} of state tokens masked, {t.n_layers}-layer "
             f"transformer, InfoNCE to an EMA target (τ = {t.ema_decay:g}), inverse-dynamics and {t.reward_steps}-step "
-            f"reward heads (reward 1 on a successful episode's last frame); `tsar/*` in metrics.csv")
+            f"reward heads (reward 1 on a successful episode's last frame); `tsar/*` in metrics.csv" + goal)
 
 
 def _card(cfg: BCRunConfig, model: Any2Policy, cache, n_samples: int) -> dict[str, Any]:
@@ -171,7 +178,8 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
                           video_frames=p.video_frames, video_stride=cfg.data.video_stride, demo_frames=p.demo_frames,
                           chunk_size=p.chunk_size, split=cfg.data.split, instruction_split=cfg.data.instruction_split,
                           episode_instructions=cfg.data.episode_instructions,
-                          skip_failed=cfg.data.skip_failed, seed=cfg.train.seed)
+                          skip_failed=cfg.data.skip_failed, seed=cfg.train.seed,
+                          goal_key=cfg.aux.goal_key if cfg.aux.goal_weight > 0 else None)
     dataset = CachedBCDataset(root, cache, sample)
     # Modality-specific training (Table 1) and datasets lacking a modality: train on what is there.
     observations = tuple(m for m in p.observations if m in dataset.observations)
@@ -183,7 +191,8 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
     cfg.policy = p = dataclasses.replace(
         p, observations=observations, instructions=instructions, feature_dims=dict(cache.dims),
         action_dim=int(first["action"].shape[-1]),
-        state_dim=int(first["obs.state"].shape[-1]) if "obs.state" in first else p.state_dim)
+        state_dim=int(first["obs.state"].shape[-1]) if "obs.state" in first else p.state_dim,
+        goal_dim=int(first["goal"].shape[-1]) if "goal" in first else 0)
 
     seed_everything(cfg.train.seed)
     model = Any2Policy(p)
@@ -204,7 +213,8 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
              "sample": dataclasses.asdict(sample), "dataset": str(root)}
     log.info("training on %d samples (%s -> %s), %d parameters", len(dataset), ",".join(instructions) or "-",
              ",".join(observations), model.num_params())
-    trainer = Trainer(run_dir, cfg.train, modules=modules, update=bc_update(model, tsar, cfg.aux.weight), data=data,
+    update = bc_update(model, tsar, cfg.aux.weight, goal_weight=cfg.aux.goal_weight)
+    trainer = Trainer(run_dir, cfg.train, modules=modules, update=update, data=data,
                       optimizers=optimizers,
                       run_config=cfg, card=_card(cfg, model, cache, len(dataset)),
                       callbacks=[ExportPretrained(model, extra)], resume=resume, dist_=d)

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "state-action-reward prediction on K+1-frame windows of the training episodes)")
     p.add_argument("--aux-weight", type=float, help="λ in L_BC + λ·L_aux (default 0.1)")
     p.add_argument("--aux-seq-len", type=int, help="TSAR's K: steps per window (default 16)")
+    p.add_argument("--goal-weight", type=float, help="λ_g of the auxiliary goal head: predict each episode's "
+                   "--goal-key vector (default: the asked target's xyz) from the aligned memory (0 = off)")
+    p.add_argument("--goal-key", help="dotted path into episodes.json metadata (default init_positions.goal)")
 
 
 def build_config(args: argparse.Namespace):
@@ -88,7 +91,7 @@ def build_config(args: argparse.Namespace):
     cfg.policy = from_dict(Any2PolicyConfig, policy, where="policy")
     cfg.train = from_dict(type(t), to_dict(t), where="train")  # re-validate after the flags
     aux = to_dict(cfg.aux)
-    for flag, name in (("aux", "name"), ("aux_weight", "weight")):
+    for flag, name in (("aux", "name"), ("aux_weight", "weight"), ("goal_weight", "goal_weight"), ("goal_key", "goal_key")):
         if getattr(args, flag) is not None:
             aux[name] = getattr(args, flag)
     if args.aux_seq_len is not None:

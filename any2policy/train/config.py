@@ -111,12 +111,19 @@ class AuxConfig:
     batch_size: int = 8  # global sequences of K+1 frames per step, split over processes like train.batch_size
     tsar: TSARConfig = field(default_factory=TSARConfig)  # K (seq_len), masking, EMA τ, heads; its batch_size
     #                                                       and lr are the RL loop's (here: batch_size above, optim)
+    # Goal prediction beside either: λ_g of a head that predicts each episode's `goal_key` vector from the
+    # aligned memory (policy.goal_dim, objectives/bc.py). It uses labels a real rig rarely has (the
+    # simulator's target position), so it is off by default and reported as its own row.
+    goal_weight: float = 0.0
+    goal_key: str = "init_positions.goal"  # dotted path into episodes.json metadata (SampleConfig.goal_key)
 
     def __post_init__(self) -> None:
         if isinstance(self.tsar, dict):
             self.tsar = from_dict(TSARConfig, self.tsar, where="aux.tsar")
         if self.name not in AUX_OBJECTIVES:
             raise ConfigError(f"aux.name: {self.name!r} is not one of {', '.join(AUX_OBJECTIVES)}")
+        if not self.goal_weight >= 0:
+            raise ConfigError(f"aux.goal_weight must be >= 0 (got {self.goal_weight})")
         if not (self.weight >= 0 and self.batch_size >= 1 and self.tsar.seq_len >= 1
                 and 1 <= self.tsar.reward_steps <= self.tsar.seq_len):
             raise ConfigError(f"aux: weight >= 0, batch_size >= 1, 1 <= tsar.reward_steps <= tsar.seq_len (got "
@@ -205,7 +212,7 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
 
 
 def config_hash(config: Any) -> str:
-    """sha256 (16 hex) of the fields that change the math; see :data:`NON_HASHED_FIELDS` (and `aux: none`)."""
+    """sha256 (16 hex) of the fields that change the math; see :data:`NON_HASHED_FIELDS` (and the off `aux` parts)."""
 
     def strip(d: Any) -> Any:
         if isinstance(d, dict):
@@ -215,9 +222,16 @@ def config_hash(config: Any) -> str:
         return d
 
     d = to_dict(config)
-    if isinstance(d, dict) and isinstance(d.get("aux"), dict) and d["aux"].get("name") == "none":
-        # An auxiliary objective that is off changes nothing: leaving it out keeps the hash of runs
-        # started before `aux` existed, so their checkpoints still resume.
-        d = {k: v for k, v in d.items() if k != "aux"}
+    # What is off changes nothing: leaving it out keeps the hash of runs started before the option
+    # existed, so their checkpoints still resume. No goal head: no goal fields; `aux` wholly off (none,
+    # no goal head): no `aux` at all.
+    if isinstance(d, dict) and isinstance(d.get("policy"), dict) and not d["policy"].get("goal_dim"):
+        d["policy"] = {k: v for k, v in d["policy"].items() if k != "goal_dim"}
+    if isinstance(d, dict) and isinstance(d.get("aux"), dict):
+        aux = d["aux"]
+        if not aux.get("goal_weight"):
+            aux = d["aux"] = {k: v for k, v in aux.items() if k not in ("goal_weight", "goal_key")}
+        if aux.get("name") == "none" and "goal_weight" not in aux:
+            del d["aux"]
     blob = json.dumps(strip(d), sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

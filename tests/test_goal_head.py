@@ -1,0 +1,170 @@
+"""The auxiliary goal head (`any2policy train --goal-weight λ`): its label read from episodes.json
+metadata, where its gradient goes, and a CLI run on the tiny real LeRobot v3 dataset of the encoder tests."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from any2policy.cli import build_command_parser
+from any2policy.common.errors import ConfigError
+from any2policy.encoders.dataset import episode_vector
+
+pytestmark = pytest.mark.xdist_group("goal_head")
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+# the asked target of each tiny episode, stored as the simulated suite's recorder stores it: a JSON string
+GOALS = {0: [0.1, 0.8, 0.15], 1: [-0.2, 0.6, 0.05], 2: [0.0, 0.7, 0.3]}
+TINY = ("policy: {d_model: 32, n_head: 2, n_layer: 1, tokenlearner_hidden: 16, dropout: 0.0, video_frames: 2,\n"
+        "         modality_sampling: none}\n"
+        "train: {optim: {name: adam, lr: 0.001, schedule: constant, warmup_frac: 0.0}}\n")
+
+
+def with_goals(row: dict, goal) -> dict:
+    positions = json.dumps({"object": [0, 0, 0], "goal": goal, "target_blue": goal})
+    return {**row, "metadata": {"episode": {"init_positions": positions, "task": row.get("task", "")}}}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    sys.path.insert(0, str(ROOT / "tests"))
+    from _synth_encoders import make_dataset
+
+    root = make_dataset(tmp_path_factory.mktemp("ds") / "tiny")
+    episodes = root / "meta" / "any2policy" / "episodes.json"
+    rows = json.loads(episodes.read_text())
+    episodes.write_text(json.dumps({k: with_goals(r, GOALS[int(k)]) for k, r in rows.items()}, indent=2))
+    return root
+
+
+def test_episode_vector_walks_json_strings_and_names_what_is_missing():
+    row = with_goals({"task": "t", "extra": {"xy": [1, 2]}}, [0.5, 0.25, 0.125])
+    np.testing.assert_array_equal(episode_vector(row, "init_positions.goal"), np.float32([0.5, 0.25, 0.125]))
+    np.testing.assert_array_equal(episode_vector(row, "init_positions.object"), np.zeros(3, np.float32))
+    np.testing.assert_array_equal(episode_vector(row, "extra.xy"), np.float32([1, 2]))  # the row's own fields
+    with pytest.raises(KeyError, match="no init_positions.nope"):
+        episode_vector(row, "init_positions.nope")
+    with pytest.raises(KeyError, match="not a finite vector"):
+        episode_vector(row, "task")  # a string that is no vector
+    with pytest.raises(KeyError, match="not a finite vector"):
+        episode_vector({"g": [1.0, float("nan")]}, "g")
+
+
+def test_dataset_emits_each_episodes_goal_and_refuses_an_episode_without_one(dataset, tmp_path):
+    from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
+
+    cache = ensure_cache(dataset, {"name": "builtin", "backend": "builtin"})
+    cfg = dict(observations=("image", "state"), instructions=("text",), split=None)
+    ds = CachedBCDataset(dataset, cache, SampleConfig(**cfg, goal_key="init_positions.goal"))
+    for i in range(len(ds)):
+        s = ds[i]
+        np.testing.assert_allclose(s["goal"].numpy(), GOALS[int(s["episode_index"])], rtol=1e-6)
+    assert "goal" not in CachedBCDataset(dataset, cache, SampleConfig(**cfg))[0]  # no key asked: no label
+
+    episodes = dataset / "meta" / "any2policy" / "episodes.json"
+    saved = episodes.read_text()
+    rows = json.loads(saved)
+    rows["1"]["metadata"]["episode"]["init_positions"] = json.dumps({"object": [0, 0, 0]})
+    episodes.write_text(json.dumps(rows))
+    try:  # (episodes.json is part of the dataset's fingerprint: the cache is rebuilt for the edit)
+        with pytest.raises(ConfigError, match=r"episodes\.json: episode 1: goal_key 'init_positions.goal'"):
+            CachedBCDataset(dataset, ensure_cache(dataset, {"name": "builtin", "backend": "builtin"}),
+                            SampleConfig(**cfg, goal_key="init_positions.goal"))
+    finally:
+        episodes.write_text(saved)
+
+
+def tiny_policy(goal_dim: int):
+    from any2policy.policy import Any2PolicyConfig
+    from any2policy.policy.modeling_any2policy import Any2Policy
+
+    torch.manual_seed(0)
+    return Any2Policy(Any2PolicyConfig(observations=("image", "state"), instructions=("text",),
+                                       feature_dims={"image": 8, "text": 6}, state_dim=4, action_dim=3, d_model=16,
+                                       n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=goal_dim))
+
+
+def tiny_batch(B: int = 5) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    return {"obs.image": torch.randn(B, 81, 8, generator=g), "obs.state": torch.randn(B, 4, generator=g),
+            "ins.text": torch.randn(B, 1, 6, generator=g), "action": torch.randn(B, 3, generator=g),
+            "goal": torch.randn(B, 3, generator=g)}
+
+
+def test_goal_loss_trains_the_alignment_and_never_the_action_head():
+    from any2policy.objectives.bc import bc_loss
+
+    policy = tiny_policy(goal_dim=3)
+    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
+    batch = tiny_batch()
+    loss, metrics = bc_loss(policy, batch, goal_weight=0.5)
+    _, goal = policy.forward_with_goal(batch)
+    goal_mse = ((goal - (batch["goal"] - 0.5) / 2.0) ** 2).mean()  # labels normalised with the goal stats
+    torch.testing.assert_close(metrics["goal_mse"], goal_mse.detach())
+    torch.testing.assert_close(loss, metrics["loss"] + 0.5 * metrics["goal_mse"])
+    # the goal term alone reaches the queries, the instruction and image projections, not the action head
+    policy.zero_grad()
+    goal_mse.backward()
+    for name, p in (("queries", policy.alignment.queries), ("text", policy.tokenizers["text"].proj.weight),
+                    ("image", policy.tokenizers["image"].proj.weight)):
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    assert all(p.grad is None or not p.grad.any() for p in policy.head.parameters())
+    # the actions are the plain forward's; a policy without the head has neither its weights nor buffers
+    torch.testing.assert_close(policy(batch), policy.forward_with_goal(batch)[0])
+    plain = tiny_policy(goal_dim=0)
+    assert plain.forward_with_goal(batch)[1] is None
+    assert not any(k.startswith(("goal_head", "goal_")) for k in plain.state_dict())
+    with pytest.raises(ValueError, match="goal head"):
+        bc_loss(plain, batch, goal_weight=0.5)
+
+
+def run_in_process(argv: list[str]) -> int:
+    from any2policy.train.bc import train_bc
+    from any2policy.train.commands import build_config
+
+    parser, _ = build_command_parser("train")
+    args = parser.parse_args(argv)
+    return train_bc(build_config(args), args.out, resume=args.resume).step
+
+
+def rows(run: Path) -> list[dict[str, str]]:
+    with open(run / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_cli_trains_the_goal_head_exports_it_and_keeps_the_off_hash(dataset, tmp_path):
+    from any2policy.policy.modeling_any2policy import Any2Policy
+    from any2policy.train.bc import BCRunConfig
+    from any2policy.train.config import config_hash
+
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    out = tmp_path / "run"
+    argv = ["--dataset", str(dataset), "--out", str(out), "--config", str(tmp_path / "tiny.yaml"), "--steps", "40",
+            "--batch-size", "4", "--log-every", "1", "--ckpt-every", "20", "--threads", "1",
+            "--observations", "image,state", "--instructions", "text", "--goal-weight", "0.5"]
+    assert run_in_process(argv) == 40
+    log = rows(out)
+    assert all(math.isclose(float(r["loss_total"]), float(r["loss"]) + 0.5 * float(r["goal_mse"]), rel_tol=1e-4)
+               for r in log)
+    first, last = (np.mean([float(r["goal_mse"]) for r in part]) for part in (log[:5], log[-5:]))
+    assert last < 0.5 * first  # two training episodes, two goals: the head fits them
+    policy, _ = Any2Policy.from_pretrained(out / "pretrained_model")
+    assert policy.cfg.goal_dim == 3 and policy.goal_head is not None
+    train_goals = np.stack([GOALS[0], GOALS[1]])  # the training split's episodes
+    np.testing.assert_allclose(policy.goal_mean.numpy(), train_goals.mean(0), rtol=1e-5, atol=1e-6)
+    assert "goal head: + 0.5" in (out / "README.md").read_text()
+    assert "goal_weight: 0.5" in (out / "config.yaml").read_text()
+    # a resume extends the same run (the weight came back from RUN/config.yaml)
+    assert run_in_process([*argv[:argv.index("--goal-weight")], "--steps", "45", "--resume"]) == 45
+    assert "goal_mse" in rows(out)[-1]
+    # off, the goal fields leave the config hash of runs from before the head existed
+    off = BCRunConfig(dataset="d")
+    assert config_hash(off) == config_hash(BCRunConfig(dataset="d", aux={"goal_key": "other.key"}))
+    assert config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5})) != config_hash(off)
