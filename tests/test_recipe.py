@@ -69,6 +69,7 @@ def test_contract_example_parses(tmp_path):
     ({"pointcloud": {"from": "observation.images.cam_depth"}},
      "r.yaml: streams./d.camera_info: a depth stream used for point clouds needs its CameraInfo topic"),
     ({"pointcloud": {"from": "/pc", "frame": "world"}}, "r.yaml: pointcloud.extrinsics: frame: world needs"),
+    ({"video_causal": "yes"}, "r.yaml: video_causal: 'yes' should be a bool"),
 ])
 def test_errors_name_file_and_key(tmp_path, patch, message):
     import yaml

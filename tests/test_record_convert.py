@@ -56,3 +56,25 @@ def test_recorded_episode_becomes_a_multimodal_lerobot_dataset(converted):
     row = next(iter(episodes.values())) if isinstance(episodes, dict) else episodes[0]
     assert row["success"] is True and row["split"] == "train"
     assert (root / "meta" / "any2policy" / "instructions.json").exists()
+
+
+def test_shared_scene_episodes_decode_to_the_same_first_frame(tmp_path):
+    """Two goals of one family shown the same training scene (`--train-layouts family`): identical first
+    frames as rendered must stay identical in the dataset's video, whatever the arm did next. With
+    lerobot's default AV1 settings they did not (docs/convert.md, "Causal video")."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rec, out = tmp_path / "rec", tmp_path / "dataset"
+    assert main(["record-sim", "--tasks", "reach-green,reach-blue", "--episodes", "1", "--clean",
+                 "--train-layouts", "family", "--out", str(rec), "-q"]) == 0
+    assert main(["convert", str(rec), "--recipe", str(SUITE_DIR / "recipe.yaml"), "--out", str(out), "--no-mcap",
+                 "-q"]) == 0
+    ds = LeRobotDataset("local/metaworld-any", root=out)
+    info = json.loads((out / "meta" / "info.json").read_text())["features"]["observation.images.scene"]["info"]
+    assert "pred-struct=1" in info["video.extra_options"]["svtav1-params"]
+    starts = [int(ds.meta.episodes[e]["dataset_from_index"]) for e in range(2)]
+    first = [ds[s]["observation.images.scene"] for s in starts]
+    second = [ds[s + 1]["observation.images.scene"] for s in starts]
+    assert ds[starts[0]]["instruction.text"] != ds[starts[1]]["instruction.text"]  # two goals asked
+    assert not np.allclose(second[0].numpy(), second[1].numpy(), atol=0.05)  # the arms part at once
+    np.testing.assert_array_equal(first[0].numpy(), first[1].numpy())

@@ -471,7 +471,8 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
 
     tasks = load_task_texts(recipe)
     cfg = LeRobotWriterConfig(repo_id=recipe.repo_id, fps=recipe.fps, robot_type=recipe.robot_type,
-                              depth_codec=recipe.depth_codec, video_codec=recipe.video_codec)
+                              depth_codec=recipe.depth_codec, video_codec=recipe.video_codec,
+                              video_causal=recipe.video_causal)
     rows: list[dict] = []
     writer: LeRobotWriter | None = None
     pipe = _AlignThread()

@@ -96,6 +96,7 @@ class Recipe:
     instructions: Path | None = None   # tasks.yaml, resolved relative to the recipe
     depth_codec: str = "hevc"          # hevc (lerobot depth video, 12-bit log lossless) | image (uint16 mm TIFF in parquet)
     video_codec: str = "libsvtav1"     # RGB codec handed to lerobot (libsvtav1 | h264 | hevc)
+    video_causal: bool = True          # encode so no decoded frame depends on a later one (writers/lerobot.py)
     source: str = "<recipe>"           # where it was read from
 
     # ---- construction ---------------------------------------------------------------------
@@ -123,7 +124,7 @@ class Recipe:
         if not isinstance(data, dict):
             raise v.err("", "the recipe must be a mapping")
         known = {"name", "fps", "robot_type", "time_base", "max_stamp_skew_s", "episodes", "timestamps",
-                 "streams", "action", "pointcloud", "instructions", "depth_codec", "video_codec"}
+                 "streams", "action", "pointcloud", "instructions", "depth_codec", "video_codec", "video_causal"}
         v.no_unknown("", data, known)
         streams_raw = v.get(data, "streams", dict, required=True)
         streams = [cls._stream(v, topic, spec) for topic, spec in streams_raw.items()]
@@ -148,6 +149,7 @@ class Recipe:
             instructions=instructions,
             depth_codec=v.choice(data, "depth_codec", DEPTH_CODECS, "hevc"),
             video_codec=v.choice(data, "video_codec", ("libsvtav1", "h264", "hevc"), "libsvtav1"),
+            video_causal=v.get(data, "video_causal", bool, default=True),
             source=source,
         )
         recipe._add_pointcloud_topic()

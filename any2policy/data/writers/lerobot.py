@@ -45,6 +45,7 @@ class LeRobotWriterConfig:
     robot_type: str | None = None       # lerobot robot_type
     depth_codec: str = "hevc"           # hevc (depth video) | image (uint16 mm depth images)
     video_codec: str = "libsvtav1"      # RGB video codec (lerobot default: SVT-AV1 crf 30 g 2)
+    video_causal: bool = True           # no decoded frame may depend on a later one (rgb_encoder_config)
     # x265 preset of the lossless depth video. lerobot leaves it to x265 ("medium", ~190 ms per 640x480
     # frame here); lossless output decodes to the same values with any preset, "ultrafast" is 2-4x
     # faster for ~10 % larger files (docs/convert.md).
@@ -103,6 +104,33 @@ def _frame_value(key: str, value: np.ndarray, feature: dict) -> np.ndarray:
     return np.asarray(value, dtype=np.dtype(feature["dtype"])).reshape(feature["shape"])
 
 
+# What makes each codec causal: low-delay prediction (no frame references a later one) and no temporal
+# filtering of key frames with their successors (SVT-AV1); no B-frames, look-ahead or macroblock tree
+# (x264 / x265 `zerolatency`).
+CAUSAL_OPTIONS = {"libsvtav1": {"svtav1-params": "fast-decode=0:pred-struct=1:enable-tf=0"},
+                  "h264": {"tune": "zerolatency"}, "hevc": {"tune": "zerolatency"}}
+
+
+def rgb_encoder_config(cfg: LeRobotWriterConfig):
+    """lerobot's RGBEncoderConfig for `cfg` (None: lerobot's default encoder).
+
+    Causal by default. lerobot's default SVT-AV1 settings (random-access prediction, key frames
+    temporally filtered with the frames after them) and x264's defaults (B-frames, mbtree look-ahead)
+    let a frame's decoded pixels depend on *later* frames: measured on the simulated suite, two
+    episodes with pixel-identical first frames decoded up to 25 (AV1) / 69 (x264) grey levels apart,
+    depending on where the arm went next. A policy can read the demonstrated future from such frames,
+    which no live camera gives it (docs/convert.md, "Causal video").
+    """
+    from lerobot.configs.video import RGBEncoderConfig
+
+    if not cfg.video_causal:
+        return RGBEncoderConfig(vcodec=cfg.video_codec) if cfg.video_codec != "libsvtav1" else None
+    # lerobot writes its own `svtav1-params` (fast-decode) whenever fast_decode is set and then drops an
+    # `extra_options` one: with fast_decode None ours is the only one (and keeps fast-decode=0).
+    extra = {"fast_decode": None} if cfg.video_codec == "libsvtav1" else {}
+    return RGBEncoderConfig(vcodec=cfg.video_codec, extra_options=dict(CAUSAL_OPTIONS[cfg.video_codec]), **extra)
+
+
 class LeRobotWriter:
     """Write episodes into a new LeRobot dataset at `root` (which must not exist yet).
 
@@ -110,17 +138,20 @@ class LeRobotWriter:
     """
 
     def __init__(self, root: Path, cfg: LeRobotWriterConfig, features: dict):
-        from lerobot.configs.video import DepthEncoderConfig, RGBEncoderConfig
+        from lerobot.configs.video import DepthEncoderConfig
         from lerobot.datasets import LeRobotDataset
 
         self.root, self.cfg, self.features = Path(root), cfg, features
+        # SVT-AV1 writes ~20 info lines per encoded video straight to stderr; errors only (a user's own
+        # SVT_LOG wins)
+        os.environ.setdefault("SVT_LOG", "1")
         fps = round(cfg.fps)
         if abs(fps - cfg.fps) > 1e-9:
             raise DataError(f"lerobot stores an integer fps; the recipe asks for {cfg.fps}")
         self.ds = LeRobotDataset.create(
             cfg.repo_id, fps, features, root=self.root, robot_type=cfg.robot_type, use_videos=True,
             image_writer_threads=cfg.image_writer_threads,
-            rgb_encoder=RGBEncoderConfig(vcodec=cfg.video_codec) if cfg.video_codec != "libsvtav1" else None,
+            rgb_encoder=rgb_encoder_config(cfg),
             depth_encoder=DepthEncoderConfig(preset=cfg.depth_preset) if cfg.depth_preset else None,
             streaming_encoding=cfg.streaming_encoding, encoder_queue_maxsize=cfg.encoder_queue,
         )
