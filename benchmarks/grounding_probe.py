@@ -1,0 +1,132 @@
+"""Can the frozen tokens ground the instruction at all? (printed figures, not a test)
+
+    .venv/bin/python benchmarks/grounding_probe.py --dataset runs/demo/dataset --encoders runs/demo/speech/encoders.yaml
+
+A ceiling for the multi-goal families, independent of the policy. For each family (reach-blue /
+-green / -yellow ...) a small readout is trained on the opening frames of the training episodes
+(`--opening`, where only the instruction can tell the goal) to predict the asked target's xyz from the
+frozen image tokens and the frozen text token:
+
+    q = MLP(text)                        [B, d]    what was asked
+    a = softmax_n(k_n . q / sqrt(d))     [B, 81]   where on the 9x9 grid it is (k_n = W_k x_n + p_n)
+    xyz = MLP(sum_n a_n (W_v x_n + p_n)) [B, 3]
+
+It prints how often the predicted point is nearer the asked target than the family's other targets,
+on the training frames and on the held-out test episodes (chance: 1 in the number of goals). A readout
+that grounds the test scenes well above chance shows the tokens carry what the policy needs; a
+policy that stays at chance there fails in its own architecture or training, not in its encoders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch
+from instruction_use import family_targets
+from torch import nn
+
+from any2policy.encoders import CachedBCDataset, EncoderConfig, SampleConfig, ensure_cache
+from any2policy.eval.loading import dataset_tasks
+
+
+class GroundingReadout(nn.Module):
+    """`(image [B, 81, D], text [B, T]) -> xyz [B, 3]` (normalised units), one attention over the grid."""
+
+    def __init__(self, d_image: int, d_text: int, d: int = 64):
+        super().__init__()
+        self.key, self.value = nn.Linear(d_image, d), nn.Linear(d_image, d)
+        self.pos = nn.Parameter(torch.randn(81, d) * 0.1)  # where on the grid a token sits
+        self.query = nn.Sequential(nn.Linear(d_text, d), nn.GELU(), nn.Linear(d, d))
+        self.out = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 3))
+        self.scale = d ** -0.5
+
+    def forward(self, image: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        q = self.query(text)  # [B, d]
+        att = ((self.key(image) + self.pos) @ q[:, :, None]).squeeze(-1).mul(self.scale).softmax(-1)  # [B, 81]
+        return self.out((att[:, :, None] * (self.value(image) + self.pos)).sum(1))
+
+
+def nearest_rate(pred: torch.Tensor, where: torch.Tensor, asked: torch.Tensor) -> tuple[float, float]:
+    """(fraction of predictions `[B, 3]` nearest the asked target among `where [B, G, 3]`, mean error in m)."""
+    dist = (where - pred[:, None]).norm(dim=-1)  # [B, G]
+    return float((dist.argmin(1) == asked).float().mean()), float(dist[torch.arange(len(asked)), asked].mean())
+
+
+def fit_readout(train: dict, steps: int = 3000, seed: int = 0) -> tuple[GroundingReadout, dict]:
+    """Train on `train` (`image [N, 81, D]`, `text [N, T]`, `goal [N, 3]`); returns the model and the
+    normalisation it applies (training statistics, so the test frames are scaled the same way)."""
+    torch.manual_seed(seed)
+    norm = {"image": (train["image"].mean(0), train["image"].std(0) + 1e-3),
+            "text": (train["text"].mean(0), train["text"].std(0) + 1e-3),
+            "goal": (train["goal"].mean(0), train["goal"].std(0).clamp_min(1e-3))}  # air targets: z is constant
+    model = GroundingReadout(train["image"].shape[-1], train["text"].shape[-1])
+    opt = torch.optim.Adam(model.parameters(), 1e-3, weight_decay=1e-4)
+    x, t = ((train[k] - norm[k][0]) / norm[k][1] for k in ("image", "text"))
+    y = (train["goal"] - norm["goal"][0]) / norm["goal"][1]
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        i = torch.randint(0, len(y), (64,), generator=gen)
+        loss = (model(x[i], t[i]) - y[i]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model.eval(), norm
+
+
+def predict(model: GroundingReadout, norm: dict, part: dict) -> torch.Tensor:
+    """xyz in metres `[N, 3]`."""
+    with torch.no_grad():
+        x, t = ((part[k] - norm[k][0]) / norm[k][1] for k in ("image", "text"))
+        return model(x, t) * norm["goal"][1] + norm["goal"][0]
+
+
+def family_frames(ds: CachedBCDataset, names: dict[int, str], goals: list[str], targets, opening: int) -> dict:
+    """The goals' opening frames of `ds`: image tokens, text token, asked xyz, every goal's xyz, asked index."""
+    rows = [ds[i] for i in range(len(ds)) if names[ds.task_of[int(ds.frames[i][0])]] in goals
+            and int(ds.frames[i][1]) < opening and int(ds.frames[i][0]) in targets]
+    b = torch.utils.data.default_collate(rows)
+    eps = [int(e) for e in b["episode_index"]]
+    return {"image": b["obs.image"], "text": b["ins.text"][:, 0], "goal": b["goal"],
+            "where": torch.stack([torch.stack([targets[e][g] for g in goals]) for e in eps]),
+            "asked": torch.tensor([goals.index(names[int(t)]) for t in b["task_index"]])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--dataset", type=Path, required=True, help="a converted dataset with multi-goal families")
+    ap.add_argument("--encoders", default="builtin", help="encoder preset or YAML (as for `any2policy cache`)")
+    ap.add_argument("--opening", type=int, default=5, help="first N frames of each episode (default: %(default)s)")
+    ap.add_argument("--steps", type=int, default=3000, help="readout training steps (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // 2))
+    cache = ensure_cache(args.dataset, EncoderConfig.load(args.encoders).to_dict())
+    names = {i: n for n, i in dataset_tasks(args.dataset).items()}
+    families = collections.defaultdict(list)
+    for task in sorted(names.values()):
+        if "-" in task and task.rsplit("-", 1)[0] in ("reach", "push", "pick-place"):
+            families[task.rsplit("-", 1)[0]].append(task)
+    splits = {s: CachedBCDataset(args.dataset, cache, SampleConfig(
+        observations=("image",), instructions=("text",), split=s, instruction_split=s,
+        goal_key="init_positions.goal")) for s in ("train", "test")}
+    for fam, goals in families.items():
+        targets = family_targets(args.dataset, goals)
+        parts = {s: family_frames(ds, names, goals, targets, args.opening) for s, ds in splits.items()}
+        model, norm = fit_readout(parts["train"], args.steps, args.seed)
+        for s, part in parts.items():
+            rate, err = nearest_rate(predict(model, norm, part), part["where"], part["asked"])
+            print(f"{fam:10s} {s:5s} ({len(part['asked'])} opening frames): predicted point nearest the asked "
+                  f"target {rate:.0%} (chance {1 / len(goals):.0%}), error {100 * err:.1f} cm")
+
+
+if __name__ == "__main__":
+    main()

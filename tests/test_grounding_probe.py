@@ -1,0 +1,52 @@
+"""benchmarks/grounding_probe.py: its readout grounds a named target on synthetic tokens it never saw."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _module():
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("grounding_probe", REPO / "benchmarks" / "grounding_probe.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def scenes(n: int, seed: int) -> dict[str, torch.Tensor]:
+    """n scenes of a 9x9 token grid holding three coloured targets at random cells, each shown three
+    times, once per target named by the text (the suite's shared scenes): only the text tells them
+    apart. The asked xyz is that target's cell (x, y) and a fixed height, as for the air targets."""
+    g = torch.Generator().manual_seed(seed)
+    colours = torch.randn(3, 16, generator=g) * 3.0  # what each target looks like in token space
+    image = torch.randn(n, 81, 16, generator=g) * 0.3
+    cells = torch.stack([torch.randperm(81, generator=g)[:3] for _ in range(n)])  # [n, 3]
+    for c in range(3):
+        image[torch.arange(n), cells[:, c]] += colours[c]
+    xy = torch.stack([cells % 9, cells // 9], -1).float() / 8.0  # [n, 3, 2]
+    where = torch.cat([xy, torch.full((n, 3, 1), 0.15)], -1)  # [n, 3, 3]
+    image, where = image.repeat_interleave(3, 0), where.repeat_interleave(3, 0)  # each scene once per target
+    asked = torch.arange(3 * n) % 3
+    text = torch.eye(3)[asked] + 0.05 * torch.randn(3 * n, 3, generator=g)
+    return {"image": image, "text": text, "goal": where[torch.arange(3 * n), asked], "where": where, "asked": asked}
+
+
+def test_readout_reads_the_text_to_tell_shared_scenes_apart():
+    """On scenes shown once per named target, the readout fits which one was named only through the text:
+    with it the training frames are grounded, with the text blanked out it stays near 1 in 3."""
+    torch.set_num_threads(1)
+    mod = _module()
+    train = scenes(100, 0)
+    fitted = {}
+    for label, text in (("text", train["text"]), ("blind", torch.zeros_like(train["text"]))):
+        part = dict(train, text=text)
+        model, norm = mod.fit_readout({k: part[k] for k in ("image", "text", "goal")}, steps=1000)
+        fitted[label] = mod.nearest_rate(mod.predict(model, norm, part), part["where"], part["asked"])
+    assert fitted["text"][0] > 0.85 and fitted["text"][1] < 0.1, fitted  # grid cells are 0.125 apart
+    assert fitted["blind"][0] < 0.5, fitted
