@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_train_cli import run_in_process  # the train CLI in this process, as the other train tests run it
 
-from any2policy.cli import build_command_parser
 from any2policy.common.errors import ConfigError
 from any2policy.encoders.dataset import episode_vector
 
@@ -123,15 +123,6 @@ def test_goal_loss_trains_the_alignment_and_never_the_action_head():
     assert not any(k.startswith(("goal_head", "goal_")) for k in plain.state_dict())
     with pytest.raises(ValueError, match="goal head"):
         bc_loss(plain, batch, goal_weight=0.5)
-
-
-def run_in_process(argv: list[str]) -> int:
-    from any2policy.train.bc import train_bc
-    from any2policy.train.commands import build_config
-
-    parser, _ = build_command_parser("train")
-    args = parser.parse_args(argv)
-    return train_bc(build_config(args), args.out, resume=args.resume).step
 
 
 def rows(run: Path) -> list[dict[str, str]]:
