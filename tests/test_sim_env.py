@@ -227,3 +227,57 @@ def test_ignoring_the_instruction_fails_the_family():
             wins[task] += env.succeeded
         env.close()
     assert wins == {"reach-yellow": 4, "reach-blue": 0}
+
+
+def _expert_rollout(task: str, seed: int, cfg: SimConfig, render: bool, steps: int):
+    """(qpos per control step [steps, nq], scene frames or None) of the scripted expert."""
+    env = make_env(task, seed, cfg, render=render)
+    obs = env.reset()
+    qpos, frames = [], []
+    for _ in range(steps):
+        obs, _, _ = env.step(env.expert_action(obs))
+        qpos.append(env.data.qpos.copy())
+        if render:
+            frames.append(obs.images["scene"])
+    env.close()
+    return np.stack(qpos), frames
+
+
+def test_simplified_render_meshes_leave_physics_bit_identical_and_images_close():
+    """The renderer's mesh simplification touches no physics: the expert's contact-rich push gives the
+    same qpos to the last bit as an env that never made a renderer (its fingers hold the puck from about
+    step 10 on); frames stay close to the full meshes'."""
+    steps = 40
+    fast = SimConfig(width=96, height=96, mesh_faces=800)
+    q_ref, _ = _expert_rollout("push-blue", 2, fast, render=False, steps=steps)
+    q_fast, f_fast = _expert_rollout("push-blue", 2, fast, render=True, steps=steps)
+    np.testing.assert_array_equal(q_ref, q_fast)
+    _, f_full = _expert_rollout("push-blue", 2, SimConfig(width=96, height=96, mesh_faces=0), render=True, steps=steps)
+    diff = np.abs(np.stack(f_fast).astype(int) - np.stack(f_full).astype(int))
+    assert 0 < diff.mean() < 2.0, diff.mean()  # a coarser arm, not a different scene
+    assert (diff.max(-1) > 40).mean() < 0.03  # few pixels change by more than a shade
+
+
+def test_simplify_render_meshes_keeps_vertices_and_indexes_them():
+    from any2policy.envs import render
+    from any2policy.envs.render import simplify_render_meshes
+
+    env = make_env("drawer-open", 0, SMALL, render=False)
+    m = env.model
+    before = {k: getattr(m, k).copy() for k in ("mesh_vert", "mesh_normal", "mesh_facenum", "mesh_graph")}
+    assert simplify_render_meshes(m, 0) == before["mesh_facenum"].sum()  # 0 = untouched
+    total = simplify_render_meshes(m, 500)
+    assert total < before["mesh_facenum"].sum() / 4
+    for k in ("mesh_vert", "mesh_normal", "mesh_graph"):
+        np.testing.assert_array_equal(getattr(m, k), before[k])
+    for mid in range(m.nmesh):
+        nf, fa = m.mesh_facenum[mid], m.mesh_faceadr[mid]
+        assert nf <= max(500, before["mesh_facenum"][mid]) and nf > 0
+        faces, normals = m.mesh_face[fa:fa + nf], m.mesh_facenormal[fa:fa + nf]
+        assert faces.min() >= 0 and faces.max() < m.mesh_vertnum[mid]
+        assert normals.min() >= 0 and normals.max() < m.mesh_normalnum[mid]
+    again = make_env("drawer-open", 0, SMALL, render=False).model
+    render._SIMPLIFIED.clear()  # decimate again rather than reuse the cache: the result is deterministic
+    simplify_render_meshes(again, 500)
+    np.testing.assert_array_equal(again.mesh_face, m.mesh_face)
+    env.close()

@@ -6,6 +6,13 @@ and make it current before every render. With OSMesa every context created in a 
 different framebuffer, and a renderer that does not switch contexts silently draws through the last
 one created (measured: wrong images, no error, see ``/work/shared/notes/environment.md``).
 
+One shortcut a CPU renderer needs: Meta-World's Sawyer meshes have ~68k triangles, and on llvmpipe their
+vertex work is nearly all of a frame (measured at 128x128: 17 ms per scene render, 1.6 ms with no geoms
+drawn). :func:`simplify_render_meshes` gives the renderer at most ``mesh_faces`` triangles per mesh
+(default 800: 4.9 ms, the mean image change 0.6 grey levels). It rewrites only the triangle lists that
+rendering reads; vertices, normals, convex hulls and every physics quantity are left alone, so the
+simulation is bit-identical (tested).
+
 Two corrections a real RGB-D driver would also make:
 
 * Upright images. Meta-World's ``corner*`` cameras are defined with their image "up" axis pointing
@@ -19,6 +26,7 @@ Two corrections a real RGB-D driver would also make:
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,6 +96,66 @@ def zbuffer_to_metres(zbuf: np.ndarray, model: mujoco.MjModel) -> np.ndarray:
     return z.astype(np.float32)
 
 
+# (mesh digest, max_faces) -> simplified faces [k, 3] (indices into the mesh's own vertices). Decimating
+# the Sawyer takes ~0.4 s; every environment of a process reuses the result.
+_SIMPLIFIED: dict[tuple[str, int], np.ndarray] = {}
+
+
+def _simplified_faces(verts: np.ndarray, faces: np.ndarray, max_faces: int) -> np.ndarray:
+    """Quadric decimation of one mesh to <= max_faces triangles whose corners are *original* vertices.
+
+    Open3D's decimation moves vertices; each new vertex is snapped to the nearest original one, so the
+    faces can index the mesh's existing vertex (and normal) arrays, and the degenerate triangles the
+    snapping makes are dropped. verts [V, 3], faces [F, 3] -> [k, 3] int32.
+    """
+    key = (hashlib.sha1(verts.tobytes() + faces.tobytes()).hexdigest(), max_faces)
+    if key not in _SIMPLIFIED:
+        import open3d as o3d
+        from scipy.spatial import cKDTree
+
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts.astype(np.float64)),
+                                         o3d.utility.Vector3iVector(faces.astype(np.int32)))
+        small = mesh.simplify_quadric_decimation(target_number_of_triangles=max_faces)
+        used = np.unique(faces)  # snap only to vertices some face uses (they have a normal)
+        snap = used[cKDTree(verts[used]).query(np.asarray(small.vertices))[1]]
+        tri = snap[np.asarray(small.triangles)]
+        keep = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
+        _SIMPLIFIED[key] = tri[keep].astype(np.int32)
+    return _SIMPLIFIED[key]
+
+
+def simplify_render_meshes(model: mujoco.MjModel, max_faces: int) -> int:
+    """Cut every mesh of `model` with more than `max_faces` triangles down to about that many, in place.
+
+    Only what rendering reads changes: ``mesh_face`` / ``mesh_facenormal`` / ``mesh_facetexcoord`` rows
+    and ``mesh_facenum``. Vertices, normals, texture coordinates, convex hulls (collisions), inertias and
+    masses stay as compiled. Ray casts against these meshes (``mj_ray``, rangefinders) become
+    inaccurate (measured on the arm: median 0.6 mm, 10 % of rays > 2.7 cm off the rendered depth); nothing
+    in the suite casts rays at the robot. Call before an ``MjrContext`` is made from the
+    model (it uploads the meshes once). Returns the number of triangles left in all meshes.
+    """
+    if max_faces <= 0:
+        return int(model.mesh_facenum.sum())
+    for mid in range(model.nmesh):
+        nf = int(model.mesh_facenum[mid])
+        if nf <= max_faces:
+            continue
+        va, nv, fa = model.mesh_vertadr[mid], model.mesh_vertnum[mid], model.mesh_faceadr[mid]
+        faces = model.mesh_face[fa:fa + nf].copy()
+        small = _simplified_faces(model.mesh_vert[va:va + nv], faces, max_faces)
+        # A vertex's normal / texture coordinate: the one an original face gives it at one of its corners.
+        corner_of = np.zeros(nv, np.int64)
+        corner_of[faces.reshape(-1)] = np.arange(faces.size)
+        corner = corner_of[small]  # [k, 3] flat index of an original corner at each new corner's vertex
+        k = len(small)
+        model.mesh_face[fa:fa + k] = small
+        model.mesh_facenormal[fa:fa + k] = model.mesh_facenormal[fa:fa + nf].reshape(-1)[corner]
+        if model.mesh_texcoordnum[mid] > 0:
+            model.mesh_facetexcoord[fa:fa + k] = model.mesh_facetexcoord[fa:fa + nf].reshape(-1)[corner]
+        model.mesh_facenum[mid] = k
+    return int(model.mesh_facenum.sum())
+
+
 @dataclass
 class RenderConfig:
     """What to render: cameras, their size, and which of them also give depth."""
@@ -95,6 +163,7 @@ class RenderConfig:
     width: int = 128  # image width in pixels
     height: int = 128  # image height in pixels
     max_geom: int = 2000  # scene buffer size (Meta-World scenes have a few hundred geoms)
+    mesh_faces: int = 800  # triangles per mesh the renderer draws (simplify_render_meshes); 0 = all
 
 
 class RGBDRenderer:
@@ -107,6 +176,7 @@ class RGBDRenderer:
     def __init__(self, model: mujoco.MjModel, cfg: RenderConfig):
         self.model, self.cfg = model, cfg
         fast_cpu_visuals(model)
+        simplify_render_meshes(model, cfg.mesh_faces)  # before MjrContext: it uploads the meshes
         # The offscreen framebuffer is sized from the model; grow it if the request is larger.
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, cfg.width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, cfg.height)

@@ -54,6 +54,9 @@ class SimConfig:
     width: int = 128  # image width (pixels)
     height: int = 128  # image height (pixels)
     depth_cameras: tuple[str, ...] = ("scene",)  # cameras that also give metric depth
+    # Triangles per mesh the renderer draws (envs.render.simplify_render_meshes): 3.5x faster frames on
+    # CPU, physics untouched. 0 = the full meshes (what recordings made before this option show).
+    mesh_faces: int = 800
     action_repeat: int = 4  # Meta-World steps per control step: 4 x 12.5 ms = 50 ms = 20 Hz
     joint_state_hz: int = 100  # joint-state sampling rate during a control step
     max_steps: int = 100  # control steps (5 s) before an episode ends as failed
@@ -143,7 +146,7 @@ class SuiteEnv:
         mujoco.mj_forward(self.model, self.data)
         # every suite camera, rendered or not, so extrinsics never depend on which cameras a config records
         self.upright_fixed = make_cameras_upright(self.model, self.data, list(CAMERAS.values()))
-        self.renderer = (RGBDRenderer(self.model, RenderConfig(cfg.width, cfg.height))
+        self.renderer = (RGBDRenderer(self.model, RenderConfig(cfg.width, cfg.height, mesh_faces=cfg.mesh_faces))
                          if render and cfg.cameras else None)
         self.K = {c: intrinsics(self.model, CAMERAS[c], cfg.width, cfg.height) for c in cfg.cameras}
         self._expert = ENV_POLICY_MAP[task.metaworld]()
