@@ -110,7 +110,8 @@ class ExportPretrained:
 
 def _aux_line(aux: AuxConfig) -> str:
     goal = (f"; goal head: + {aux.goal_weight:g} · MSE of the episode's `{aux.goal_key}` (normalised) predicted from "
-            f"the pooled aligned memory (training only; `goal_mse` in metrics.csv)" if aux.goal_weight > 0 else "")
+            f"the pooled aligned memory{f' on the first {aux.goal_frames} frames of each episode' if aux.goal_frames else ''} "
+            f"(training only; `goal_mse` in metrics.csv)" if aux.goal_weight > 0 else "")
     if aux.name == "none":
         return "- Auxiliary objective: none (behaviour cloning only)" + goal
     t = aux.tsar
@@ -213,7 +214,7 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
              "sample": dataclasses.asdict(sample), "dataset": str(root)}
     log.info("training on %d samples (%s -> %s), %d parameters", len(dataset), ",".join(instructions) or "-",
              ",".join(observations), model.num_params())
-    update = bc_update(model, tsar, cfg.aux.weight, goal_weight=cfg.aux.goal_weight)
+    update = bc_update(model, tsar, cfg.aux.weight, goal_weight=cfg.aux.goal_weight, goal_frames=cfg.aux.goal_frames)
     trainer = Trainer(run_dir, cfg.train, modules=modules, update=update, data=data,
                       optimizers=optimizers,
                       run_config=cfg, card=_card(cfg, model, cache, len(dataset)),

@@ -47,6 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--goal-weight", type=float, help="λ_g of the auxiliary goal head: predict each episode's "
                    "--goal-key vector (default: the asked target's xyz) from the aligned memory (0 = off)")
     p.add_argument("--goal-key", help="dotted path into episodes.json metadata (default init_positions.goal)")
+    p.add_argument("--goal-frames", type=int, help="the goal term only on each episode's first K frames "
+                   "(default 0 = every frame)")
 
 
 def build_config(args: argparse.Namespace):
@@ -91,7 +93,8 @@ def build_config(args: argparse.Namespace):
     cfg.policy = from_dict(Any2PolicyConfig, policy, where="policy")
     cfg.train = from_dict(type(t), to_dict(t), where="train")  # re-validate after the flags
     aux = to_dict(cfg.aux)
-    for flag, name in (("aux", "name"), ("aux_weight", "weight"), ("goal_weight", "goal_weight"), ("goal_key", "goal_key")):
+    for flag, name in (("aux", "name"), ("aux_weight", "weight"), ("goal_weight", "goal_weight"), ("goal_key", "goal_key"),
+                       ("goal_frames", "goal_frames")):
         if getattr(args, flag) is not None:
             aux[name] = getattr(args, flag)
     if args.aux_seq_len is not None:

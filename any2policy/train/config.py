@@ -116,6 +116,9 @@ class AuxConfig:
     # simulator's target position), so it is off by default and reported as its own row.
     goal_weight: float = 0.0
     goal_key: str = "init_positions.goal"  # dotted path into episodes.json metadata (SampleConfig.goal_key)
+    # The goal term only on an episode's first K frames (0 = every frame). Later frames give the goal
+    # away through the arm's own motion, so only the opening frames make the head read the instruction.
+    goal_frames: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.tsar, dict):
@@ -124,6 +127,8 @@ class AuxConfig:
             raise ConfigError(f"aux.name: {self.name!r} is not one of {', '.join(AUX_OBJECTIVES)}")
         if not self.goal_weight >= 0:
             raise ConfigError(f"aux.goal_weight must be >= 0 (got {self.goal_weight})")
+        if self.goal_frames < 0:
+            raise ConfigError(f"aux.goal_frames must be >= 0 (0 = every frame; got {self.goal_frames})")
         if not (self.weight >= 0 and self.batch_size >= 1 and self.tsar.seq_len >= 1
                 and 1 <= self.tsar.reward_steps <= self.tsar.seq_len):
             raise ConfigError(f"aux: weight >= 0, batch_size >= 1, 1 <= tsar.reward_steps <= tsar.seq_len (got "
@@ -230,7 +235,9 @@ def config_hash(config: Any) -> str:
     if isinstance(d, dict) and isinstance(d.get("aux"), dict):
         aux = d["aux"]
         if not aux.get("goal_weight"):
-            aux = d["aux"] = {k: v for k, v in aux.items() if k not in ("goal_weight", "goal_key")}
+            aux = d["aux"] = {k: v for k, v in aux.items() if k not in ("goal_weight", "goal_key", "goal_frames")}
+        elif not aux.get("goal_frames"):
+            aux = d["aux"] = {k: v for k, v in aux.items() if k != "goal_frames"}
         if aux.get("name") == "none" and "goal_weight" not in aux:
             del d["aux"]
     blob = json.dumps(strip(d), sort_keys=True, default=str)
