@@ -19,7 +19,7 @@ from any2policy.common.errors import Any2PolicyError
 
 # name -> (module, one-line help). Ordered as the data flows.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "inspect": ("any2policy.data.commands", "List every topic of a recording: type, encoding, count, rate, span."),
+    "inspect": ("any2policy.data.commands", "List every topic of a recording (type, encoding, count, rate, span), or a dataset's features."),
     "recipe": ("any2policy.data.commands", "Print an auto-generated conversion recipe (YAML) for a recording."),
     "convert": ("any2policy.data.commands", "Convert recordings into a LeRobot v3 dataset + per-episode MCAP."),
     "record-sim": ("any2policy.envs.commands", "Record the simulated Meta-World teleop suite as ROS 2 MCAP files."),

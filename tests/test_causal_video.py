@@ -67,3 +67,48 @@ def test_lerobots_default_av1_lets_later_frames_change_earlier_ones(tmp_path):
     from lerobot.configs.video import RGBEncoderConfig
 
     assert shared_part_difference(RGBEncoderConfig(), tmp_path, 1) > 0
+
+
+def test_inspect_and_train_flag_a_dataset_whose_video_leaks(tmp_path, caplog):
+    """A dataset written with codec defaults (here h264, as lerobot writes it) is named by `inspect` and
+    by the trainer; the writer's causal options in info.json silence both."""
+    import json
+    import logging
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _synth_encoders import make_dataset
+    from test_train_cli import run_in_process
+
+    from any2policy.data.inspect import inspect_text
+    from any2policy.data.writers.lerobot import CAUSAL_OPTIONS, video_leak
+
+    root = make_dataset(tmp_path / "ds", with_pointcloud=False)
+    info_path = root / "meta" / "info.json"
+    assert "LEAKS LATER FRAMES: h264 without tune=zerolatency" in inspect_text(root)
+    assert "warning   1 video feature(s)" in inspect_text(root)
+    (tmp_path / "tiny.yaml").write_text("policy: {d_model: 16, n_head: 2, n_layer: 1, tokenlearner_hidden: 8}\n")
+    argv = ["--dataset", str(root), "--config", str(tmp_path / "tiny.yaml"), "--steps", "1", "--batch-size", "2",
+            "--threads", "1", "--observations", "image,state", "--instructions", "text"]
+    logging.getLogger("any2policy").addHandler(caplog.handler)  # the package logger does not propagate
+    try:
+        run_in_process([*argv, "--out", str(tmp_path / "leaky")])
+        assert "observation.images.scene: h264 without tune=zerolatency" in caplog.text
+        caplog.clear()
+        info = json.loads(info_path.read_text())
+        info["features"]["observation.images.scene"]["info"]["video.extra_options"] = dict(CAUSAL_OPTIONS["h264"])
+        info_path.write_text(json.dumps(info))
+        run_in_process([*argv, "--out", str(tmp_path / "causal")])
+        assert "video_causal" not in caplog.text
+    finally:
+        logging.getLogger("any2policy").removeHandler(caplog.handler)
+    assert "observation.images.scene  video" in inspect_text(root) and "h264, causal" in inspect_text(root)
+    # the rules: AV1 needs both low delay and no temporal filter; lossless depth video never leaks
+    av1 = {"dtype": "video", "info": {"video.codec": "av1", "video.extra_options": {}}}
+    assert "SVT-AV1 defaults" in video_leak(av1)
+    av1["info"]["video.extra_options"] = {"svtav1-params": "pred-struct=1"}
+    assert video_leak(av1)
+    av1["info"]["video.extra_options"] = dict(CAUSAL_OPTIONS["libsvtav1"])
+    assert video_leak(av1) is None
+    assert video_leak({"dtype": "video", "info": {"video.codec": "hevc", "is_depth_map": True}}) is None
+    assert video_leak({"dtype": "image"}) is None

@@ -12,7 +12,8 @@ from pathlib import Path
 
 
 def _add_inspect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("path", type=Path, help="a recording: .mcap, .bag, a ROS 2 bag folder or a plain folder")
+    p.add_argument("path", type=Path,
+                   help="a recording (.mcap, .bag, a ROS 2 bag folder or a plain folder) or a LeRobot dataset folder")
 
 
 def _run_inspect(args: argparse.Namespace) -> int:

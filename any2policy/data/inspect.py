@@ -8,6 +8,9 @@
     /os1_cloud_node/points       sensor_msgs/PointCloud2    ros1          2     10.14    0.052    0.099
     ...
 
+A LeRobot v3 dataset folder (one with `meta/info.json`) gets a summary instead: episodes, frames, splits
+and every feature, with a warning on videos whose decoded frames may depend on later frames.
+
 Counts, rates and spans come from the file's index when it has one (MCAP summary + message indexes,
 ROS 1 bag index) and from a scan otherwise; nothing is decoded. A topic recorded on two channels
 (e.g. ``/rosout`` from two publishers in an MCAP) is listed once per channel.
@@ -15,10 +18,13 @@ ROS 1 bag index) and from a scan otherwise; nothing is decoded. A topic recorded
 
 from __future__ import annotations
 
+import json
+from collections import Counter
 from datetime import UTC, datetime
 from pathlib import Path
 
 from any2policy.data.readers.base import StreamInfo, open_recording
+from any2policy.data.writers.lerobot import video_leak
 
 _KIND = {"McapRecording": "MCAP", "RosbagRecording": "bag", "FolderRecording": "episode folder"}
 
@@ -42,10 +48,50 @@ def stream_rows(streams: list[StreamInfo], t0: int | None) -> list[list[str]]:
     return rows
 
 
+def _table(rows: list[list[str]], right: set[int] = frozenset()) -> list[str]:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return ["  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))).rstrip()
+            for r in rows]
+
+
+def dataset_text(root: Path) -> str:
+    """The summary `any2policy inspect DATASET` prints for a LeRobot v3 dataset folder."""
+    root = Path(root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    lines = [f"dataset   {root}  (LeRobot {info.get('codebase_version', '?')}, robot {info.get('robot_type') or '-'})",
+             f"episodes  {info.get('total_episodes', '?')}  ({info.get('total_frames', '?')} frames at "
+             f"{info.get('fps', '?')} fps, {info.get('total_tasks', '?')} tasks)"]
+    sidecar = root / "meta" / "any2policy" / "episodes.json"
+    if sidecar.is_file():
+        rows = json.loads(sidecar.read_text())
+        rows = rows.values() if isinstance(rows, dict) else rows
+        splits = Counter(str(r.get("split", "?")) for r in rows)
+        lines.append("splits    " + ", ".join(f"{k} {v}" for k, v in sorted(splits.items())))
+    table, leaks = [["feature", "dtype", "shape", ""]], []
+    for name, feat in info.get("features", {}).items():
+        vinfo = feat.get("info") or {}
+        note = ""
+        if feat.get("dtype") == "video":
+            note = str(vinfo.get("video.codec", "?")) + (", depth (lossless)" if vinfo.get("is_depth_map") else "")
+            why = video_leak(feat)
+            note += f", LEAKS LATER FRAMES: {why}" if why else ", causal"
+            if why:
+                leaks.append(name)
+        table.append([name, str(feat.get("dtype")), "x".join(str(d) for d in feat.get("shape", [])), note])
+    lines += _table(table)
+    if leaks:
+        lines.append(f"warning   {len(leaks)} video feature(s) decode frames that depend on later frames, so a policy "
+                     "can read the demonstrated future from them (docs/convert.md, \"Causal video\"); "
+                     "re-convert with `video_causal: true` (the default)")
+    return "\n".join(lines)
+
+
 def inspect_text(path: Path) -> str:
     """The table `any2policy inspect` prints: every stream with type, encoding, count, rate and span,
-    then the recording's metadata records and its total span."""
+    then the recording's metadata records and its total span (for a LeRobot dataset: `dataset_text`)."""
     path = Path(path)
+    if (path / "meta" / "info.json").is_file():
+        return dataset_text(path)
     with open_recording(path) as rec:
         streams = rec.streams()
         metadata = rec.metadata()
@@ -74,10 +120,5 @@ def inspect_text(path: Path) -> str:
     else:
         lines.append("metadata  (none)")
     header = ["topic", "type", "encoding", "count", "rate Hz", "start s", "span s", ""]
-    rows = [header] + stream_rows(streams, t0)
-    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
-    right = {3, 4, 5, 6}  # numbers are right-aligned
-    for r in rows:
-        lines.append("  ".join(c.rjust(w) if i in right else c.ljust(w)
-                               for i, (c, w) in enumerate(zip(r, widths))).rstrip())
+    lines += _table([header] + stream_rows(streams, t0), right={3, 4, 5, 6})  # numbers right-aligned
     return "\n".join(lines)

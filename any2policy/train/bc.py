@@ -188,6 +188,14 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
     if not any(m != "state" for m in observations):
         raise ConfigError(f"{root}: none of the observation modalities {list(p.observations)} is in the dataset/cache "
                           f"(it has {list(dataset.observations)})")
+    if d.main and dataset.camera and any(m in observations for m in ("image", "video")):
+        from any2policy.data.writers.lerobot import video_leak
+
+        feature = json.loads((root / "meta" / "info.json").read_text())["features"].get(dataset.camera, {})
+        if why := video_leak(feature):
+            log.warning("%s: %s: %s, so its decoded frames depend on later ones and the policy can learn the "
+                        "demonstrated future from them (evaluation frames have no such cue); re-convert with "
+                        "`video_causal: true` (docs/convert.md, \"Causal video\")", root, dataset.camera, why)
     first = dataset[0]
     cfg.policy = p = dataclasses.replace(
         p, observations=observations, instructions=instructions, feature_dims=dict(cache.dims),

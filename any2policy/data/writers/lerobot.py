@@ -131,6 +131,30 @@ def rgb_encoder_config(cfg: LeRobotWriterConfig):
     return RGBEncoderConfig(vcodec=cfg.video_codec, extra_options=dict(CAUSAL_OPTIONS[cfg.video_codec]), **extra)
 
 
+def video_leak(feature: dict) -> str | None:
+    """Why a dataset video feature's decoded frames may depend on *later* frames, or None if they cannot.
+
+    `feature` is a `meta/info.json` feature entry. Lossless depth video decodes exactly; an RGB video is
+    causal when it carries `rgb_encoder_config`'s options (stored by lerobot in `info.video.extra_options`).
+    Datasets converted before those options existed, or by other tools with codec defaults, have none.
+    """
+    info = feature.get("info") or {}
+    if feature.get("dtype") != "video" or info.get("is_depth_map"):
+        return None
+    codec, extra = info.get("video.codec"), info.get("video.extra_options") or {}
+    if codec in ("av1", "libsvtav1"):
+        params = dict(kv.split("=", 1) for kv in str(extra.get("svtav1-params", "")).split(":") if "=" in kv)
+        if params.get("pred-struct") == "1" and params.get("enable-tf") == "0":
+            return None
+        return ("AV1 without low-delay prediction and with temporal filtering (SVT-AV1 defaults: "
+                "svtav1-params pred-struct=1:enable-tf=0 missing)")
+    if codec in ("h264", "hevc", "libx264", "libx265"):
+        if "zerolatency" in str(extra.get("tune", "")):
+            return None
+        return f"{codec} without tune=zerolatency (B-frames and look-ahead)"
+    return f"codec {codec!r}: not known to be causal"
+
+
 class LeRobotWriter:
     """Write episodes into a new LeRobot dataset at `root` (which must not exist yet).
 
