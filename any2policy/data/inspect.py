@@ -59,8 +59,8 @@ def dataset_text(root: Path) -> str:
     root = Path(root)
     info = json.loads((root / "meta" / "info.json").read_text())
     lines = [f"dataset   {root}  (LeRobot {info.get('codebase_version', '?')}, robot {info.get('robot_type') or '-'})",
-             f"episodes  {info.get('total_episodes', '?')}  ({info.get('total_frames', '?')} frames at "
-             f"{info.get('fps', '?')} fps, {info.get('total_tasks', '?')} tasks)"]
+             (f"episodes  {info.get('total_episodes', '?')}  ({info.get('total_frames', '?')} frames at "
+              f"{info.get('fps', '?')} fps, {info.get('total_tasks', '?')} tasks)")]
     sidecar = root / "meta" / "any2policy" / "episodes.json"
     if sidecar.is_file():
         rows = json.loads(sidecar.read_text())
