@@ -75,3 +75,30 @@ def test_first_frame_equals_recording(recording):
     # World frame (recipe extrinsics): the table top is at z ~ 0 and nothing is below the crop.
     pts = first["pointcloud"][first["pointcloud_mask"]]
     assert first["pointcloud_mask"].sum() > 500 and pts[:, 2].min() > -0.011
+
+
+def test_eval_mesh_faces_matches_a_full_mesh_recording(tmp_path):
+    """A recording made with full meshes (`record-sim --mesh-faces 0`, as every recording before the
+    simplified meshes) is matched by `eval --mesh-faces 0`, not by the default's simplified arm."""
+    from any2policy.cli import build_command_parser
+    from any2policy.envs.commands import config_from_args
+    from any2policy.envs.record import plan, record_suite
+    from any2policy.eval.harness import EvalConfig
+    from any2policy.eval.loading import build_context
+
+    args = build_command_parser("record-sim")[0].parse_args(["--out", str(tmp_path / "rec"), "--mesh-faces", "0", "--no-audio"])
+    rec_cfg = config_from_args(args)
+    assert rec_cfg.sim.mesh_faces == 0
+    record_suite(tmp_path / "rec", ["drawer-open"], 2, rec_cfg, seed=0)
+    job = next(j for j in plan(["drawer-open"], 2, 0) if j.split == "test")
+    recorded = _first(tmp_path / "rec" / job.file, "/camera/scene/image_raw").pixels
+    firsts = {}
+    for faces in (0, 800):
+        eval_args = build_command_parser("eval")[0].parse_args(["--policy", "random", "--out", str(tmp_path / "ev"),
+                                                                "--mesh-faces", str(faces)])
+        ctx = build_context(EvalConfig(policy="random", out=str(tmp_path / "ev"), mesh_faces=eval_args.mesh_faces))
+        env = ctx["make_env"](job.task, job.seed)
+        firsts[faces] = env.reset().images["scene"]
+        env.close()
+    assert np.array_equal(firsts[0], recorded)
+    assert not np.array_equal(firsts[800], recorded)

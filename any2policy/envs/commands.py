@@ -35,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="multi-goal families: training scenes drawn per goal (task) or shared by every goal of "
                         "the family (family: each scene once per goal, so only the instruction tells the demos "
                         "apart); test scenes are always shared (default: %(default)s)")
+    p.add_argument("--mesh-faces", type=int, default=800,
+                   help="triangles per mesh the renderer draws (0 = full meshes, 3.5x slower on CPU; default 800)")
     p.add_argument("--resume", action="store_true", help="keep episodes an earlier run of the same command finished")
 
 
@@ -46,7 +48,7 @@ def config_from_args(args) -> RecordConfig:
     cams = tuple(c for c in args.cameras.split(",") if c)
     sim = SimConfig(cameras=cams, width=args.resolution, height=args.resolution,
                     depth_cameras=() if args.no_depth else ("scene",) if "scene" in cams else (),
-                    train_layouts=args.train_layouts)
+                    train_layouts=args.train_layouts, mesh_faces=args.mesh_faces)
     teleop = TeleopConfig.clean() if args.clean else TeleopConfig()
     if args.noise is not None:
         if args.noise < 0:

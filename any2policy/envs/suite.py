@@ -77,6 +77,8 @@ class SimConfig:
         if not set(self.depth_cameras) <= set(self.cameras):
             raise ConfigError(f"depth_cameras {list(self.depth_cameras)} must be among cameras {list(self.cameras)}")
         substep_ns = 2_500_000
+        if self.mesh_faces < 0:
+            raise ConfigError(f"mesh_faces must be >= 0 (0 = full meshes), got {self.mesh_faces}")
         if self.train_layouts not in ("task", "family"):
             raise ConfigError(f"train_layouts must be 'task' or 'family', got {self.train_layouts!r}")
         if (1_000_000_000 // self.joint_state_hz) % substep_ns:

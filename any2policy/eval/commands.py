@@ -31,6 +31,9 @@ def add_arguments(p) -> None:
     p.add_argument("--temporal-ensemble", type=float, default=None, metavar="COEFF",
                    help="Any2Policy runs with action chunks: execute ACT's temporal ensemble of the chunks "
                    "(weights exp(-COEFF * i), oldest first; default: the run's policy.temporal_ensemble_coeff)")
+    p.add_argument("--mesh-faces", type=int, default=d.mesh_faces,
+                   help="triangles per mesh the renderer draws; match the recording (0 = full meshes, as recorded "
+                   "before simplified meshes existed; default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="only append to episodes.jsonl (several policies, one report)")
 
 
@@ -43,7 +46,7 @@ def run(args) -> int:
                      pairings=[p.name for p in parse_pairings(args.pairs)], episodes=args.episodes, seed=args.seed,
                      workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
                      dataset=args.dataset, label=args.label, device=args.device,
-                     temporal_ensemble=args.temporal_ensemble)
+                     temporal_ensemble=args.temporal_ensemble, mesh_faces=args.mesh_faces)
     mine = evaluate(cfg)
     for line in summary_lines(mine):
         print(line)

@@ -46,6 +46,9 @@ class EvalConfig:
     label: str = ""  # policy label in the log/report ("" = derived from the policy)
     device: str = "cpu"  # torch device for learned policies
     temporal_ensemble: float | None = None  # Any2Policy runs: ACT temporal-ensembling coeff (None = the run's config)
+    # triangles per mesh the renderer draws (SimConfig.mesh_faces); match the recording: 0 for datasets
+    # recorded before simplified meshes existed
+    mesh_faces: int = 800
 
 
 @dataclass(frozen=True)

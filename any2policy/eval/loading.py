@@ -224,10 +224,10 @@ def build_context(cfg) -> dict[str, Any]:
     from any2policy.eval.rollout import ObservationBuilder
 
     dataset = resolve_dataset(cfg)
-    sim = SimConfig()
+    sim = SimConfig(mesh_faces=cfg.mesh_faces)
     max_steps = cfg.max_steps or sim.max_steps
     if cfg.max_steps:
-        sim = SimConfig(max_steps=cfg.max_steps)
+        sim = SimConfig(max_steps=cfg.max_steps, mesh_faces=cfg.mesh_faces)
 
     def family_of(task: str) -> str:
         fam = get_task(task).family
