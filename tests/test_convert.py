@@ -156,3 +156,40 @@ def test_resume_after_sigkill_equals_clean_run(recordings, converted, tmp_path, 
     s = convert(_opts([recordings], out, resume=True))
     assert s.exit_code == 0 and s.episodes == 3
     assert_same_dataset(converted[2], dataset_contents(out, "local/rig"))
+
+
+def test_merge_group_size_is_flat_for_few_shards_and_about_sqrt_n_for_many():
+    from any2policy.data.writers.lerobot import merge_group_size
+
+    assert [merge_group_size(n) for n in (2, 15)] == [0, 0]
+    assert [merge_group_size(n) for n in (16, 17, 180, 1000)] == [4, 5, 14, 32]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_grouped_merge_equals_flat_merge(recordings, converted, tmp_path, monkeypatch, workers):
+    """Shards merged two at a time (serially or in parallel), then the groups merged: the same dataset
+    and stats as one flat merge."""
+    from any2policy.data.writers import lerobot as writer
+
+    monkeypatch.setattr(writer, "merge_group_size", lambda n: 2)  # 3 shards -> groups [a, b], [c]
+    out = tmp_path / "grouped"
+    s = convert(_opts([recordings], out, workers=workers))
+    assert s.exit_code == 0 and s.episodes == 3
+    assert_same_dataset(converted[2], dataset_contents(out, "local/rig"))
+    flat, grouped = (json.loads((p / "meta" / "stats.json").read_text()) for p in (converted[0], out))
+    assert flat.keys() == grouped.keys()
+    for feat in flat:
+        for stat in flat[feat]:
+            np.testing.assert_allclose(grouped[feat][stat], flat[feat][stat], rtol=1e-6, atol=1e-9,
+                                       err_msg=f"{feat}/{stat}")
+    assert not list(tmp_path.rglob(".*.groups"))  # the scratch groups are gone
+
+
+def test_convert_keeps_hf_datasets_progress_bars_off_the_terminal(recordings, tmp_path, capfd):
+    """lerobot's per-episode ``Dataset.map`` bars ("Map: 100%") must not flood a conversion's output."""
+    from datasets.utils import logging as hf_logging
+
+    assert convert(_opts([recordings], tmp_path / "quiet")).exit_code == 0
+    err = capfd.readouterr().err
+    assert "Map:" not in err and "Generating train split" not in err
+    assert hf_logging.is_progress_bar_enabled()  # the caller's setting is given back

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
@@ -38,6 +39,25 @@ def progress(iterable=None, **kwargs):
     kwargs.setdefault("dynamic_ncols", True)
     kwargs.setdefault("disable", None if not os.environ.get("ANY2POLICY_NO_PROGRESS") else True)
     return tqdm(iterable, **kwargs)
+
+
+@contextlib.contextmanager
+def hf_progress_bars_off():
+    """Hide HF ``datasets``' own progress bars inside the block ("Map:", "Generating train split").
+
+    lerobot saves every episode through ``Dataset.map`` and loads shards through ``load_dataset``:
+    without this, converting the demo's 180 recordings prints ~490 bars of one-episode work under our
+    own progress bar. The previous setting comes back on exit.
+    """
+    from datasets.utils import logging as hf_logging
+
+    was_on = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if was_on:
+            hf_logging.enable_progress_bar()
 
 
 def quiet_libav() -> None:

@@ -742,7 +742,7 @@ def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: 
         kept.append((r, m))
     with atomic_dir(staging / "merged") as tmp:
         root = tmp / "ds"
-        merge_datasets([staging / r.shard / "ds" for r, _ in kept], recipe.repo_id, root)
+        merge_datasets([staging / r.shard / "ds" for r, _ in kept], recipe.repo_id, root, workers=opts.workers)
         _write_sidecar(root, staging, kept, opts)
     _publish(staging / "merged" / "ds", out)
     if opts.write_assets:

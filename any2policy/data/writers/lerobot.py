@@ -21,6 +21,7 @@ point-cloud arrays are carried but unused by ACT).
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ from typing import Self
 import numpy as np
 
 from any2policy.common.errors import DataError
+from any2policy.common.log import hf_progress_bars_off
 from any2policy.data.episode import AlignedEpisode
 from any2policy.data.recipe import TEXT_FEATURES
 
@@ -214,7 +216,8 @@ class LeRobotWriter:
     def save_episode(self, source) -> int:
         """lerobot's ``save_episode`` for the frames added since the last one. Returns their count."""
         dropped = dict(getattr(self._encoder, "_dropped_frames", {}) or {})
-        self.ds.save_episode(parallel_encoding=self.cfg.parallel_encoding)
+        with hf_progress_bars_off():
+            self.ds.save_episode(parallel_encoding=self.cfg.parallel_encoding)
         if any(dropped.values()):
             raise DataError(f"lerobot's streaming encoder dropped frames {dropped}; rerun with a larger "
                             "encoder queue or without streaming encoding", file=str(source))
@@ -256,8 +259,26 @@ class LeRobotWriter:
             self.finalize()
 
 
-def merge_datasets(roots: list[Path], repo_id: str, out_root: Path) -> None:
+def merge_group_size(n: int) -> int:
+    """Shards per first-level group when merging `n` shards (0 = one flat ``aggregate_datasets`` call).
+
+    lerobot appends each shard's video to the growing destination mp4 by rewriting it
+    (``concatenate_video_files([dst, src], dst)``), so a flat merge of n one-episode shards copies
+    O(n^2) video bytes. Merging groups of ~sqrt(n) first and then the groups copies O(n^1.5), and the
+    groups can be merged in parallel. Below 16 shards the second level costs more than it saves.
+    (The larger, linear cost is lerobot loading each shard's metadata through an HF datasets cache
+    build, ~0.5 s per shard: `benchmarks/merge.py` measures both.)
+    """
+    return 0 if n < 16 else math.isqrt(n - 1) + 1
+
+
+def merge_datasets(roots: list[Path], repo_id: str, out_root: Path, group: int | None = None,
+                   workers: int = 1) -> None:
     """Concatenate finished datasets (in order) into `out_root` with lerobot's ``aggregate_datasets``.
+
+    `group`: shards per first-level merge (None = :func:`merge_group_size`, 0 = flat); the groups go
+    into a scratch folder next to `out_root`, `workers` of them at a time (forked processes), and are
+    then merged in order, so episode order, indices, videos and stats are those of a flat merge.
 
     Videos are stream-copied, parquet files concatenated, stats merged. One dataset is hard-linked
     instead (files are never modified in place afterwards: stats.json is replaced atomically). lerobot 0.6.1 writes the merged
@@ -272,6 +293,31 @@ def merge_datasets(roots: list[Path], repo_id: str, out_root: Path) -> None:
         shutil.copytree(roots[0], out_root, copy_function=os.link)
         drop_bool_stats(out_root)
         return
+    group = merge_group_size(len(roots)) if group is None else group
+    if 1 < group < len(roots):
+        scratch = out_root.parent / f".{out_root.name}.groups"
+        shutil.rmtree(scratch, ignore_errors=True)
+        try:
+            jobs = [(roots[k:k + group], repo_id, scratch / f"{k // group:05d}") for k in range(0, len(roots), group)]
+            if workers > 1:
+                import multiprocessing as mp
+                from concurrent.futures import ProcessPoolExecutor
+
+                with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as pool:
+                    list(pool.map(_aggregate, *zip(*jobs)))  # re-raises a group's error here
+            else:
+                for job in jobs:
+                    _aggregate(*job)
+            _aggregate([part for _, _, part in jobs], repo_id, out_root)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+    else:
+        _aggregate(list(roots), repo_id, out_root)
+    drop_bool_stats(out_root)
+
+
+def _aggregate(roots: list[Path], repo_id: str, out_root: Path) -> None:
+    """One ``aggregate_datasets`` call, with the point-cloud column written through its HF schema."""
     from lerobot.datasets import aggregate
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.feature_utils import get_hf_features_from_features
@@ -299,11 +345,11 @@ def merge_datasets(roots: list[Path], repo_id: str, out_root: Path) -> None:
 
     quiet_libav()
     try:
-        aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=list(roots), aggr_root=out_root,
-                                     concatenate_data=concatenate_data)
+        with hf_progress_bars_off():
+            aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=list(roots), aggr_root=out_root,
+                                         concatenate_data=concatenate_data)
     finally:
         aggregate.to_parquet_one_row_group_per_episode = original
-    drop_bool_stats(out_root)
 
 
 def drop_bool_stats(root: Path) -> list[str]:
