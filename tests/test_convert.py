@@ -186,10 +186,11 @@ def test_grouped_merge_equals_flat_merge(recordings, converted, tmp_path, monkey
 
 
 def test_convert_keeps_hf_datasets_progress_bars_off_the_terminal(recordings, tmp_path, capfd):
-    """lerobot's per-episode ``Dataset.map`` bars ("Map: 100%") must not flood a conversion's output."""
+    """lerobot's per-episode ``Dataset.map`` bars ("Map: 100%") must not flood a conversion's output,
+    in the shard writers nor in the merge (depth stored as images: lerobot embeds them with a map)."""
     from datasets.utils import logging as hf_logging
 
-    assert convert(_opts([recordings], tmp_path / "quiet")).exit_code == 0
+    assert convert(_opts([recordings], tmp_path / "quiet", depth_codec="image")).exit_code == 0
     err = capfd.readouterr().err
     assert "Map:" not in err and "Generating train split" not in err
     assert hf_logging.is_progress_bar_enabled()  # the caller's setting is given back

@@ -46,18 +46,23 @@ def hf_progress_bars_off():
     """Hide HF ``datasets``' own progress bars inside the block ("Map:", "Generating train split").
 
     lerobot saves every episode through ``Dataset.map`` and loads shards through ``load_dataset``:
-    without this, converting the demo's 180 recordings prints ~490 bars of one-episode work under our
-    own progress bar. The previous setting comes back on exit.
+    without this, converting the demo's 180 recordings prints ~800 bars of one-episode work under our
+    own progress bar. lerobot's own ``SuppressProgressBars`` turns the bars back *on* when it exits,
+    whatever they were before, so inside the block ``enable_progress_bar`` is a no-op. The previous
+    setting comes back on exit.
     """
     from datasets.utils import logging as hf_logging
 
     was_on = hf_logging.is_progress_bar_enabled()
+    enable = hf_logging.enable_progress_bar
     hf_logging.disable_progress_bar()
+    hf_logging.enable_progress_bar = lambda: None
     try:
         yield
     finally:
+        hf_logging.enable_progress_bar = enable
         if was_on:
-            hf_logging.enable_progress_bar()
+            enable()
 
 
 def quiet_libav() -> None:
