@@ -83,16 +83,19 @@ def _train_episodes(ds: Path) -> list[int]:
     return sorted(e for e, split in episode_splits(ds).items() if split == "train")
 
 
-def _lerobot_train(ds: Path, out: Path, policy: str, steps: int) -> None:
-    """LeRobot's own trainer on the same converted dataset and train episodes (offline: no pretrained backbone)."""
+def _lerobot_train(ds: Path, out: Path, policy: str, steps: int, *overrides: str) -> None:
+    """LeRobot's own trainer on the same converted dataset and train episodes (offline: no pretrained backbone).
+
+    `overrides`: further `lerobot-train` flags (they come last, so they win), e.g. a smaller model."""
     view = lerobot_view(ds)
     cmd = [str(Path(sys.executable).parent / "lerobot-train"), f"--dataset.repo_id=local/{view.name}",
            f"--dataset.root={view}", f"--dataset.episodes={_train_episodes(ds)}", f"--policy.type={policy}",
            "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", f"--steps={steps}",
            f"--batch_size={BATCH if policy == 'act' else 32}", f"--save_freq={steps}", f"--output_dir={out}",
            "--num_workers=0"]
-    if policy == "act":
+    if policy in ("act", "diffusion"):  # both default to torchvision's ImageNet ResNet-18: a download
         cmd.append("--policy.pretrained_backbone_weights=null")
+    cmd += overrides
     if out.exists():
         import shutil
 
