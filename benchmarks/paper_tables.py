@@ -7,8 +7,9 @@ combinations (Table 4), and the controls that say what a success rate is worth.
     .venv/bin/python benchmarks/paper_tables.py --size paper --out runs/paper_tables         # a day on 2 cores
 
 Every model is multi-task (one policy for every task of the suite), trained on the same converted
-dataset with the same steps, batch, optimiser preset and seed, and evaluated through the same harness
-on the same test seeds. Each trained model and each evaluation is a resumable stage (markers under
+dataset with the same steps, batch, optimiser preset and training seeds (3 for `small` and `paper`: the
+seed alone moves a model by more than most differences measured here), and evaluated through the same
+harness on the same test seeds. Each trained model and each evaluation is a resumable stage (markers under
 OUT/stages): rerun the same command after an interruption. The result is OUT/paper_tables.md (+ .csv,
 plots), with the wall time of every run and a plain statement of where the numbers agree with the
 paper's three claims and where they do not.
@@ -17,6 +18,7 @@ paper's three claims and where they do not.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -42,10 +44,13 @@ class Size:
     episodes: int  # test episodes per task x pairing
     control_steps: int  # steps of each control MLP
     act_steps: int  # lerobot-train steps for ACT (same sample budget as ours at its batch size)
+    # Training seeds per model. One seed is not a measurement here: the demo's recipe scored 43, 82 and
+    # 58 of 216 at training seeds 0, 1, 2 (docs/results.md, session 11), more than any A/B it decided.
+    train_seeds: int = 3
 
 
 SIZES = {
-    "tiny": Size("tiny", steps=300, episodes=2, control_steps=500, act_steps=300),
+    "tiny": Size("tiny", steps=300, episodes=2, control_steps=500, act_steps=300, train_seeds=1),
     "small": Size("small", steps=3000, episodes=5, control_steps=3000, act_steps=3000),
     "paper": Size("paper", steps=20000, episodes=10, control_steps=5000, act_steps=20000),
 }
@@ -53,9 +58,9 @@ ALIGNMENTS = ("a", "b", "c")  # the readings of the paper's alignment sentence (
 BATCH = 64
 
 
-def _train(ds: Path, out: Path, steps: int, config: Path, encoders: str, *extra: str) -> None:
+def _train(ds: Path, out: Path, steps: int, seed: int, config: Path, encoders: str, *extra: str) -> None:
     _cli("train", "--dataset", str(ds), "--out", str(out), "--steps", str(steps), "--batch-size", str(BATCH),
-         "--preset", "sim", "--config", str(config), "--encoders", encoders, "--resume", *extra)
+         "--preset", "sim", "--seed", str(seed), "--config", str(config), "--encoders", encoders, "--resume", *extra)
 
 
 # Features LeRobot's image policies cannot take: a bool mask is normalised like robot state (it crashes
@@ -83,7 +88,7 @@ def _train_episodes(ds: Path) -> list[int]:
     return sorted(e for e, split in episode_splits(ds).items() if split == "train")
 
 
-def _lerobot_train(ds: Path, out: Path, policy: str, steps: int, *overrides: str) -> None:
+def _lerobot_train(ds: Path, out: Path, policy: str, steps: int, seed: int, *overrides: str) -> None:
     """LeRobot's own trainer on the same converted dataset and train episodes (offline: no pretrained backbone).
 
     `overrides`: further `lerobot-train` flags (they come last, so they win), e.g. a smaller model."""
@@ -92,7 +97,7 @@ def _lerobot_train(ds: Path, out: Path, policy: str, steps: int, *overrides: str
            f"--dataset.root={view}", f"--dataset.episodes={_train_episodes(ds)}", f"--policy.type={policy}",
            "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", f"--steps={steps}",
            f"--batch_size={BATCH if policy == 'act' else 32}", f"--save_freq={steps}", f"--output_dir={out}",
-           "--num_workers=0"]
+           f"--seed={seed}", "--num_workers=0"]
     if policy in ("act", "diffusion"):  # both default to torchvision's ImageNet ResNet-18: a download
         cmd.append("--policy.pretrained_backbone_weights=null")
     cmd += overrides
@@ -105,7 +110,23 @@ def _lerobot_train(ds: Path, out: Path, policy: str, steps: int, *overrides: str
         raise RuntimeError(f"lerobot-train --policy.type={policy} failed")
 
 
+def train_seeds(size: Size, seed: int) -> list[int]:
+    """The training seeds of every model: `seed`, `seed` + 1, ... (`size.train_seeds` of them)."""
+    return [seed + k for k in range(size.train_seeds)]
+
+
+def eval_log(out: Path, seed: int) -> Path:
+    """The per-episode log of the models trained with `seed` (one log per training seed)."""
+    return out / "eval" / f"seed-{seed}" / "episodes.jsonl"
+
+
 def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[Stage], dict]:
+    """Data stages, then one training and one evaluation stage per model and training seed.
+
+    Returns the stages and ``{label: ([(training seed, policy folder), ...], pairings)}``. The models of
+    training seed s live in ``OUT/models/seed-s/`` and log to :func:`eval_log`; the controls are trained
+    once, with the recording seed, and logged with it.
+    """
     from any2policy.demo import DemoConfig, encoders_spec, policy_config_yaml
     from any2policy.demo import build_stages as demo_stages
 
@@ -113,51 +134,86 @@ def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[S
                       control_steps=size.control_steps, seed=seed)
     base = {s.name: s for s in demo_stages(demo)}
     stages = [base[name] for name in ("record", "convert", "speech", "cache") if name in base]
-    ds, models, ev = out / "dataset", out / "models", out / "eval"
+    ds = out / "dataset"
     # Every model starts from the demo's policy config (all modalities, CPU-sized); the flags below only
     # narrow the modalities (modality-specific) or swap the alignment (Table 2).
     config = out / "policy.yaml"
-
-    def train(folder: Path, *extra: str) -> None:
-        atomic_write_text(config, policy_config_yaml(demo))
-        _train(ds, folder, size.steps, config, encoders_spec(demo), *extra)
-    evals: dict[str, tuple[Path, str]] = {}  # label -> (policy folder, pairings)
+    evals: dict[str, tuple[list[tuple[int, Path]], str]] = {}
     single = [p.name for p in parse_pairings("table1")]
 
-    def add_train(label: str, folder: Path, fn, pairs: str) -> None:
-        stages.append(Stage(f"train-{label}", f"train {label}", fn, [folder]))
-        evals[label] = (folder, pairs)
+    def add_train(label: str, s: int, folder: Path, fn, pairs: str) -> None:
+        stages.append(Stage(f"train-{label}@s{s}", f"train {label} (seed {s})", fn, [folder]))
+        evals.setdefault(label, ([], pairs))[0].append((s, folder))
 
-    add_train("any2policy", models / "any2policy", lambda: train(models / "any2policy"), "all")
-    for pname in single:
-        p = Pairing.parse(pname)
-        folder = models / f"specific-{pname.replace(':', '__')}"
-        add_train(f"modality-specific[{pname}]", folder,
-                  # the robot state stays: Any2Policy always has it, so the comparison is about modalities
-                  lambda f=folder, p=p: train(f, "--instructions", ",".join(p.instructions),
-                                              "--observations", ",".join((*p.observations, "state"))), pname)
-    for reading in ("none", *ALIGNMENTS):
-        folder = models / f"alignment-{reading}"
-        add_train("no-alignment" if reading == "none" else f"alignment-{reading}", folder,
-                  lambda folder=folder, reading=reading: train(folder, "--alignment", reading),
-                  "table1" if reading == "none" else "text:image,audio:image,image_goal:image,video_demo:image")
-    add_train("lerobot-act", models / "lerobot-act",
-              lambda: _lerobot_train(ds, models / "lerobot-act", "act", size.act_steps), "text:image")
-    add_train("lerobot-diffusion", models / "lerobot-diffusion",
-              lambda: _lerobot_train(ds, models / "lerobot-diffusion", "diffusion", size.act_steps), "text:image")
+    for s in train_seeds(size, seed):
+        models = out / "models" / f"seed-{s}"
+
+        def train(folder: Path, *extra: str, s=s) -> None:
+            atomic_write_text(config, policy_config_yaml(demo))
+            _train(ds, folder, size.steps, s, config, encoders_spec(demo), *extra)
+
+        add_train("any2policy", s, models / "any2policy", lambda train=train, m=models: train(m / "any2policy"), "all")
+        for pname in single:
+            p = Pairing.parse(pname)
+            folder = models / f"specific-{pname.replace(':', '__')}"
+            add_train(f"modality-specific[{pname}]", s, folder,
+                      # the robot state stays: Any2Policy always has it, so the comparison is about modalities
+                      lambda f=folder, p=p, train=train: train(f, "--instructions", ",".join(p.instructions),
+                                                               "--observations", ",".join((*p.observations, "state"))),
+                      pname)
+        for reading in ("none", *ALIGNMENTS):
+            folder = models / f"alignment-{reading}"
+            add_train("no-alignment" if reading == "none" else f"alignment-{reading}", s, folder,
+                      lambda folder=folder, reading=reading, train=train: train(folder, "--alignment", reading),
+                      "table1" if reading == "none" else "text:image,audio:image,image_goal:image,video_demo:image")
+        for kind in ("act", "diffusion"):
+            folder = models / f"lerobot-{kind}"
+            add_train(f"lerobot-{kind}", s, folder,
+                      lambda folder=folder, kind=kind, s=s: _lerobot_train(ds, folder, kind, size.act_steps, s),
+                      "text:image")
     stages.append(base["controls"])
     for kind in ("blind", "instruction-blind"):
-        evals[kind] = (out / "controls" / kind, "text:image")
+        evals[kind] = ([(seed, out / "controls" / kind)], "text:image")
 
-    for label, (folder, pairs) in evals.items():
+    for label, (runs, pairs) in evals.items():
         log_label = "modality-specific" if label.startswith("modality-specific") else label
+        for s, folder in runs:
+            log = eval_log(out, s)
 
-        def run_eval(folder=folder, pairs=pairs, log_label=log_label) -> None:
-            _cli("eval", "--policy", str(folder), "--pairs", pairs, "--episodes", str(size.episodes),
-                 "--workers", str(workers), "--out", str(ev), "--seed", "10000", "--dataset", str(ds),
-                 "--label", log_label, "--no-report")
-        stages.append(Stage(f"eval-{label}", f"evaluate {label} on {pairs}", run_eval, [ev / "episodes.jsonl"]))
+            def run_eval(folder=folder, pairs=pairs, log_label=log_label, log=log) -> None:
+                _cli("eval", "--policy", str(folder), "--pairs", pairs, "--episodes", str(size.episodes),
+                     "--workers", str(workers), "--out", str(log.parent), "--seed", "10000", "--dataset", str(ds),
+                     "--label", log_label, "--no-report")
+            stages.append(Stage(f"eval-{label}@s{s}", f"evaluate {label} (seed {s}) on {pairs}", run_eval, [log]))
     return stages, evals
+
+
+def seed_table(out: Path, seeds: list[int]) -> str:
+    """Success of each model at each training seed (all its pairings pooled; stock / multi-goal split):
+    how far apart the seeds are is the yardstick for every difference in the tables above."""
+    from any2policy.eval.records import read_records
+
+    counts: dict[tuple[str, int, str], list[int]] = {}
+    for s in seeds:
+        if not eval_log(out, s).is_file():
+            continue
+        for r in read_records([eval_log(out, s)]):
+            for scope in ("all", r.group):
+                c = counts.setdefault((r.policy, s, scope), [0, 0])
+                c[0] += bool(r.success)
+                c[1] += 1
+    policies = sorted({k[0] for k in counts})
+    lines = ["## Training seeds", "", ("Successes / episodes of each model per training seed, all its pairings "
+                                       "pooled (stock tasks; multi-goal families). The tables above pool the seeds."), "",
+             "| model | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---|" + "---|" * len(seeds)]
+    for pol in policies:
+        cells = []
+        for s in seeds:
+            a, st, mg = (counts.get((pol, s, k)) for k in ("all", "stock", "multi-goal"))
+            cells.append("-" if not a else f"{a[0]}/{a[1]} ({st[0] if st else 0}/{st[1] if st else 0}; "
+                                           f"{mg[0] if mg else 0}/{mg[1] if mg else 0})")
+        lines.append(f"| {pol} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, dict]:
@@ -239,7 +295,9 @@ def main(argv=None) -> int:
     ap.add_argument("--size", choices=list(SIZES), default="tiny", help="cost knob (default: %(default)s)")
     ap.add_argument("--out", default="", help="output folder (default: runs/paper_tables_<size>)")
     ap.add_argument("--workers", type=int, default=2, help="processes per stage (default: %(default)s)")
-    ap.add_argument("--seed", type=int, default=0, help="recording/training seed (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="recording seed and first training seed (default: %(default)s)")
+    ap.add_argument("--train-seeds", type=int, default=0, help="training seeds per model (default: the size's)")
     ap.add_argument("--keep-going", action="store_true", help="continue past a failing data stage")
     args = ap.parse_args(argv)
     from any2policy.common.log import setup_logging
@@ -248,21 +306,25 @@ def main(argv=None) -> int:
 
     setup_logging(0)
     size = SIZES[args.size]
+    if args.train_seeds:
+        size = dataclasses.replace(size, train_seeds=args.train_seeds)
     out = Path(args.out or f"runs/paper_tables_{args.size}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stages, _ = build_stages(size, out, args.workers, args.seed)
     status = run_stages(stages, out, args.keep_going)
-    records = read_records([out / "eval" / "episodes.jsonl"])
+    seeds = train_seeds(size, args.seed)
+    records = read_records([eval_log(out, s) for s in seeds if eval_log(out, s).is_file()])
     header = (f"Size `{args.size}`: suite `{size.suite}`, {size.steps} steps per model (batch {BATCH}, "
-              f"preset sim, seed {args.seed}), {size.episodes} test episodes per task x pairing.")
+              f"preset sim), training seeds {', '.join(map(str, seeds))} (pooled below; recording and controls: "
+              f"seed {args.seed}), {size.episodes} test episodes per task x pairing per seed.")
     notes = "\n".join([header, "",
                        "| run | status | wall time (s) |", "|---|---|---|"]
                       + [f"| {k} | {'ok' if v.get('ok', True) else 'FAILED: ' + v.get('error', '')} | "
                          f"{v['seconds']:.0f} |" for k, v in status.items()])
     paths = write_report(records, out / "eval", title=f"Paper tables ({args.size})", notes=notes)
     md = render_markdown(records, title=f"Paper tables on metaworld-any ({args.size})", notes=notes)
-    atomic_write_text(out / "paper_tables.md", md + "\n" + claims(records))
+    atomic_write_text(out / "paper_tables.md", md + "\n" + seed_table(out, seeds) + "\n" + claims(records))
     print(claims(records))
     print(f"wrote {out / 'paper_tables.md'} and {', '.join(map(str, paths.values()))} "
           f"in {time.perf_counter() - t0:.0f} s; controls: {', '.join(CONTROLS)}")

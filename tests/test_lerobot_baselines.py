@@ -61,7 +61,7 @@ def test_lerobot_policy_trains_on_the_view_and_is_evaluated_by_the_harness(pt, d
     assert {"observation.images.scene", "observation.images.gripper", "observation.state"} <= set(info["features"])
 
     run = tmp_path / f"lerobot-{policy}"
-    pt._lerobot_train(dataset, run, policy, 2, *TINY[policy])
+    pt._lerobot_train(dataset, run, policy, 2, 0, *TINY[policy])
     assert (run / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
 
     from any2policy.common.errors import ConfigError

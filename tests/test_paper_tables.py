@@ -35,20 +35,58 @@ def test_every_model_is_trained_on_the_same_steps_and_evaluated(pt, tmp_path):
     assert expected <= set(evals)
     assert any(label.startswith("alignment-") for label in evals)
     # one training stage per trained model, one evaluation stage per label, each after the data stages
-    for label in evals:
-        assert f"eval-{label}" in names
+    for label, (runs, _) in evals.items():
+        assert [s for s, _ in runs] == [0]  # tiny: one training seed
+        assert f"eval-{label}@s0" in names
         if label not in ("blind", "instruction-blind"):
-            assert names.index(f"train-{label}") < names.index(f"eval-{label}")
+            assert names.index(f"train-{label}@s0") < names.index(f"eval-{label}@s0")
     assert evals["any2policy"][1] == "all" and evals["lerobot-act"][1] == "text:image"
     for p in table1:  # a modality-specific model is evaluated on its own pairing only
         assert evals[f"modality-specific[{p}]"][1] == p
+
+
+def test_every_model_is_trained_at_every_training_seed(pt, tmp_path, monkeypatch):
+    """small/paper train each model at 3 seeds, each into its own folder and log; controls once."""
+    import dataclasses
+
+    size = dataclasses.replace(pt.SIZES["tiny"], train_seeds=3)
+    stages, evals = pt.build_stages(size, tmp_path, workers=2, seed=5)
+    assert pt.SIZES["small"].train_seeds == pt.SIZES["paper"].train_seeds == 3
+    runs = dict(evals["any2policy"][0])
+    assert sorted(runs) == [5, 6, 7] and len(set(runs.values())) == 3
+    assert [s for s, _ in evals["blind"][0]] == [5]
+    by_name = {s.name: s for s in stages}
+    calls = []
+    monkeypatch.setattr(pt, "_cli", lambda *args, **kw: calls.append(args))
+    for s in (5, 7):
+        by_name[f"train-any2policy@s{s}"].run()
+        by_name[f"eval-any2policy@s{s}"].run()
+    (t5, e5, t7, e7) = calls
+    assert t5[t5.index("--seed") + 1] == "5" and t7[t7.index("--seed") + 1] == "7"
+    assert t5[t5.index("--out") + 1] != t7[t7.index("--out") + 1]
+    assert e5[e5.index("--out") + 1] == str(pt.eval_log(tmp_path, 5).parent) != e7[e7.index("--out") + 1]
+    assert by_name["eval-any2policy@s7"].outputs == [pt.eval_log(tmp_path, 7)]
+
+
+def test_seed_table_counts_each_seed_log(pt, tmp_path):
+    import dataclasses
+
+    from any2policy.eval.records import append_record
+
+    for s, wins in ((0, 3), (1, 7)):
+        stock = [dataclasses.replace(r, family="") for r in _episodes("any2policy", "text:image", 1, task="drawer-open")]
+        for r in _episodes("any2policy", "text:image", wins) + stock:
+            append_record(pt.eval_log(tmp_path, s), r)
+    table = pt.seed_table(tmp_path, [0, 1, 2])
+    row = next(line for line in table.splitlines() if line.startswith("| any2policy"))
+    assert row == "| any2policy | 4/20 (1/10; 3/10) | 8/20 (1/10; 7/10) | - |"
 
 
 def test_models_train_from_the_demo_config_and_keep_the_state(pt, tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(pt, "_cli", lambda *args, **kw: calls.append(args))
     stages = {s.name: s for s in pt.build_stages(pt.SIZES["tiny"], tmp_path, workers=2, seed=0)[0]}
-    for name in ("train-any2policy", "train-modality-specific[audio:pointcloud]", "train-no-alignment"):
+    for name in ("train-any2policy@s0", "train-modality-specific[audio:pointcloud]@s0", "train-no-alignment@s0"):
         stages[name].run()
     full, specific, no_align = calls
     for args in calls:
@@ -60,6 +98,7 @@ def test_models_train_from_the_demo_config_and_keep_the_state(pt, tmp_path, monk
     assert specific[specific.index("--observations") + 1] == "pointcloud,state"
     assert specific[specific.index("--instructions") + 1] == "audio"
     assert no_align[no_align.index("--alignment") + 1] == "none" and "--observations" not in full
+
 
 
 def _episodes(policy: str, pairing: str, wins: int, n: int = 10, task: str = "reach-blue") -> list[EpisodeRecord]:
