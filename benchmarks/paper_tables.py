@@ -4,7 +4,7 @@ combinations (Table 4), and the controls that say what a success rate is worth.
 
     .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, 69 min on 2 cores
     .venv/bin/python benchmarks/paper_tables.py --size small --out runs/paper_tables_small   # hours on 2 cores
-    .venv/bin/python benchmarks/paper_tables.py --size paper --out runs/paper_tables         # a day on 2 cores
+    .venv/bin/python benchmarks/paper_tables.py --size paper --out runs/paper_tables         # days on 2 cores (3 seeds)
 
 Every model is multi-task (one policy for every task of the suite), trained on the same converted
 dataset with the same steps, batch, optimiser preset and training seeds (3 for `small` and `paper`: the
