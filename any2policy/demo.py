@@ -216,14 +216,22 @@ def run_demo(cfg: DemoConfig) -> int:
 
 
 def _image_margin(records) -> str:
-    """The demo's acceptance line: pairings with image observations against the blind control."""
+    """The demo's acceptance line: pairings with image observations against each control.
+
+    The blind control (state only) is the bar the demo must clear; the instruction-blind one (scene +
+    state, no instruction) says how much of that the instruction is worth, and it has often been higher
+    (docs/results.md), so it is printed too rather than left to the table."""
     mine = [r for r in records if r.policy == "any2policy" and "image" in r.pairing.split(":")[1].split("+")]
-    blind = [r for r in records if r.policy == "blind"]
-    if not mine or not blind:
+    if not mine or not any(r.policy == "blind" for r in records):
         return "image-observation pairings vs blind control: not measured (a stage is missing)"
-    a, b = sum(r.success for r in mine) / len(mine), sum(r.success for r in blind) / len(blind)
-    return (f"image-observation pairings: {100 * a:.0f} % of {len(mine)} episodes vs blind control "
-            f"{100 * b:.0f} % of {len(blind)} -> margin {100 * (a - b):+.0f} points")
+    a = sum(r.success for r in mine) / len(mine)
+    parts = []
+    for control in ("blind", "instruction-blind"):
+        ctl = [r for r in records if r.policy == control]
+        if ctl:
+            b = sum(r.success for r in ctl) / len(ctl)
+            parts.append(f"{control} control {100 * b:.0f} % of {len(ctl)} -> margin {100 * (a - b):+.0f} points")
+    return f"image-observation pairings: {100 * a:.0f} % of {len(mine)} episodes vs " + "; ".join(parts)
 
 
 def _final_report(cfg: DemoConfig, seconds: float) -> int:
@@ -246,7 +254,7 @@ def _final_report(cfg: DemoConfig, seconds: float) -> int:
                      ("per-episode log", ev / "episodes.jsonl"), *[(k, v) for k, v in paths.items()],
                      ("rollout videos", ev / "videos")]:
         print(f"  {label:<34} {p}{'' if Path(p).exists() else '   (missing)'}")
-    print(f"\ndemo finished in {_fmt_s(seconds)} (this invocation; finished stages were skipped)")
+    print(f"\ndemo finished in {_fmt_s(seconds)} (this invocation; stages finished earlier are not rerun)")
     return 0
 
 

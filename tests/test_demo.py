@@ -54,3 +54,19 @@ def test_demo_stages_pass_the_layouts_and_the_fitted_speech_encoder(tmp_path, mo
     assert speech[:2] == ("fit-speech", str(tmp_path / "dataset"))
     yaml_path = str(tmp_path / "speech" / "encoders.yaml")
     assert cache[cache.index("--encoders") + 1] == yaml_path and train[train.index("--encoders") + 1] == yaml_path
+
+
+def test_acceptance_line_gives_the_margin_over_both_controls():
+    from any2policy.demo import _image_margin
+    from any2policy.eval.records import EpisodeRecord
+
+    def eps(policy, pairing, wins, n):
+        return [EpisodeRecord(policy=policy, task="drawer-open", family="", pairing=pairing, seed=i, success=i < wins,
+                              steps=5, ret=0.0) for i in range(n)]
+
+    records = (eps("any2policy", "text:image", 5, 10) + eps("any2policy", "audio:image+video", 3, 10)
+               + eps("any2policy", "text:pointcloud", 10, 10)  # not an image observation: left out
+               + eps("blind", "text:image", 1, 10) + eps("instruction-blind", "text:image", 6, 10))
+    assert _image_margin(records) == ("image-observation pairings: 40 % of 20 episodes vs blind control 10 % of 10 "
+                                      "-> margin +30 points; instruction-blind control 60 % of 10 -> margin -20 points")
+    assert "not measured" in _image_margin(eps("any2policy", "text:image", 5, 10))
