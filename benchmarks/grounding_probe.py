@@ -11,6 +11,13 @@ frozen image tokens and the frozen text token:
     a = softmax_n(k_n . q / sqrt(d))     [B, 81]   where on the 9x9 grid it is (k_n = W_k x_n + p_n)
     xyz = MLP(sum_n a_n (W_v x_n + p_n)) [B, 3]
 
+With `--policy RUN` the readout reads the trained policy's own projected tokens instead (the image
+tokens after its learnt projection and grid position, before the TokenLearner; the text token after
+its projection): if the frozen tokens ground the goal and these do not, the policy's projection has
+thrown away what the instruction names; if these ground it too, the loss is further along its path.
+
+    .venv/bin/python benchmarks/grounding_probe.py --dataset runs/demo/dataset --policy runs/demo/run
+
 It prints how often the predicted point is nearer the asked target than the family's other targets,
 on the training frames and on the held-out test episodes (chance: 1 in the number of goals). A readout
 that grounds the test scenes well above chance shows the tokens carry what the policy needs; a
@@ -100,6 +107,23 @@ def family_frames(ds: CachedBCDataset, names: dict[int, str], goals: list[str], 
             "asked": torch.tensor([goals.index(names[int(t)]) for t in b["task_index"]])}
 
 
+def policy_tokens(policy, part: dict) -> dict:
+    """`part` with its frozen tokens replaced by `policy`'s projected ones: image `[N, 81, d]`
+    (normalised as the policy does, projected, + grid position; before the TokenLearner), text `[N, d]`."""
+    from any2policy.policy.configuration_any2policy import ENCODER_OF
+
+    def project(m: str, x: torch.Tensor) -> torch.Tensor:
+        if policy.cfg.normalize_features:
+            enc = ENCODER_OF[m]
+            x = (x - getattr(policy, f"feat_{enc}_mean")) / getattr(policy, f"feat_{enc}_std")
+        tok = policy.tokenizers[m]
+        t = tok.proj(x)
+        return t + tok.space_emb if tok.space_emb is not None else t
+
+    with torch.no_grad():
+        return {**part, "image": project("image", part["image"]), "text": project("text", part["text"][:, None])[:, 0]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", type=Path, required=True, help="a converted dataset with multi-goal families")
@@ -107,9 +131,20 @@ def main() -> None:
     ap.add_argument("--opening", type=int, default=5, help="first N frames of each episode (default: %(default)s)")
     ap.add_argument("--steps", type=int, default=3000, help="readout training steps (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--policy", type=Path, default=None,
+                    help="a training run: read its projected tokens (and its encoders) instead of the frozen ones")
     args = ap.parse_args()
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // 2))
-    cache = ensure_cache(args.dataset, EncoderConfig.load(args.encoders).to_dict())
+    policy = None
+    encoders = EncoderConfig.load(args.encoders).to_dict()
+    if args.policy is not None:
+        from any2policy.policy.modeling_any2policy import Any2Policy
+
+        path = args.policy / "pretrained_model" if (args.policy / "pretrained_model").is_dir() else args.policy
+        policy, meta = Any2Policy.from_pretrained(path)
+        policy.eval()
+        encoders = meta.get("encoders", encoders)
+    cache = ensure_cache(args.dataset, encoders)
     names = {i: n for n, i in dataset_tasks(args.dataset).items()}
     families = collections.defaultdict(list)
     for task in sorted(names.values()):
@@ -121,6 +156,8 @@ def main() -> None:
     for fam, goals in families.items():
         targets = family_targets(args.dataset, goals)
         parts = {s: family_frames(ds, names, goals, targets, args.opening) for s, ds in splits.items()}
+        if policy is not None:
+            parts = {s: policy_tokens(policy, part) for s, part in parts.items()}
         model, norm = fit_readout(parts["train"], args.steps, args.seed)
         for s, part in parts.items():
             rate, err = nearest_rate(predict(model, norm, part), part["where"], part["asked"])

@@ -50,3 +50,28 @@ def test_readout_reads_the_text_to_tell_shared_scenes_apart():
         fitted[label] = mod.nearest_rate(mod.predict(model, norm, part), part["where"], part["asked"])
     assert fitted["text"][0] > 0.85 and fitted["text"][1] < 0.1, fitted  # grid cells are 0.125 apart
     assert fitted["blind"][0] < 0.5, fitted
+
+
+def test_policy_tokens_are_the_policys_own_tokens_before_the_tokenlearner():
+    """`--policy` reads what the policy computes from the same features: its normalisation, projection and
+    grid position (checked against its own tokenizer with the TokenLearner and grid token off)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from _synth_policy import synth_batch, tiny_config
+
+    from any2policy.policy.modeling_any2policy import Any2Policy, feature_stats
+
+    torch.manual_seed(0)
+    cfg = tiny_config(use_tokenlearner=False, image_grid_token=0)
+    policy = Any2Policy(cfg).eval()
+    batch = synth_batch(B=4, cfg=cfg)
+    policy.set_feature_stats(feature_stats({k: v * 3 + 1 for k, v in batch.items()}, ("image", "text")))
+    part = {"image": batch["obs.image"], "text": batch["ins.text"][:, 0], "goal": torch.zeros(4, 3)}
+    got = _module().policy_tokens(policy, part)
+    with torch.no_grad():
+        for m, x, n in (("image", part["image"], 81), ("text", part["text"][:, None], 1)):
+            enc = "image" if m == "image" else "text"
+            norm = (x - getattr(policy, f"feat_{enc}_mean")) / getattr(policy, f"feat_{enc}_std")
+            want, _ = policy.tokenizers[m](norm, None)
+            assert want.shape == (4, n, cfg.d_model)
+            torch.testing.assert_close(got[m] if m == "image" else got[m][:, None], want)
+    assert got["goal"] is part["goal"]
