@@ -46,12 +46,13 @@ from any2policy.eval.loading import dataset_tasks
 
 
 class GroundingReadout(nn.Module):
-    """`(image [B, 81, D], text [B, T]) -> xyz [B, 3]` (normalised units), one attention over the grid."""
+    """`(image [B, N, D], text [B, T]) -> xyz [B, 3]` (normalised units), one attention over the N image
+    tokens (the 81 grid cells, or a policy's TokenLearner outputs)."""
 
-    def __init__(self, d_image: int, d_text: int, d: int = 64):
+    def __init__(self, d_image: int, d_text: int, d: int = 64, n_tokens: int = 81):
         super().__init__()
         self.key, self.value = nn.Linear(d_image, d), nn.Linear(d_image, d)
-        self.pos = nn.Parameter(torch.randn(81, d) * 0.1)  # where on the grid a token sits
+        self.pos = nn.Parameter(torch.randn(n_tokens, d) * 0.1)  # which token (grid cell) it is
         self.query = nn.Sequential(nn.Linear(d_text, d), nn.GELU(), nn.Linear(d, d))
         self.out = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 3))
         self.scale = d ** -0.5
@@ -75,7 +76,7 @@ def fit_readout(train: dict, steps: int = 3000, seed: int = 0) -> tuple[Groundin
     norm = {"image": (train["image"].mean(0), train["image"].std(0) + 1e-3),
             "text": (train["text"].mean(0), train["text"].std(0) + 1e-3),
             "goal": (train["goal"].mean(0), train["goal"].std(0).clamp_min(1e-3))}  # air targets: z is constant
-    model = GroundingReadout(train["image"].shape[-1], train["text"].shape[-1])
+    model = GroundingReadout(train["image"].shape[-1], train["text"].shape[-1], n_tokens=train["image"].shape[1])
     opt = torch.optim.Adam(model.parameters(), 1e-3, weight_decay=1e-4)
     x, t = ((train[k] - norm[k][0]) / norm[k][1] for k in ("image", "text"))
     y = (train["goal"] - norm["goal"][0]) / norm["goal"][1]
@@ -107,9 +108,10 @@ def family_frames(ds: CachedBCDataset, names: dict[int, str], goals: list[str], 
             "asked": torch.tensor([goals.index(names[int(t)]) for t in b["task_index"]])}
 
 
-def policy_tokens(policy, part: dict) -> dict:
-    """`part` with its frozen tokens replaced by `policy`'s projected ones: image `[N, 81, d]`
-    (normalised as the policy does, projected, + grid position; before the TokenLearner), text `[N, d]`."""
+def policy_tokens(policy, part: dict, stage: str = "projected") -> dict:
+    """`part` with its frozen tokens replaced by `policy`'s: the text token projected `[N, d]`; the image
+    tokens at `stage`: ``projected`` `[N, 81, d]` (normalised as the policy does, projected, + grid
+    position) or ``tokenlearner`` `[N, S (+1 grid token), d]` (the image tokenizer's output)."""
     from any2policy.policy.configuration_any2policy import ENCODER_OF
 
     def project(m: str, x: torch.Tensor) -> torch.Tensor:
@@ -117,9 +119,13 @@ def policy_tokens(policy, part: dict) -> dict:
             enc = ENCODER_OF[m]
             x = (x - getattr(policy, f"feat_{enc}_mean")) / getattr(policy, f"feat_{enc}_std")
         tok = policy.tokenizers[m]
+        if m == "image" and stage == "tokenlearner":
+            return tok(x, None)[0]
         t = tok.proj(x)
         return t + tok.space_emb if tok.space_emb is not None else t
 
+    if stage not in ("projected", "tokenlearner"):
+        raise ValueError(f"stage {stage!r}: expected projected or tokenlearner")
     with torch.no_grad():
         return {**part, "image": project("image", part["image"]), "text": project("text", part["text"][:, None])[:, 0]}
 
@@ -132,7 +138,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000, help="readout training steps (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", type=Path, default=None,
-                    help="a training run: read its projected tokens (and its encoders) instead of the frozen ones")
+                    help="a training run: read its tokens (and its encoders) instead of the frozen ones")
+    ap.add_argument("--stage", choices=("projected", "tokenlearner"), default="projected",
+                    help="with --policy: image tokens after the projection or after the TokenLearner")
     args = ap.parse_args()
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // 2))
     policy = None
@@ -157,7 +165,7 @@ def main() -> None:
         targets = family_targets(args.dataset, goals)
         parts = {s: family_frames(ds, names, goals, targets, args.opening) for s, ds in splits.items()}
         if policy is not None:
-            parts = {s: policy_tokens(policy, part) for s, part in parts.items()}
+            parts = {s: policy_tokens(policy, part, args.stage) for s, part in parts.items()}
         model, norm = fit_readout(parts["train"], args.steps, args.seed)
         for s, part in parts.items():
             rate, err = nearest_rate(predict(model, norm, part), part["where"], part["asked"])

@@ -75,3 +75,22 @@ def test_policy_tokens_are_the_policys_own_tokens_before_the_tokenlearner():
             assert want.shape == (4, n, cfg.d_model)
             torch.testing.assert_close(got[m] if m == "image" else got[m][:, None], want)
     assert got["goal"] is part["goal"]
+
+
+def test_policy_tokens_after_the_tokenlearner_are_the_image_tokenizers_output():
+    sys.path.insert(0, str(REPO / "tests"))
+    from _synth_policy import synth_batch, tiny_config
+
+    from any2policy.policy.modeling_any2policy import Any2Policy
+
+    torch.manual_seed(0)
+    cfg = tiny_config(image_grid_token=4)
+    policy = Any2Policy(cfg).eval()
+    batch = synth_batch(B=4, cfg=cfg)
+    part = {"image": batch["obs.image"], "text": batch["ins.text"][:, 0]}
+    got = _module().policy_tokens(policy, part, stage="tokenlearner")
+    with torch.no_grad():
+        norm = (part["image"] - policy.feat_image_mean) / policy.feat_image_std
+        want, _ = policy.tokenizers["image"](norm, None)
+    assert want.shape == (4, cfg.image_tokens + 1, cfg.d_model)  # the TokenLearner's tokens + the grid token
+    torch.testing.assert_close(got["image"], want)
