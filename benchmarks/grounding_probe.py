@@ -108,10 +108,15 @@ def family_frames(ds: CachedBCDataset, names: dict[int, str], goals: list[str], 
             "asked": torch.tensor([goals.index(names[int(t)]) for t in b["task_index"]])}
 
 
+STAGES = ("projected", "tokenlearner", "fused", "memory")  # along the policy's path, in order
+
+
 def policy_tokens(policy, part: dict, stage: str = "projected") -> dict:
     """`part` with its frozen tokens replaced by `policy`'s: the text token projected `[N, d]`; the image
     tokens at `stage`: ``projected`` `[N, 81, d]` (normalised as the policy does, projected, + grid
-    position) or ``tokenlearner`` `[N, S (+1 grid token), d]` (the image tokenizer's output)."""
+    position), ``tokenlearner`` `[N, S (+1 grid token), d]` (the image tokenizer's output), ``fused``
+    `[N, No, d]` (after the observation fusion block, the image as the only observation) or ``memory``
+    `[N, M, d]` (the embodied alignment's output for that observation and the text instruction)."""
     from any2policy.policy.configuration_any2policy import ENCODER_OF
 
     def project(m: str, x: torch.Tensor) -> torch.Tensor:
@@ -124,10 +129,17 @@ def policy_tokens(policy, part: dict, stage: str = "projected") -> dict:
         t = tok.proj(x)
         return t + tok.space_emb if tok.space_emb is not None else t
 
-    if stage not in ("projected", "tokenlearner"):
-        raise ValueError(f"stage {stage!r}: expected projected or tokenlearner")
+    if stage not in STAGES:
+        raise ValueError(f"stage {stage!r}: expected one of {', '.join(STAGES)}")
     with torch.no_grad():
-        return {**part, "image": project("image", part["image"]), "text": project("text", part["text"][:, None])[:, 0]}
+        text = project("text", part["text"][:, None])[:, 0]
+        if stage in ("projected", "tokenlearner"):
+            return {**part, "image": project("image", part["image"]), "text": text}
+        obs, mask = policy.encode_observation({"obs.image": part["image"]})
+        if stage == "memory":
+            cache = policy.encode_instruction({"ins.text": part["text"][:, None]}).expand(len(obs))
+            obs, mask = policy.alignment(obs, mask, cache)
+        return {**part, "image": obs * mask[..., None], "text": text}
 
 
 def main() -> None:
@@ -139,8 +151,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", type=Path, default=None,
                     help="a training run: read its tokens (and its encoders) instead of the frozen ones")
-    ap.add_argument("--stage", choices=("projected", "tokenlearner"), default="projected",
-                    help="with --policy: image tokens after the projection or after the TokenLearner")
+    ap.add_argument("--blank-text", action="store_true",
+                    help="zero the readout's text input: can the tokens alone tell the asked target? (at "
+                         "--stage memory the policy has read the instruction already)")
+    ap.add_argument("--stage", choices=STAGES, default="projected",
+                    help="with --policy: the policy's image tokens after its projection, its TokenLearner, "
+                         "its fusion block, or its alignment (default: %(default)s)")
     args = ap.parse_args()
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // 2))
     policy = None
@@ -166,6 +182,8 @@ def main() -> None:
         parts = {s: family_frames(ds, names, goals, targets, args.opening) for s, ds in splits.items()}
         if policy is not None:
             parts = {s: policy_tokens(policy, part, args.stage) for s, part in parts.items()}
+        if args.blank_text:
+            parts = {s: {**part, "text": torch.zeros_like(part["text"])} for s, part in parts.items()}
         model, norm = fit_readout(parts["train"], args.steps, args.seed)
         for s, part in parts.items():
             rate, err = nearest_rate(predict(model, norm, part), part["where"], part["asked"])

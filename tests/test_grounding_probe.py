@@ -94,3 +94,27 @@ def test_policy_tokens_after_the_tokenlearner_are_the_image_tokenizers_output():
         want, _ = policy.tokenizers["image"](norm, None)
     assert want.shape == (4, cfg.image_tokens + 1, cfg.d_model)  # the TokenLearner's tokens + the grid token
     torch.testing.assert_close(got["image"], want)
+
+
+def test_policy_tokens_after_fusion_and_alignment_are_the_policys_own():
+    sys.path.insert(0, str(REPO / "tests"))
+    from _synth_policy import synth_batch, tiny_config
+
+    from any2policy.policy.modeling_any2policy import Any2Policy
+
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    policy = Any2Policy(cfg).eval()
+    batch = synth_batch(B=4, cfg=cfg)
+    part = {"image": batch["obs.image"], "text": batch["ins.text"][:, 0]}
+    mod = _module()
+    with torch.no_grad():
+        obs, mask = policy.encode_observation({"obs.image": part["image"]})
+        cache = policy.encode_instruction({"ins.text": part["text"][:, None]}).expand(4)
+        memory, _ = policy.alignment(obs, mask, cache)
+    torch.testing.assert_close(mod.policy_tokens(policy, part, stage="fused")["image"], obs * mask[..., None])
+    got = mod.policy_tokens(policy, part, stage="memory")["image"]
+    assert got.shape == (4, cfg.n_queries, cfg.d_model)
+    torch.testing.assert_close(got, memory)
+    other = mod.policy_tokens(policy, {**part, "text": part["text"].flip(0)}, stage="memory")["image"]
+    assert not torch.allclose(other, got)  # the memory depends on the instruction
