@@ -81,14 +81,15 @@ def test_dataset_emits_each_episodes_goal_and_refuses_an_episode_without_one(dat
         episodes.write_text(saved)
 
 
-def tiny_policy(goal_dim: int):
+def tiny_policy(goal_dim: int, **kw):
     from any2policy.policy import Any2PolicyConfig
     from any2policy.policy.modeling_any2policy import Any2Policy
 
     torch.manual_seed(0)
     return Any2Policy(Any2PolicyConfig(observations=("image", "state"), instructions=("text",),
                                        feature_dims={"image": 8, "text": 6}, state_dim=4, action_dim=3, d_model=16,
-                                       n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=goal_dim))
+                                       n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=goal_dim,
+                                       **kw))
 
 
 def tiny_batch(B: int = 5) -> dict[str, torch.Tensor]:
@@ -184,3 +185,31 @@ def test_cli_trains_the_goal_head_exports_it_and_keeps_the_off_hash(dataset, tmp
     off = BCRunConfig(dataset="d")
     assert config_hash(off) == config_hash(BCRunConfig(dataset="d", aux={"goal_key": "other.key"}))
     assert config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5})) != config_hash(off)
+
+
+def test_attention_goal_pool_starts_as_the_mean_and_learns_to_weight_the_slots():
+    """`goal_pool: attention`: a zero-initialised query weighs every memory slot equally (the mean head's
+    input), and its gradient is non-zero, so training can pick the slots that carry the goal."""
+    from any2policy.objectives.bc import bc_loss
+
+    torch.manual_seed(0)
+    mean_head, attn_head = tiny_policy(goal_dim=3), tiny_policy(goal_dim=3, goal_pool="attention")
+    attn_head.load_state_dict({**mean_head.state_dict(), "goal_query": attn_head.goal_query.detach()})
+    batch = tiny_batch()
+    torch.testing.assert_close(attn_head.forward_with_goal(batch)[1], mean_head.forward_with_goal(batch)[1])
+    loss, _ = bc_loss(attn_head, batch, goal_weight=1.0)
+    loss.backward()
+    assert attn_head.goal_query.grad.abs().sum() > 0
+    assert "goal_query" not in mean_head.state_dict()
+    with pytest.raises(ConfigError, match="goal_pool"):
+        tiny_policy(goal_dim=3, goal_pool="max")
+
+
+def test_the_default_goal_pool_keeps_the_config_hash():
+    from any2policy.policy import Any2PolicyConfig
+    from any2policy.train.config import config_hash
+
+    base = {"policy": {k: v for k, v in vars(Any2PolicyConfig()).items()}}
+    without = {"policy": {k: v for k, v in base["policy"].items() if k != "goal_pool"}}
+    assert config_hash(base) == config_hash(without)
+    assert config_hash({"policy": {**base["policy"], "goal_pool": "attention"}}) != config_hash(without)

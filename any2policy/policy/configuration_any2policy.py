@@ -67,6 +67,11 @@ class Any2PolicyConfig:
     # is a training signal only: actions never read it. Where the scene alone cannot tell the goal, its
     # loss can only fall by tying what was asked to where that is in the observation. 0 = no head.
     goal_dim: int = 0
+    # How the goal head reads the memory: "mean" of its slots, or "attention" (one learned query over the
+    # slots; zero-initialised, so it starts as the mean). docs/results.md, session 11: a readout finds the
+    # named reach target in some memory slots on new scenes while the mean-reading head stays at chance;
+    # the attention head stayed at chance too (reach 32 %), so the default stays the mean.
+    goal_pool: str = "mean"
     # -- input scaling ----------------------------------------------------------------------------
     # Standardise every frozen-encoder token with training-set statistics before its projection (stored
     # with the weights, like the state's): image tokens per grid position and channel, the others per
@@ -126,6 +131,8 @@ class Any2PolicyConfig:
             raise ConfigError(f"policy.temporal_ensemble_coeff must be >= 0 or null (got {self.temporal_ensemble_coeff})")
         if int(self.goal_dim) < 0:
             raise ConfigError(f"policy.goal_dim must be >= 0 (got {self.goal_dim})")
+        if self.goal_pool not in ("mean", "attention"):
+            raise ConfigError(f"policy.goal_pool must be mean or attention (got {self.goal_pool!r})")
         for k in ("state_dim", "action_dim", "video_frames", "demo_frames", "n_layer", "chunk_size",
                   "image_tokens", "video_tokens", "pointcloud_tokens", "n_queries"):
             if int(getattr(self, k)) < 1:

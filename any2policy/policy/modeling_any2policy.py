@@ -436,6 +436,7 @@ class Any2Policy(nn.Module):
         self.head = MLP(d, d, cfg.action_dim)
         # training-only auxiliary head: pooled aligned memory -> normalised goal vector (goal_dim)
         self.goal_head = MLP(d, d, cfg.goal_dim) if cfg.goal_dim else None
+        self.goal_query = nn.Parameter(torch.zeros(1, d, 1)) if cfg.goal_dim and cfg.goal_pool == "attention" else None
         for name, n in (("action", cfg.action_dim), ("state", cfg.state_dim), ("goal", cfg.goal_dim)):
             if not n:  # no goal head: no goal buffers (older checkpoints load unchanged)
                 continue
@@ -636,8 +637,16 @@ class Any2Policy(nn.Module):
         x = x0
         for gate, block in zip(self.rollout_gate, self.blocks):
             x = block(x, memory, memory_mask) + gate * x0
-        goal = self.goal_head(masked_mean(memory, memory_mask)) if self.goal_head is not None else None
+        goal = self.goal_head(self._goal_pool(memory, memory_mask)) if self.goal_head is not None else None
         return self.head(self.ln_f(x[:, self.n_context:])), goal  # [B, H, A], [B, G]
+
+    def _goal_pool(self, memory: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """`memory [B, M, d]` -> `[B, d]`: the slots' mean, or one learned query's attention over them."""
+        if self.goal_query is None:
+            return masked_mean(memory, mask)
+        score = (memory @ self.goal_query).squeeze(-1) * memory.shape[-1] ** -0.5  # [B, M]
+        weights = score.masked_fill(~mask.bool(), float("-inf")).softmax(-1)
+        return (weights[..., None] * memory).sum(1)
 
     @torch.no_grad()
     def predict_action(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:

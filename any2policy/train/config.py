@@ -232,6 +232,8 @@ def config_hash(config: Any) -> str:
     # no goal head): no `aux` at all.
     if isinstance(d, dict) and isinstance(d.get("policy"), dict) and not d["policy"].get("goal_dim"):
         d["policy"] = {k: v for k, v in d["policy"].items() if k != "goal_dim"}
+    if isinstance(d, dict) and isinstance(d.get("policy"), dict) and d["policy"].get("goal_pool") == "mean":
+        d["policy"] = {k: v for k, v in d["policy"].items() if k != "goal_pool"}
     if isinstance(d, dict) and isinstance(d.get("aux"), dict):
         aux = d["aux"]
         if not aux.get("goal_weight"):
