@@ -8,10 +8,7 @@ with its saved processors, the rollout and the report.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +17,6 @@ from any2policy.cli import main
 from any2policy.envs.tasks import SUITE_DIR
 
 pytestmark = pytest.mark.xdist_group("lerobot_baselines")
-REPO = Path(__file__).resolve().parents[1]
 TINY = {  # lerobot-train flags that make each policy a seconds-sized model
     "act": ["--policy.chunk_size=4", "--policy.n_action_steps=4", "--policy.dim_model=32", "--policy.n_heads=2",
             "--policy.dim_feedforward=64", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
@@ -31,16 +27,6 @@ TINY = {  # lerobot-train flags that make each policy a seconds-sized model
                   "--policy.spatial_softmax_num_keypoints=8", "--policy.num_inference_steps=2",
                   "--batch_size=2", "--log_freq=1"],
 }
-
-
-@pytest.fixture(scope="module")
-def pt():
-    spec = importlib.util.spec_from_file_location("paper_tables_lb", REPO / "benchmarks" / "paper_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["paper_tables_lb"] = mod  # its dataclasses look their module up while being defined
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["paper_tables_lb"]
 
 
 @pytest.fixture(scope="module")

@@ -2,26 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
-
-import pytest
 
 from any2policy.eval.pairings import parse_pairings
 from any2policy.eval.records import EpisodeRecord
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def pt():
-    spec = importlib.util.spec_from_file_location("paper_tables", REPO / "benchmarks" / "paper_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["paper_tables"] = mod  # its dataclasses look their module up while being defined
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["paper_tables"]
 
 
 def test_every_model_is_trained_on_the_same_steps_and_evaluated(pt, tmp_path):

@@ -230,10 +230,9 @@ def config_hash(config: Any) -> str:
     # What is off changes nothing: leaving it out keeps the hash of runs started before the option
     # existed, so their checkpoints still resume. No goal head: no goal fields; `aux` wholly off (none,
     # no goal head): no `aux` at all.
-    if isinstance(d, dict) and isinstance(d.get("policy"), dict) and not d["policy"].get("goal_dim"):
-        d["policy"] = {k: v for k, v in d["policy"].items() if k != "goal_dim"}
-    if isinstance(d, dict) and isinstance(d.get("policy"), dict) and d["policy"].get("goal_pool") == "mean":
-        d["policy"] = {k: v for k, v in d["policy"].items() if k != "goal_pool"}
+    if isinstance(d, dict) and isinstance(d.get("policy"), dict):
+        off = {"goal_dim": lambda v: not v, "goal_pool": lambda v: v == "mean"}  # field -> "is it off?"
+        d["policy"] = {k: v for k, v in d["policy"].items() if not (k in off and off[k](v))}
     if isinstance(d, dict) and isinstance(d.get("aux"), dict):
         aux = d["aux"]
         if not aux.get("goal_weight"):
