@@ -18,6 +18,15 @@ thrown away what the instruction names; if these ground it too, the loss is furt
 
     .venv/bin/python benchmarks/grounding_probe.py --dataset runs/demo/dataset --policy runs/demo/run
 
+With `--fit policy` the readout is the policy's own path instead, trained from scratch on the goal loss
+alone (the same frames, labels and steps): a fresh Any2Policy (the demo's width and depth, image + text,
+a goal head; `--set policy.FIELD=VALUE` changes one field, e.g. `use_tokenlearner=false`,
+`alignment=none`) whose frozen tokens go through its projections, TokenLearner, fusion block and
+alignment into the goal head. Where the readout grounds the goal and this path does not, the
+architecture blocks it, whatever behaviour cloning does; each `--set` then names a suspect.
+
+    .venv/bin/python benchmarks/grounding_probe.py --dataset runs/demo/dataset --fit policy --set use_tokenlearner=false
+
 It prints how often the predicted point is nearer the asked target than the family's other targets,
 on the training frames and on the held-out test episodes (chance: 1 in the number of goals). A readout
 that grounds the test scenes well above chance shows the tokens carry what the policy needs; a
@@ -38,6 +47,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch
+import yaml
 from instruction_use import family_targets
 from torch import nn
 
@@ -69,14 +79,17 @@ def nearest_rate(pred: torch.Tensor, where: torch.Tensor, asked: torch.Tensor) -
     return float((dist.argmin(1) == asked).float().mean()), float(dist[torch.arange(len(asked)), asked].mean())
 
 
-def fit_readout(train: dict, steps: int = 3000, seed: int = 0) -> tuple[GroundingReadout, dict]:
+def fit_readout(train: dict, steps: int = 3000, seed: int = 0,
+                policy: dict | None = None) -> tuple[nn.Module, dict]:
     """Train on `train` (`image [N, 81, D]`, `text [N, T]`, `goal [N, 3]`); returns the model and the
-    normalisation it applies (training statistics, so the test frames are scaled the same way)."""
+    normalisation it applies (training statistics, so the test frames are scaled the same way).
+    `policy`: fit a fresh policy's own goal path (`PolicyPath`, these config overrides) instead."""
     torch.manual_seed(seed)
     norm = {"image": (train["image"].mean(0), train["image"].std(0) + 1e-3),
             "text": (train["text"].mean(0), train["text"].std(0) + 1e-3),
             "goal": (train["goal"].mean(0), train["goal"].std(0).clamp_min(1e-3))}  # air targets: z is constant
-    model = GroundingReadout(train["image"].shape[-1], train["text"].shape[-1], n_tokens=train["image"].shape[1])
+    model = GroundingReadout(train["image"].shape[-1], train["text"].shape[-1], n_tokens=train["image"].shape[1]) \
+        if policy is None else PolicyPath(policy, train, norm).train()
     opt = torch.optim.Adam(model.parameters(), 1e-3, weight_decay=1e-4)
     x, t = ((train[k] - norm[k][0]) / norm[k][1] for k in ("image", "text"))
     y = (train["goal"] - norm["goal"][0]) / norm["goal"][1]
@@ -95,6 +108,72 @@ def predict(model: GroundingReadout, norm: dict, part: dict) -> torch.Tensor:
     with torch.no_grad():
         x, t = ((part[k] - norm[k][0]) / norm[k][1] for k in ("image", "text"))
         return model(x, t) * norm["goal"][1] + norm["goal"][0]
+
+
+DEMO_POLICY = dict(observations=("image",), instructions=("text",), d_model=128, n_layer=2, n_head=4,
+                   chunk_size=8, image_grid_token=16, history_action=False, goal_dim=3)  # demo.py's policy, image + text
+
+
+def policy_goal(model, image: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """The policy's own goal path: `image [B, 81, D]`, `text [B, D]` -> normalised goal `[B, 3]`."""
+    batch = {"obs.image": image, "ins.text": text[:, None]}
+    cache = model.encode_instruction(batch)
+    obs, mask = model.encode_observation(batch, cache)
+    memory, memory_mask = model.alignment(obs, mask, cache)
+    return model.goal_head(model._goal_pool(memory, memory_mask))
+
+
+class PolicyPath(nn.Module):
+    """`(image, text) -> xyz` through a fresh `Any2Policy`'s own modules (fits like `GroundingReadout`).
+
+    The policy normalises its frozen tokens with its own statistics (set from the training frames), so
+    `fit_readout`'s standardisation is undone first: the policy sees what training would give it."""
+
+    def __init__(self, overrides: dict, train: dict, norm: dict):
+        super().__init__()
+        from any2policy.policy.configuration_any2policy import Any2PolicyConfig
+        from any2policy.policy.modeling_any2policy import Any2Policy, feature_stats
+        from any2policy.train.config import from_dict
+
+        fields = {**DEMO_POLICY, "feature_dims": {"image": int(train["image"].shape[-1]),
+                                                  "text": int(train["text"].shape[-1])}, **overrides}
+        self.model = Any2Policy(from_dict(Any2PolicyConfig, fields, where="--set"))
+        self.model.set_feature_stats(feature_stats({"obs.image": train["image"], "ins.text": train["text"][:, None]},
+                                                   ("image", "text")))
+        self.norm = norm
+
+    def forward(self, image: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        (mi, si), (mt, st) = self.norm["image"], self.norm["text"]
+        return policy_goal(self.model, image * si + mi, text * st + mt)
+
+
+def swapped_rate(model: nn.Module, norm: dict, part: dict) -> float:
+    """Each frame asked for every goal in turn (one text token per goal, from that goal's own frames of
+    the split): how often the predicted point is nearest the goal asked. Unlike the own-instruction
+    rate, a readout that follows the arm's heading instead of the text scores chance here."""
+    hits = []
+    for g in range(part["where"].shape[1]):
+        text = part["text"][part["asked"] == g][:1].expand_as(part["text"])
+        pred = predict(model, norm, {**part, "text": text})
+        hits.append(nearest_rate(pred, part["where"], torch.full_like(part["asked"], g))[0])
+    return sum(hits) / len(hits)
+
+
+def relabel(part: dict, seed: int = 0) -> dict:
+    """Every frame once per goal of its family: the frame with goal h's instruction (a text token of
+    one of h's own frames, drawn at random: its paraphrases) and h's target as the label. The scene
+    then cannot tell the goal: only the text can."""
+    gen = torch.Generator().manual_seed(seed)
+    n, G = part["where"].shape[:2]
+    rows = {k: [] for k in ("image", "text", "goal", "where", "asked")}
+    for g in range(G):
+        pool = part["text"][part["asked"] == g]
+        rows["text"].append(pool[torch.randint(0, len(pool), (n,), generator=gen)])
+        rows["goal"].append(part["where"][:, g])
+        rows["asked"].append(torch.full((n,), g))
+        rows["image"].append(part["image"])
+        rows["where"].append(part["where"])
+    return {k: torch.cat(v) for k, v in rows.items()}
 
 
 def family_frames(ds: CachedBCDataset, names: dict[int, str], goals: list[str], targets, opening: int) -> dict:
@@ -154,10 +233,19 @@ def main() -> None:
     ap.add_argument("--blank-text", action="store_true",
                     help="zero the readout's text input: can the tokens alone tell the asked target? (at "
                          "--stage memory the policy has read the instruction already)")
+    ap.add_argument("--fit", choices=("readout", "policy"), default="readout",
+                    help="readout: one text-conditioned attention (default) | policy: a fresh policy's own path")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="with --fit policy: a policy config field (YAML value), e.g. use_tokenlearner=false")
+    ap.add_argument("--relabel", action="store_true",
+                    help="train on every frame once per goal of its family, with that goal's text and target")
     ap.add_argument("--stage", choices=STAGES, default="projected",
                     help="with --policy: the policy's image tokens after its projection, its TokenLearner, "
                          "its fusion block, or its alignment (default: %(default)s)")
     args = ap.parse_args()
+    if args.fit == "policy" and args.policy is not None:
+        ap.error("--fit policy trains a fresh policy; --policy reads a trained one's tokens")
+    overrides = {k.removeprefix("policy."): yaml.safe_load(v) for k, v in (a.split("=", 1) for a in args.set)}
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // 2))
     policy = None
     encoders = EncoderConfig.load(args.encoders).to_dict()
@@ -184,11 +272,15 @@ def main() -> None:
             parts = {s: policy_tokens(policy, part, args.stage) for s, part in parts.items()}
         if args.blank_text:
             parts = {s: {**part, "text": torch.zeros_like(part["text"])} for s, part in parts.items()}
-        model, norm = fit_readout(parts["train"], args.steps, args.seed)
+        if args.relabel:
+            parts["train-relabelled"] = relabel(parts["train"], args.seed)
+        model, norm = fit_readout(parts["train-relabelled" if args.relabel else "train"], args.steps, args.seed,
+                                  overrides if args.fit == "policy" else None)
         for s, part in parts.items():
             rate, err = nearest_rate(predict(model, norm, part), part["where"], part["asked"])
             print(f"{fam:10s} {s:5s} ({len(part['asked'])} opening frames): predicted point nearest the asked "
-                  f"target {rate:.0%} (chance {1 / len(goals):.0%}), error {100 * err:.1f} cm")
+                  f"target {rate:.0%} (chance {1 / len(goals):.0%}), error {100 * err:.1f} cm; every goal asked "
+                  f"in turn {swapped_rate(model, norm, part):.0%}")
 
 
 if __name__ == "__main__":
