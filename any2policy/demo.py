@@ -92,7 +92,8 @@ def _cli(*args: str, procs: int = 1) -> None:
     """
     launch = ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}"] if procs > 1 else []
     cmd = [sys.executable, *launch, "-m", "any2policy.cli", *args]
-    log.info("$ %sany2policy %s", f"torchrun --nproc_per_node {procs} -m " if procs > 1 else "",
+    # the logged line runs as it reads (a user copies it): torchrun needs the module, not the script name
+    log.info("$ %s %s", f"torchrun --standalone --nproc_per_node {procs} -m any2policy.cli" if procs > 1 else "any2policy",
              " ".join(shlex.quote(a) for a in args))
     # One torch thread per process: the stages run 2 worker processes on 2 cores, and more threads than
     # cores made a training step 20x slower here.

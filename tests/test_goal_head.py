@@ -3,6 +3,7 @@ metadata, where its gradient goes, and a CLI run on the tiny real LeRobot v3 dat
 
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import math
@@ -213,3 +214,75 @@ def test_the_default_goal_pool_keeps_the_config_hash():
     without = {"policy": {k: v for k, v in base["policy"].items() if k != "goal_pool"}}
     assert config_hash(base) == config_hash(without)
     assert config_hash({"policy": {**base["policy"], "goal_pool": "attention"}}) != config_hash(without)
+
+
+@pytest.fixture(scope="module")
+def family_dataset(dataset, tmp_path_factory):
+    """The tiny dataset as a two-goal family: task0 -> reach-blue, task1 -> reach-green; episodes 0 and 1
+    record both targets (`init_positions.target_<name>`), episode 2 (test) only its own goal."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("family") / "tiny"
+    shutil.copytree(dataset, root, ignore=shutil.ignore_patterns("cache"))
+    side = root / "meta" / "any2policy"
+    tasks = json.loads((side / "instructions.json").read_text())
+    tasks["0"]["name"], tasks["1"]["name"] = "reach-blue", "reach-green"
+    (side / "instructions.json").write_text(json.dumps(tasks, indent=2))
+    rows = json.loads((side / "episodes.json").read_text())
+    for k, (blue, green) in {"0": ([0.1, 0.8, 0.15], [0.3, 0.6, 0.15]), "1": ([-0.2, 0.6, 0.15], [0.2, 0.7, 0.15])}.items():
+        goal = blue if k == "0" else green
+        rows[k]["metadata"]["episode"]["init_positions"] = json.dumps(
+            {"goal": goal, "target_blue": blue, "target_green": green, "target_red": [9, 9, 9]})  # no reach-red task
+    (side / "episodes.json").write_text(json.dumps(rows, indent=2))
+    return root
+
+
+def test_goal_relabel_asks_a_sibling_goal_of_the_same_scene(family_dataset):
+    from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
+
+    cache = ensure_cache(family_dataset, {"name": "builtin", "backend": "builtin"})
+    cfg = dict(observations=("image", "state"), instructions=("text",), goal_key="init_positions.goal")
+    ds = CachedBCDataset(family_dataset, cache, SampleConfig(**cfg, goal_relabel=0.5))
+    targets = {0: {"own": [0.1, 0.8, 0.15], "sibling": [0.3, 0.6, 0.15]},
+               1: {"own": [0.2, 0.7, 0.15], "sibling": [-0.2, 0.6, 0.15]}}
+    texts = {t: cache.ins(t, "text")[:, 0] if cache.ins(t, "text").ndim == 3 else cache.ins(t, "text") for t in (0, 1)}
+    seen = collections.Counter()
+    for i in range(len(ds)):
+        s = ds[i]
+        ep, task, relabelled = int(s["episode_index"]), int(s["task_index"]), bool(s["goal_relabelled"])
+        seen[relabelled] += 1
+        assert task == ep  # the frame's own task whatever it was asked (episode 0: task 0, episode 1: task 1)
+        asked = 1 - task if relabelled else task  # the sibling's instruction, or its own
+        np.testing.assert_allclose(s["goal"].numpy(), targets[ep]["sibling" if relabelled else "own"], rtol=1e-6)
+        text = s["ins.text"].reshape(1, -1).numpy()
+        assert np.isclose(texts[asked].reshape(len(texts[asked]), -1), text).all(1).any()
+        own = ds.actions[ep][int(s["frame_index"])]
+        np.testing.assert_array_equal(s["action"].numpy(), own)  # the action stays the frame's own
+    assert seen[True] > 0 and seen[False] > 0
+    # off: never relabelled, no flag; an episode without recorded candidates: never relabelled
+    assert "goal_relabelled" not in CachedBCDataset(family_dataset, cache, SampleConfig(**cfg))[0]
+    test = CachedBCDataset(family_dataset, cache, SampleConfig(**cfg, goal_relabel=0.9, split="test"))
+    assert not test.siblings and not any(bool(test[i]["goal_relabelled"]) for i in range(len(test)))
+    with pytest.raises(ConfigError, match="goal_relabel"):
+        SampleConfig(observations=("image",), goal_relabel=0.5)  # no goal key to relabel
+
+
+def test_relabelled_samples_train_the_goal_head_and_not_the_actions():
+    from any2policy.objectives.bc import bc_loss
+    from any2policy.train.bc import BCRunConfig
+    from any2policy.train.config import config_hash
+
+    policy = tiny_policy(goal_dim=3)
+    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
+    flags = torch.tensor([True, False, True, False, False])
+    batch = {**tiny_batch(), "goal_relabelled": flags}
+    pred, goal = policy.forward_with_goal(batch)
+    _, metrics = bc_loss(policy, batch, goal_weight=1.0)
+    bc_kept = ((pred[:, 0] - batch["action"]) ** 2).mean(-1)[~flags].mean()
+    torch.testing.assert_close(metrics["loss"], bc_kept.detach())  # BC over the unflagged samples only
+    torch.testing.assert_close(metrics["goal_mse"], ((goal - batch["goal"]) ** 2).mean().detach())  # goal: all
+    base = BCRunConfig(dataset="d", aux={"goal_weight": 0.5})
+    assert config_hash(base) == config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_relabel": 0.0}))
+    assert config_hash(base) != config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_relabel": 0.5}))
+    with pytest.raises(ConfigError, match="goal_relabel"):
+        BCRunConfig(dataset="d", aux={"goal_relabel": 0.5})  # no goal head to relabel for

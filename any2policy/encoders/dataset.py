@@ -12,7 +12,18 @@ ins.<m>_present bool                        False when the episode's task has no
 prev_action [A] + prev_action_valid        (False at t = 0, zeros)
 action [A], or [H, A] with chunk_size H > 1; action_is_pad [H]   (past the episode end: last action repeated, pad True)
 task_index, episode_index, frame_index     int64 scalars
+goal [G]                                   (goal_key set) the episode's goal vector
+goal_relabelled bool                       (goal_relabel > 0) True: instruction and goal are a sibling goal's
 ```
+
+Goal relabelling (`goal_relabel` p > 0, with `goal_key`): where a scene holds several goals and only
+the instruction says which (the suite's multi-goal families record every candidate's position as
+`<parent of goal_key>.target_<name>`, e.g. `init_positions.target_green` beside `init_positions.goal`),
+a sample is, with probability p, asked for another candidate instead: its instruction assets are drawn
+from the sibling task (the task named like its own with the last `-<name>` part replaced, e.g.
+reach-green for reach-blue) and `goal` is that candidate's position. The frame and the demonstrated
+action stay its own, so the sample is flagged `goal_relabelled` and the action loss leaves it out.
+The scene then cannot tell the goal label; only the instruction can.
 
 Instruction assets are drawn per sample from the task's assets of `instruction_split` (train:
 paraphrases / voices / goals / demos seen in training; test: the held-out ones), with a generator
@@ -61,6 +72,9 @@ class SampleConfig:
     # episode's recorded metadata by a dotted path, e.g. "init_positions.goal" (the asked target's xyz
     # in the simulated suite); None = no goal key.
     goal_key: str | None = None
+    # Probability that a multi-goal sample is asked for a sibling goal (instruction + `goal` label
+    # swapped, `goal_relabelled` True; module docstring). 0 = off.
+    goal_relabel: float = 0.0
 
     def __post_init__(self):
         self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
@@ -69,6 +83,9 @@ class SampleConfig:
             raise ConfigError(f"unknown modality {bad[0]!r} (observations: {OBSERVATIONS}, instructions: {MODALITIES})")
         if self.video_frames < 1 or self.demo_frames < 1 or self.chunk_size < 1 or self.video_stride < 1:
             raise ConfigError("video_frames, video_stride, demo_frames and chunk_size must be >= 1")
+        if not 0.0 <= self.goal_relabel < 1.0 or (self.goal_relabel and not self.goal_key):
+            raise ConfigError(f"goal_relabel must be in [0, 1) and needs a goal_key (got {self.goal_relabel}, "
+                              f"goal_key {self.goal_key!r})")
 
 
 def episode_rows(root: str | Path) -> dict[int, dict]:
@@ -181,6 +198,7 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.states = {e: per_ep[e]["observation.state"].astype(np.float32) for e in eps} if have["state"] else {}
         self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
         self.goals = self._goals(eps) if self.cfg.goal_key else {}
+        self.siblings = self._siblings(eps) if self.cfg.goal_relabel > 0 else {}
         self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
         self._choices = {(t, m): self._split_items(t, m) for t in set(self.task_of.values()) for m in self.instructions}
         self._pool = self._episode_pool(failed) if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
@@ -198,6 +216,36 @@ class CachedBCDataset(torch.utils.data.Dataset):
         if len({g.shape for g in goals.values()}) > 1:
             raise ConfigError(f"{where}: goal_key {self.cfg.goal_key!r} has different lengths across episodes")
         return goals
+
+    def _siblings(self, eps: list[int]) -> dict[int, list[tuple[int, np.ndarray]]]:
+        """episode -> [(sibling task, that goal's vector)] for relabelling: every recorded
+        `target_<name>` candidate beside the goal key whose task `<family>-<name>` is in the dataset
+        (task names: meta/any2policy/instructions.json)."""
+        parent, _, _ = self.cfg.goal_key.rpartition(".")
+        path = self.root / "meta" / "any2policy" / "instructions.json"
+        if not path.is_file():
+            raise ConfigError(f"{path}: missing; goal_relabel needs the tasks' names")
+        data = json.loads(path.read_text())
+        index = {e["name"]: int(i) for i, e in (data.items() if isinstance(data, dict) else enumerate(data))}
+        names = {t: n for n, t in index.items()}
+        rows, out = episode_rows(self.root), {}
+        for e in eps:
+            own = names.get(self.task_of[e], "")
+            node = rows.get(e, {}).get("metadata", {}).get("episode", {})
+            for part in parent.split(".") if parent else []:
+                node = _parsed(node)
+                node = node.get(part) if isinstance(node, dict) else None
+            node = _parsed(node)
+            if not isinstance(node, dict) or "-" not in own:
+                continue
+            family = own.rsplit("-", 1)[0]
+            alts = [(index[f"{family}-{k.removeprefix('target_')}"], np.asarray(v, np.float32).ravel())
+                    for k, v in sorted(node.items()) if k.startswith("target_")
+                    and f"{family}-{k.removeprefix('target_')}" in index
+                    and index[f"{family}-{k.removeprefix('target_')}"] != self.task_of[e]]
+            if alts:
+                out[e] = alts
+        return out
 
     def _episode_pool(self, failed: set[int]) -> dict[int, list[int]]:
         """task -> successful episodes of this split whose scene frames may serve as goal / demo.
@@ -248,6 +296,10 @@ class CachedBCDataset(torch.utils.data.Dataset):
 
         task = self.task_of[ep]
         rng = np.random.default_rng([cfg.seed, self.epoch, index])
+        goal = self.goals.get(ep)
+        relabelled = ep in self.siblings and rng.random() < cfg.goal_relabel
+        if relabelled:  # ask for a sibling goal in this very scene (module docstring)
+            task, goal = self.siblings[ep][int(rng.integers(len(self.siblings[ep])))]
         for m in self.instructions:
             s.update(self._instruction(task, m, rng))
 
@@ -260,7 +312,10 @@ class CachedBCDataset(torch.utils.data.Dataset):
         chunk = acts[np.minimum(idx, len(acts) - 1)]
         s["action"] = torch.from_numpy(chunk[0].copy() if h == 1 else chunk)
         if self.goals:
-            s["goal"] = torch.from_numpy(self.goals[ep])
+            s["goal"] = torch.from_numpy(goal)
+        if cfg.goal_relabel > 0:
+            s["goal_relabelled"] = torch.tensor(relabelled)
+        task = self.task_of[ep]  # the frame's own task, relabelled or not
         s["task_index"], s["episode_index"], s["frame_index"] = (torch.tensor(v, dtype=torch.int64) for v in (task, ep, t))
         if cache.manifest["dtype"] != "float32":  # float16 storage: the policy always sees float32
             s = {k: v.float() if v.dtype == torch.float16 else v for k, v in s.items()}

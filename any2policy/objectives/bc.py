@@ -10,7 +10,9 @@ With a goal head (`policy.goal_dim`, train `aux.goal_weight` λ_g) and a `goal` 
     L = L_BC + λ_g · mean_{b, j} [ (g(o_b, ins_b)_j - (goal_{b,j} - mu^g_j) / sigma^g_j)^2 ]
 
 `goal_frames` K > 0 keeps the goal term to samples with frame_index < K (the mean over those; a batch
-without any adds nothing).
+without any adds nothing). Samples flagged `goal_relabelled` (asked for a sibling goal; SampleConfig
+`goal_relabel`) count in the goal term only: their demonstrated action went to the goal they were not
+asked for.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor], goal_weight: 
     err = (pred - target).pow(2).mean(-1)  # [B, H]
     real = ~batch["action_is_pad"].bool() if "action_is_pad" in batch else torch.ones_like(err, dtype=torch.bool)
     real = real.reshape(err.shape)
+    if "goal_relabelled" in batch:  # their action answers another instruction
+        real = real & ~batch["goal_relabelled"].bool().reshape(-1, 1)
     loss = (err * real).sum() / real.sum().clamp_min(1)
     with torch.no_grad():
         first = (pred[:, 0] - target[:, 0]).abs().mean()  # L1 of the action executed next, normalised units

@@ -180,7 +180,8 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
                           chunk_size=p.chunk_size, split=cfg.data.split, instruction_split=cfg.data.instruction_split,
                           episode_instructions=cfg.data.episode_instructions,
                           skip_failed=cfg.data.skip_failed, seed=cfg.train.seed,
-                          goal_key=cfg.aux.goal_key if cfg.aux.goal_weight > 0 else None)
+                          goal_key=cfg.aux.goal_key if cfg.aux.goal_weight > 0 else None,
+                          goal_relabel=cfg.aux.goal_relabel)
     dataset = CachedBCDataset(root, cache, sample)
     # Modality-specific training (Table 1) and datasets lacking a modality: train on what is there.
     observations = tuple(m for m in p.observations if m in dataset.observations)

@@ -119,6 +119,10 @@ class AuxConfig:
     # The goal term only on an episode's first K frames (0 = every frame). Later frames give the goal
     # away through the arm's own motion, so only the opening frames make the head read the instruction.
     goal_frames: int = 0
+    # Probability that a multi-goal sample is asked for a sibling goal of the same scene: its instruction
+    # and goal label swapped, its action left out of BC (SampleConfig.goal_relabel). The goal term can
+    # then fall only by reading the instruction: docs/results.md, session 12.
+    goal_relabel: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.tsar, dict):
@@ -129,6 +133,9 @@ class AuxConfig:
             raise ConfigError(f"aux.goal_weight must be >= 0 (got {self.goal_weight})")
         if self.goal_frames < 0:
             raise ConfigError(f"aux.goal_frames must be >= 0 (0 = every frame; got {self.goal_frames})")
+        if not 0.0 <= self.goal_relabel < 1.0 or (self.goal_relabel and not self.goal_weight):
+            raise ConfigError(f"aux.goal_relabel must be in [0, 1) and needs aux.goal_weight > 0 "
+                              f"(got {self.goal_relabel}, goal_weight {self.goal_weight})")
         if not (self.weight >= 0 and self.batch_size >= 1 and self.tsar.seq_len >= 1
                 and 1 <= self.tsar.reward_steps <= self.tsar.seq_len):
             raise ConfigError(f"aux: weight >= 0, batch_size >= 1, 1 <= tsar.reward_steps <= tsar.seq_len (got "
@@ -236,9 +243,10 @@ def config_hash(config: Any) -> str:
     if isinstance(d, dict) and isinstance(d.get("aux"), dict):
         aux = d["aux"]
         if not aux.get("goal_weight"):
-            aux = d["aux"] = {k: v for k, v in aux.items() if k not in ("goal_weight", "goal_key", "goal_frames")}
-        elif not aux.get("goal_frames"):
-            aux = d["aux"] = {k: v for k, v in aux.items() if k != "goal_frames"}
+            aux = d["aux"] = {k: v for k, v in aux.items()
+                              if k not in ("goal_weight", "goal_key", "goal_frames", "goal_relabel")}
+        else:
+            aux = d["aux"] = {k: v for k, v in aux.items() if not (k in ("goal_frames", "goal_relabel") and not v)}
         if aux.get("name") == "none" and "goal_weight" not in aux:
             del d["aux"]
     blob = json.dumps(strip(d), sort_keys=True, default=str)
