@@ -118,3 +118,71 @@ def test_policy_tokens_after_fusion_and_alignment_are_the_policys_own():
     torch.testing.assert_close(got, memory)
     other = mod.policy_tokens(policy, {**part, "text": part["text"].flip(0)}, stage="memory")["image"]
     assert not torch.allclose(other, got)  # the memory depends on the instruction
+
+
+class _Lookup(torch.nn.Module):
+    """`image [B, 4, 3]`: tokens 0-2 hold the three targets' xyz, token 3 a one-hot of the frame's own goal
+    (a scene that gives its goal away). `follow_text`: answer the target the one-hot text names;
+    else the target the scene names, whatever was asked."""
+
+    def __init__(self, follow_text: bool):
+        super().__init__()
+        self.follow_text = follow_text
+
+    def forward(self, image: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        pick = text if self.follow_text else image[:, 3]
+        return (pick[:, :, None] * image[:, :3]).sum(1)
+
+
+def lookup_part(n: int = 30) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    where = torch.rand(n, 3, 3, generator=g)
+    asked = torch.arange(n) % 3
+    image = torch.cat([where, torch.eye(3)[asked][:, None]], 1)  # [n, 4, 3]
+    return {"image": image, "text": torch.eye(3)[asked], "goal": where[torch.arange(n), asked], "where": where,
+            "asked": asked}
+
+
+def test_every_goal_asked_tells_a_text_reader_from_a_scene_reader():
+    """Both readers answer every frame's own instruction; only the text reader follows a swapped one."""
+    mod = _module()
+    part = lookup_part()
+    norm = {k: (torch.zeros(1), torch.ones(1)) for k in ("image", "text", "goal")}
+    for follow, swapped in ((True, 1.0), (False, 1 / 3)):
+        model = _Lookup(follow)
+        assert mod.nearest_rate(mod.predict(model, norm, part), part["where"], part["asked"])[0] == 1.0
+        assert abs(mod.swapped_rate(model, norm, part) - swapped) < 1e-6, follow
+
+
+def test_relabel_asks_every_frame_for_every_goal_with_that_goals_text():
+    mod = _module()
+    part = lookup_part()
+    out = mod.relabel(part)
+    n = len(part["asked"])
+    assert len(out["asked"]) == 3 * n
+    for g in range(3):
+        rows = out["asked"] == g
+        assert int(rows.sum()) == n  # every frame once per goal
+        torch.testing.assert_close(out["image"][rows], part["image"])  # the same scenes
+        torch.testing.assert_close(out["goal"][rows], part["where"][:, g])  # labelled with goal g's target
+        assert (out["text"][rows] == torch.eye(3)[g]).all()  # goal g's own text (its paraphrases)
+
+
+def test_policy_path_is_the_policys_own_goal_head_on_unstandardised_tokens():
+    """`--fit policy` trains exactly what training would: the fresh policy's `forward_with_goal` goal on
+    the frozen tokens as the dataset gives them (the readout's standardisation undone first)."""
+    mod = _module()
+    g = torch.Generator().manual_seed(0)
+    train = {"image": torch.randn(12, 81, 8, generator=g) * 2 + 1, "text": torch.randn(12, 6, generator=g),
+             "goal": torch.randn(12, 3, generator=g)}
+    norm = {k: (train[k].mean(0), train[k].std(0) + 1e-3) for k in ("image", "text")}
+    torch.manual_seed(0)
+    path = mod.PolicyPath({"d_model": 16, "n_head": 2, "tokenlearner_hidden": 8, "image_grid_token": 2}, train,
+                          norm).eval()
+    x, t = ((train[k] - norm[k][0]) / norm[k][1] for k in ("image", "text"))
+    with torch.no_grad():
+        got = path(x, t)
+        _, want = path.model.forward_with_goal({"obs.image": train["image"], "ins.text": train["text"][:, None]})
+    assert got.shape == (12, 3)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    assert path.model.cfg.observations == ("image",) and path.model.cfg.instructions == ("text",)
