@@ -286,3 +286,24 @@ def test_relabelled_samples_train_the_goal_head_and_not_the_actions():
     assert config_hash(base) != config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_relabel": 0.5}))
     with pytest.raises(ConfigError, match="goal_relabel"):
         BCRunConfig(dataset="d", aux={"goal_relabel": 0.5})  # no goal head to relabel for
+
+
+def test_goal_token_feeds_the_detached_goal_to_the_actions():
+    """`goal_token`: the goal head's prediction moves the actions, but BC's gradient never reaches the
+    head or what only it reads; without a goal head it is refused."""
+    from any2policy.objectives.bc import bc_loss
+
+    policy = tiny_policy(goal_dim=3, goal_token=True)
+    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
+    batch = tiny_batch()
+    before = policy(batch)
+    with torch.no_grad():  # another goal estimate, everything else the same: other actions
+        policy.goal_head.proj.bias += 1.0
+    assert not torch.allclose(policy(batch), before)
+    loss, _ = bc_loss(policy, batch)  # BC alone
+    policy.zero_grad()
+    loss.backward()
+    assert all(p.grad is None or not p.grad.any() for p in policy.goal_head.parameters())
+    assert policy.goal_in.fc.weight.grad.abs().sum() > 0  # the token's own MLP learns to read it
+    with pytest.raises(ConfigError, match="goal_token"):
+        tiny_policy(goal_dim=0, goal_token=True)

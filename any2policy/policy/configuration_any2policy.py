@@ -72,6 +72,10 @@ class Any2PolicyConfig:
     # named reach target in some memory slots on new scenes while the mean-reading head stays at chance;
     # the attention head stayed at chance too (reach 32 %), so the default stays the mean.
     goal_pool: str = "mean"
+    # The goal head's prediction (detached: BC never moves it) joins the rollout sequence as one more
+    # token, so the action head can read where the asked target is from the head trained to find it
+    # (with `aux.goal_relabel`, by reading the instruction). Needs the goal head (goal_dim > 0).
+    goal_token: bool = False
     # -- input scaling ----------------------------------------------------------------------------
     # Standardise every frozen-encoder token with training-set statistics before its projection (stored
     # with the weights, like the state's): image tokens per grid position and channel, the others per

@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from any2policy.common.errors import ConfigError
 from any2policy.policy.configuration_any2policy import ENCODER_OF, Any2PolicyConfig
 
 MASK_KEY = {"video": "obs.video_mask", "pointcloud": "obs.pointcloud_mask", "video_demo": "ins.video_demo_mask"}
@@ -426,8 +427,13 @@ class Any2Policy(nn.Module):
         # (and a learned token where a sample has no state); neither exists without the option, so a
         # checkpoint saved before it loads with exactly its own parameters
         self.no_state = nn.Parameter(torch.zeros(1, 1, d)) if self.state_in is not None else None
+        # the goal token of the rollout (`goal_token`): an MLP over the goal head's detached prediction
+        if cfg.goal_token and not cfg.goal_dim:
+            raise ConfigError("policy.goal_token needs the goal head (train --goal-weight > 0: goal_dim from the data)")
+        self.goal_in = MLP(cfg.goal_dim, d, d) if cfg.goal_token else None
         self.action_queries = nn.Parameter(torch.zeros(1, cfg.chunk_size, d))
-        self.n_context = 1 + int(self.state_in is not None)  # rollout tokens before the action queries
+        # rollout tokens before the action queries: history action, state (state_token), goal (goal_token)
+        self.n_context = 1 + int(self.state_in is not None) + int(self.goal_in is not None)
         self.rollout_pos = nn.Parameter(torch.zeros(1, self.n_context + cfg.chunk_size, d))
         self.blocks = nn.ModuleList(PolicyBlock(cfg) for _ in range(cfg.n_layer))
         # residual links from the input rollout sequence into every layer (zero at init: plain stack)
@@ -624,7 +630,8 @@ class Any2Policy(nn.Module):
         obs, obs_mask, parts = self._encode_observation(batch, instruction)
         cache = (instruction or self.encode_instruction(batch)).expand(B)
         memory, memory_mask = self.alignment(obs, obs_mask, cache)  # [B, M, d]
-        # the rollout sequence: one history-action token, the state token (`state_token`), H action queries
+        # the rollout sequence: one history-action token, the state token (`state_token`), the goal token
+        # (`goal_token`), H action queries
         first = self.no_prev_action.expand(B, 1, -1)
         if self.history is not None and "prev_action" in batch:
             h = self.history(self.normalize_action(batch["prev_action"]))[:, None]  # [B, 1, d]
@@ -633,11 +640,13 @@ class Any2Policy(nn.Module):
         context = [first]
         if self.state_in is not None:
             context.append(self._state_token(parts, B))
+        goal = self.goal_head(self._goal_pool(memory, memory_mask)) if self.goal_head is not None else None
+        if self.goal_in is not None:
+            context.append(self.goal_in(goal.detach())[:, None])  # [B, 1, d]
         x0 = torch.cat([*context, self.action_queries.expand(B, -1, -1)], 1) + self.rollout_pos  # [B, C+H, d]
         x = x0
         for gate, block in zip(self.rollout_gate, self.blocks):
             x = block(x, memory, memory_mask) + gate * x0
-        goal = self.goal_head(self._goal_pool(memory, memory_mask)) if self.goal_head is not None else None
         return self.head(self.ln_f(x[:, self.n_context:])), goal  # [B, H, A], [B, G]
 
     def _goal_pool(self, memory: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
