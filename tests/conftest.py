@@ -37,12 +37,9 @@ def real_data() -> Path:
 @pytest.fixture(scope="session")
 def pt():
     """benchmarks/paper_tables.py as a module (it is a script, not part of the package)."""
-    import importlib.util
     import sys
 
-    spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "benchmarks" / "paper_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["paper_tables"] = mod  # its dataclasses look their module up while being defined
-    spec.loader.exec_module(mod)
-    yield mod
+    from _bench import load_benchmark
+
+    yield load_benchmark("paper_tables")
     del sys.modules["paper_tables"]

@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import torch
+from _bench import load_benchmark
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _module():
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("grounding_probe", REPO / "benchmarks" / "grounding_probe.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("grounding_probe")
 
 
 def scenes(n: int, seed: int) -> dict[str, torch.Tensor]:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import torch
+from _bench import load_benchmark
 from _synth_policy import synth_batch, tiny_config
 
 from any2policy.policy import Any2Policy
@@ -14,10 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("instruction_use", REPO / "benchmarks" / "instruction_use.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("instruction_use")
 
 
 def _frames(cfg, goals, n=4):

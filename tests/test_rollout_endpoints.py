@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _bench import load_benchmark
 
 pytestmark = pytest.mark.xdist_group("eval_mujoco")
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("rollout_endpoints", REPO / "benchmarks" / "rollout_endpoints.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("rollout_endpoints")
 
 
 def test_classify_names_the_target_an_episode_ended_at():
