@@ -114,15 +114,6 @@ DEMO_POLICY = dict(observations=("image",), instructions=("text",), d_model=128,
                    chunk_size=8, image_grid_token=16, history_action=False, goal_dim=3)  # demo.py's policy, image + text
 
 
-def policy_goal(model, image: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-    """The policy's own goal path: `image [B, 81, D]`, `text [B, D]` -> normalised goal `[B, 3]`."""
-    batch = {"obs.image": image, "ins.text": text[:, None]}
-    cache = model.encode_instruction(batch)
-    obs, mask = model.encode_observation(batch, cache)
-    memory, memory_mask = model.alignment(obs, mask, cache)
-    return model.goal_head(model._goal_pool(memory, memory_mask))
-
-
 class PolicyPath(nn.Module):
     """`(image, text) -> xyz` through a fresh `Any2Policy`'s own modules (fits like `GroundingReadout`).
 
@@ -144,7 +135,7 @@ class PolicyPath(nn.Module):
 
     def forward(self, image: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
         (mi, si), (mt, st) = self.norm["image"], self.norm["text"]
-        return policy_goal(self.model, image * si + mi, text * st + mt)
+        return self.model.goal({"obs.image": image * si + mi, "ins.text": (text * st + mt)[:, None]})
 
 
 def swapped_rate(model: nn.Module, norm: dict, part: dict) -> float:

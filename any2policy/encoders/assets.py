@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from any2policy.common.errors import DataError
+from any2policy.common.errors import ConfigError, DataError
 
 MODALITIES = ("text", "audio", "image_goal", "video_demo")
 
@@ -40,6 +40,16 @@ def _text_splits(entry: dict, n: int) -> list[str]:
         return [str(s) for s in entry["text_splits"]]
     held = set((entry.get("held_out") or {}).get("texts", []))
     return ["test" if i in held else "train" for i in range(n)]
+
+
+def dataset_tasks(root: Path) -> dict[str, int]:
+    """Task name -> task_index from the dataset's `meta/any2policy/instructions.json`."""
+    path = root / "meta" / "any2policy" / "instructions.json"
+    if not path.exists():
+        raise ConfigError(f"{root}: no meta/any2policy/instructions.json (convert with instruction assets)")
+    data = json.loads(path.read_text())
+    items = data.items() if isinstance(data, dict) else enumerate(data)
+    return {entry["name"]: int(idx) for idx, entry in items}
 
 
 def load_task_assets(root: Path, tasks: dict[int, str]) -> dict[int, TaskAssets]:

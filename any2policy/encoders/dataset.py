@@ -121,26 +121,34 @@ def _parsed(value):
     return value
 
 
-def episode_vector(row: dict, key: str) -> np.ndarray:
-    """A float vector `[G]` from an episodes.json row by a dotted path, e.g. "init_positions.goal".
-
-    Looked up in the row's recorded metadata (``metadata.episode``) first, then in the row itself.
-    Raises KeyError naming the path when neither has it or the value is not a finite vector.
-    """
+def episode_node(row: dict, key: str):
+    """The value at a dotted path of an episodes.json row, e.g. "init_positions.goal" (JSON strings parsed
+    on the way): in the row's recorded metadata (``metadata.episode``) first, then in the row itself;
+    None where neither has it."""
     for node in (row.get("metadata", {}).get("episode", {}), row):
         for part in key.split("."):
             node = _parsed(node)
             node = node.get(part) if isinstance(node, dict) else None
-        if node is None:
-            continue
-        try:
-            vec = np.asarray(_parsed(node), np.float32).ravel()
-        except (TypeError, ValueError):
-            vec = np.zeros(0, np.float32)
-        if not vec.size or not np.isfinite(vec).all():
-            raise KeyError(f"{key} is {node!r}, not a finite vector")
-        return vec
-    raise KeyError(f"no {key} in the episode's metadata")
+        if node is not None:
+            return _parsed(node)
+    return None
+
+
+def episode_vector(row: dict, key: str) -> np.ndarray:
+    """A float vector `[G]` from an episodes.json row by a dotted path (`episode_node`).
+
+    Raises KeyError naming the path when neither has it or the value is not a finite vector.
+    """
+    node = episode_node(row, key)
+    if node is None:
+        raise KeyError(f"no {key} in the episode's metadata")
+    try:
+        vec = np.asarray(node, np.float32).ravel()
+    except (TypeError, ValueError):
+        vec = np.zeros(0, np.float32)
+    if not vec.size or not np.isfinite(vec).all():
+        raise KeyError(f"{key} is {node!r}, not a finite vector")
+    return vec
 
 
 def subsample_demo(tokens: np.ndarray, t_d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -219,30 +227,22 @@ class CachedBCDataset(torch.utils.data.Dataset):
 
     def _siblings(self, eps: list[int]) -> dict[int, list[tuple[int, np.ndarray]]]:
         """episode -> [(sibling task, that goal's vector)] for relabelling: every recorded
-        `target_<name>` candidate beside the goal key whose task `<family>-<name>` is in the dataset
-        (task names: meta/any2policy/instructions.json)."""
-        parent, _, _ = self.cfg.goal_key.rpartition(".")
-        path = self.root / "meta" / "any2policy" / "instructions.json"
-        if not path.is_file():
-            raise ConfigError(f"{path}: missing; goal_relabel needs the tasks' names")
-        data = json.loads(path.read_text())
-        index = {e["name"]: int(i) for i, e in (data.items() if isinstance(data, dict) else enumerate(data))}
+        `target_<name>` candidate beside the goal key whose task `<family>-<name>` is in the dataset."""
+        from any2policy.encoders.assets import dataset_tasks
+
+        parent = self.cfg.goal_key.rpartition(".")[0]
+        index = dataset_tasks(self.root)
         names = {t: n for n, t in index.items()}
         rows, out = episode_rows(self.root), {}
         for e in eps:
             own = names.get(self.task_of[e], "")
-            node = rows.get(e, {}).get("metadata", {}).get("episode", {})
-            for part in parent.split(".") if parent else []:
-                node = _parsed(node)
-                node = node.get(part) if isinstance(node, dict) else None
-            node = _parsed(node)
+            node = episode_node(rows.get(e, {}), parent) if parent else None
             if not isinstance(node, dict) or "-" not in own:
                 continue
             family = own.rsplit("-", 1)[0]
-            alts = [(index[f"{family}-{k.removeprefix('target_')}"], np.asarray(v, np.float32).ravel())
-                    for k, v in sorted(node.items()) if k.startswith("target_")
-                    and f"{family}-{k.removeprefix('target_')}" in index
-                    and index[f"{family}-{k.removeprefix('target_')}"] != self.task_of[e]]
+            tasks = {k: index.get(f"{family}-{k.removeprefix('target_')}") for k in sorted(node) if k.startswith("target_")}
+            alts = [(t, np.asarray(node[k], np.float32).ravel()) for k, t in tasks.items()
+                    if t is not None and t != self.task_of[e]]
             if alts:
                 out[e] = alts
         return out
@@ -296,12 +296,12 @@ class CachedBCDataset(torch.utils.data.Dataset):
 
         task = self.task_of[ep]
         rng = np.random.default_rng([cfg.seed, self.epoch, index])
-        goal = self.goals.get(ep)
+        asked, goal = task, self.goals.get(ep)  # the task whose instruction the sample carries, its goal
         relabelled = ep in self.siblings and rng.random() < cfg.goal_relabel
         if relabelled:  # ask for a sibling goal in this very scene (module docstring)
-            task, goal = self.siblings[ep][int(rng.integers(len(self.siblings[ep])))]
+            asked, goal = self.siblings[ep][int(rng.integers(len(self.siblings[ep])))]
         for m in self.instructions:
-            s.update(self._instruction(task, m, rng))
+            s.update(self._instruction(asked, m, rng))
 
         acts = self.actions[ep]
         s["prev_action"] = torch.from_numpy(acts[t - 1] if t > 0 else np.zeros_like(acts[0]))
@@ -315,7 +315,6 @@ class CachedBCDataset(torch.utils.data.Dataset):
             s["goal"] = torch.from_numpy(goal)
         if cfg.goal_relabel > 0:
             s["goal_relabelled"] = torch.tensor(relabelled)
-        task = self.task_of[ep]  # the frame's own task, relabelled or not
         s["task_index"], s["episode_index"], s["frame_index"] = (torch.tensor(v, dtype=torch.int64) for v in (task, ep, t))
         if cache.manifest["dtype"] != "float32":  # float16 storage: the policy always sees float32
             s = {k: v.float() if v.dtype == torch.float16 else v for k, v in s.items()}

@@ -12,6 +12,7 @@ import numpy as np
 
 from any2policy.common.errors import ConfigError, MissingCheckpoint
 from any2policy.common.log import get_logger
+from any2policy.encoders.assets import dataset_tasks
 from any2policy.eval.pairings import Pairing
 
 log = get_logger(__name__)
@@ -79,16 +80,6 @@ def resolve_dataset(cfg) -> Path | None:
     if not (root / "meta" / "info.json").exists():
         raise ConfigError(f"--dataset {root}: not a converted dataset (no meta/info.json)")
     return root
-
-
-def dataset_tasks(root: Path) -> dict[str, int]:
-    """Task name -> task_index from the dataset's `meta/any2policy/instructions.json`."""
-    path = root / "meta" / "any2policy" / "instructions.json"
-    if not path.exists():
-        raise ConfigError(f"{root}: no meta/any2policy/instructions.json (convert with instruction assets)")
-    data = json.loads(path.read_text())
-    items = data.items() if isinstance(data, dict) else enumerate(data)
-    return {entry["name"]: int(idx) for idx, entry in items}
 
 
 def resolve_tasks(cfg) -> list[str]:

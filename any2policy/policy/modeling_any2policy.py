@@ -625,11 +625,7 @@ class Any2Policy(nn.Module):
                           instruction: InstructionCache | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """`(actions [B, H, A], goal [B, G] or None)`, both normalised; goal from the `goal_dim` head."""
         B, device = self._batch_size(batch)
-        if instruction is None and self.cfg.film_observations:  # the observation tokens read it first
-            instruction = self.encode_instruction(batch)
-        obs, obs_mask, parts = self._encode_observation(batch, instruction)
-        cache = (instruction or self.encode_instruction(batch)).expand(B)
-        memory, memory_mask = self.alignment(obs, obs_mask, cache)  # [B, M, d]
+        memory, memory_mask, parts = self._memory(batch, instruction)
         # the rollout sequence: one history-action token, the state token (`state_token`), the goal token
         # (`goal_token`), H action queries
         first = self.no_prev_action.expand(B, 1, -1)
@@ -640,7 +636,7 @@ class Any2Policy(nn.Module):
         context = [first]
         if self.state_in is not None:
             context.append(self._state_token(parts, B))
-        goal = self.goal_head(self._goal_pool(memory, memory_mask)) if self.goal_head is not None else None
+        goal = self._goal(memory, memory_mask)
         if self.goal_in is not None:
             context.append(self.goal_in(goal.detach())[:, None])  # [B, 1, d]
         x0 = torch.cat([*context, self.action_queries.expand(B, -1, -1)], 1) + self.rollout_pos  # [B, C+H, d]
@@ -648,6 +644,23 @@ class Any2Policy(nn.Module):
         for gate, block in zip(self.rollout_gate, self.blocks):
             x = block(x, memory, memory_mask) + gate * x0
         return self.head(self.ln_f(x[:, self.n_context:])), goal  # [B, H, A], [B, G]
+
+    def _memory(self, batch, instruction: InstructionCache | None = None):
+        """`(memory [B, M, d], memory_mask [B, M], per-modality observation tokens)`: the observation
+        fused and aligned with the instruction (encoded from `batch` unless given)."""
+        B, _ = self._batch_size(batch)
+        if instruction is None and self.cfg.film_observations:  # the observation tokens read it first
+            instruction = self.encode_instruction(batch)
+        obs, obs_mask, parts = self._encode_observation(batch, instruction)
+        cache = (instruction or self.encode_instruction(batch)).expand(B)
+        return (*self.alignment(obs, obs_mask, cache), parts)
+
+    def goal(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor | None:
+        """The goal head's normalised prediction `[B, G]` (None without a head), without the actions' cost."""
+        return self._goal(*self._memory(batch, instruction)[:2])
+
+    def _goal(self, memory: torch.Tensor, mask: torch.Tensor) -> torch.Tensor | None:
+        return self.goal_head(self._goal_pool(memory, mask)) if self.goal_head is not None else None
 
     def _goal_pool(self, memory: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """`memory [B, M, d]` -> `[B, d]`: the slots' mean, or one learned query's attention over them."""
