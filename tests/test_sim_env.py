@@ -210,6 +210,25 @@ def test_family_expert_reaches_the_asked_target(family):
     assert hits / n >= 0.9, f"{family}: {hits}/{n}"
 
 
+def test_reach_operator_aims_the_fingertips_not_the_hand_body():
+    """The suite's reach operator ends its demo with the fingertips (where success is measured) ~1 cm
+    from the goal; Meta-World's own reach expert, which steers the hand body, stays on the 5 cm rim."""
+    env = make_env("reach-green", 0, render=False)
+    end = {}
+    for name, act in (("suite", lambda obs: env.expert_action(obs)), ("stock", lambda obs: env._expert.get_action(obs.privileged))):
+        end[name] = []
+        for seed in range(3):
+            obs = env.reset(seed=seed)
+            while True:
+                obs, _, done = env.step(act(obs))
+                if done:
+                    break
+            assert env.succeeded, (name, seed)
+            end[name].append(float(np.linalg.norm(env.mw.tcp_center - env.mw._target_pos)))
+    env.close()
+    assert max(end["suite"]) < 0.02 and min(end["stock"]) > 0.04, end
+
+
 def test_ignoring_the_instruction_fails_the_family():
     """An expert that always reaches the yellow ball succeeds on reach-yellow and never on reach-blue."""
     wins = {}

@@ -136,6 +136,14 @@ def _texts(path: str):
     return load_task_texts(path)
 
 
+# Meta-World's reach expert steers the hand body (its observation's first 3 values) onto the goal, while
+# success is measured at the fingertips (`tcp_center`), 4.5 cm lower: every demo ended on the rim of the
+# 5 cm success ball (4.6-5.0 cm at the first success, and stayed there), so a policy 1 cm short of its demos
+# failed. The operator aims the fingertips at the goal instead, as a person told "put the gripper on the
+# marker" would; the success test is Meta-World's, unchanged.
+AIM_FINGERTIPS = frozenset({"reach-v3"})
+
+
 class SuiteEnv:
     """One suite task with its cameras; see the module docstring."""
 
@@ -236,7 +244,11 @@ class SuiteEnv:
     def expert_action(self, obs: Observation | None = None) -> np.ndarray:
         """The scripted expert's action [4] for `obs` (default: the latest observation)."""
         obs = self._last if obs is None else obs
-        return np.asarray(self._expert.get_action(obs.privileged), np.float32)
+        privileged = obs.privileged
+        if self.task.metaworld in AIM_FINGERTIPS:
+            privileged = privileged.copy()
+            privileged[-3:] += self.mw.get_endeff_pos() - self.mw.tcp_center  # goal for the hand body
+        return np.asarray(self._expert.get_action(privileged), np.float32)
 
     @property
     def succeeded(self) -> bool:
