@@ -174,3 +174,38 @@ def test_unknown_task_is_one_clear_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown task 'drawer-opne'" in err[0] and "drawer-open" in err[0]
     assert not list(tmp_path.glob("*.mcap"))
+
+
+def test_teleoperator_expert_labels_record_the_expert_while_the_arm_gets_the_command():
+    """`label="expert"` (DART): the arm is sent the imperfect command (a pause here), the log gets the
+    expert's action for the same observation; `label="command"` logs what was sent."""
+    from any2policy.envs.teleop import Teleoperator
+
+    expert = lambda obs: np.array([0.5, -2.0, 0.25, 1.0])  # noqa: E731  (clipped to [-1, 1] like a command)
+    always_pause = dict(noise_std=0.0, pause_prob=1.0, correction_prob=0.0)
+    op = Teleoperator(expert, TeleopConfig(**always_pause, label="expert"), seed=0)
+    sent = op.act(None)
+    np.testing.assert_array_equal(sent[:3], 0.0)  # the arm pauses
+    np.testing.assert_array_equal(op.recorded, np.float32([0.5, -1.0, 0.25, 1.0]))  # the label does not
+    op = Teleoperator(expert, TeleopConfig(**always_pause), seed=0)
+    sent = op.act(None)
+    np.testing.assert_array_equal(op.recorded, sent)
+    with pytest.raises(ValueError, match="label"):
+        TeleopConfig(label="clean")
+
+
+def test_expert_labels_change_the_logged_commands_not_the_motion(tmp_path):
+    """Same seed, both labels: identical joint trajectories (the arm got the same commands), different
+    logged /cmd wherever the operator was off the expert (noise, pauses, drifts)."""
+    sim = SimConfig(cameras=(), depth_cameras=())
+    logs = {}
+    for label in ("command", "expert"):
+        out = tmp_path / label
+        record_suite(out, ["reach-blue"], 1, RecordConfig(sim=sim, teleop=TeleopConfig(label=label), audio=False))
+        msgs = list(open_recording(out / "reach-blue_ep000.mcap").messages())
+        logs[label] = ([m.position.tobytes() for s, _, m in msgs if s == "/joint_states"],
+                       np.stack([m.values for s, _, m in msgs if s == "/cmd"]))
+        assert json.loads(_metadata(out / "reach-blue_ep000.mcap")["teleop"])["label"] == label
+    assert logs["command"][0] == logs["expert"][0]
+    cmd, exp = logs["command"][1], logs["expert"][1]
+    assert cmd.shape == exp.shape and np.abs(cmd - exp)[:, :3].max() > 0.05

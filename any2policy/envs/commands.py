@@ -27,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed: same seed, same recordings")
     p.add_argument("--clean", action="store_true", help="no operator noise, pauses or corrections")
     p.add_argument("--noise", type=float, default=None, help="std of the xyz command noise (default 0.1)")
+    p.add_argument("--label", choices=["command", "expert"], default="command",
+                   help="recorded action: the operator's command (as on a real rig), or the expert's own action "
+                        "for the state the imperfect command led to (DART-style labels)")
     p.add_argument("--resolution", type=int, default=128, help="camera images are RESxRES")
     p.add_argument("--cameras", default="scene,gripper", help="cameras to record (scene first)")
     p.add_argument("--no-depth", action="store_true", help="do not record the scene depth")
@@ -50,6 +53,7 @@ def config_from_args(args) -> RecordConfig:
                     depth_cameras=() if args.no_depth else ("scene",) if "scene" in cams else (),
                     train_layouts=args.train_layouts, mesh_faces=args.mesh_faces)
     teleop = TeleopConfig.clean() if args.clean else TeleopConfig()
+    teleop.label = args.label
     if args.noise is not None:
         if args.noise < 0:
             raise ConfigError(f"--noise must be >= 0, got {args.noise}")

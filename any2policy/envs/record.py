@@ -182,7 +182,7 @@ class EpisodeRecorder:
                 t = T0_NS + obs.t_ns
                 self._write_frame(w, t, obs)
                 action = operator.act(obs)
-                w.float_array("/cmd", t, action.astype(np.float64), labels=ACTION_NAMES)
+                w.float_array("/cmd", t, operator.recorded.astype(np.float64), labels=ACTION_NAMES)
                 if steps >= sim.max_steps or (env.success_step is not None
                                               and steps - env.success_step >= sim.post_success_steps):
                     break  # the last frame carries the command the operator was about to send

@@ -9,8 +9,12 @@ Meta-World's scripted policies are closed-loop P-controllers, so the operator mo
 * corrections: with probability `correction_prob` the operator drifts in a random direction for
   `correction_steps` steps (speed `correction_speed`) and the expert then brings the arm back.
 
-The recorded action is what the operator commanded, as on a real rig. ``TeleopConfig.clean()``
-turns everything off (the `--clean` flag). Randomness comes only from the episode seed.
+The recorded action is what the operator commanded, as on a real rig (`label="command"`). With
+`label="expert"` the arm still moves by the imperfect command, but the recorded action is the expert's own
+for the state the arm is in (DART, Laskey et al. 2017): the perturbations put the arm off the expert's
+path and the labels show the way back, instead of pauses and drifts no observation can predict.
+``TeleopConfig.clean()`` turns everything off (the `--clean` flag). Randomness comes only from the
+episode seed.
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+
+LABELS = ("command", "expert")
 
 
 @dataclass
@@ -31,6 +38,11 @@ class TeleopConfig:
     correction_prob: float = 0.02  # chance to start an off-course drift
     correction_steps: tuple[int, int] = (1, 3)  # drift length range in control steps (inclusive)
     correction_speed: float = 0.3  # drift command magnitude (action units: <= 3.6 cm off course per drift)
+    label: str = "command"  # the recorded action: "command" (what the arm was sent) or "expert" (DART)
+
+    def __post_init__(self):
+        if self.label not in LABELS:
+            raise ValueError(f"teleop label must be one of {LABELS} (got {self.label!r})")
 
     @classmethod
     def clean(cls) -> TeleopConfig:
@@ -52,12 +64,14 @@ class Teleoperator:
         self.rng = np.random.default_rng([0x7E1E0, int(seed)])
         self._mode, self._left, self._drift = "follow", 0, np.zeros(3)
         self._last = np.zeros(4)
+        self._expert = np.zeros(4)
         self.events: list[tuple[int, str]] = []  # (control step, "pause" | "correction"), for metadata
         self._t = 0
 
     def act(self, obs) -> np.ndarray:
         """The commanded action [4] (xyz velocity, gripper) for this control step."""
         cfg, a = self.cfg, np.asarray(self.expert(obs), np.float64).copy()
+        self._expert = np.clip(a, -1.0, 1.0).astype(np.float32)
         if self._left == 0:
             self._mode = "follow"
             u = self.rng.random()
@@ -81,3 +95,9 @@ class Teleoperator:
         a = np.clip(a, -1.0, 1.0)
         self._last = a
         return a.astype(np.float32)
+
+    @property
+    def recorded(self) -> np.ndarray:
+        """The action [4] the rig logs for the last `act`: the command sent, or (`label="expert"`) the
+        expert's action for the same observation."""
+        return self._last.astype(np.float32) if self.cfg.label == "command" else self._expert
