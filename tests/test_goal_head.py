@@ -307,3 +307,39 @@ def test_goal_token_feeds_the_detached_goal_to_the_actions():
     assert policy.goal_in.fc.weight.grad.abs().sum() > 0  # the token's own MLP learns to read it
     with pytest.raises(ConfigError, match="goal_token"):
         tiny_policy(goal_dim=0, goal_token=True)
+
+
+def test_goal_token_teacher_feeds_the_recorded_goal_in_training_only():
+    """`goal_token_teacher: 1`: in training the token reads the batch's recorded goal (normalised), so the
+    head's estimate does not move the actions and the recorded goal does; in eval mode it reads the head.
+    Out of [0, 1], or without the token, it is refused."""
+    policy = tiny_policy(goal_dim=3, goal_token=True, goal_token_teacher=1.0)
+    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
+    batch = tiny_batch()
+    policy.train()
+    taught = policy(batch)
+    with torch.no_grad():
+        policy.goal_head.proj.bias += 1.0  # another head estimate: no effect while teacher-forced
+    torch.testing.assert_close(policy(batch), taught)
+    assert not torch.allclose(policy({**batch, "goal": batch["goal"] + 1.0}), taught)  # the label does
+    # what the token read is exactly the normalised label
+    label = (batch["goal"] - 0.5) / 2.0
+    torch.testing.assert_close(policy._goal_token_input(torch.zeros(5, 3), batch), label)
+    policy.eval()
+    head = policy.goal(batch)
+    torch.testing.assert_close(policy._goal_token_input(head, batch), head)
+    before = policy(batch)
+    with torch.no_grad():
+        policy.goal_head.proj.bias += 1.0
+    assert not torch.allclose(policy(batch), before)  # at inference the head's estimate drives the token
+    # half-forced: some samples read the label, the others the head
+    half = tiny_policy(goal_dim=3, goal_token=True, goal_token_teacher=0.5).train()
+    half.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
+    big = tiny_batch(B=400)
+    torch.manual_seed(3)
+    read = half._goal_token_input(torch.zeros(400, 3), big)
+    forced = (read == big["goal"]).all(-1).float().mean().item()
+    assert 0.4 < forced < 0.6 and ((read == 0).all(-1) | (read == big["goal"]).all(-1)).all()
+    for bad in ({"goal_token": True, "goal_token_teacher": 1.5}, {"goal_token": False, "goal_token_teacher": 0.5}):
+        with pytest.raises(ConfigError, match="goal_token_teacher"):
+            tiny_policy(goal_dim=3, **bad)

@@ -76,6 +76,11 @@ class Any2PolicyConfig:
     # token, so the action head can read where the asked target is from the head trained to find it
     # (with `aux.goal_relabel`, by reading the instruction). Needs the goal head (goal_dim > 0).
     goal_token: bool = False
+    # Teacher forcing of that token: in training, each sample's token reads its recorded goal (the
+    # batch's `goal`, normalised) instead of the head's prediction with this probability. A token fed
+    # only the head's early, noisy guesses teaches the action head to ignore it; inference always reads
+    # the prediction.
+    goal_token_teacher: float = 0.0
     # -- input scaling ----------------------------------------------------------------------------
     # Standardise every frozen-encoder token with training-set statistics before its projection (stored
     # with the weights, like the state's): image tokens per grid position and channel, the others per
@@ -135,6 +140,9 @@ class Any2PolicyConfig:
             raise ConfigError(f"policy.temporal_ensemble_coeff must be >= 0 or null (got {self.temporal_ensemble_coeff})")
         if int(self.goal_dim) < 0:
             raise ConfigError(f"policy.goal_dim must be >= 0 (got {self.goal_dim})")
+        if not 0.0 <= float(self.goal_token_teacher) <= 1.0 or (self.goal_token_teacher and not self.goal_token):
+            raise ConfigError(f"policy.goal_token_teacher must be in [0, 1] and needs goal_token "
+                              f"(got {self.goal_token_teacher}, goal_token {self.goal_token})")
         if self.goal_pool not in ("mean", "attention"):
             raise ConfigError(f"policy.goal_pool must be mean or attention (got {self.goal_pool!r})")
         for k in ("state_dim", "action_dim", "video_frames", "demo_frames", "n_layer", "chunk_size",

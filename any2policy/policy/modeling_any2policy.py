@@ -638,12 +638,23 @@ class Any2Policy(nn.Module):
             context.append(self._state_token(parts, B))
         goal = self._goal(memory, memory_mask)
         if self.goal_in is not None:
-            context.append(self.goal_in(goal.detach())[:, None])  # [B, 1, d]
+            context.append(self.goal_in(self._goal_token_input(goal, batch))[:, None])  # [B, 1, d]
         x0 = torch.cat([*context, self.action_queries.expand(B, -1, -1)], 1) + self.rollout_pos  # [B, C+H, d]
         x = x0
         for gate, block in zip(self.rollout_gate, self.blocks):
             x = block(x, memory, memory_mask) + gate * x0
         return self.head(self.ln_f(x[:, self.n_context:])), goal  # [B, H, A], [B, G]
+
+    def _goal_token_input(self, goal: torch.Tensor, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """`[B, G]` the goal token reads: the head's detached prediction, or in training (`goal_token_teacher`
+        of the samples) the recorded goal."""
+        goal = goal.detach()
+        p = self.cfg.goal_token_teacher
+        if not (self.training and p > 0 and "goal" in batch):
+            return goal
+        label = self.normalize_goal(batch["goal"].to(goal))
+        pick = torch.rand(goal.shape[0], 1, device=goal.device) < p  # [B, 1]
+        return torch.where(pick, label, goal)
 
     def _memory(self, batch, instruction: InstructionCache | None = None):
         """`(memory [B, M, d], memory_mask [B, M], per-modality observation tokens)`: the observation

@@ -238,7 +238,8 @@ def config_hash(config: Any) -> str:
     # existed, so their checkpoints still resume. No goal head: no goal fields; `aux` wholly off (none,
     # no goal head): no `aux` at all.
     if isinstance(d, dict) and isinstance(d.get("policy"), dict):
-        off = {"goal_dim": lambda v: not v, "goal_pool": lambda v: v == "mean", "goal_token": lambda v: not v}  # field -> "is it off?"
+        off = {"goal_dim": lambda v: not v, "goal_pool": lambda v: v == "mean", "goal_token": lambda v: not v,
+               "goal_token_teacher": lambda v: not v}  # field -> "is it off?"
         d["policy"] = {k: v for k, v in d["policy"].items() if not (k in off and off[k](v))}
     if isinstance(d, dict) and isinstance(d.get("aux"), dict):
         aux = d["aux"]
