@@ -9,7 +9,14 @@ measures, at the last step, the distance from the point that must reach the goal
 the puck for push) to every target of the scene, and prints per family how many episodes
 
 * succeeded;
-* ended within `--near` metres of the named target / of another target / of none.
+* ended within `--near` metres of the named target / of another target / of none;
+
+and how the policy's actions agree with the scripted expert's for the same states along the rollout
+(cosine and the ratio of their lengths at control steps 0, 2, 4, ...): a policy that heads the right way
+and then slows down long before the goal shows a falling ratio.
+
+`--oracle-goal` (models with `goal_token`) feeds the episode's true goal to the goal token instead of the
+goal head's estimate: what the actions do when the goal is known, the control ceiling of the model.
 """
 
 from __future__ import annotations
@@ -44,22 +51,82 @@ def classify(success: bool, dist: np.ndarray, named: int, near: float) -> str:
     return "near another target" if (dist < near).any() else "near no target"
 
 
-def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float) -> dict[str, collections.Counter]:
+class ExpertTrace:
+    """Wraps an env's `step` for one episode: the policy's xyz action and the expert's for the same state."""
+
+    def __init__(self, env):
+        self.env, self.policy, self.expert = env, [], []
+
+    def __enter__(self) -> ExpertTrace:
+        self._step = self.env.step
+
+        def step(action):
+            self.policy.append(np.clip(np.asarray(action, np.float64), -1.0, 1.0)[:3])  # as the env applies it
+            self.expert.append(np.clip(self.env.expert_action(), -1.0, 1.0)[:3])
+            return self._step(action)
+
+        self.env.step = step
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.env.step = self._step  # envs are reused across episodes
+
+
+def agreement(traces: list[ExpertTrace], steps) -> list[tuple[int, int, float, float]]:
+    """(step, episodes still running, mean cosine policy vs expert, mean |policy| / mean |expert|) per step."""
+    rows = []
+    for k in steps:
+        live = [t for t in traces if len(t.policy) > k]
+        if not live:
+            break
+        a, e = np.stack([t.policy[k] for t in live]), np.stack([t.expert[k] for t in live])
+        na, ne = np.linalg.norm(a, axis=1), np.linalg.norm(e, axis=1)
+        rows.append((k, len(live), float(((a * e).sum(1) / np.maximum(na * ne, 1e-9)).mean()),
+                     float(na.mean() / max(ne.mean(), 1e-9))))
+    return rows
+
+
+def oracle_goal(model, current_env) -> None:
+    """Make `model` (an `Any2Policy` with `goal_token`) read the true goal of `current_env()`'s episode
+    (Meta-World's asked target, what the goal head was trained on) instead of its goal head's estimate."""
+    import torch
+
+    if model.goal_in is None:
+        raise SystemExit("--oracle-goal needs a model trained with policy.goal_token")
+
+    def true_goal(memory, mask):
+        g = torch.as_tensor(current_env().mw._target_pos, dtype=memory.dtype, device=memory.device)
+        return model.normalize_goal(g).expand(memory.shape[0], -1)
+
+    model._goal = true_goal
+
+
+def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
+          traces: dict[str, list[ExpertTrace]] | None = None, oracle: bool = False) -> dict[str, collections.Counter]:
     """family -> Counter of `classify` outcomes over `tasks` x `seeds`, rolled out in the harness's
-    context `ctx` (`any2policy.eval.loading.build_context`) exactly as `any2policy eval` rolls them."""
+    context `ctx` (`any2policy.eval.loading.build_context`) exactly as `any2policy eval` rolls them.
+    `traces` (family -> list) collects each episode's `ExpertTrace`; `oracle` feeds the goal token the
+    true goal (`oracle_goal`)."""
     from any2policy.eval.harness import _env_for
     from any2policy.eval.pairings import Pairing
     from any2policy.eval.rollout import run_episode
 
     pairing = Pairing.parse(pair)
     out: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    current: dict[str, object] = {}
+    if oracle:
+        oracle_goal(ctx["policy"].agent.policy, lambda: current["env"])
     for task in tasks:
+        fam = task.rsplit("-", 1)[0]
         for seed in seeds:
-            env = _env_for(ctx, task, seed)
+            env = current["env"] = _env_for(ctx, task, seed)
             instruction, _ = ctx["instructions"](task, pairing, seed)
-            ep = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], seed, ctx["max_steps"])
+            with ExpertTrace(env) as trace:
+                ep = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], seed, ctx["max_steps"])
+            if traces is not None:
+                traces.setdefault(fam, []).append(trace)
             dist, named = endpoint(env, task)
-            out[task.rsplit("-", 1)[0]][classify(ep.success, dist, named, near)] += 1
+            out[fam][classify(ep.success, dist, named, near)] += 1
     return out
 
 
@@ -80,14 +147,20 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=6, help="test episodes per task x pairing (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=10000, help="first test seed (default: %(default)s)")
     ap.add_argument("--near", type=float, default=0.08, help="'near' radius in metres (default: %(default)s)")
+    ap.add_argument("--oracle-goal", action="store_true",
+                    help="feed the goal token the true goal (models trained with policy.goal_token)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     ctx = build_context(EvalConfig(policy=args.policy, out=str(ROOT / "runs" / "rollout_endpoints"),
                                    dataset=str(args.dataset), episodes=args.episodes, seed=args.seed))
     tasks = sorted(t for t in dataset_tasks(args.dataset) if t.rsplit("-", 1)[0] in args.families.split(","))
     for pair in args.pairs.split(","):
-        for fam, c in tally(ctx, tasks, pair, range(args.seed, args.seed + args.episodes), args.near).items():
+        traces: dict[str, list[ExpertTrace]] = {}
+        seeds = range(args.seed, args.seed + args.episodes)
+        for fam, c in tally(ctx, tasks, pair, seeds, args.near, traces, args.oracle_goal).items():
             print(f"{pair:18s} {fam:6s} ({sum(c.values())} episodes): " + ", ".join(f"{k} {c[k]}" for k in OUTCOMES))
+            print("    agreement with the expert (step: episodes, cosine, |policy|/|expert|): " + " | ".join(
+                f"{k}: {n}, {cos:+.2f}, {ratio:.2f}" for k, n, cos, ratio in agreement(traces[fam], range(0, 40, 2))))
 
 
 if __name__ == "__main__":

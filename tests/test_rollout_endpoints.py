@@ -36,15 +36,54 @@ def test_the_expert_ends_at_the_named_target_and_a_random_policy_does_not():
     tasks = ["reach-blue", "reach-green"]
     for policy, steps in (("expert", 80), ("random", 30)):
         ctx = build_context(EvalConfig(policy=policy, out="unused", tasks=tasks, max_steps=steps, seed=10000))
-        got = mod.tally(ctx, tasks, "text:image", range(10000, 10002), near=0.08)["reach"]
+        traces = {}
+        got = mod.tally(ctx, tasks, "text:image", range(10000, 10002), near=0.08, traces=traces)["reach"]
         for env in ctx.get("envs", {}).values():
             env.close()
-        if policy == "expert":
+        rows = mod.agreement(traces["reach"], range(0, 20, 2))
+        assert rows[0][:2] == (0, 4)
+        if policy == "expert":  # it is the expert: same action at every step
             assert got["success"] == 4, got
+            assert all(abs(cos - 1) < 1e-6 and abs(ratio - 1) < 1e-6 for _, _, cos, ratio in rows), rows
         else:
             assert got["success"] == 0 and sum(got.values()) == 4, got
+            assert abs(np.mean([cos for _, _, cos, _ in rows])) < 0.5, rows
     # the expert's last step: the hand at the named target, away from the others
     ctx = build_context(EvalConfig(policy="expert", out="unused", tasks=["reach-green"], max_steps=80, seed=10000))
     mod.tally(ctx, ["reach-green"], "text:image", range(10000, 10001), near=0.08)
     dist, named = mod.endpoint(ctx["envs"]["reach-green"], "reach-green")
     assert dist[named] < 0.05 and dist.argmin() == named
+
+
+def test_oracle_goal_feeds_the_episode_goal_to_the_goal_token():
+    """`oracle_goal`: the model's goal (and so its goal token) is the current episode's true target,
+    normalised with the model's goal stats; a model without the token is refused."""
+    import torch
+    from types import SimpleNamespace
+
+    from any2policy.policy import Any2PolicyConfig
+    from any2policy.policy.modeling_any2policy import Any2Policy
+
+    def tiny(goal_token):
+        torch.manual_seed(0)
+        m = Any2Policy(Any2PolicyConfig(observations=("image", "state"), instructions=("text",),
+                                        feature_dims={"image": 8, "text": 6}, state_dim=4, action_dim=3, d_model=16,
+                                        n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=3,
+                                        goal_token=goal_token)).eval()
+        m.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
+        return m
+
+    g = torch.Generator().manual_seed(1)
+    batch = {"obs.image": torch.randn(2, 81, 8, generator=g), "obs.state": torch.randn(2, 4, generator=g),
+             "ins.text": torch.randn(2, 1, 6, generator=g)}
+    model, env = tiny(True), SimpleNamespace(mw=SimpleNamespace(_target_pos=np.array([0.1, 0.8, 0.15])))
+    own = model(batch)
+    _module().oracle_goal(model, lambda: env)
+    expect = (torch.tensor([0.1, 0.8, 0.15]) - 0.5) / 2.0
+    torch.testing.assert_close(model.goal(batch), expect.expand(2, -1))
+    told = model(batch)
+    assert not torch.allclose(told, own)
+    env.mw._target_pos = np.array([-0.1, 0.7, 0.15])  # another episode, another goal: other actions
+    assert not torch.allclose(model(batch), told)
+    with pytest.raises(SystemExit, match="goal_token"):
+        _module().oracle_goal(tiny(False), lambda: env)
