@@ -78,3 +78,30 @@ def test_torn_last_line_is_ignored(tmp_path):
     with open(log, "a") as f:
         f.write('{"policy": "p", "task"')  # a kill mid-write
     assert len(read_records([log])) == 1
+
+
+def test_scene_use_counts_successes_only_the_instruction_explains(tmp_path):
+    """A policy that goes to one target per scene, whatever is asked, scores 0 beyond one per scene; one
+    that follows the instruction reaches several goals of a scene. The table is in results.md."""
+    from any2policy.eval.report import scene_use
+
+    goals = ("reach-blue", "reach-green", "reach-yellow")
+    records = []
+    for seed in range(4):
+        for i, task in enumerate(goals):
+            # "ignores": always the target (seed % 3) -> success only on that goal; "follows": all but seed 0's
+            records.append(EpisodeRecord("ignores", task, "reach-colors", "text:image", seed, i == seed % 3, 10, 0.0))
+            records.append(EpisodeRecord("follows", task, "reach-colors", "text:image", seed, seed > 0, 10, 0.0))
+    records.append(EpisodeRecord("follows", "drawer-open", "", "text:image", 0, True, 10, 0.0))  # stock: not counted
+    use = scene_use(records)
+    ign, fol = use[("ignores", "text:image", "reach-colors")], use[("follows", "text:image", "reach-colors")]
+    assert (ign.episodes, ign.successes, ign.scenes, ign.scenes_won, ign.beyond_one) == (12, 4, 4, 4, 0)
+    assert (fol.successes, fol.scenes_won, fol.beyond_one) == (9, 3, 6)
+    assert len(use) == 2
+    log = tmp_path / "episodes.jsonl"
+    for r in records:
+        append_record(log, r)
+    write_report(read_records([log]), tmp_path)
+    md = (tmp_path / "results.md").read_text()
+    assert "successes only the instruction explains" in md
+    assert "| follows | text:image | reach-colors | 9/12 | 3/4 | 6 |" in md

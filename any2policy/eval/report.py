@@ -155,6 +155,54 @@ def controls_table(cells, scopes: Sequence[str]) -> str:
                       _md_table(["Control", "Tasks", "Successes", "Success % [95 % CI]"], rows), ""])
 
 
+@dataclass(frozen=True)
+class SceneUse:
+    """How one policy's successes on one family and pairing spread over the family's test scenes."""
+
+    episodes: int
+    successes: int
+    scenes: int  # test scenes (family x seed) evaluated
+    scenes_won: int  # scenes where at least one asked goal was reached
+
+    @property
+    def beyond_one(self) -> int:
+        """Successes beyond one per scene: what only the instruction explains."""
+        return self.successes - self.scenes_won
+
+
+def scene_use(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str, str], SceneUse]:
+    """(policy, pairing, family) -> SceneUse over the multi-goal episodes.
+
+    A family's test scene is the same for every goal (one layout per seed), so a deterministic policy
+    that ignores the instruction moves the same way whichever goal is asked and reaches at most one
+    goal per scene (unless one path crosses two targets): every success beyond the first in a scene is
+    one that only reading the instruction explains. Unlike the margin over the instruction-blind
+    control, this needs no second model."""
+    won: dict[tuple[str, str, str], dict[int, int]] = defaultdict(lambda: defaultdict(int))
+    eps: dict[tuple[str, str, str], int] = defaultdict(int)
+    for r in records:
+        if r.family:
+            key = (r.policy, r.pairing, r.family)
+            eps[key] += 1
+            won[key][r.seed] += int(r.success)
+    return {k: SceneUse(eps[k], sum(won[k].values()), len(won[k]), sum(v > 0 for v in won[k].values()))
+            for k in sorted(eps)}
+
+
+def scene_use_table(records: Sequence[EpisodeRecord]) -> str:
+    use = scene_use(records)
+    if not use:
+        return ""
+    rows = [[p, pairing, fam, f"{u.successes}/{u.episodes}", f"{u.scenes_won}/{u.scenes}", str(u.beyond_one)]
+            for (p, pairing, fam), u in use.items()]
+    return "\n".join([
+        "### Multi-goal scenes: successes only the instruction explains", "",
+        "Every goal of a family is tested on the same scenes, so a policy that ignores the instruction reaches "
+        "at most one goal per scene; successes beyond one per scene are the instruction's doing.", "",
+        _md_table(["Policy", "Pairing", "Family", "Successes", "Scenes with a success", "Successes beyond one per scene"],
+                  rows), ""])
+
+
 def per_task_table(cells, policies: Sequence[str]) -> str:
     tasks = sorted({s[5:] for (_, _, s) in cells if s.startswith("task:")})
     pairings = sorted({p for (_, p, _) in cells})
@@ -201,7 +249,7 @@ def render_markdown(records: Sequence[EpisodeRecord], title: str = "Evaluation",
                  "multi-goal": "multi-goal families (only the instruction tells the goal)"}[scope]
         parts.append(pairing_table(cells, controls, mains, scope, f"Table 1 layout - {label}"))
         parts.append(combination_table(cells, controls, mains, scope, f"Table 4 layout - {label}"))
-    parts += [controls_table(cells, scopes), per_task_table(cells, policies)]
+    parts += [controls_table(cells, scopes), scene_use_table(records), per_task_table(cells, policies)]
     return "\n".join(p for p in parts if p is not None) + "\n"
 
 
