@@ -55,6 +55,11 @@ SIZES = {
     "paper": Size("paper", steps=20000, episodes=10, control_steps=5000, act_steps=20000),
 }
 ALIGNMENTS = ("a", "b", "c")  # the readings of the paper's alignment sentence (docs/policy.md)
+# The goal-head row: Any2Policy plus a head trained on the simulator's target position (labels a real rig
+# rarely has, so its own row), goals relabelled across each family scene, and the head's estimate fed to
+# the actions as a teacher-forced goal token (docs/results.md, session 13).
+GOAL_HEAD_FLAGS = ("--goal-weight", "10", "--goal-relabel", "0.5")
+GOAL_HEAD_POLICY = "  goal_token: true\n  goal_token_teacher: 1.0\n"
 BATCH = 64
 
 
@@ -148,11 +153,15 @@ def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[S
     for s in train_seeds(size, seed):
         models = out / "models" / f"seed-{s}"
 
-        def train(folder: Path, *extra: str, s=s) -> None:
-            atomic_write_text(config, policy_config_yaml(demo))
-            _train(ds, folder, size.steps, s, config, encoders_spec(demo), *extra)
+        def train(folder: Path, *extra: str, s=s, policy_extra: str = "") -> None:
+            cfg = config.with_name(f"policy-{folder.name}.yaml") if policy_extra else config
+            atomic_write_text(cfg, policy_config_yaml(demo) + policy_extra)
+            _train(ds, folder, size.steps, s, cfg, encoders_spec(demo), *extra)
 
         add_train("any2policy", s, models / "any2policy", lambda train=train, m=models: train(m / "any2policy"), "all")
+        add_train("goal-head", s, models / "goal-head",
+                  lambda train=train, m=models: train(m / "goal-head", *GOAL_HEAD_FLAGS, policy_extra=GOAL_HEAD_POLICY),
+                  "text:image,audio:image,image_goal:image,video_demo:image")
         for pname in single:
             p = Pairing.parse(pname)
             folder = models / f"specific-{pname.replace(':', '__')}"

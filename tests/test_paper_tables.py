@@ -14,7 +14,7 @@ def test_every_model_is_trained_on_the_same_steps_and_evaluated(pt, tmp_path):
     names = [s.name for s in stages]
     assert names[:4] == ["record", "convert", "speech", "cache"]
     table1 = [p.name for p in parse_pairings("table1")]
-    expected = {"any2policy", "no-alignment", "lerobot-act", "lerobot-diffusion", "blind", "instruction-blind",
+    expected = {"any2policy", "goal-head", "no-alignment", "lerobot-act", "lerobot-diffusion", "blind", "instruction-blind",
                 *(f"modality-specific[{p}]" for p in table1)}
     assert expected <= set(evals)
     assert any(label.startswith("alignment-") for label in evals)
@@ -70,9 +70,10 @@ def test_models_train_from_the_demo_config_and_keep_the_state(pt, tmp_path, monk
     calls = []
     monkeypatch.setattr(pt, "_cli", lambda *args, **kw: calls.append(args))
     stages = {s.name: s for s in pt.build_stages(pt.SIZES["tiny"], tmp_path, workers=2, seed=0)[0]}
-    for name in ("train-any2policy@s0", "train-modality-specific[audio:pointcloud]@s0", "train-no-alignment@s0"):
+    for name in ("train-any2policy@s0", "train-modality-specific[audio:pointcloud]@s0", "train-no-alignment@s0",
+                 "train-goal-head@s0"):
         stages[name].run()
-    full, specific, no_align = calls
+    full, specific, no_align, goal = calls
     for args in calls:
         assert args[0] == "train" and args[args.index("--steps") + 1] == str(pt.SIZES["tiny"].steps)
         config = Path(args[args.index("--config") + 1])
@@ -82,6 +83,17 @@ def test_models_train_from_the_demo_config_and_keep_the_state(pt, tmp_path, monk
     assert specific[specific.index("--observations") + 1] == "pointcloud,state"
     assert specific[specific.index("--instructions") + 1] == "audio"
     assert no_align[no_align.index("--alignment") + 1] == "none" and "--observations" not in full
+    # the goal-head row: the same demo config plus the teacher-forced goal token, and the goal flags
+    base = Path(full[full.index("--config") + 1]).read_text()
+    goal_cfg = Path(goal[goal.index("--config") + 1]).read_text()
+    assert goal_cfg.startswith(base) and "goal_token_teacher: 1.0" in goal_cfg and "goal_token" not in base
+    assert goal[goal.index("--goal-weight") + 1] == "10" and goal[goal.index("--goal-relabel") + 1] == "0.5"
+    assert "--goal-weight" not in full
+    from any2policy.policy import Any2PolicyConfig
+    from any2policy.train.config import from_dict, load_yaml
+
+    policy = from_dict(Any2PolicyConfig, load_yaml(goal[goal.index("--config") + 1])["policy"], where="goal-head")
+    assert policy.goal_token and policy.goal_token_teacher == 1.0
 
 
 
