@@ -86,27 +86,40 @@ def agreement(traces: list[ExpertTrace], steps) -> list[tuple[int, int, float, f
     return rows
 
 
-def oracle_goal(model, current_env) -> None:
+def goal_keys(run: Path) -> tuple[str, ...]:
+    """The episode vectors a run's goal head was trained on: its `aux.goal_key`, then `aux.goal_context`."""
+    from any2policy.train.config import load_yaml
+
+    aux = load_yaml(Path(run) / "config.yaml").get("aux", {})
+    return (aux.get("goal_key", "init_positions.goal"), *aux.get("goal_context", []))
+
+
+def oracle_goal(model, current_env, keys=("init_positions.goal",)) -> None:
     """Make `model` (an `Any2Policy` with `goal_token`) read the true goal of `current_env()`'s episode
-    (Meta-World's asked target, what the goal head was trained on) instead of its goal head's estimate."""
+    instead of its goal head's estimate: the vectors at `keys` (`goal_keys`) of the episode's start
+    positions, as the recording wrote them (`SuiteEnv.init_positions`)."""
     import torch
+
+    from any2policy.encoders.dataset import episode_vector
 
     if model.goal_in is None:
         raise SystemExit("--oracle-goal needs a model trained with policy.goal_token")
 
     def true_goal(memory, mask):
-        g = torch.as_tensor(current_env().mw._target_pos, dtype=memory.dtype, device=memory.device)
+        row = {"init_positions": current_env().init_positions()}
+        g = torch.as_tensor(np.concatenate([episode_vector(row, k) for k in keys]), dtype=memory.dtype,
+                            device=memory.device)
         return model.normalize_goal(g).expand(memory.shape[0], -1)
 
     model._goal = true_goal
 
 
 def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
-          traces: dict[str, list[ExpertTrace]] | None = None, oracle: bool = False) -> dict[str, collections.Counter]:
+          traces: dict[str, list[ExpertTrace]] | None = None, oracle: tuple[str, ...] = ()) -> dict[str, collections.Counter]:
     """family -> Counter of `classify` outcomes over `tasks` x `seeds`, rolled out in the harness's
     context `ctx` (`any2policy.eval.loading.build_context`) exactly as `any2policy eval` rolls them.
-    `traces` (family -> list) collects each episode's `ExpertTrace`; `oracle` feeds the goal token the
-    true goal (`oracle_goal`)."""
+    `traces` (family -> list) collects each episode's `ExpertTrace`; `oracle` (goal keys) feeds the goal
+    token the true goal (`oracle_goal`)."""
     from any2policy.eval.harness import _env_for
     from any2policy.eval.pairings import Pairing
     from any2policy.eval.rollout import run_episode
@@ -115,7 +128,7 @@ def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
     out: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     current: dict[str, object] = {}
     if oracle:
-        oracle_goal(ctx["policy"].agent.policy, lambda: current["env"])
+        oracle_goal(ctx["policy"].agent.policy, lambda: current["env"], oracle)
     for task in tasks:
         fam = task.rsplit("-", 1)[0]
         for seed in seeds:
@@ -157,7 +170,8 @@ def main() -> None:
     for pair in args.pairs.split(","):
         traces: dict[str, list[ExpertTrace]] = {}
         seeds = range(args.seed, args.seed + args.episodes)
-        for fam, c in tally(ctx, tasks, pair, seeds, args.near, traces, args.oracle_goal).items():
+        oracle = goal_keys(Path(args.policy)) if args.oracle_goal else ()
+        for fam, c in tally(ctx, tasks, pair, seeds, args.near, traces, oracle).items():
             print(f"{pair:18s} {fam:6s} ({sum(c.values())} episodes): " + ", ".join(f"{k} {c[k]}" for k in OUTCOMES))
             print("    agreement with the expert (step: episodes, cosine, |policy|/|expert|): " + " | ".join(
                 f"{k}: {n}, {cos:+.2f}, {ratio:.2f}" for k, n, cos, ratio in agreement(traces[fam], range(0, 40, 2))))

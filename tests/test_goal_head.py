@@ -3,6 +3,8 @@ metadata, where its gradient goes, and a CLI run on the tiny real LeRobot v3 dat
 
 from __future__ import annotations
 
+import dataclasses
+
 import collections
 import csv
 import json
@@ -232,7 +234,8 @@ def family_dataset(dataset, tmp_path_factory):
     for k, (blue, green) in {"0": ([0.1, 0.8, 0.15], [0.3, 0.6, 0.15]), "1": ([-0.2, 0.6, 0.15], [0.2, 0.7, 0.15])}.items():
         goal = blue if k == "0" else green
         rows[k]["metadata"]["episode"]["init_positions"] = json.dumps(
-            {"goal": goal, "target_blue": blue, "target_green": green, "target_red": [9, 9, 9]})  # no reach-red task
+            {"goal": goal, "target_blue": blue, "target_green": green, "target_red": [9, 9, 9],  # no reach-red task
+             "object": [0.0, 0.6, 0.02] if k == "0" else [0.05, 0.65, 0.02]})
     (side / "episodes.json").write_text(json.dumps(rows, indent=2))
     return root
 
@@ -343,3 +346,31 @@ def test_goal_token_teacher_feeds_the_recorded_goal_in_training_only():
     for bad in ({"goal_token": True, "goal_token_teacher": 1.5}, {"goal_token": False, "goal_token_teacher": 0.5}):
         with pytest.raises(ConfigError, match="goal_token_teacher"):
             tiny_policy(goal_dim=3, **bad)
+
+
+def test_goal_context_appends_the_scenes_own_vectors_and_is_never_relabelled(family_dataset):
+    """`goal_context=("init_positions.object",)`: goal = [asked target, where the object started]; a
+    relabelled sample swaps the target and keeps its own scene's object. Without a goal key: refused."""
+    from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
+    from any2policy.train.config import AuxConfig, config_hash
+
+    cache = ensure_cache(family_dataset, {"name": "builtin", "backend": "builtin"})
+    ds = CachedBCDataset(family_dataset, cache, SampleConfig(
+        observations=("image", "state"), instructions=("text",), goal_key="init_positions.goal",
+        goal_context=("init_positions.object",), goal_relabel=0.5))
+    objects = {0: [0.0, 0.6, 0.02], 1: [0.05, 0.65, 0.02]}
+    targets = {0: ([0.1, 0.8, 0.15], [0.3, 0.6, 0.15]), 1: ([0.2, 0.7, 0.15], [-0.2, 0.6, 0.15])}
+    seen = set()
+    for i in range(len(ds)):
+        s = ds[i]
+        ep, relabelled = int(s["episode_index"]), bool(s["goal_relabelled"])
+        seen.add(relabelled)
+        np.testing.assert_allclose(s["goal"].numpy(), targets[ep][int(relabelled)] + objects[ep], rtol=1e-6)
+    assert seen == {False, True} and ds.goals[0].shape == (6,)  # the stats cover both parts
+    with pytest.raises(ConfigError, match="goal_context"):
+        SampleConfig(observations=("image",), goal_context=("init_positions.object",))
+    # off keeps the config hash of runs made before the option
+    on = {"aux": {**dataclasses.asdict(AuxConfig(goal_weight=1.0)), "goal_context": ["init_positions.object"]}}
+    off = {"aux": dataclasses.asdict(AuxConfig(goal_weight=1.0))}
+    legacy = {"aux": {k: v for k, v in off["aux"].items() if k != "goal_context"}}
+    assert config_hash(off) == config_hash(legacy) != config_hash(on)

@@ -55,6 +55,13 @@ def test_the_expert_ends_at_the_named_target_and_a_random_policy_does_not():
     assert dist[named] < 0.05 and dist.argmin() == named
 
 
+def test_goal_keys_are_the_runs_goal_key_then_its_context(tmp_path):
+    (tmp_path / "config.yaml").write_text("aux:\n  goal_key: init_positions.goal\n  goal_context: [init_positions.object]\n")
+    assert _module().goal_keys(tmp_path) == ("init_positions.goal", "init_positions.object")
+    (tmp_path / "config.yaml").write_text("aux:\n  goal_weight: 1.0\n")
+    assert _module().goal_keys(tmp_path) == ("init_positions.goal",)
+
+
 def test_oracle_goal_feeds_the_episode_goal_to_the_goal_token():
     """`oracle_goal`: the model's goal (and so its goal token) is the current episode's true target,
     normalised with the model's goal stats; a model without the token is refused."""
@@ -76,14 +83,22 @@ def test_oracle_goal_feeds_the_episode_goal_to_the_goal_token():
     g = torch.Generator().manual_seed(1)
     batch = {"obs.image": torch.randn(2, 81, 8, generator=g), "obs.state": torch.randn(2, 4, generator=g),
              "ins.text": torch.randn(2, 1, 6, generator=g)}
-    model, env = tiny(True), SimpleNamespace(mw=SimpleNamespace(_target_pos=np.array([0.1, 0.8, 0.15])))
+    start = {"goal": [0.1, 0.8, 0.15], "object": [0.0, 0.6, 0.02]}
+    model, env = tiny(True), SimpleNamespace(init_positions=lambda: dict(start))
     own = model(batch)
     _module().oracle_goal(model, lambda: env)
     expect = (torch.tensor([0.1, 0.8, 0.15]) - 0.5) / 2.0
     torch.testing.assert_close(model.goal(batch), expect.expand(2, -1))
     told = model(batch)
     assert not torch.allclose(told, own)
-    env.mw._target_pos = np.array([-0.1, 0.7, 0.15])  # another episode, another goal: other actions
+    start["goal"] = [-0.1, 0.7, 0.15]  # another episode, another goal: other actions
     assert not torch.allclose(model(batch), told)
+    # a head trained on the goal and a context vector gets both, in the run's order
+    wide = Any2Policy(Any2PolicyConfig(observations=("image", "state"), instructions=("text",),
+                                       feature_dims={"image": 8, "text": 6}, state_dim=4, action_dim=3, d_model=16,
+                                       n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=6,
+                                       goal_token=True)).eval()
+    _module().oracle_goal(wide, lambda: env, ("init_positions.goal", "init_positions.object"))
+    torch.testing.assert_close(wide.goal(batch)[0], torch.tensor([-0.1, 0.7, 0.15, 0.0, 0.6, 0.02]))
     with pytest.raises(SystemExit, match="goal_token"):
         _module().oracle_goal(tiny(False), lambda: env)

@@ -75,6 +75,10 @@ class SampleConfig:
     # Probability that a multi-goal sample is asked for a sibling goal (instruction + `goal` label
     # swapped, `goal_relabelled` True; module docstring). 0 = off.
     goal_relabel: float = 0.0
+    # Further episode vectors appended to `goal` (dotted paths like goal_key), never relabelled: facts of
+    # the scene itself, e.g. "init_positions.object" (where the puck started), so the goal head (and a
+    # goal token) also says where the object to move is.
+    goal_context: tuple[str, ...] = ()
 
     def __post_init__(self):
         self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
@@ -83,6 +87,9 @@ class SampleConfig:
             raise ConfigError(f"unknown modality {bad[0]!r} (observations: {OBSERVATIONS}, instructions: {MODALITIES})")
         if self.video_frames < 1 or self.demo_frames < 1 or self.chunk_size < 1 or self.video_stride < 1:
             raise ConfigError("video_frames, video_stride, demo_frames and chunk_size must be >= 1")
+        self.goal_context = tuple(self.goal_context)
+        if self.goal_context and not self.goal_key:
+            raise ConfigError(f"goal_context {list(self.goal_context)} needs a goal_key")
         if not 0.0 <= self.goal_relabel < 1.0 or (self.goal_relabel and not self.goal_key):
             raise ConfigError(f"goal_relabel must be in [0, 1) and needs a goal_key (got {self.goal_relabel}, "
                               f"goal_key {self.goal_key!r})")
@@ -205,24 +212,31 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.actions = {e: per_ep[e]["action"].astype(np.float32) for e in eps}
         self.states = {e: per_ep[e]["observation.state"].astype(np.float32) for e in eps} if have["state"] else {}
         self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
-        self.goals = self._goals(eps) if self.cfg.goal_key else {}
+        self.goal_context = self._goals(eps, self.cfg.goal_context, "goal_context") if self.cfg.goal_context else {}
+        self.goals = self._goals(eps, (self.cfg.goal_key,), "goal_key") if self.cfg.goal_key else {}  # own [+ context]
+        if self.goal_context:
+            self.goals = {e: np.concatenate([g, self.goal_context[e]]) for e, g in self.goals.items()}
         self.siblings = self._siblings(eps) if self.cfg.goal_relabel > 0 else {}
         self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
         self._choices = {(t, m): self._split_items(t, m) for t in set(self.task_of.values()) for m in self.instructions}
         self._pool = self._episode_pool(failed) if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
         self.epoch = 0
 
-    def _goals(self, eps: list[int]) -> dict[int, np.ndarray]:
-        """episode -> the `goal_key` vector of its episodes.json row (every episode must have one)."""
+    def _goals(self, eps: list[int], keys: tuple[str, ...], what: str) -> dict[int, np.ndarray]:
+        """episode -> the vectors at `keys` of its episodes.json row, concatenated (every episode must
+        have them)."""
         rows, goals = episode_rows(self.root), {}
         where = self.root / "meta" / "any2policy" / "episodes.json"
         for e in eps:
-            try:
-                goals[e] = episode_vector(rows.get(e, {}), self.cfg.goal_key)
-            except (KeyError, ValueError, TypeError) as err:
-                raise ConfigError(f"{where}: episode {e}: goal_key {self.cfg.goal_key!r}: {err}") from None
+            parts = []
+            for key in keys:
+                try:
+                    parts.append(episode_vector(rows.get(e, {}), key))
+                except (KeyError, ValueError, TypeError) as err:
+                    raise ConfigError(f"{where}: episode {e}: {what} {key!r}: {err}") from None
+            goals[e] = np.concatenate(parts)
         if len({g.shape for g in goals.values()}) > 1:
-            raise ConfigError(f"{where}: goal_key {self.cfg.goal_key!r} has different lengths across episodes")
+            raise ConfigError(f"{where}: {what} {', '.join(keys)} has different lengths across episodes")
         return goals
 
     def _siblings(self, eps: list[int]) -> dict[int, list[tuple[int, np.ndarray]]]:
@@ -300,6 +314,8 @@ class CachedBCDataset(torch.utils.data.Dataset):
         relabelled = ep in self.siblings and rng.random() < cfg.goal_relabel
         if relabelled:  # ask for a sibling goal in this very scene (module docstring)
             asked, goal = self.siblings[ep][int(rng.integers(len(self.siblings[ep])))]
+            if self.goal_context:  # the scene is the same: its own context
+                goal = np.concatenate([goal, self.goal_context[ep]])
         for m in self.instructions:
             s.update(self._instruction(asked, m, rng))
 

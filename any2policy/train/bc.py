@@ -109,7 +109,7 @@ class ExportPretrained:
 
 
 def _aux_line(aux: AuxConfig) -> str:
-    goal = (f"; goal head: + {aux.goal_weight:g} · MSE of the episode's `{aux.goal_key}` (normalised) predicted from "
+    goal = (f"; goal head: + {aux.goal_weight:g} · MSE of the episode's `{aux.goal_key}`{''.join(f" + `{k}`" for k in aux.goal_context)} (normalised) predicted from "
             f"the pooled aligned memory{f' on the first {aux.goal_frames} frames of each episode' if aux.goal_frames else ''} "
             f"(training only; `goal_mse` in metrics.csv)" if aux.goal_weight > 0 else "")
     if aux.name == "none":
@@ -181,7 +181,8 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
                           episode_instructions=cfg.data.episode_instructions,
                           skip_failed=cfg.data.skip_failed, seed=cfg.train.seed,
                           goal_key=cfg.aux.goal_key if cfg.aux.goal_weight > 0 else None,
-                          goal_relabel=cfg.aux.goal_relabel)
+                          goal_relabel=cfg.aux.goal_relabel,
+                          goal_context=tuple(cfg.aux.goal_context) if cfg.aux.goal_weight > 0 else ())
     dataset = CachedBCDataset(root, cache, sample)
     # Modality-specific training (Table 1) and datasets lacking a modality: train on what is there.
     observations = tuple(m for m in p.observations if m in dataset.observations)

@@ -49,6 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--goal-key", help="dotted path into episodes.json metadata (default init_positions.goal)")
     p.add_argument("--goal-frames", type=int, help="the goal term only on each episode's first K frames "
                    "(default 0 = every frame)")
+    p.add_argument("--goal-context", type=lambda v: [k for k in v.split(",") if k],
+                   help="comma-separated episode vectors appended to the goal label, never relabelled "
+                        "(e.g. init_positions.object: where the object started)")
     p.add_argument("--goal-relabel", type=float, help="probability that a multi-goal sample is asked for a "
                    "sibling goal of its scene (instruction and goal label swapped, no action loss; default 0)")
 
@@ -96,7 +99,7 @@ def build_config(args: argparse.Namespace):
     cfg.train = from_dict(type(t), to_dict(t), where="train")  # re-validate after the flags
     aux = to_dict(cfg.aux)
     for flag, name in (("aux", "name"), ("aux_weight", "weight"), ("goal_weight", "goal_weight"), ("goal_key", "goal_key"),
-                       ("goal_frames", "goal_frames"), ("goal_relabel", "goal_relabel")):
+                       ("goal_frames", "goal_frames"), ("goal_relabel", "goal_relabel"), ("goal_context", "goal_context")):
         if getattr(args, flag) is not None:
             aux[name] = getattr(args, flag)
     if args.aux_seq_len is not None:

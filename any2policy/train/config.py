@@ -123,6 +123,8 @@ class AuxConfig:
     # and goal label swapped, its action left out of BC (SampleConfig.goal_relabel). The goal term can
     # then fall only by reading the instruction: docs/results.md, session 12.
     goal_relabel: float = 0.0
+    # Episode vectors appended to the goal label (SampleConfig.goal_context), e.g. ["init_positions.object"].
+    goal_context: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if isinstance(self.tsar, dict):
@@ -245,9 +247,10 @@ def config_hash(config: Any) -> str:
         aux = d["aux"]
         if not aux.get("goal_weight"):
             aux = d["aux"] = {k: v for k, v in aux.items()
-                              if k not in ("goal_weight", "goal_key", "goal_frames", "goal_relabel")}
+                              if k not in ("goal_weight", "goal_key", "goal_frames", "goal_relabel", "goal_context")}
         else:
-            aux = d["aux"] = {k: v for k, v in aux.items() if not (k in ("goal_frames", "goal_relabel") and not v)}
+            aux = d["aux"] = {k: v for k, v in aux.items()
+                              if not (k in ("goal_frames", "goal_relabel", "goal_context") and not v)}
         if aux.get("name") == "none" and "goal_weight" not in aux:
             del d["aux"]
     blob = json.dumps(strip(d), sort_keys=True, default=str)
