@@ -80,7 +80,7 @@ def test_torn_last_line_is_ignored(tmp_path):
     assert len(read_records([log])) == 1
 
 
-def test_scene_use_counts_successes_only_the_instruction_explains(tmp_path):
+def test_scene_use_counts_goals_reached_beyond_one_per_scene(tmp_path):
     """A policy that goes to one target per scene, whatever is asked, scores 0 beyond one per scene; one
     that follows the instruction reaches several goals of a scene. The table is in results.md."""
     from any2policy.eval.report import scene_use
@@ -103,5 +103,5 @@ def test_scene_use_counts_successes_only_the_instruction_explains(tmp_path):
         append_record(log, r)
     write_report(read_records([log]), tmp_path)
     md = (tmp_path / "results.md").read_text()
-    assert "successes only the instruction explains" in md
+    assert "goals reached per scene" in md
     assert "| follows | text:image | reach-colors | 9/12 | 3/4 | 6 |" in md

@@ -174,10 +174,10 @@ def scene_use(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str, str], Sc
     """(policy, pairing, family) -> SceneUse over the multi-goal episodes.
 
     A family's test scene is the same for every goal (one layout per seed), so a deterministic policy
-    that ignores the instruction moves the same way whichever goal is asked and reaches at most one
-    goal per scene (unless one path crosses two targets): every success beyond the first in a scene is
-    one that only reading the instruction explains. Unlike the margin over the instruction-blind
-    control, this needs no second model."""
+    that ignores the instruction follows the same path whichever goal is asked: it reaches a second goal
+    of a scene only where that path also crosses a second target (measured: the demo's instruction-blind
+    control, wandering for 100 steps, did so in 2 of 4 scenes, at steps 72 and 98). Successes beyond one
+    per scene above the instruction-blind control's are the instruction's doing."""
     won: dict[tuple[str, str, str], dict[int, int]] = defaultdict(lambda: defaultdict(int))
     eps: dict[tuple[str, str, str], int] = defaultdict(int)
     for r in records:
@@ -196,9 +196,11 @@ def scene_use_table(records: Sequence[EpisodeRecord]) -> str:
     rows = [[p, pairing, fam, f"{u.successes}/{u.episodes}", f"{u.scenes_won}/{u.scenes}", str(u.beyond_one)]
             for (p, pairing, fam), u in use.items()]
     return "\n".join([
-        "### Multi-goal scenes: successes only the instruction explains", "",
-        "Every goal of a family is tested on the same scenes, so a policy that ignores the instruction reaches "
-        "at most one goal per scene; successes beyond one per scene are the instruction's doing.", "",
+        "### Multi-goal scenes: goals reached per scene", "",
+        "Every goal of a family is tested on the same scenes. A policy that ignores the instruction follows the "
+        "same path whichever goal is asked, so it reaches a second goal of a scene only where that path also "
+        "crosses a second target (the instruction-blind control's row shows how often); successes beyond one "
+        "per scene above that are the instruction's doing.", "",
         _md_table(["Policy", "Pairing", "Family", "Successes", "Scenes with a success", "Successes beyond one per scene"],
                   rows), ""])
 
