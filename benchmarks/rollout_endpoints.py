@@ -11,7 +11,9 @@ the puck for push) to every target of the scene, and prints per family how many 
 * succeeded;
 * ended within `--near` metres of the named target / of another target / of none;
 
-and how the policy's actions agree with the scripted expert's for the same states along the rollout
+which target each episode's hand (reach) or puck (push) came within 5 cm of first (the named one,
+another, none: an instruction-blind policy's first target is the same whichever goal is asked), and
+how the policy's actions agree with the scripted expert's for the same states along the rollout
 (cosine and the ratio of their lengths at control steps 0, 2, 4, ...): a policy that heads the right way
 and then slows down long before the goal shows a falling ratio.
 
@@ -52,10 +54,15 @@ def classify(success: bool, dist: np.ndarray, named: int, near: float) -> str:
 
 
 class ExpertTrace:
-    """Wraps an env's `step` for one episode: the policy's xyz action and the expert's for the same state."""
+    """Wraps an env's `step` for one episode: the policy's xyz action and the expert's for the same state,
+    and (with `task`) which target the moved point came within `radius` of first: "named", "another" or
+    "none". A policy that ignores the instruction follows one path whichever goal is asked, so its first
+    target is the same for every goal of a scene: "named" in 1 of 3 at best."""
 
-    def __init__(self, env):
-        self.env, self.policy, self.expert = env, [], []
+    def __init__(self, env, task: str | None = None, radius: float = 0.05):
+        self.env, self.task, self.radius = env, task, radius  # radius: Meta-World's reach / push success
+        self.policy, self.expert = [], []
+        self.first = "none"
 
     def __enter__(self) -> ExpertTrace:
         self._step = self.env.step
@@ -63,7 +70,13 @@ class ExpertTrace:
         def step(action):
             self.policy.append(np.clip(np.asarray(action, np.float64), -1.0, 1.0)[:3])  # as the env applies it
             self.expert.append(np.clip(self.env.expert_action(), -1.0, 1.0)[:3])
-            return self._step(action)
+            out = self._step(action)
+            if self.task is not None and self.first == "none":
+                dist, named = endpoint(self.env, self.task)
+                inside = np.flatnonzero(dist < self.radius)
+                if inside.size:
+                    self.first = "named" if named in inside else "another"
+            return out
 
         self.env.step = step
         return self
@@ -134,7 +147,7 @@ def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
         for seed in seeds:
             env = current["env"] = _env_for(ctx, task, seed)
             instruction, _ = ctx["instructions"](task, pairing, seed)
-            with ExpertTrace(env) as trace:
+            with ExpertTrace(env, task) as trace:
                 ep = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], seed, ctx["max_steps"])
             if traces is not None:
                 traces.setdefault(fam, []).append(trace)
@@ -173,6 +186,8 @@ def main() -> None:
         oracle = goal_keys(Path(args.policy)) if args.oracle_goal else ()
         for fam, c in tally(ctx, tasks, pair, seeds, args.near, traces, oracle).items():
             print(f"{pair:18s} {fam:6s} ({sum(c.values())} episodes): " + ", ".join(f"{k} {c[k]}" for k in OUTCOMES))
+            first = collections.Counter(t.first for t in traces[fam])
+            print("    first target within 5 cm: " + ", ".join(f"{k} {first[k]}" for k in ("named", "another", "none")))
             print("    agreement with the expert (step: episodes, cosine, |policy|/|expert|): " + " | ".join(
                 f"{k}: {n}, {cos:+.2f}, {ratio:.2f}" for k, n, cos, ratio in agreement(traces[fam], range(0, 40, 2))))
 

@@ -42,8 +42,9 @@ def test_the_expert_ends_at_the_named_target_and_a_random_policy_does_not():
             env.close()
         rows = mod.agreement(traces["reach"], range(0, 20, 2))
         assert rows[0][:2] == (0, 4)
-        if policy == "expert":  # it is the expert: same action at every step
+        if policy == "expert":  # it is the expert: same action at every step, straight to the named target
             assert got["success"] == 4, got
+            assert [t.first for t in traces["reach"]] == ["named"] * 4
             assert all(abs(cos - 1) < 1e-6 and abs(ratio - 1) < 1e-6 for _, _, cos, ratio in rows), rows
         else:
             assert got["success"] == 0 and sum(got.values()) == 4, got
