@@ -55,11 +55,11 @@ def classify(success: bool, dist: np.ndarray, named: int, near: float) -> str:
 
 class ExpertTrace:
     """Wraps an env's `step` for one episode: the policy's xyz action and the expert's for the same state,
-    and (with `task`) which target the moved point came within `radius` of first: "named", "another" or
+    and which target the moved point came within `radius` of first: "named", "another" or
     "none". A policy that ignores the instruction follows one path whichever goal is asked, so its first
     target is the same for every goal of a scene: "named" in 1 of 3 at best."""
 
-    def __init__(self, env, task: str | None = None, radius: float = 0.05):
+    def __init__(self, env, task: str, radius: float = 0.05):
         self.env, self.task, self.radius = env, task, radius  # radius: Meta-World's reach / push success
         self.policy, self.expert = [], []
         self.first = "none"
@@ -71,7 +71,7 @@ class ExpertTrace:
             self.policy.append(np.clip(np.asarray(action, np.float64), -1.0, 1.0)[:3])  # as the env applies it
             self.expert.append(np.clip(self.env.expert_action(), -1.0, 1.0)[:3])
             out = self._step(action)
-            if self.task is not None and self.first == "none":
+            if self.first == "none":
                 dist, named = endpoint(self.env, self.task)
                 inside = np.flatnonzero(dist < self.radius)
                 if inside.size:
@@ -101,10 +101,10 @@ def agreement(traces: list[ExpertTrace], steps) -> list[tuple[int, int, float, f
 
 def goal_keys(run: Path) -> tuple[str, ...]:
     """The episode vectors a run's goal head was trained on: its `aux.goal_key`, then `aux.goal_context`."""
-    from any2policy.train.config import load_yaml
+    from any2policy.train.config import AuxConfig, from_dict, load_yaml
 
-    aux = load_yaml(Path(run) / "config.yaml").get("aux", {})
-    return (aux.get("goal_key", "init_positions.goal"), *aux.get("goal_context", []))
+    aux = from_dict(AuxConfig, load_yaml(Path(run) / "config.yaml").get("aux", {}), where="aux")  # its defaults
+    return (aux.goal_key, *aux.goal_context)
 
 
 def oracle_goal(model, current_env, keys=("init_positions.goal",)) -> None:

@@ -212,42 +212,43 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.actions = {e: per_ep[e]["action"].astype(np.float32) for e in eps}
         self.states = {e: per_ep[e]["observation.state"].astype(np.float32) for e in eps} if have["state"] else {}
         self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
-        self.goal_context = self._goals(eps, self.cfg.goal_context, "goal_context") if self.cfg.goal_context else {}
-        self.goals = self._goals(eps, (self.cfg.goal_key,), "goal_key") if self.cfg.goal_key else {}  # own [+ context]
-        if self.goal_context:
-            self.goals = {e: np.concatenate([g, self.goal_context[e]]) for e, g in self.goals.items()}
-        self.siblings = self._siblings(eps) if self.cfg.goal_relabel > 0 else {}
+        rows = episode_rows(self.root) if self.cfg.goal_key else {}
+        self.goals = self._goals(eps, rows) if self.cfg.goal_key else {}  # goal_key's vector + goal_context's
+        self.siblings = self._siblings(eps, rows) if self.cfg.goal_relabel > 0 else {}
         self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
         self._choices = {(t, m): self._split_items(t, m) for t in set(self.task_of.values()) for m in self.instructions}
         self._pool = self._episode_pool(failed) if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
         self.epoch = 0
 
-    def _goals(self, eps: list[int], keys: tuple[str, ...], what: str) -> dict[int, np.ndarray]:
-        """episode -> the vectors at `keys` of its episodes.json row, concatenated (every episode must
-        have them)."""
-        rows, goals = episode_rows(self.root), {}
+    def _goals(self, eps: list[int], rows: dict[int, dict]) -> dict[int, np.ndarray]:
+        """episode -> its `goal_key` vector followed by its `goal_context` vectors, from its episodes.json
+        row (every episode must have them)."""
+        keys = [("goal_key", self.cfg.goal_key)] + [("goal_context", k) for k in self.cfg.goal_context]
+        goals = {}
         where = self.root / "meta" / "any2policy" / "episodes.json"
         for e in eps:
             parts = []
-            for key in keys:
+            for what, key in keys:
                 try:
                     parts.append(episode_vector(rows.get(e, {}), key))
                 except (KeyError, ValueError, TypeError) as err:
                     raise ConfigError(f"{where}: episode {e}: {what} {key!r}: {err}") from None
             goals[e] = np.concatenate(parts)
         if len({g.shape for g in goals.values()}) > 1:
-            raise ConfigError(f"{where}: {what} {', '.join(keys)} has different lengths across episodes")
+            raise ConfigError(f"{where}: goal keys {', '.join(k for _, k in keys)} have different lengths "
+                              "across episodes")
         return goals
 
-    def _siblings(self, eps: list[int]) -> dict[int, list[tuple[int, np.ndarray]]]:
-        """episode -> [(sibling task, that goal's vector)] for relabelling: every recorded
-        `target_<name>` candidate beside the goal key whose task `<family>-<name>` is in the dataset."""
+    def _siblings(self, eps: list[int], rows: dict[int, dict]) -> dict[int, list[tuple[int, np.ndarray]]]:
+        """episode -> [(sibling task, the goal vector asking for it)] for relabelling: every recorded
+        `target_<name>` candidate beside the goal key whose task `<family>-<name>` is in the dataset, in
+        place of the goal key's part of the episode's own goal (its `goal_context` part is the scene's)."""
         from any2policy.encoders.assets import dataset_tasks
 
         parent = self.cfg.goal_key.rpartition(".")[0]
         index = dataset_tasks(self.root)
         names = {t: n for n, t in index.items()}
-        rows, out = episode_rows(self.root), {}
+        out = {}
         for e in eps:
             own = names.get(self.task_of[e], "")
             node = episode_node(rows.get(e, {}), parent) if parent else None
@@ -255,8 +256,11 @@ class CachedBCDataset(torch.utils.data.Dataset):
                 continue
             family = own.rsplit("-", 1)[0]
             tasks = {k: index.get(f"{family}-{k.removeprefix('target_')}") for k in sorted(node) if k.startswith("target_")}
-            alts = [(t, np.asarray(node[k], np.float32).ravel()) for k, t in tasks.items()
-                    if t is not None and t != self.task_of[e]]
+            alts = []
+            for k, t in tasks.items():
+                if t is not None and t != self.task_of[e]:
+                    target = np.asarray(node[k], np.float32).ravel()
+                    alts.append((t, np.concatenate([target, self.goals[e][target.size:]])))
             if alts:
                 out[e] = alts
         return out
@@ -314,8 +318,6 @@ class CachedBCDataset(torch.utils.data.Dataset):
         relabelled = ep in self.siblings and rng.random() < cfg.goal_relabel
         if relabelled:  # ask for a sibling goal in this very scene (module docstring)
             asked, goal = self.siblings[ep][int(rng.integers(len(self.siblings[ep])))]
-            if self.goal_context:  # the scene is the same: its own context
-                goal = np.concatenate([goal, self.goal_context[ep]])
         for m in self.instructions:
             s.update(self._instruction(asked, m, rng))
 

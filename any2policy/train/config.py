@@ -245,12 +245,11 @@ def config_hash(config: Any) -> str:
         d["policy"] = {k: v for k, v in d["policy"].items() if not (k in off and off[k](v))}
     if isinstance(d, dict) and isinstance(d.get("aux"), dict):
         aux = d["aux"]
+        optional = ("goal_frames", "goal_relabel", "goal_context")  # goal options added after the goal head
         if not aux.get("goal_weight"):
-            aux = d["aux"] = {k: v for k, v in aux.items()
-                              if k not in ("goal_weight", "goal_key", "goal_frames", "goal_relabel", "goal_context")}
+            aux = d["aux"] = {k: v for k, v in aux.items() if k not in ("goal_weight", "goal_key", *optional)}
         else:
-            aux = d["aux"] = {k: v for k, v in aux.items()
-                              if not (k in ("goal_frames", "goal_relabel", "goal_context") and not v)}
+            aux = d["aux"] = {k: v for k, v in aux.items() if not (k in optional and not v)}
         if aux.get("name") == "none" and "goal_weight" not in aux:
             del d["aux"]
     blob = json.dumps(strip(d), sort_keys=True, default=str)
