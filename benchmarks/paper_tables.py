@@ -63,9 +63,12 @@ GOAL_HEAD_POLICY = "  goal_token: true\n  goal_token_teacher: 1.0\n"
 BATCH = 64
 
 
-def _train(ds: Path, out: Path, steps: int, seed: int, config: Path, encoders: str, *extra: str) -> None:
+def _train(ds: Path, out: Path, steps: int, seed: int, config: Path, encoders: str, *extra: str, procs: int = 2) -> None:
+    # Data parallel over the cores with one thread each, as the demo trains: one process with one thread
+    # (what the stage environment's OMP_NUM_THREADS=1 gives) left a core idle and took twice as long.
     _cli("train", "--dataset", str(ds), "--out", str(out), "--steps", str(steps), "--batch-size", str(BATCH),
-         "--preset", "sim", "--seed", str(seed), "--config", str(config), "--encoders", encoders, "--resume", *extra)
+         "--preset", "sim", "--seed", str(seed), "--config", str(config), "--encoders", encoders, "--threads", "1",
+         "--resume", *extra, procs=procs)
 
 
 # Features LeRobot's image policies cannot take: a bool mask is normalised like robot state (it crashes
@@ -125,8 +128,34 @@ def eval_log(out: Path, seed: int) -> Path:
     return out / "eval" / f"seed-{seed}" / "episodes.jsonl"
 
 
-def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[Stage], dict]:
-    """Data stages, then one training and one evaluation stage per model and training seed.
+def model_labels() -> list[str]:
+    """Every trained model's label, in the order they are trained: the ones that decide a claim first
+    (Table 1's two sides, Table 2's ablation), so an interrupted run has answered the most it can."""
+    single = [p.name for p in parse_pairings("table1")]
+    return ["any2policy", "no-alignment", *(f"modality-specific[{p}]" for p in single),
+            *(f"alignment-{a}" for a in ALIGNMENTS), "goal-head", "lerobot-act", "lerobot-diffusion"]
+
+
+def select_models(spec: str) -> list[str]:
+    """`--models` -> labels: comma-separated labels or label prefixes (`modality-specific` = all 12)."""
+    labels = model_labels()
+    if not spec or spec == "all":
+        return labels
+    chosen = []
+    for want in (w.strip() for w in spec.split(",") if w.strip()):
+        hits = [lab for lab in labels if lab == want or lab.startswith(want.rstrip("[") + "[")
+                or (want == "alignment" and lab.startswith("alignment-"))]
+        if not hits:
+            raise SystemExit(f"--models: unknown model {want!r}; choose from {', '.join(labels)}")
+        chosen += [h for h in hits if h not in chosen]
+    return [lab for lab in labels if lab in chosen]
+
+
+def build_stages(size: Size, out: Path, workers: int, seed: int,
+                 models: list[str] | None = None) -> tuple[list[Stage], dict]:
+    """Data stages, the two controls, then per training seed and model (see :func:`model_labels`) its
+    training stage followed at once by its evaluation, so every finished model is in the tables even
+    when the run is stopped before the end.
 
     Returns the stages and ``{label: ([(training seed, policy folder), ...], pairings)}``. The models of
     training seed s live in ``OUT/models/seed-s/`` and log to :func:`eval_log`; the controls are trained
@@ -144,56 +173,59 @@ def build_stages(size: Size, out: Path, workers: int, seed: int) -> tuple[list[S
     # narrow the modalities (modality-specific) or swap the alignment (Table 2).
     config = out / "policy.yaml"
     evals: dict[str, tuple[list[tuple[int, Path]], str]] = {}
-    single = [p.name for p in parse_pairings("table1")]
+    family_pairs = "text:image,audio:image,image_goal:image,video_demo:image"
+    wanted = set(models or model_labels())
 
-    def add_train(label: str, s: int, folder: Path, fn, pairs: str) -> None:
-        stages.append(Stage(f"train-{label}@s{s}", f"train {label} (seed {s})", fn, [folder]))
+    def add_eval(label: str, s: int, folder: Path, pairs: str) -> None:
         evals.setdefault(label, ([], pairs))[0].append((s, folder))
+        log_label = "modality-specific" if label.startswith("modality-specific") else label
+        log = eval_log(out, s)
+
+        def run_eval() -> None:
+            _cli("eval", "--policy", str(folder), "--pairs", pairs, "--episodes", str(size.episodes),
+                 "--workers", str(workers), "--out", str(log.parent), "--seed", "10000", "--dataset", str(ds),
+                 "--label", log_label, "--no-report")
+        stages.append(Stage(f"eval-{label}@s{s}", f"evaluate {label} (seed {s}) on {pairs}", run_eval, [log]))
+
+    # the controls first: cheap, and every margin in the tables is measured against them
+    stages.append(base["controls"])
+    for kind in ("blind", "instruction-blind"):
+        add_eval(kind, seed, out / "controls" / kind, "text:image")
 
     for s in train_seeds(size, seed):
-        models = out / "models" / f"seed-{s}"
+        mdir = out / "models" / f"seed-{s}"
 
         def train(folder: Path, *extra: str, s=s, policy_extra: str = "") -> None:
             cfg = config.with_name(f"policy-{folder.name}.yaml") if policy_extra else config
             atomic_write_text(cfg, policy_config_yaml(demo) + policy_extra)
-            _train(ds, folder, size.steps, s, cfg, encoders_spec(demo), *extra)
+            _train(ds, folder, size.steps, s, cfg, encoders_spec(demo), *extra, procs=demo.train_procs)
 
-        add_train("any2policy", s, models / "any2policy", lambda train=train, m=models: train(m / "any2policy"), "all")
-        add_train("goal-head", s, models / "goal-head",
-                  lambda train=train, m=models: train(m / "goal-head", *GOAL_HEAD_FLAGS, policy_extra=GOAL_HEAD_POLICY),
-                  "text:image,audio:image,image_goal:image,video_demo:image")
-        for pname in single:
-            p = Pairing.parse(pname)
-            folder = models / f"specific-{pname.replace(':', '__')}"
-            add_train(f"modality-specific[{pname}]", s, folder,
-                      # the robot state stays: Any2Policy always has it, so the comparison is about modalities
-                      lambda f=folder, p=p, train=train: train(f, "--instructions", ",".join(p.instructions),
-                                                               "--observations", ",".join((*p.observations, "state"))),
-                      pname)
-        for reading in ("none", *ALIGNMENTS):
-            folder = models / f"alignment-{reading}"
-            add_train("no-alignment" if reading == "none" else f"alignment-{reading}", s, folder,
-                      lambda folder=folder, reading=reading, train=train: train(folder, "--alignment", reading),
-                      "table1" if reading == "none" else "text:image,audio:image,image_goal:image,video_demo:image")
-        for kind in ("act", "diffusion"):
-            folder = models / f"lerobot-{kind}"
-            add_train(f"lerobot-{kind}", s, folder,
-                      lambda folder=folder, kind=kind, s=s: _lerobot_train(ds, folder, kind, size.act_steps, s),
-                      "text:image")
-    stages.append(base["controls"])
-    for kind in ("blind", "instruction-blind"):
-        evals[kind] = ([(seed, out / "controls" / kind)], "text:image")
-
-    for label, (runs, pairs) in evals.items():
-        log_label = "modality-specific" if label.startswith("modality-specific") else label
-        for s, folder in runs:
-            log = eval_log(out, s)
-
-            def run_eval(folder=folder, pairs=pairs, log_label=log_label, log=log) -> None:
-                _cli("eval", "--policy", str(folder), "--pairs", pairs, "--episodes", str(size.episodes),
-                     "--workers", str(workers), "--out", str(log.parent), "--seed", "10000", "--dataset", str(ds),
-                     "--label", log_label, "--no-report")
-            stages.append(Stage(f"eval-{label}@s{s}", f"evaluate {label} (seed {s}) on {pairs}", run_eval, [log]))
+        for label in model_labels():
+            if label not in wanted:
+                continue
+            if label == "any2policy":
+                folder, pairs, fn = mdir / label, "all", lambda f=mdir / label, t=train: t(f)
+            elif label == "goal-head":
+                folder, pairs = mdir / label, family_pairs
+                fn = lambda f=folder, t=train: t(f, *GOAL_HEAD_FLAGS, policy_extra=GOAL_HEAD_POLICY)
+            elif label.startswith("modality-specific["):
+                pname = label[len("modality-specific["):-1]
+                p = Pairing.parse(pname)
+                folder, pairs = mdir / f"specific-{pname.replace(':', '__')}", pname
+                # the robot state stays: Any2Policy always has it, so the comparison is about modalities
+                fn = lambda f=folder, p=p, t=train: t(f, "--instructions", ",".join(p.instructions),
+                                                      "--observations", ",".join((*p.observations, "state")))
+            elif label == "no-alignment" or label.startswith("alignment-"):
+                reading = "none" if label == "no-alignment" else label.split("-", 1)[1]
+                folder = mdir / f"alignment-{reading}"
+                pairs = "table1" if reading == "none" else family_pairs
+                fn = lambda f=folder, r=reading, t=train: t(f, "--alignment", r)
+            else:  # lerobot-act / lerobot-diffusion
+                kind = label.split("-", 1)[1]
+                folder, pairs = mdir / label, "text:image"
+                fn = lambda f=folder, k=kind, s=s: _lerobot_train(ds, f, k, size.act_steps, s)
+            stages.append(Stage(f"train-{label}@s{s}", f"train {label} (seed {s})", fn, [folder]))
+            add_eval(label, s, folder, pairs)
     return stages, evals
 
 
@@ -244,7 +276,7 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
             status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": False,
                                "error": str(e).splitlines()[0] if str(e) else type(e).__name__}
             print(f"    FAILED: {status[st.name]['error']}", flush=True)
-            if not keep_going and st.name in ("record", "convert", "speech", "cache", "train-any2policy"):
+            if not keep_going and st.name.split("@")[0] in ("record", "convert", "speech", "cache", "train-any2policy"):
                 raise
     return status
 
@@ -307,6 +339,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0,
                     help="recording seed and first training seed (default: %(default)s)")
     ap.add_argument("--train-seeds", type=int, default=0, help="training seeds per model (default: the size's)")
+    ap.add_argument("--models", default="all",
+                    help="models to train and evaluate, comma-separated labels or prefixes, e.g. "
+                         "'any2policy,no-alignment,modality-specific' (default: all; the controls always run)")
     ap.add_argument("--keep-going", action="store_true", help="continue past a failing data stage")
     args = ap.parse_args(argv)
     from any2policy.common.log import setup_logging
@@ -320,7 +355,7 @@ def main(argv=None) -> int:
     out = Path(args.out or f"runs/paper_tables_{args.size}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    stages, _ = build_stages(size, out, args.workers, args.seed)
+    stages, _ = build_stages(size, out, args.workers, args.seed, select_models(args.models))
     status = run_stages(stages, out, args.keep_going)
     seeds = train_seeds(size, args.seed)
     records = read_records([eval_log(out, s) for s in seeds if eval_log(out, s).is_file()])

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from any2policy.eval.pairings import parse_pairings
 from any2policy.eval.records import EpisodeRecord
 
@@ -95,6 +97,32 @@ def test_models_train_from_the_demo_config_and_keep_the_state(pt, tmp_path, monk
     policy = from_dict(Any2PolicyConfig, load_yaml(goal[goal.index("--config") + 1])["policy"], where="goal-head")
     assert policy.goal_token and policy.goal_token_teacher == 1.0
 
+
+
+def test_each_model_is_evaluated_right_after_it_trains_and_models_can_be_chosen(pt, tmp_path, monkeypatch):
+    """A run stopped half-way has tables for every model it finished; --models narrows the plan."""
+    stages, evals = pt.build_stages(pt.SIZES["tiny"], tmp_path, workers=2, seed=0)
+    names = [s.name for s in stages]
+    assert names[4:7] == ["controls", "eval-blind@s0", "eval-instruction-blind@s0"]
+    trained = [n[len("train-"):-len("@s0")] for n in names if n.startswith("train-")]
+    assert trained == pt.model_labels() and trained[:2] == ["any2policy", "no-alignment"]
+    for label in trained:
+        assert names[names.index(f"train-{label}@s0") + 1] == f"eval-{label}@s0"
+
+    chosen = pt.select_models("no-alignment,modality-specific")
+    assert chosen[0] == "no-alignment" and len(chosen) == 13 and all(c.startswith("modality-specific[") for c in chosen[1:])
+    assert pt.select_models("alignment") == ["alignment-a", "alignment-b", "alignment-c"]
+    with pytest.raises(SystemExit, match="unknown model 'act'"):
+        pt.select_models("act")
+    stages, evals = pt.build_stages(pt.SIZES["tiny"], tmp_path, workers=2, seed=0, models=["any2policy"])
+    assert set(evals) == {"any2policy", "blind", "instruction-blind"}
+
+    # training runs data parallel on both cores with one thread each (as the demo does)
+    calls = []
+    monkeypatch.setattr(pt, "_cli", lambda *args, **kw: calls.append((args, kw)))
+    next(s for s in stages if s.name == "train-any2policy@s0").run()
+    (args, kw), = calls
+    assert kw["procs"] == 2 and args[args.index("--threads") + 1] == "1"
 
 
 def _episodes(policy: str, pairing: str, wins: int, n: int = 10, task: str = "reach-blue") -> list[EpisodeRecord]:
