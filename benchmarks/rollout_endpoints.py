@@ -27,20 +27,12 @@ import argparse
 import collections
 import sys
 from pathlib import Path
+from typing import Self
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import numpy as np
-
-
-def endpoint(env, task: str) -> tuple[np.ndarray, int]:
-    """(distance [G] from the moved point to each target of the scene, index of the named target)."""
-    mw, fam = env.mw, env.task.family_spec
-    point = np.asarray(mw.tcp_center if task.startswith("reach") else mw._get_pos_objects()[:3])
-    names = [t.colour for t in fam.targets]
-    return np.linalg.norm(mw.target_positions() - point, axis=1), names.index(task.rsplit("-", 1)[1])
-
 
 OUTCOMES = ("success", "near the named target", "near another target", "near no target")
 
@@ -54,29 +46,20 @@ def classify(success: bool, dist: np.ndarray, named: int, near: float) -> str:
 
 
 class ExpertTrace:
-    """Wraps an env's `step` for one episode: the policy's xyz action and the expert's for the same state,
-    and which target the moved point came within `radius` of first: "named", "another" or
-    "none". A policy that ignores the instruction follows one path whichever goal is asked, so its first
-    target is the same for every goal of a scene: "named" in 1 of 3 at best."""
+    """Wraps an env's `step` for one episode: the policy's xyz action and the expert's for the same state."""
 
-    def __init__(self, env, task: str, radius: float = 0.05):
-        self.env, self.task, self.radius = env, task, radius  # radius: Meta-World's reach / push success
+    def __init__(self, env):
+        self.env = env
         self.policy, self.expert = [], []
-        self.first = "none"
+        self.first = ""  # the episode's first target (any2policy.eval.rollout.FirstTarget), set by `tally`
 
-    def __enter__(self) -> ExpertTrace:
+    def __enter__(self) -> Self:
         self._step = self.env.step
 
         def step(action):
             self.policy.append(np.clip(np.asarray(action, np.float64), -1.0, 1.0)[:3])  # as the env applies it
             self.expert.append(np.clip(self.env.expert_action(), -1.0, 1.0)[:3])
-            out = self._step(action)
-            if self.first == "none":
-                dist, named = endpoint(self.env, self.task)
-                inside = np.flatnonzero(dist < self.radius)
-                if inside.size:
-                    self.first = "named" if named in inside else "another"
-            return out
+            return self._step(action)
 
         self.env.step = step
         return self
@@ -147,11 +130,12 @@ def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
         for seed in seeds:
             env = current["env"] = _env_for(ctx, task, seed)
             instruction, _ = ctx["instructions"](task, pairing, seed)
-            with ExpertTrace(env, task) as trace:
+            with ExpertTrace(env) as trace:
                 ep = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], seed, ctx["max_steps"])
+            trace.first = ep.first_target
             if traces is not None:
                 traces.setdefault(fam, []).append(trace)
-            dist, named = endpoint(env, task)
+            dist, named = env.target_distances()
             out[fam][classify(ep.success, dist, named, near)] += 1
     return out
 

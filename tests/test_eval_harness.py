@@ -62,3 +62,58 @@ def test_observation_has_only_the_pairing_modalities():
         assert o["modalities"] == ("image",)
     finally:
         env.close()
+
+
+class _AlwaysYellow:
+    """The scripted reach expert steered to the yellow ball whatever is asked: ignores the instruction."""
+
+    def reset(self, instruction):
+        self._env = None
+
+    def privileged(self, env, env_obs):
+        self._env, self._obs = env, env_obs
+
+    def act(self, observation):
+        fooled = self._obs.privileged.copy()
+        fooled[36:39] = self._env.mw.target_positions()[0]  # the goal slot the expert steers to
+        return np.asarray(self._env._expert.get_action(fooled), np.float32)
+
+
+def test_first_target_tells_which_target_an_episode_went_to(tmp_path):
+    """Per episode, the target the fingertips reach first: the asked one for the expert, the yellow ball for
+    a policy that ignores the instruction (so 'another' when blue is asked), none for a pause; stock: ''.
+    The harness logs it and results.md counts it per family and pairing."""
+    from any2policy.envs.suite import SimConfig, make_env
+    from any2policy.eval.policies import ExpertPolicy
+    from any2policy.eval.rollout import ObservationBuilder, run_episode
+
+    class Pause:
+        def reset(self, instruction):
+            pass
+
+        def act(self, observation):
+            return np.zeros(4, np.float32)
+
+    first = {}
+    for task, policy in (("reach-blue", _AlwaysYellow()), ("reach-yellow", _AlwaysYellow()),
+                         ("reach-blue", ExpertPolicy()), ("reach-blue", Pause()), ("drawer-open", Pause())):
+        env = make_env(task, 0, SimConfig(), split="test")
+        for seed in range(2):
+            out = run_episode(env, policy, {}, Pairing.parse("text:image"), ObservationBuilder(), seed, max_steps=80)
+            first.setdefault((task, type(policy).__name__), []).append((out.first_target, out.success))
+        env.close()
+    assert first[("reach-blue", "_AlwaysYellow")] == [("another", False)] * 2
+    assert first[("reach-yellow", "_AlwaysYellow")] == [("named", True)] * 2
+    assert first[("reach-blue", "ExpertPolicy")] == [("named", True)] * 2
+    assert first[("reach-blue", "Pause")] == [("none", False)] * 2
+    assert first[("drawer-open", "Pause")] == [("", False)] * 2
+
+    cfg = EvalConfig(policy="expert", out=str(tmp_path), tasks=["reach-green", "drawer-open"], pairings=["text:image"],
+                     episodes=2, max_steps=80, videos_per_pairing=0, seed=300)
+    recs = evaluate(cfg)
+    assert {r.task: r.extra.get("first_target") for r in recs} == {"reach-green": "named", "drawer-open": None}
+    from any2policy.eval.report import write_report
+
+    write_report(read_records([tmp_path / "episodes.jsonl"]), tmp_path)
+    md = (tmp_path / "results.md").read_text()
+    assert "| expert | text:image | reach-colors | 2/2 | 2/2 | 0 | 2 / 0 / 0 |" in md

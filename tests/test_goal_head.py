@@ -3,10 +3,9 @@ metadata, where its gradient goes, and a CLI run on the tiny real LeRobot v3 dat
 
 from __future__ import annotations
 
-import dataclasses
-
 import collections
 import csv
+import dataclasses
 import json
 import math
 import sys

@@ -181,7 +181,7 @@ def test_teleoperator_expert_labels_record_the_expert_while_the_arm_gets_the_com
     expert's action for the same observation; `label="command"` logs what was sent."""
     from any2policy.envs.teleop import Teleoperator
 
-    expert = lambda obs: np.array([0.5, -2.0, 0.25, 1.0])  # noqa: E731  (clipped to [-1, 1] like a command)
+    expert = lambda obs: np.array([0.5, -2.0, 0.25, 1.0])
     always_pause = dict(noise_std=0.0, pause_prob=1.0, correction_prob=0.0)
     op = Teleoperator(expert, TeleopConfig(**always_pause, label="expert"), seed=0)
     sent = op.act(None)

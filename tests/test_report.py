@@ -105,3 +105,22 @@ def test_scene_use_counts_goals_reached_beyond_one_per_scene(tmp_path):
     md = (tmp_path / "results.md").read_text()
     assert "goals reached per scene" in md
     assert "| follows | text:image | reach-colors | 9/12 | 3/4 | 6 |" in md
+
+
+def test_first_targets_are_counted_per_family_and_pairing(tmp_path):
+    """The report counts the logged first targets; logs written before the field show '-'."""
+    from any2policy.eval.report import scene_use
+
+    firsts = ["named", "another", "another", "none"]
+    records = [EpisodeRecord("p", "reach-blue", "reach-colors", "text:image", s, f == "named", 10, 0.0,
+                             extra={"first_target": f}) for s, f in enumerate(firsts)]
+    records += [EpisodeRecord("old", "reach-blue", "reach-colors", "text:image", 0, False, 10, 0.0)]
+    use = scene_use(records)
+    assert use[("p", "text:image", "reach-colors")].first == {"named": 1, "another": 2, "none": 1}
+    log = tmp_path / "episodes.jsonl"
+    for r in records:
+        append_record(log, r)
+    write_report(read_records([log]), tmp_path)
+    md = (tmp_path / "results.md").read_text()
+    assert "| p | text:image | reach-colors | 1/4 | 1/4 | 0 | 1 / 2 / 1 |" in md
+    assert "| old | text:image | reach-colors | 0/1 | 0/1 | 0 | - |" in md

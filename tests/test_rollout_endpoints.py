@@ -52,7 +52,7 @@ def test_the_expert_ends_at_the_named_target_and_a_random_policy_does_not():
     # the expert's last step: the hand at the named target, away from the others
     ctx = build_context(EvalConfig(policy="expert", out="unused", tasks=["reach-green"], max_steps=80, seed=10000))
     mod.tally(ctx, ["reach-green"], "text:image", range(10000, 10001), near=0.08)
-    dist, named = mod.endpoint(ctx["envs"]["reach-green"], "reach-green")
+    dist, named = ctx["envs"]["reach-green"].target_distances()
     assert dist[named] < 0.05 and dist.argmin() == named
 
 
@@ -66,8 +66,9 @@ def test_goal_keys_are_the_runs_goal_key_then_its_context(tmp_path):
 def test_oracle_goal_feeds_the_episode_goal_to_the_goal_token():
     """`oracle_goal`: the model's goal (and so its goal token) is the current episode's true target,
     normalised with the model's goal stats; a model without the token is refused."""
-    import torch
     from types import SimpleNamespace
+
+    import torch
 
     from any2policy.policy import Any2PolicyConfig
     from any2policy.policy.modeling_any2policy import Any2Policy

@@ -259,6 +259,16 @@ class SuiteEnv:
     def success_step(self) -> int | None:
         return self._success_at
 
+    def target_distances(self) -> tuple[np.ndarray, int] | None:
+        """Family tasks: (distance [G] in metres from the point that must reach the goal - the fingertips
+        for reach, the object for push and pick-place - to each of the scene's G targets, index of the
+        asked target); None for a stock single-scene task."""
+        fam = self.task.family_spec
+        if fam is None:
+            return None
+        point = self.mw.tcp_center if fam.base == "reach" else self.mw._get_pos_objects()[:3]
+        return np.linalg.norm(self.mw.target_positions() - np.asarray(point), axis=1), self.task.goal_index
+
     def init_positions(self) -> dict[str, list[float]]:
         """Where things started this episode (world frame, metres), for the recording's metadata."""
         out = {"reset_vector": [float(v) for v in self.mw._last_rand_vec],

@@ -24,7 +24,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-
 LABELS = ("command", "expert")
 
 

@@ -109,7 +109,8 @@ def _run_job(job: Job, ctx: dict | None = None) -> EpisodeRecord:
         write_video(Path(cfg.out) / job.video, out.frames, fps=ctx["fps"])
     return EpisodeRecord(policy=ctx["label"], task=job.task, family=ctx["family_of"](job.task),
                          pairing=job.pairing, seed=job.seed, success=out.success, steps=out.steps, ret=out.ret,
-                         wall_s=round(out.wall_s, 3), video=job.video if out.frames else "", extra=used)
+                         wall_s=round(out.wall_s, 3), video=job.video if out.frames else "",
+                         extra={**used, **({"first_target": out.first_target} if out.first_target else {})})
 
 
 # ------------------------------------------------------------------------------------------------

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import csv
 import io
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from any2policy.common.io import atomic_path, atomic_write_text
@@ -23,6 +23,7 @@ from any2policy.eval.records import EpisodeRecord
 from any2policy.eval.stats import wilson_interval
 
 CONTROLS = ("blind", "instruction-blind")  # policy labels that serve as controls, not as results
+FIRST_TARGETS = ("named", "another", "none")  # rollout.FirstTarget outcomes on a multi-goal scene
 SCOPES = ("all", "stock", "multi-goal")  # task groups reported separately
 
 
@@ -163,6 +164,9 @@ class SceneUse:
     successes: int
     scenes: int  # test scenes (family x seed) evaluated
     scenes_won: int  # scenes where at least one asked goal was reached
+    # which target the episode's moved point came within 5 cm of first (rollout.FirstTarget): counts of
+    # "named" / "another" / "none" over the episodes whose log has it (logs before it: all zero)
+    first: dict[str, int] = field(default_factory=dict)
 
     @property
     def beyond_one(self) -> int:
@@ -180,12 +184,16 @@ def scene_use(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str, str], Sc
     per scene above the instruction-blind control's are the instruction's doing."""
     won: dict[tuple[str, str, str], dict[int, int]] = defaultdict(lambda: defaultdict(int))
     eps: dict[tuple[str, str, str], int] = defaultdict(int)
+    first: dict[tuple[str, str, str], Counter] = defaultdict(Counter)
     for r in records:
         if r.family:
             key = (r.policy, r.pairing, r.family)
             eps[key] += 1
             won[key][r.seed] += int(r.success)
-    return {k: SceneUse(eps[k], sum(won[k].values()), len(won[k]), sum(v > 0 for v in won[k].values()))
+            if r.extra.get("first_target"):
+                first[key][r.extra["first_target"]] += 1
+    return {k: SceneUse(eps[k], sum(won[k].values()), len(won[k]), sum(v > 0 for v in won[k].values()),
+                        {o: first[k][o] for o in FIRST_TARGETS})
             for k in sorted(eps)}
 
 
@@ -193,16 +201,20 @@ def scene_use_table(records: Sequence[EpisodeRecord]) -> str:
     use = scene_use(records)
     if not use:
         return ""
-    rows = [[p, pairing, fam, f"{u.successes}/{u.episodes}", f"{u.scenes_won}/{u.scenes}", str(u.beyond_one)]
+    rows = [[p, pairing, fam, f"{u.successes}/{u.episodes}", f"{u.scenes_won}/{u.scenes}", str(u.beyond_one),
+             " / ".join(str(u.first[o]) for o in FIRST_TARGETS) if sum(u.first.values()) else "-"]
             for (p, pairing, fam), u in use.items()]
     return "\n".join([
-        "### Multi-goal scenes: goals reached per scene", "",
-        "Every goal of a family is tested on the same scenes. A policy that ignores the instruction follows the "
+        "### Multi-goal scenes: goals reached per scene, and which target is reached first", "",
+        ("Every goal of a family is tested on the same scenes. A policy that ignores the instruction follows the "
         "same path whichever goal is asked, so it reaches a second goal of a scene only where that path also "
         "crosses a second target (the instruction-blind control's row shows how often); successes beyond one "
-        "per scene above that are the instruction's doing.", "",
-        _md_table(["Policy", "Pairing", "Family", "Successes", "Scenes with a success", "Successes beyond one per scene"],
-                  rows), ""])
+        "per scene above that are the instruction's doing. The last column says per episode which target the "
+        "fingertips (reach) or the object (push) came within 5 cm of first: the named one, another, or none. "
+        "Ignoring the instruction makes it the named one in about 1 of 3 episodes that reach a target; "
+        "following it, in all of them, whether or not the episode then succeeds."), "",
+        _md_table(["Policy", "Pairing", "Family", "Successes", "Scenes with a success", "Successes beyond one per scene",
+                   "First target: named / another / none"], rows), ""])
 
 
 def per_task_table(cells, policies: Sequence[str]) -> str:

@@ -71,6 +71,30 @@ class ObservationBuilder:
         return obs
 
 
+class FirstTarget:
+    """Which target of a multi-goal scene an episode's moved point (fingertips or object) comes within
+    `radius` of first: "named" (the asked one), "another" or "none"; "" for a stock task (a single goal).
+
+    Every goal of a family is tested on the same scenes, so a policy that ignores the instruction goes to
+    the same target whichever goal is asked: its first target is the named one in about 1 of 3 episodes.
+    A policy that follows the instruction goes to the named one, whether or not it then succeeds.
+    """
+
+    def __init__(self, env, radius: float = 0.05):  # 5 cm: Meta-World's reach and push success radius
+        self._measure = getattr(env, "target_distances", None)
+        self.radius = radius
+        self.value = "none" if self._measure is not None and self._measure() is not None else ""
+
+    def update(self) -> None:
+        """Call after every control step."""
+        if self.value != "none":
+            return
+        dist, named = self._measure()
+        inside = np.flatnonzero(dist < self.radius)
+        if inside.size:
+            self.value = "named" if named in inside else "another"
+
+
 @dataclass
 class EpisodeOutcome:
     success: bool  # success flag raised at some step
@@ -79,6 +103,7 @@ class EpisodeOutcome:
     wall_s: float  # seconds
     frames: list[np.ndarray] = field(default_factory=list)  # scene RGB per step when recording a video
     first_observation: dict[str, Any] | None = None  # the policy observation at t = 0 (for skew tests)
+    first_target: str = ""  # multi-goal scenes: FirstTarget.value ("named" / "another" / "none"); "" stock
 
 
 def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairing, builder: ObservationBuilder,
@@ -93,6 +118,7 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
     success, ret, steps = False, 0.0, 0
     frames: list[np.ndarray] = []
     first = None
+    target = FirstTarget(env)
     for steps in range(1, max_steps + 1):
         obs = builder(env_obs, pairing)
         if keep_first and first is None:
@@ -104,6 +130,7 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
         action = np.asarray(policy.act(obs), dtype=np.float32)
         env_obs, ok, done = env.step(action)
         ret += float(getattr(env_obs, "reward", 0.0) or 0.0)
+        target.update()
         if ok:
             success = True
             break
@@ -111,7 +138,7 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
             break
     if record_video:
         frames.append(env_obs.images[builder.camera])
-    return EpisodeOutcome(success, steps, ret, time.perf_counter() - t0, frames, first)
+    return EpisodeOutcome(success, steps, ret, time.perf_counter() - t0, frames, first, target.value)
 
 
 def write_video(path, frames: list[np.ndarray], fps: int = 20) -> None:
