@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from any2policy.cli import main
+from any2policy.common.errors import ConfigError
 from any2policy.data.messages import (
     AudioMsg,
     CameraInfoMsg,
@@ -209,3 +210,27 @@ def test_expert_labels_change_the_logged_commands_not_the_motion(tmp_path):
     assert logs["command"][0] == logs["expert"][0]
     cmd, exp = logs["command"][1], logs["expert"][1]
     assert cmd.shape == exp.shape and np.abs(cmd - exp)[:, :3].max() > 0.05
+
+
+def test_resume_after_a_kill_keeps_episodes_and_refuses_another_config(tmp_path):
+    """A run killed before writing its manifest keeps every finished episode; an episode recorded with
+    another operator or seed is an error naming the file and what differs, not mixed in silently."""
+    cfg = RecordConfig(sim=TINY, teleop=TeleopConfig.clean(), audio=False)
+    record_suite(tmp_path, ["reach-green"], 1, cfg)
+    (tmp_path / "suite.json").unlink()  # as if killed after the episode, before the manifest
+    first = (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns
+    results = record_suite(tmp_path, ["reach-green"], 2, cfg, resume=True)
+    assert (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns == first
+    assert [(r.index, r.success) for r in results] == [(0, True), (1, True)]
+    assert json.loads((tmp_path / "suite.json").read_text())["episodes"][0]["steps"] == results[0].steps > 0
+
+    noisy = replace(cfg, teleop=TeleopConfig())
+    with pytest.raises(ConfigError, match=r"reach-green_ep000\.mcap: recorded with another configuration.*teleop\."):
+        record_suite(tmp_path, ["reach-green"], 2, noisy, resume=True)
+    with pytest.raises(ConfigError, match=r"reach-green_ep000\.mcap: recorded as task 'reach-green' seed 1000000"):
+        record_suite(tmp_path, ["reach-green"], 2, cfg, seed=1, resume=True)
+    # a file that cannot be read is recorded again; the others are kept
+    (tmp_path / "reach-green_ep001.mcap").write_bytes(b"not an mcap")
+    record_suite(tmp_path, ["reach-green"], 2, cfg, resume=True)
+    assert _metadata(tmp_path / "reach-green_ep001.mcap")["episode_index"] == "1"
+    assert (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns == first

@@ -31,7 +31,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -105,6 +105,12 @@ class RecordConfig:
     voice: str = "en-us"  # espeak-ng voice of the recorded spoken instruction
     audio: bool = True  # record the spoken instruction (espeak-ng)
 
+    def fingerprint(self) -> str:
+        """Everything that shapes a recorded episode besides its task and seed, as canonical JSON: written
+        into every episode, and compared before `--resume` keeps an episode."""
+        return json.dumps({"sim": asdict(self.sim), "teleop": self.teleop.as_metadata(),
+                           "voice": self.voice, "audio": self.audio}, sort_keys=True)
+
 
 @dataclass
 class EpisodeResult:
@@ -134,6 +140,7 @@ def episode_metadata(env: SuiteEnv, index: int, cfg: RecordConfig, success: bool
         "mujoco_version": importlib.metadata.version("mujoco"),
         "expert": f"metaworld.policies.{type(env._expert).__name__}",
         "teleop": json.dumps(cfg.teleop.as_metadata()), "teleop_events": json.dumps(events),
+        "record_config": cfg.fingerprint(),
         "control_hz": env.cfg.control_hz, "joint_state_hz": env.cfg.joint_state_hz,
         "cameras": json.dumps({c: f"{env.cfg.width}x{env.cfg.height}" for c in env.cfg.cameras}),
         "state_names": json.dumps(list(JOINT_NAMES) + ["ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw"]),
@@ -261,6 +268,55 @@ def resolve_tasks(tasks: list[str] | None, size: str) -> tuple[list[str], int]:
     return list(dict.fromkeys(names)), size_episodes
 
 
+def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | None:
+    """The finished episode at `path` for `--resume`, or None when there is none to keep (missing, or
+    unreadable: it is recorded again). An episode recorded with another seed or configuration is an
+    error, never silently mixed with new ones."""
+    from mcap.reader import make_reader
+
+    if not path.exists():
+        return None
+    try:
+        with open(path, "rb") as f:
+            meta = next((dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "episode"), None)
+    except Exception as e:  # a damaged file costs only its own episode
+        log.warning("%s: unreadable (%s); recording it again", path, e)
+        return None
+    if meta is None:
+        log.warning("%s: no episode metadata; recording it again", path)
+        return None
+    if meta.get("task") != job.task or int(meta.get("seed", -1)) != job.seed:
+        raise ConfigError(f"{path}: recorded as task {meta.get('task')!r} seed {meta.get('seed')}, this run plans "
+                          f"{job.task!r} seed {job.seed} (another --seed?); record into a new folder or drop --resume")
+    old, new = meta.get("record_config"), cfg.fingerprint()
+    if old is None:  # recorded before the fingerprint was written: compare what those files carry
+        old = json.dumps({"teleop": json.loads(meta.get("teleop", "null")), "voice": meta.get("voice")}, sort_keys=True)
+        new = json.dumps({"teleop": cfg.teleop.as_metadata(), "voice": cfg.voice if cfg.audio else ""}, sort_keys=True)
+    if old != new:
+        a, b = json.loads(old), json.loads(new)
+        diff = sorted(_diff_keys(a, b))
+        raise ConfigError(f"{path}: recorded with another configuration than this run asks for "
+                          f"({', '.join(diff)}: {', '.join(f'{_get(a, k)!r} -> {_get(b, k)!r}' for k in diff[:3])}); "
+                          "record into a new folder or drop --resume")
+    step = meta.get("success_step", "")
+    return EpisodeResult(path.name, job.task, job.index, job.seed, meta.get("split", job.split),
+                         meta.get("success") == "true", int(meta.get("steps", 0)), int(step) if step else None, 0.0)
+
+
+def _diff_keys(a, b, prefix: str = "") -> list[str]:
+    """Dotted keys where two nested dicts differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [k for key in sorted(set(a) | set(b))
+                for k in _diff_keys(a.get(key), b.get(key), f"{prefix}{key}.")]
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def _get(d, dotted: str):
+    for k in dotted.split("."):
+        d = d.get(k) if isinstance(d, dict) else None
+    return d
+
+
 def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, seed: int = 0,
                  workers: int = 1, resume: bool = False) -> list[EpisodeResult]:
     """Record every episode into `out`; writes `out/suite.json` (the manifest, failed demos flagged)."""
@@ -269,10 +325,14 @@ def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, 
     clean_stale_tmp(out)
     jobs = plan(tasks, episodes, seed)
     manifest_path = out / "suite.json"
-    done: dict[str, dict] = {}
-    if resume and manifest_path.exists():
-        done = {e["path"]: e for e in json.loads(manifest_path.read_text()).get("episodes", [])
-                if (out / e["path"]).exists()}
+    done: dict[str, EpisodeResult] = {}
+    if resume:
+        # From the files themselves, not the manifest: a run killed part-way wrote no manifest, and every
+        # episode it finished (each MCAP is written atomically) is kept.
+        done = {j.file: r for j in jobs if (r := kept_episode(out / j.file, j, cfg)) is not None}
+        if done and manifest_path.exists():  # the recording times, where a finished run noted them
+            walls = {e["path"]: e.get("wall_s", 0.0) for e in json.loads(manifest_path.read_text()).get("episodes", [])}
+            done = {k: replace(r, wall_s=walls.get(k, 0.0)) for k, r in done.items()}
     todo = [j for j in jobs if j.file not in done]
     log.info("recording %d episodes (%d tasks x %d) into %s with %d worker(s)%s", len(todo), len(tasks), episodes,
              out, workers, f"; {len(done)} kept from an earlier run" if done else "")
@@ -296,7 +356,7 @@ def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, 
                 results[r.path] = r
                 bar.update()
     bar.close()
-    ordered = [results[j.file] if j.file in results else EpisodeResult(**done[j.file]) for j in jobs]
+    ordered = [results[j.file] if j.file in results else done[j.file] for j in jobs]
     atomic_write_json(manifest_path, {
         "suite": SUITE, "tasks": tasks, "episodes_per_task": episodes, "seed": seed,
         "config": {"sim": asdict(cfg.sim), "teleop": cfg.teleop.as_metadata(), "voice": cfg.voice},
