@@ -124,3 +124,6 @@ def test_first_targets_are_counted_per_family_and_pairing(tmp_path):
     md = (tmp_path / "results.md").read_text()
     assert "| p | text:image | reach-colors | 1/4 | 1/4 | 0 | 1 / 2 / 1 |" in md
     assert "| old | text:image | reach-colors | 0/1 | 0/1 | 0 | - |" in md
+    line = next(x for x in summary_lines(records) if x.startswith("p "))
+    assert line.endswith("families, first target named/another/none: 1 / 2 / 1")
+    assert "first target" not in next(x for x in summary_lines(records) if x.startswith("old "))

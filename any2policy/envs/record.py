@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import struct
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -272,6 +273,7 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
     """The finished episode at `path` for `--resume`, or None when there is none to keep (missing, or
     unreadable: it is recorded again). An episode recorded with another seed or configuration is an
     error, never silently mixed with new ones."""
+    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     if not path.exists():
@@ -279,7 +281,7 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
     try:
         with open(path, "rb") as f:
             meta = next((dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "episode"), None)
-    except Exception as e:  # a damaged file costs only its own episode
+    except (McapError, OSError, struct.error, ValueError) as e:  # a damaged file costs only its own episode
         log.warning("%s: unreadable (%s); recording it again", path, e)
         return None
     if meta is None:

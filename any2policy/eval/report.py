@@ -337,11 +337,22 @@ def plot_combinations(cells, controls, policy: str, scope: str, path: Path) -> b
 
 
 def summary_lines(records: Sequence[EpisodeRecord]) -> list[str]:
-    """One terminal line per policy x pairing: successes, rate, CI, margin over controls."""
+    """One terminal line per policy x pairing: successes, rate, CI, margin over controls, and on the
+    multi-goal families which target the episodes reached first (named / another / none)."""
     cells = summarise(records)
     controls = control_rates(cells)
-    return [f"{c.policy:<18} {c.pairing:<40} {c.successes:>3}/{c.n:<3} {fmt_cell(c, controls)}"
-            for (p, _, s), c in cells.items() if s == "all"]
+    first: dict[tuple[str, str], Counter] = defaultdict(Counter)
+    for r in records:
+        if r.family and r.extra.get("first_target"):
+            first[(r.policy, r.pairing)][r.extra["first_target"]] += 1
+    lines = []
+    for (p, pairing, s), c in cells.items():
+        if s == "all":
+            f = first.get((p, pairing))
+            tail = f"  families, first target named/another/none: {' / '.join(str(f[o]) for o in FIRST_TARGETS)}" \
+                if f else ""
+            lines.append(f"{c.policy:<18} {c.pairing:<40} {c.successes:>3}/{c.n:<3} {fmt_cell(c, controls)}{tail}")
+    return lines
 
 
 def write_report(records: Sequence[EpisodeRecord], out: Path, title: str = "Evaluation",
