@@ -192,7 +192,11 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     for kind in ("blind", "instruction-blind"):
         add_eval(kind, seed, out / "controls" / kind, "text:image")
 
-    for s in train_seeds(size, seed):
+    # LeRobot's models come after every seed of ours: ACT takes 20-40 s a step on this CPU (docs/results.md),
+    # ~20 h per seed at `small`, and must not hold back the tables the other models make.
+    plan = [(s, label) for lerobot in (False, True) for s in train_seeds(size, seed) for label in model_labels()
+            if label in wanted and label.startswith("lerobot-") == lerobot]
+    for s, label in plan:
         mdir = out / "models" / f"seed-{s}"
 
         def train(folder: Path, *extra: str, s=s, policy_extra: str = "") -> None:
@@ -200,32 +204,29 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
             atomic_write_text(cfg, policy_config_yaml(demo) + policy_extra)
             _train(ds, folder, size.steps, s, cfg, encoders_spec(demo), *extra, procs=demo.train_procs)
 
-        for label in model_labels():
-            if label not in wanted:
-                continue
-            if label == "any2policy":
-                folder, pairs, fn = mdir / label, "all", lambda f=mdir / label, t=train: t(f)
-            elif label == "goal-head":
-                folder, pairs = mdir / label, family_pairs
-                fn = lambda f=folder, t=train: t(f, *GOAL_HEAD_FLAGS, policy_extra=GOAL_HEAD_POLICY)
-            elif label.startswith("modality-specific["):
-                pname = label[len("modality-specific["):-1]
-                p = Pairing.parse(pname)
-                folder, pairs = mdir / f"specific-{pname.replace(':', '__')}", pname
-                # the robot state stays: Any2Policy always has it, so the comparison is about modalities
-                fn = lambda f=folder, p=p, t=train: t(f, "--instructions", ",".join(p.instructions),
-                                                      "--observations", ",".join((*p.observations, "state")))
-            elif label == "no-alignment" or label.startswith("alignment-"):
-                reading = "none" if label == "no-alignment" else label.split("-", 1)[1]
-                folder = mdir / f"alignment-{reading}"
-                pairs = "table1" if reading == "none" else family_pairs
-                fn = lambda f=folder, r=reading, t=train: t(f, "--alignment", r)
-            else:  # lerobot-act / lerobot-diffusion
-                kind = label.split("-", 1)[1]
-                folder, pairs = mdir / label, "text:image"
-                fn = lambda f=folder, k=kind, s=s: _lerobot_train(ds, f, k, size.act_steps, s)
-            stages.append(Stage(f"train-{label}@s{s}", f"train {label} (seed {s})", fn, [folder]))
-            add_eval(label, s, folder, pairs)
+        if label == "any2policy":
+            folder, pairs, fn = mdir / label, "all", lambda f=mdir / label, t=train: t(f)
+        elif label == "goal-head":
+            folder, pairs = mdir / label, family_pairs
+            fn = lambda f=folder, t=train: t(f, *GOAL_HEAD_FLAGS, policy_extra=GOAL_HEAD_POLICY)
+        elif label.startswith("modality-specific["):
+            pname = label[len("modality-specific["):-1]
+            p = Pairing.parse(pname)
+            folder, pairs = mdir / f"specific-{pname.replace(':', '__')}", pname
+            # the robot state stays: Any2Policy always has it, so the comparison is about modalities
+            fn = lambda f=folder, p=p, t=train: t(f, "--instructions", ",".join(p.instructions),
+                                                  "--observations", ",".join((*p.observations, "state")))
+        elif label == "no-alignment" or label.startswith("alignment-"):
+            reading = "none" if label == "no-alignment" else label.split("-", 1)[1]
+            folder = mdir / f"alignment-{reading}"
+            pairs = "table1" if reading == "none" else family_pairs
+            fn = lambda f=folder, r=reading, t=train: t(f, "--alignment", r)
+        else:  # lerobot-act / lerobot-diffusion
+            kind = label.split("-", 1)[1]
+            folder, pairs = mdir / label, "text:image"
+            fn = lambda f=folder, k=kind, s=s: _lerobot_train(ds, f, k, size.act_steps, s)
+        stages.append(Stage(f"train-{label}@s{s}", f"train {label} (seed {s})", fn, [folder]))
+        add_eval(label, s, folder, pairs)
     return stages, evals
 
 
