@@ -51,7 +51,9 @@ class ExpertTrace:
     def __init__(self, env):
         self.env = env
         self.policy, self.expert = [], []
+        self.hand, self.obj = [], []  # [3] per step after the action: fingertips, object (world, m)
         self.first = ""  # the episode's first target (any2policy.eval.rollout.FirstTarget), set by `tally`
+        self.success = False  # set by `tally`
 
     def __enter__(self) -> Self:
         self._step = self.env.step
@@ -59,7 +61,10 @@ class ExpertTrace:
         def step(action):
             self.policy.append(np.clip(np.asarray(action, np.float64), -1.0, 1.0)[:3])  # as the env applies it
             self.expert.append(np.clip(self.env.expert_action(), -1.0, 1.0)[:3])
-            return self._step(action)
+            out = self._step(action)
+            self.hand.append(np.array(self.env.mw.tcp_center))
+            self.obj.append(np.array(self.env.mw._get_pos_objects()[:3]))
+            return out
 
         self.env.step = step
         return self
@@ -80,6 +85,28 @@ def agreement(traces: list[ExpertTrace], steps) -> list[tuple[int, int, float, f
         rows.append((k, len(live), float(((a * e).sum(1) / np.maximum(na * ne, 1e-9)).mean()),
                      float(na.mean() / max(ne.mean(), 1e-9))))
     return rows
+
+
+PUSH_PHASES = ("over the puck", "on the puck", "puck moved 2 cm", "success")
+
+
+def push_phases(traces: list[ExpertTrace], successes: list[bool]) -> dict[str, int]:
+    """How far push episodes got through the scripted expert's phases (metaworld's SawyerPushV3Policy):
+    fingertips within 2 cm of the puck in xy ("over": where the expert stops hovering and descends), then
+    also within 4 cm in height ("on": where it closes the gripper and heads for the goal), the puck moved
+    2 cm from its start, success. Each count includes the episodes that got further."""
+    out = dict.fromkeys(PUSH_PHASES, 0)
+    for t, ok in zip(traces, successes):
+        if not t.hand:
+            continue
+        hand, obj = np.stack(t.hand), np.stack(t.obj)
+        xy = np.linalg.norm(hand[:, :2] - obj[:, :2], axis=1) < 0.02
+        on = xy & (np.abs(hand[:, 2] - obj[:, 2]) < 0.04)
+        moved = np.linalg.norm(obj[:, :2] - obj[0, :2], axis=1).max() > 0.02
+        reached = [xy.any() or on.any() or moved or ok, on.any() or moved or ok, moved or ok, ok]
+        for k, r in zip(PUSH_PHASES, reached):
+            out[k] += int(r)
+    return out
 
 
 def goal_keys(run: Path) -> tuple[str, ...]:
@@ -132,7 +159,7 @@ def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
             instruction, _ = ctx["instructions"](task, pairing, seed)
             with ExpertTrace(env) as trace:
                 ep = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], seed, ctx["max_steps"])
-            trace.first = ep.first_target
+            trace.first, trace.success = ep.first_target, ep.success
             if traces is not None:
                 traces.setdefault(fam, []).append(trace)
             dist, named = env.target_distances()
@@ -172,6 +199,9 @@ def main() -> None:
             print(f"{pair:18s} {fam:6s} ({sum(c.values())} episodes): " + ", ".join(f"{k} {c[k]}" for k in OUTCOMES))
             first = collections.Counter(t.first for t in traces[fam])
             print("    first target within 5 cm: " + ", ".join(f"{k} {first[k]}" for k in ("named", "another", "none")))
+            if fam == "push":
+                phases = push_phases(traces[fam], [t.success for t in traces[fam]])
+                print("    push phases reached: " + ", ".join(f"{k} {v}" for k, v in phases.items()))
             print("    agreement with the expert (step: episodes, cosine, |policy|/|expert|): " + " | ".join(
                 f"{k}: {n}, {cos:+.2f}, {ratio:.2f}" for k, n, cos, ratio in agreement(traces[fam], range(0, 40, 2))))
 

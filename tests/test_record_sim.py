@@ -234,3 +234,19 @@ def test_resume_after_a_kill_keeps_episodes_and_refuses_another_config(tmp_path)
     record_suite(tmp_path, ["reach-green"], 2, cfg, resume=True)
     assert _metadata(tmp_path / "reach-green_ep001.mcap")["episode_index"] == "1"
     assert (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns == first
+
+
+def test_record_sim_operator_flag_records_the_smooth_push(tmp_path):
+    """`record-sim --operator smooth` records push by the funnel operator and says so in every episode."""
+    from any2policy.envs.operators import funnel_push
+
+    assert main(["record-sim", "--tasks", "push-blue", "--episodes", "1", "--resolution", "32", "--cameras", "scene",
+                 "--no-depth", "--no-audio", "--clean", "--operator", "smooth", "--out", str(tmp_path), "-q"]) == 0
+    meta = _metadata(tmp_path / "push-blue_ep000.mcap")
+    assert json.loads(meta["record_config"])["sim"]["operator"] == "smooth" and meta["success"] == "true"
+    env = make_env("push-blue", 0, SimConfig(cameras=(), depth_cameras=(), operator="smooth"), render=False)
+    obs = env.reset(seed=int(meta["seed"]), split=meta["split"])
+    np.testing.assert_array_equal(env.expert_action(obs), funnel_push(obs.privileged))
+    cmds = [msg for stream, _, msg in open_recording(tmp_path / "push-blue_ep000.mcap").messages() if stream == "/cmd"]
+    np.testing.assert_allclose(np.asarray(cmds[0].values, np.float32), funnel_push(obs.privileged), atol=1e-6)
+    env.close()

@@ -189,12 +189,12 @@ def test_shared_training_layouts_show_each_scene_once_per_goal():
         SimConfig(train_layouts="episode")
 
 
-@pytest.mark.parametrize("family", list(FAMILIES))
-def test_family_expert_reaches_the_asked_target(family):
+@pytest.mark.parametrize("family,operator", [(f, "metaworld") for f in FAMILIES] + [("push-colors", "smooth")])
+def test_family_expert_reaches_the_asked_target(family, operator):
     """Clean scripted expert, 3 goals x 4 seeds: >= 90 % success, and it ends at the asked target."""
     fam, hits, n = FAMILIES[family], 0, 0
     for task in family_tasks(family):
-        env = make_env(task, 0, render=False)
+        env = make_env(task, 0, SimConfig(cameras=(), depth_cameras=(), operator=operator), render=False)
         for seed in range(4):
             obs = env.reset(seed=seed)
             targets = env.mw.target_positions()
@@ -208,6 +208,33 @@ def test_family_expert_reaches_the_asked_target(family):
             n += 1
         env.close()
     assert hits / n >= 0.9, f"{family}: {hits}/{n}"
+
+
+def test_smooth_push_operator_acts_continuously_near_the_puck():
+    """Meta-World's push expert flips its vertical action across the 2 cm line around the puck (up to 20 cm
+    on one side, down on the other); the funnel operator's action hardly changes there. Both grasp and
+    carry the same way once the hand is on the puck."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from any2policy.envs.operators import funnel_push
+
+    stock = ENV_POLICY_MAP["push-v3"]()
+    puck, goal = np.array([0.0, 0.6, 0.02]), np.array([0.1, 0.8, 0.02])
+
+    def obs(hand):
+        o = np.zeros(39)
+        o[:3], o[4:7], o[-3:] = hand, puck, goal
+        return o
+
+    grasp = puck + np.array([-0.005, 0.0, 0.0])
+    inside, outside = grasp + [0.0195, 0.0, 0.06], grasp + [0.0205, 0.0, 0.06]  # 1 mm apart, 6 cm above
+    jump = {name: np.abs(np.clip(f(obs(inside)), -1, 1) - np.clip(f(obs(outside)), -1, 1))[:3].max()
+            for name, f in (("stock", stock.get_action), ("funnel", funnel_push))}
+    assert jump["stock"] > 1.0 and jump["funnel"] < 0.05, jump
+    on = grasp + [0.005, 0.0, 0.03]
+    np.testing.assert_allclose(funnel_push(obs(on)), np.clip(stock.get_action(obs(on)), -1, 1), atol=1e-6)
+    with pytest.raises(ConfigError, match="operator"):
+        SimConfig(operator="human")
 
 
 def test_reach_operator_aims_the_fingertips_not_the_hand_body():

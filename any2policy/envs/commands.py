@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label", choices=["command", "expert"], default="command",
                    help="recorded action: the operator's command (as on a real rig), or the expert's own action "
                         "for the state the imperfect command led to (DART-style labels)")
+    p.add_argument("--operator", choices=["metaworld", "smooth"], default="metaworld",
+                   help="scripted operator: Meta-World's policies, or the same with push approached along a funnel "
+                        "(a continuous action near the puck; envs/operators.py) (default: %(default)s)")
     p.add_argument("--resolution", type=int, default=128, help="camera images are RESxRES")
     p.add_argument("--cameras", default="scene,gripper", help="cameras to record (scene first)")
     p.add_argument("--no-depth", action="store_true", help="do not record the scene depth")
@@ -51,7 +54,7 @@ def config_from_args(args) -> RecordConfig:
     cams = tuple(c for c in args.cameras.split(",") if c)
     sim = SimConfig(cameras=cams, width=args.resolution, height=args.resolution,
                     depth_cameras=() if args.no_depth else ("scene",) if "scene" in cams else (),
-                    train_layouts=args.train_layouts, mesh_faces=args.mesh_faces)
+                    train_layouts=args.train_layouts, mesh_faces=args.mesh_faces, operator=args.operator)
     teleop = TeleopConfig.clean() if args.clean else TeleopConfig()
     teleop.label = args.label
     if args.noise is not None:

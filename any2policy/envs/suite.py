@@ -28,6 +28,7 @@ import numpy as np
 from any2policy.common.errors import ConfigError
 from any2policy.common.mujoco_setup import setup_mujoco
 from any2policy.envs.families import build_metaworld_env
+from any2policy.envs.operators import SMOOTH_OPERATORS
 from any2policy.envs.positions import PositionSampler, stable_hash
 from any2policy.envs.render import RenderConfig, RGBDRenderer, intrinsics, make_cameras_upright
 from any2policy.envs.tasks import TASKS_YAML, TaskSpec, get_task, load_task_texts
@@ -65,6 +66,9 @@ class SimConfig:
     # Where a family's *training* layouts come from (see layout_key): "task" = each goal's own stream, "family"
     # = one stream per family, so training episode i shows the same scene for every goal of the family.
     train_layouts: str = "task"
+    # The scripted operator: "metaworld" = Meta-World's policies (reach aimed at the fingertips, see
+    # AIM_FINGERTIPS); "smooth" = the same, but push by the funnel approach of envs/operators.py.
+    operator: str = "metaworld"
 
     @property
     def control_hz(self) -> float:
@@ -81,6 +85,8 @@ class SimConfig:
             raise ConfigError(f"mesh_faces must be >= 0 (0 = full meshes), got {self.mesh_faces}")
         if self.train_layouts not in ("task", "family"):
             raise ConfigError(f"train_layouts must be 'task' or 'family', got {self.train_layouts!r}")
+        if self.operator not in ("metaworld", "smooth"):
+            raise ConfigError(f"operator must be 'metaworld' or 'smooth', got {self.operator!r}")
         if (1_000_000_000 // self.joint_state_hz) % substep_ns:
             raise ConfigError(f"joint_state_hz={self.joint_state_hz} must divide the 400 Hz physics rate")
 
@@ -245,6 +251,8 @@ class SuiteEnv:
         """The scripted expert's action [4] for `obs` (default: the latest observation)."""
         obs = self._last if obs is None else obs
         privileged = obs.privileged
+        if self.cfg.operator == "smooth" and self.task.metaworld in SMOOTH_OPERATORS:
+            return SMOOTH_OPERATORS[self.task.metaworld](privileged)
         if self.task.metaworld in AIM_FINGERTIPS:
             privileged = privileged.copy()
             privileged[-3:] += self.mw.get_endeff_pos() - self.mw.tcp_center  # goal for the hand body
