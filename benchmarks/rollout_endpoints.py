@@ -184,12 +184,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=6, help="test episodes per task x pairing (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=10000, help="first test seed (default: %(default)s)")
     ap.add_argument("--near", type=float, default=0.08, help="'near' radius in metres (default: %(default)s)")
+    ap.add_argument("--operator", choices=["metaworld", "smooth"], default="metaworld",
+                    help="the scripted operator the agreement is measured against: the one the data was recorded "
+                         "with (default: %(default)s)")
     ap.add_argument("--oracle-goal", action="store_true",
                     help="feed the goal token the true goal (models trained with policy.goal_token)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     ctx = build_context(EvalConfig(policy=args.policy, out=str(ROOT / "runs" / "rollout_endpoints"),
-                                   dataset=str(args.dataset), episodes=args.episodes, seed=args.seed))
+                                   dataset=str(args.dataset), episodes=args.episodes, seed=args.seed,
+                                   operator=args.operator))
     tasks = sorted(t for t in dataset_tasks(args.dataset) if t.rsplit("-", 1)[0] in args.families.split(","))
     for pair in args.pairs.split(","):
         traces: dict[str, list[ExpertTrace]] = {}

@@ -108,10 +108,13 @@ def test_first_target_tells_which_target_an_episode_went_to(tmp_path):
     assert first[("reach-blue", "Pause")] == [("none", False)] * 2
     assert first[("drawer-open", "Pause")] == [("", False)] * 2
 
-    cfg = EvalConfig(policy="expert", out=str(tmp_path), tasks=["reach-green", "drawer-open"], pairings=["text:image"],
-                     episodes=2, max_steps=80, videos_per_pairing=0, seed=300)
+    # (the expert behind --policy expert is the operator asked for: here the smooth push operator)
+    cfg = EvalConfig(policy="expert", out=str(tmp_path), tasks=["reach-green", "drawer-open", "push-blue"],
+                     pairings=["text:image"], episodes=2, max_steps=80, videos_per_pairing=0, seed=300, operator="smooth")
     recs = evaluate(cfg)
-    assert {r.task: r.extra.get("first_target") for r in recs} == {"reach-green": "named", "drawer-open": None}
+    assert {r.task: r.extra.get("first_target") for r in recs} == {"reach-green": "named", "drawer-open": None,
+                                                                   "push-blue": "named"}
+    assert all(r.success for r in recs)
     from any2policy.eval.report import write_report
 
     write_report(read_records([tmp_path / "episodes.jsonl"]), tmp_path)

@@ -275,7 +275,10 @@ class SuiteEnv:
         if fam is None:
             return None
         point = self.mw.tcp_center if fam.base == "reach" else self.mw._get_pos_objects()[:3]
-        return np.linalg.norm(self.mw.target_positions() - np.asarray(point), axis=1), self.task.goal_index
+        targets = self.mw.target_positions()
+        if fam.on_table:  # a pad lies on the table; Meta-World's goal point is at the object's height above it
+            targets[:, 2] = self.mw._target_pos[2]
+        return np.linalg.norm(targets - np.asarray(point), axis=1), self.task.goal_index
 
     def init_positions(self) -> dict[str, list[float]]:
         """Where things started this episode (world frame, metres), for the recording's metadata."""

@@ -34,6 +34,8 @@ def add_arguments(p) -> None:
     p.add_argument("--mesh-faces", type=int, default=d.mesh_faces,
                    help="triangles per mesh the renderer draws; match the recording (0 = full meshes, as recorded "
                    "before simplified meshes existed; default: %(default)s)")
+    p.add_argument("--operator", choices=["metaworld", "smooth"], default=d.operator,
+                   help="scripted operator behind `--policy expert` (as `record-sim --operator`; default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="only append to episodes.jsonl (several policies, one report)")
 
 
@@ -46,7 +48,7 @@ def run(args) -> int:
                      pairings=[p.name for p in parse_pairings(args.pairs)], episodes=args.episodes, seed=args.seed,
                      workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
                      dataset=args.dataset, label=args.label, device=args.device,
-                     temporal_ensemble=args.temporal_ensemble, mesh_faces=args.mesh_faces)
+                     temporal_ensemble=args.temporal_ensemble, mesh_faces=args.mesh_faces, operator=args.operator)
     mine = evaluate(cfg)
     for line in summary_lines(mine):
         print(line)

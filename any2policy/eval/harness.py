@@ -49,6 +49,9 @@ class EvalConfig:
     # triangles per mesh the renderer draws (SimConfig.mesh_faces); match the recording: 0 for datasets
     # recorded before simplified meshes existed
     mesh_faces: int = 800
+    # the scripted operator behind `--policy expert` and env.expert_action (SimConfig.operator); a
+    # learned policy's observations do not depend on it
+    operator: str = "metaworld"
 
 
 @dataclass(frozen=True)
