@@ -80,6 +80,15 @@ def test_torn_last_line_is_ignored(tmp_path):
     assert len(read_records([log])) == 1
 
 
+def _report_from_log(records, folder) -> str:
+    """results.md as written from an episodes.jsonl holding `records`."""
+    log = folder / "episodes.jsonl"
+    for r in records:
+        append_record(log, r)
+    write_report(read_records([log]), folder)
+    return (folder / "results.md").read_text()
+
+
 def test_scene_use_counts_goals_reached_beyond_one_per_scene(tmp_path):
     """A policy that goes to one target per scene, whatever is asked, scores 0 beyond one per scene; one
     that follows the instruction reaches several goals of a scene. The table is in results.md."""
@@ -98,11 +107,7 @@ def test_scene_use_counts_goals_reached_beyond_one_per_scene(tmp_path):
     assert (ign.episodes, ign.successes, ign.scenes, ign.scenes_won, ign.beyond_one) == (12, 4, 4, 4, 0)
     assert (fol.successes, fol.scenes_won, fol.beyond_one) == (9, 3, 6)
     assert len(use) == 2
-    log = tmp_path / "episodes.jsonl"
-    for r in records:
-        append_record(log, r)
-    write_report(read_records([log]), tmp_path)
-    md = (tmp_path / "results.md").read_text()
+    md = _report_from_log(records, tmp_path)
     assert "goals reached per scene" in md
     assert "| follows | text:image | reach-colors | 9/12 | 3/4 | 6 |" in md
 
@@ -117,11 +122,7 @@ def test_first_targets_are_counted_per_family_and_pairing(tmp_path):
     records += [EpisodeRecord("old", "reach-blue", "reach-colors", "text:image", 0, False, 10, 0.0)]
     use = scene_use(records)
     assert use[("p", "text:image", "reach-colors")].first == {"named": 1, "another": 2, "none": 1}
-    log = tmp_path / "episodes.jsonl"
-    for r in records:
-        append_record(log, r)
-    write_report(read_records([log]), tmp_path)
-    md = (tmp_path / "results.md").read_text()
+    md = _report_from_log(records, tmp_path)
     assert "| p | text:image | reach-colors | 1/4 | 1/4 | 0 | 1 / 2 / 1 |" in md
     assert "| old | text:image | reach-colors | 0/1 | 0/1 | 0 | - |" in md
     line = next(x for x in summary_lines(records) if x.startswith("p "))
