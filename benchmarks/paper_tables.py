@@ -5,6 +5,7 @@ combinations (Table 4), and the controls that say what a success rate is worth.
     .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, 69 min on 2 cores
     .venv/bin/python benchmarks/paper_tables.py --size small --out runs/paper_tables_small   # hours on 2 cores
     .venv/bin/python benchmarks/paper_tables.py --size paper --out runs/paper_tables         # days on 2 cores (3 seeds)
+    .venv/bin/python benchmarks/paper_tables.py --size small --report-only   # the tables of a run in progress
 
 Every model is multi-task (one policy for every task of the suite), trained on the same converted
 dataset with the same steps, batch, optimiser preset and training seeds (3 for `small` and `paper`: the
@@ -343,6 +344,8 @@ def main(argv=None) -> int:
     ap.add_argument("--models", default="all",
                     help="models to train and evaluate, comma-separated labels or prefixes, e.g. "
                          "'any2policy,no-alignment,modality-specific' (default: all; the controls always run)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="run nothing: write the tables from what the stages have logged so far (a run in progress)")
     ap.add_argument("--keep-going", action="store_true", help="continue past a failing data stage")
     args = ap.parse_args(argv)
     from any2policy.common.log import setup_logging
@@ -357,7 +360,11 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stages, _ = build_stages(size, out, args.workers, args.seed, select_models(args.models))
-    status = run_stages(stages, out, args.keep_going)
+    if args.report_only:
+        marks = [out / "stages" / f"{st.name}.json" for st in stages]
+        status = {m.stem: json.loads(m.read_text()) for m in marks if m.exists()}
+    else:
+        status = run_stages(stages, out, args.keep_going)
     seeds = train_seeds(size, args.seed)
     records = read_records([eval_log(out, s) for s in seeds if eval_log(out, s).is_file()])
     header = (f"Size `{args.size}`: suite `{size.suite}`, {size.steps} steps per model (batch {BATCH}, "

@@ -163,3 +163,19 @@ def test_equal_rates_give_no_verdict(pt):
     claim_lines = [line for line in pt.claims(records).splitlines() if line.startswith("- Claim")]
     assert claim_lines and all("no verdict" in line for line in claim_lines)
 
+
+
+def test_report_only_writes_the_tables_of_a_run_in_progress(pt, tmp_path, capsys):
+    """--report-only runs no stage and writes paper_tables.md from the logs and stage marks so far."""
+    from any2policy.common.io import atomic_write_json
+    from any2policy.eval.records import append_record
+
+    for r in _episodes("any2policy", "text:image", 4) + _episodes("no-alignment", "text:image", 2):
+        append_record(pt.eval_log(tmp_path, 0), r)
+    atomic_write_json(tmp_path / "stages" / "train-any2policy@s0.json",
+                      {"stage": "train-any2policy@s0", "seconds": 1200.0, "ok": True})
+    assert pt.main(["--size", "tiny", "--out", str(tmp_path), "--report-only"]) == 0
+    md = (tmp_path / "paper_tables.md").read_text()
+    assert "| train-any2policy@s0 | ok | 1200 |" in md
+    assert "Claim 2 (embodied alignment helps): any2policy is higher on 1/1 pairings" in md
+    assert not (tmp_path / "recordings").exists()  # nothing was run
