@@ -308,8 +308,9 @@ def claims(records) -> str:
         # equal rates everywhere (e.g. 0 % for both on a smoke run) say nothing either way
         verdict = "no verdict (equal on every pairing)" if wins == losses == 0 else \
             "agrees" if wins > n / 2 else "disagrees"
+        partial = f" Partial: {n} of {len(pairings)} pairings measured so far." if n < len(pairings) else ""
         return (f"- {what}: {a} is higher on {wins}/{n} pairings ({sep} with non-overlapping 95 % CIs) "
-                f"-> {verdict} with the paper.")
+                f"-> {verdict} with the paper.{partial}")
 
     single = [p.name for p in parse_pairings("table1")]
     for scope in ("all", "multi-goal"):

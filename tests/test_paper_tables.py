@@ -151,7 +151,7 @@ def test_claims_are_computed_from_the_log(pt):
     assert "0/12 pairings" in by_claim["- Claim 1"] and "disagrees" in by_claim["- Claim 1"]
     assert f"0/{len(combos)} combinations" in by_claim["- Claim 3"] and "disagrees" in by_claim["- Claim 3"]
     # 9/10 vs 1/10: Wilson intervals [60-98] and [2-40] do not overlap, on every pairing
-    assert "(12 with non-overlapping" in by_claim["- Claim 2"]
+    assert "(12 with non-overlapping" in by_claim["- Claim 2"] and "Partial" not in by_claim["- Claim 2"]
 
 
 def test_equal_rates_give_no_verdict(pt):
@@ -178,4 +178,5 @@ def test_report_only_writes_the_tables_of_a_run_in_progress(pt, tmp_path, capsys
     md = (tmp_path / "paper_tables.md").read_text()
     assert "| train-any2policy@s0 | ok | 1200 |" in md
     assert "Claim 2 (embodied alignment helps): any2policy is higher on 1/1 pairings" in md
+    assert "Partial: 1 of 12 pairings measured so far." in md
     assert not (tmp_path / "recordings").exists()  # nothing was run
