@@ -197,31 +197,31 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     # ~20 h per seed at `small`, and must not hold back the tables the other models make.
     plan = [(s, label) for lerobot in (False, True) for s in train_seeds(size, seed) for label in model_labels()
             if label in wanted and label.startswith("lerobot-") == lerobot]
+    def train(folder: Path, s: int, *extra: str, policy_extra: str = "") -> None:
+        cfg = config.with_name(f"policy-{folder.name}.yaml") if policy_extra else config
+        atomic_write_text(cfg, policy_config_yaml(demo) + policy_extra)
+        _train(ds, folder, size.steps, s, cfg, encoders_spec(demo), *extra, procs=demo.train_procs)
+
     for s, label in plan:
         mdir = out / "models" / f"seed-{s}"
-
-        def train(folder: Path, *extra: str, s=s, policy_extra: str = "") -> None:
-            cfg = config.with_name(f"policy-{folder.name}.yaml") if policy_extra else config
-            atomic_write_text(cfg, policy_config_yaml(demo) + policy_extra)
-            _train(ds, folder, size.steps, s, cfg, encoders_spec(demo), *extra, procs=demo.train_procs)
-
         if label == "any2policy":
-            folder, pairs, fn = mdir / label, "all", lambda f=mdir / label, t=train: t(f)
+            folder, pairs = mdir / label, "all"
+            fn = lambda f=folder, s=s: train(f, s)
         elif label == "goal-head":
             folder, pairs = mdir / label, family_pairs
-            fn = lambda f=folder, t=train: t(f, *GOAL_HEAD_FLAGS, policy_extra=GOAL_HEAD_POLICY)
+            fn = lambda f=folder, s=s: train(f, s, *GOAL_HEAD_FLAGS, policy_extra=GOAL_HEAD_POLICY)
         elif label.startswith("modality-specific["):
             pname = label[len("modality-specific["):-1]
             p = Pairing.parse(pname)
             folder, pairs = mdir / f"specific-{pname.replace(':', '__')}", pname
             # the robot state stays: Any2Policy always has it, so the comparison is about modalities
-            fn = lambda f=folder, p=p, t=train: t(f, "--instructions", ",".join(p.instructions),
+            fn = lambda f=folder, p=p, s=s: train(f, s, "--instructions", ",".join(p.instructions),
                                                   "--observations", ",".join((*p.observations, "state")))
         elif label == "no-alignment" or label.startswith("alignment-"):
             reading = "none" if label == "no-alignment" else label.split("-", 1)[1]
             folder = mdir / f"alignment-{reading}"
             pairs = "table1" if reading == "none" else family_pairs
-            fn = lambda f=folder, r=reading, t=train: t(f, "--alignment", r)
+            fn = lambda f=folder, r=reading, s=s: train(f, s, "--alignment", r)
         else:  # lerobot-act / lerobot-diffusion
             kind = label.split("-", 1)[1]
             folder, pairs = mdir / label, "text:image"

@@ -34,6 +34,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np
 
+from any2policy.envs.operators import OPERATORS
+
 OUTCOMES = ("success", "near the named target", "near another target", "near no target")
 
 
@@ -184,7 +186,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=6, help="test episodes per task x pairing (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=10000, help="first test seed (default: %(default)s)")
     ap.add_argument("--near", type=float, default=0.08, help="'near' radius in metres (default: %(default)s)")
-    ap.add_argument("--operator", choices=["metaworld", "smooth"], default="metaworld",
+    ap.add_argument("--operator", choices=OPERATORS, default="metaworld",
                     help="the scripted operator the agreement is measured against: the one the data was recorded "
                          "with (default: %(default)s)")
     ap.add_argument("--oracle-goal", action="store_true",

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 from any2policy.common.errors import ConfigError
 from any2policy.common.log import get_logger
+from any2policy.envs.operators import OPERATORS
 
 if TYPE_CHECKING:
     from any2policy.envs.record import RecordConfig
@@ -30,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label", choices=["command", "expert"], default="command",
                    help="recorded action: the operator's command (as on a real rig), or the expert's own action "
                         "for the state the imperfect command led to (DART-style labels)")
-    p.add_argument("--operator", choices=["metaworld", "smooth"], default="metaworld",
+    p.add_argument("--operator", choices=OPERATORS, default="metaworld",
                    help="scripted operator: Meta-World's policies, or the same with push approached along a funnel "
                         "(a continuous action near the puck; envs/operators.py) (default: %(default)s)")
     p.add_argument("--resolution", type=int, default=128, help="camera images are RESxRES")

@@ -40,3 +40,4 @@ def funnel_push(obs: np.ndarray) -> np.ndarray:
 
 # Meta-World environment -> the suite's operator for it under `SimConfig.operator = "smooth"`
 SMOOTH_OPERATORS = {"push-v3": funnel_push}
+OPERATORS = ("metaworld", "smooth")  # SimConfig.operator values (record-sim / eval --operator)

@@ -295,28 +295,20 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
         old = json.dumps({"teleop": json.loads(meta.get("teleop", "null")), "voice": meta.get("voice")}, sort_keys=True)
         new = json.dumps({"teleop": cfg.teleop.as_metadata(), "voice": cfg.voice if cfg.audio else ""}, sort_keys=True)
     if old != new:
-        a, b = json.loads(old), json.loads(new)
-        diff = sorted(_diff_keys(a, b))
+        diff = _differences(json.loads(old), json.loads(new))
         raise ConfigError(f"{path}: recorded with another configuration than this run asks for "
-                          f"({', '.join(diff)}: {', '.join(f'{_get(a, k)!r} -> {_get(b, k)!r}' for k in diff[:3])}); "
+                          f"({', '.join(k for k, _, _ in diff)}: {', '.join(f'{a!r} -> {b!r}' for _, a, b in diff[:3])}); "
                           "record into a new folder or drop --resume")
     step = meta.get("success_step", "")
     return EpisodeResult(path.name, job.task, job.index, job.seed, meta.get("split", job.split),
                          meta.get("success") == "true", int(meta.get("steps", 0)), int(step) if step else None, 0.0)
 
 
-def _diff_keys(a, b, prefix: str = "") -> list[str]:
-    """Dotted keys where two nested dicts differ."""
+def _differences(a, b, prefix: str = "") -> list[tuple[str, object, object]]:
+    """(dotted key, value in a, value in b) wherever two nested dicts differ, keys sorted."""
     if isinstance(a, dict) and isinstance(b, dict):
-        return [k for key in sorted(set(a) | set(b))
-                for k in _diff_keys(a.get(key), b.get(key), f"{prefix}{key}.")]
-    return [] if a == b else [prefix.rstrip(".")]
-
-
-def _get(d, dotted: str):
-    for k in dotted.split("."):
-        d = d.get(k) if isinstance(d, dict) else None
-    return d
+        return [d for key in sorted(set(a) | set(b)) for d in _differences(a.get(key), b.get(key), f"{prefix}{key}.")]
+    return [] if a == b else [(prefix.rstrip("."), a, b)]
 
 
 def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, seed: int = 0,

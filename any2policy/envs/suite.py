@@ -28,7 +28,7 @@ import numpy as np
 from any2policy.common.errors import ConfigError
 from any2policy.common.mujoco_setup import setup_mujoco
 from any2policy.envs.families import build_metaworld_env
-from any2policy.envs.operators import SMOOTH_OPERATORS
+from any2policy.envs.operators import OPERATORS, SMOOTH_OPERATORS
 from any2policy.envs.positions import PositionSampler, stable_hash
 from any2policy.envs.render import RenderConfig, RGBDRenderer, intrinsics, make_cameras_upright
 from any2policy.envs.tasks import TASKS_YAML, TaskSpec, get_task, load_task_texts
@@ -85,8 +85,8 @@ class SimConfig:
             raise ConfigError(f"mesh_faces must be >= 0 (0 = full meshes), got {self.mesh_faces}")
         if self.train_layouts not in ("task", "family"):
             raise ConfigError(f"train_layouts must be 'task' or 'family', got {self.train_layouts!r}")
-        if self.operator not in ("metaworld", "smooth"):
-            raise ConfigError(f"operator must be 'metaworld' or 'smooth', got {self.operator!r}")
+        if self.operator not in OPERATORS:
+            raise ConfigError(f"operator must be one of {', '.join(OPERATORS)}, got {self.operator!r}")
         if (1_000_000_000 // self.joint_state_hz) % substep_ns:
             raise ConfigError(f"joint_state_hz={self.joint_state_hz} must divide the 400 Hz physics rate")
 

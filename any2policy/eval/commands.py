@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from any2policy.envs.operators import OPERATORS
 from any2policy.eval.harness import EvalConfig, evaluate
 from any2policy.eval.pairings import parse_pairings
 
@@ -34,7 +35,7 @@ def add_arguments(p) -> None:
     p.add_argument("--mesh-faces", type=int, default=d.mesh_faces,
                    help="triangles per mesh the renderer draws; match the recording (0 = full meshes, as recorded "
                    "before simplified meshes existed; default: %(default)s)")
-    p.add_argument("--operator", choices=["metaworld", "smooth"], default=d.operator,
+    p.add_argument("--operator", choices=OPERATORS, default=d.operator,
                    help="scripted operator behind `--policy expert` (as `record-sim --operator`; default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="only append to episodes.jsonl (several policies, one report)")
 

@@ -215,10 +215,9 @@ def build_context(cfg) -> dict[str, Any]:
     from any2policy.eval.rollout import ObservationBuilder
 
     dataset = resolve_dataset(cfg)
-    sim = SimConfig(mesh_faces=cfg.mesh_faces, operator=cfg.operator)
-    max_steps = cfg.max_steps or sim.max_steps
-    if cfg.max_steps:
-        sim = SimConfig(max_steps=cfg.max_steps, mesh_faces=cfg.mesh_faces, operator=cfg.operator)
+    sim = SimConfig(mesh_faces=cfg.mesh_faces, operator=cfg.operator,
+                    **({"max_steps": cfg.max_steps} if cfg.max_steps else {}))
+    max_steps = sim.max_steps
 
     def family_of(task: str) -> str:
         fam = get_task(task).family

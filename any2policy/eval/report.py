@@ -342,15 +342,14 @@ def summary_lines(records: Sequence[EpisodeRecord]) -> list[str]:
     cells = summarise(records)
     controls = control_rates(cells)
     first: dict[tuple[str, str], Counter] = defaultdict(Counter)
-    for r in records:
-        if r.family and r.extra.get("first_target"):
-            first[(r.policy, r.pairing)][r.extra["first_target"]] += 1
+    for (p, pairing, _), u in scene_use(records).items():
+        first[(p, pairing)].update(u.first)
     lines = []
     for (p, pairing, s), c in cells.items():
         if s == "all":
             f = first.get((p, pairing))
             tail = f"  families, first target named/another/none: {' / '.join(str(f[o]) for o in FIRST_TARGETS)}" \
-                if f else ""
+                if f and sum(f.values()) else ""
             lines.append(f"{c.policy:<18} {c.pairing:<40} {c.successes:>3}/{c.n:<3} {fmt_cell(c, controls)}{tail}")
     return lines
 
