@@ -83,6 +83,7 @@ class Stage:
     describe: str  # one line shown in the progress report
     run: Callable[[], None]  # does the work; raises on failure
     outputs: list[Path] = field(default_factory=list)  # must exist for a finished stage to be skipped
+    needs: str = ""  # a stage that must have succeeded first (an evaluation needs its model trained)
 
 
 def _cli(*args: str, procs: int = 1) -> None:

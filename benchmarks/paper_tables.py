@@ -177,7 +177,7 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     family_pairs = "text:image,audio:image,image_goal:image,video_demo:image"
     wanted = set(models or model_labels())
 
-    def add_eval(label: str, s: int, folder: Path, pairs: str) -> None:
+    def add_eval(label: str, s: int, folder: Path, pairs: str, needs: str = "") -> None:
         evals.setdefault(label, ([], pairs))[0].append((s, folder))
         log_label = "modality-specific" if label.startswith("modality-specific") else label
         log = eval_log(out, s)
@@ -186,7 +186,8 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
             _cli("eval", "--policy", str(folder), "--pairs", pairs, "--episodes", str(size.episodes),
                  "--workers", str(workers), "--out", str(log.parent), "--seed", "10000", "--dataset", str(ds),
                  "--label", log_label, "--no-report")
-        stages.append(Stage(f"eval-{label}@s{s}", f"evaluate {label} (seed {s}) on {pairs}", run_eval, [log]))
+        stages.append(Stage(f"eval-{label}@s{s}", f"evaluate {label} (seed {s}) on {pairs}", run_eval, [log],
+                            needs=needs))
 
     # the controls first: cheap, and every margin in the tables is measured against them
     stages.append(base["controls"])
@@ -227,7 +228,9 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
             folder, pairs = mdir / label, "text:image"
             fn = lambda f=folder, k=kind, s=s: _lerobot_train(ds, f, k, size.act_steps, s)
         stages.append(Stage(f"train-{label}@s{s}", f"train {label} (seed {s})", fn, [folder]))
-        add_eval(label, s, folder, pairs)
+        # a failed training leaves its last checkpoint's model behind: evaluating it would log a half-trained
+        # model under the finished one's name
+        add_eval(label, s, folder, pairs, needs=stages[-1].name)
     return stages, evals
 
 
@@ -267,6 +270,10 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
         if mark.exists() and all(p.exists() for p in st.outputs):
             status[st.name] = json.loads(mark.read_text())
             print(f"[{i}/{len(stages)}] {st.name}: done earlier ({status[st.name]['seconds']:.0f} s)", flush=True)
+            continue
+        if st.needs and not status.get(st.needs, {}).get("ok"):
+            status[st.name] = {"stage": st.name, "seconds": 0.0, "ok": False, "error": f"skipped: {st.needs} did not finish"}
+            print(f"[{i}/{len(stages)}] {st.name}: skipped, {st.needs} did not finish", flush=True)
             continue
         print(f"[{i}/{len(stages)}] {st.describe} ...", flush=True)
         t0 = time.perf_counter()
@@ -357,7 +364,9 @@ def main(argv=None) -> int:
     size = SIZES[args.size]
     if args.train_seeds:
         size = dataclasses.replace(size, train_seeds=args.train_seeds)
-    out = Path(args.out or f"runs/paper_tables_{args.size}")
+    # absolute: the commands it runs store these paths in their configs, and a resumed training is
+    # refused when its config's hash differs (a relative path once made it differ)
+    out = Path(args.out or f"runs/paper_tables_{args.size}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stages, _ = build_stages(size, out, args.workers, args.seed, select_models(args.models))

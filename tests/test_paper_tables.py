@@ -180,3 +180,28 @@ def test_report_only_writes_the_tables_of_a_run_in_progress(pt, tmp_path, capsys
     assert "Claim 2 (embodied alignment helps): any2policy is higher on 1/1 pairings" in md
     assert "Partial: 1 of 12 pairings measured so far." in md
     assert not (tmp_path / "recordings").exists()  # nothing was run
+
+
+def test_a_model_whose_training_failed_is_not_evaluated(pt, tmp_path, capsys):
+    """A failed training leaves its last checkpoint's model on disk; evaluating it would log a half-trained
+    model under the finished one's name (it did, once). The next model still trains."""
+    from any2policy.demo import Stage
+
+    ran = []
+
+    def fail() -> None:
+        raise RuntimeError("stage command failed (exit 1)")
+
+    stages = [Stage("train-a@s0", "train a", fail, [tmp_path]),
+              Stage("eval-a@s0", "evaluate a", lambda: ran.append("eval-a"), [tmp_path / "log"], needs="train-a@s0"),
+              Stage("train-b@s0", "train b", lambda: ran.append("train-b"), [tmp_path]),
+              Stage("eval-b@s0", "evaluate b", lambda: ran.append("eval-b"), [tmp_path], needs="train-b@s0")]
+    status = pt.run_stages(stages, tmp_path, keep_going=False)
+    assert ran == ["train-b", "eval-b"]
+    assert not status["eval-a@s0"]["ok"] and "train-a@s0 did not finish" in status["eval-a@s0"]["error"]
+    assert "eval-a@s0: skipped" in capsys.readouterr().out
+    # the built plan ties each evaluation to its own training stage
+    built, _ = pt.build_stages(pt.SIZES["tiny"], tmp_path, workers=2, seed=0)
+    for st in built:
+        if st.name.startswith("eval-") and st.name not in ("eval-blind@s0", "eval-instruction-blind@s0"):
+            assert st.needs == "train-" + st.name[len("eval-"):]

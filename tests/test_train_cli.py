@@ -186,3 +186,23 @@ def test_agent_executes_the_temporal_ensemble_of_its_chunks(reference):
     np.testing.assert_allclose(agent.act(obs), 0.0)
     np.testing.assert_allclose(agent.act(obs), 3.0)  # mean of the first chunk's 4 and the second's 2
     np.testing.assert_allclose(agent._prev_action.numpy(), 3.0)  # the history token sees what was executed
+
+
+def test_the_dataset_path_is_stored_absolute_so_a_run_resumes_from_any_directory(dataset, tmp_path, monkeypatch):
+    """The dataset path is part of the config hash: given relative from one directory and absolute from
+    another, it must hash the same, or the resume is refused (it was, for a benchmark started with
+    `--out runs/x` and continued with the absolute path)."""
+    from any2policy.train.commands import build_config
+    from any2policy.train.config import config_hash
+
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    parser, _ = build_command_parser("train")
+
+    def cfg_from(cwd: Path, ds: str):
+        monkeypatch.chdir(cwd)
+        return build_config(parser.parse_args(train_args(Path(ds), tmp_path / "run", tmp_path / "tiny.yaml")))
+
+    relative = cfg_from(dataset.parent, dataset.name)
+    absolute = cfg_from(tmp_path, str(dataset))
+    assert relative.dataset == absolute.dataset == str(dataset.resolve())
+    assert config_hash(relative) == config_hash(absolute)

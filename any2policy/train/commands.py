@@ -72,9 +72,12 @@ def build_config(args: argparse.Namespace):
             data[k] = {**data.get(k, {}), **v} if isinstance(v, dict) and isinstance(data.get(k), dict) else v
     cfg = from_dict(BCRunConfig, data, where=str(args.config or saved))
     if args.dataset:
-        cfg.dataset = str(Path(args.dataset))
+        cfg.dataset = args.dataset
     if not cfg.dataset:
         raise ConfigError("--dataset is required (or `dataset:` in --config)")
+    # The path is hashed with the config: stored absolute, a run resumes from any working directory
+    # (`runs/x/dataset` and `/work/runs/x/dataset` made two hashes, and the resume was refused).
+    cfg.dataset = str(Path(cfg.dataset).resolve())
     if args.encoders:
         cfg.encoders = EncoderConfig.load(args.encoders).to_dict()
     t = cfg.train
