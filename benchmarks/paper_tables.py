@@ -25,7 +25,7 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,11 +48,23 @@ class Size:
     # Training seeds per model. One seed is not a measurement here: the demo's recipe scored 43, 82 and
     # 58 of 216 at training seeds 0, 1, 2 (docs/results.md, session 11), more than any A/B it decided.
     train_seeds: int = 3
+    # Further `lerobot-train` flags per LeRobot policy type (they win over the defaults below).
+    lerobot_flags: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
+# LeRobot's models at a size two CPU cores train in the run's 3000 steps (~2-3 s a step, docs/results.md
+# session 15). Library defaults are 52 M (ACT: ~40 s a step here, ~20 h a seed) and 260 M parameters
+# (Diffusion). ACT's chunk of 100 actions is also 3x longer than an episode of this suite (~30 steps at
+# 20 fps); 8 is the chunk our policy predicts. The `paper` size keeps LeRobot's defaults (a GPU's job).
+CPU_LEROBOT = {
+    "act": ("--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
+            "--policy.n_vae_encoder_layers=2", "--policy.chunk_size=8", "--policy.n_action_steps=8"),
+    "diffusion": ("--policy.down_dims=[64,128,256]",),
+}
 SIZES = {
-    "tiny": Size("tiny", steps=300, episodes=2, control_steps=500, act_steps=300, train_seeds=1),
-    "small": Size("small", steps=3000, episodes=5, control_steps=3000, act_steps=3000),
+    "tiny": Size("tiny", steps=300, episodes=2, control_steps=500, act_steps=300, train_seeds=1,
+                 lerobot_flags=CPU_LEROBOT),
+    "small": Size("small", steps=3000, episodes=5, control_steps=3000, act_steps=3000, lerobot_flags=CPU_LEROBOT),
     "paper": Size("paper", steps=20000, episodes=10, control_steps=5000, act_steps=20000),
 }
 ALIGNMENTS = ("a", "b", "c")  # the readings of the paper's alignment sentence (docs/policy.md)
@@ -226,7 +238,7 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
         else:  # lerobot-act / lerobot-diffusion
             kind = label.split("-", 1)[1]
             folder, pairs = mdir / label, "text:image"
-            fn = lambda f=folder, k=kind, s=s: _lerobot_train(ds, f, k, size.act_steps, s)
+            fn = lambda f=folder, k=kind, s=s: _lerobot_train(ds, f, k, size.act_steps, s, *size.lerobot_flags.get(k, ()))
         stages.append(Stage(f"train-{label}@s{s}", f"train {label} (seed {s})", fn, [folder]))
         # a failed training leaves its last checkpoint's model behind: evaluating it would log a half-trained
         # model under the finished one's name

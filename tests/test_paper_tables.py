@@ -205,3 +205,30 @@ def test_a_model_whose_training_failed_is_not_evaluated(pt, tmp_path, capsys):
     for st in built:
         if st.name.startswith("eval-") and st.name not in ("eval-blind@s0", "eval-instruction-blind@s0"):
             assert st.needs == "train-" + st.name[len("eval-"):]
+
+
+def test_lerobot_models_are_cpu_sized_below_the_paper_size(pt, tmp_path, monkeypatch):
+    """At `small` (and `tiny`) LeRobot's models get the CPU-sized flags, at `paper` LeRobot's defaults;
+    the flags build valid lerobot configs (ACT checks its chunk against n_action_steps, Diffusion its
+    horizon against the U-Net's downsampling)."""
+    import yaml
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    calls = {}
+    monkeypatch.setattr(pt, "_lerobot_train", lambda ds, out, kind, steps, seed, *flags: calls.update({kind: flags}))
+    for size, expect in (("small", pt.CPU_LEROBOT), ("paper", {"act": (), "diffusion": ()})):
+        calls.clear()
+        stages, _ = pt.build_stages(pt.SIZES[size], tmp_path, workers=2, seed=0, models=["lerobot-act", "lerobot-diffusion"])
+        for st in stages:
+            if st.name in ("train-lerobot-act@s0", "train-lerobot-diffusion@s0"):
+                st.run()
+        assert calls == expect, size
+
+    for kind, cls in (("act", ACTConfig), ("diffusion", DiffusionConfig)):
+        kw = {}
+        for flag in pt.CPU_LEROBOT[kind]:
+            key, value = flag.removeprefix("--policy.").split("=", 1)
+            kw[key] = yaml.safe_load(value)
+        cfg = cls(**kw)  # raises on an invalid combination
+        assert all(getattr(cfg, k) == v for k, v in kw.items())
