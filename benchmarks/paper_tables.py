@@ -206,10 +206,13 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     for kind in ("blind", "instruction-blind"):
         add_eval(kind, seed, out / "controls" / kind, "text:image")
 
-    # LeRobot's models come after every seed of ours: ACT takes 20-40 s a step on this CPU (docs/results.md),
-    # ~20 h per seed at `small`, and must not hold back the tables the other models make.
-    plan = [(s, label) for lerobot in (False, True) for s in train_seeds(size, seed) for label in model_labels()
-            if label in wanted and label.startswith("lerobot-") == lerobot]
+    # Every row at the first training seed before any second seed (a stopped run has the whole table once);
+    # then our further seeds, LeRobot's last: CPU-sized, each of its models still takes ~2-3 h to train here.
+    seeds = train_seeds(size, seed)
+    ours = [lab for lab in model_labels() if lab in wanted and not lab.startswith("lerobot-")]
+    lerobot = [lab for lab in model_labels() if lab in wanted and lab.startswith("lerobot-")]
+    plan = [(seeds[0], lab) for lab in ours + lerobot] + [(s, lab) for s in seeds[1:] for lab in ours] \
+        + [(s, lab) for s in seeds[1:] for lab in lerobot]
     def train(folder: Path, s: int, *extra: str, policy_extra: str = "") -> None:
         cfg = config.with_name(f"policy-{folder.name}.yaml") if policy_extra else config
         atomic_write_text(cfg, policy_config_yaml(demo) + policy_extra)

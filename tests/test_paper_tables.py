@@ -41,10 +41,13 @@ def test_every_model_is_trained_at_every_training_seed(pt, tmp_path, monkeypatch
     runs = dict(evals["any2policy"][0])
     assert sorted(runs) == [5, 6, 7] and len(set(runs.values())) == 3
     assert [s for s, _ in evals["blind"][0]] == [5]
-    # LeRobot's models (~40 s a step on CPU) come after every seed of ours
+    # every model at the first seed, then our further seeds, LeRobot's (hours a model on CPU) last
     names = [st.name for st in stages if st.name.startswith("train-")]
-    first_lerobot = min(i for i, n in enumerate(names) if n.startswith("train-lerobot-"))
-    assert names.index("train-goal-head@s7") < first_lerobot and all(n.startswith("train-lerobot-") for n in names[first_lerobot:])
+    n = len(pt.model_labels())
+    assert [x[len("train-"):-len("@s5")] for x in names[:n]] == pt.model_labels()
+    assert all(x.endswith("@s5") for x in names[:n]) and names[n] == "train-any2policy@s6"
+    assert names[-4:] == [f"train-lerobot-{k}@s{s}" for s in (6, 7) for k in ("act", "diffusion")]
+    assert names.index("train-goal-head@s7") < names.index("train-lerobot-act@s6")
     by_name = {s.name: s for s in stages}
     calls = []
     monkeypatch.setattr(pt, "_cli", lambda *args, **kw: calls.append(args))
