@@ -84,6 +84,7 @@ class Stage:
     run: Callable[[], None]  # does the work; raises on failure
     outputs: list[Path] = field(default_factory=list)  # must exist for a finished stage to be skipped
     needs: str = ""  # a stage that must have succeeded first (an evaluation needs its model trained)
+    clear: Callable[[], None] | None = None  # removes what an earlier run logged, when `needs` runs again
 
 
 def _cli(*args: str, procs: int = 1) -> None:

@@ -34,6 +34,7 @@ sys.path.insert(0, str(REPO))
 from any2policy.common.io import atomic_write_json, atomic_write_text
 from any2policy.demo import Stage, _cli
 from any2policy.eval.pairings import Pairing, parse_pairings
+from any2policy.eval.records import drop_records, read_records
 
 
 @dataclass
@@ -198,8 +199,13 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
             _cli("eval", "--policy", str(folder), "--pairs", pairs, "--episodes", str(size.episodes),
                  "--workers", str(workers), "--out", str(log.parent), "--seed", "10000", "--dataset", str(ds),
                  "--label", log_label, "--no-report")
+
+        def clear() -> None:  # the model was trained again: its old episodes must not count as done
+            names = {p.name for p in parse_pairings(pairs)}
+            n = drop_records(log, lambda r: r.policy == log_label and r.pairing in names)
+            print(f"    {label} was trained again: {n} episodes of the earlier model removed from {log}", flush=True)
         stages.append(Stage(f"eval-{label}@s{s}", f"evaluate {label} (seed {s}) on {pairs}", run_eval, [log],
-                            needs=needs))
+                            needs=needs, clear=clear))
 
     # the controls first: cheap, and every margin in the tables is measured against them
     stages.append(base["controls"])
@@ -252,7 +258,6 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
 def seed_table(out: Path, seeds: list[int]) -> str:
     """Success of each model at each training seed (all its pairings pooled; stock / multi-goal split):
     how far apart the seeds are is the yardstick for every difference in the tables above."""
-    from any2policy.eval.records import read_records
 
     counts: dict[tuple[str, int, str], list[int]] = {}
     for s in seeds:
@@ -279,9 +284,12 @@ def seed_table(out: Path, seeds: list[int]) -> str:
 
 def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, dict]:
     """Run unfinished stages; a failing model (e.g. Diffusion not training) is reported, not fatal."""
-    marks, status = out / "stages", {}
+    marks, status, ran = out / "stages", {}, set()
     for i, st in enumerate(stages, 1):
         mark = marks / f"{st.name}.json"
+        if st.needs in ran and st.clear:  # what it needs was redone: its own earlier output is stale
+            mark.unlink(missing_ok=True)
+            st.clear()
         if mark.exists() and all(p.exists() for p in st.outputs):
             status[st.name] = json.loads(mark.read_text())
             print(f"[{i}/{len(stages)}] {st.name}: done earlier ({status[st.name]['seconds']:.0f} s)", flush=True)
@@ -293,6 +301,7 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
         print(f"[{i}/{len(stages)}] {st.describe} ...", flush=True)
         t0 = time.perf_counter()
         try:
+            ran.add(st.name)
             st.run()
             status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": True}
             atomic_write_json(mark, status[st.name])
@@ -305,23 +314,41 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
     return status
 
 
-def claims(records) -> str:
-    """Where the numbers agree with the paper's three claims, computed, not asserted."""
-    from any2policy.eval.report import summarise
+def claims(by_seed: dict[int, list]) -> str:
+    """Where the numbers agree with the paper's three claims, computed, not asserted.
 
-    cells = summarise(records)
+    `by_seed`: training seed -> its evaluation records. Two models are compared on a pairing only over
+    the training seeds both have (pooled): in a run part-way through a seed, one side would otherwise
+    pool more seeds than the other, and seeds move a model more than most differences measured here.
+    """
+    from any2policy.eval.report import summarise
+    from any2policy.eval.stats import wilson_interval
+
+    cells = {s: summarise(recs) for s, recs in by_seed.items()}
+    all_seeds = sorted(s for s in cells if cells[s])
     lines = ["## The paper's three claims, checked on this run", ""]
 
-    def rate(pol, pairing, scope="all"):
-        c = cells.get((pol, pairing, scope))
-        return (c.rate, c.ci, c.n) if c else None
+    def pooled(pol: str, pairing: str, other: tuple[str, str], scope: str):
+        """(rate, CI) of pol on pairing and of other = (policy, pairing), over their common seeds."""
+        common = [s for s in all_seeds if (pol, pairing, scope) in cells[s] and (*other, scope) in cells[s]]
+        out = []
+        for key in ((pol, pairing, scope), (*other, scope)):
+            k, n = (sum(getattr(cells[s][key], f) for s in common) for f in ("successes", "n"))
+            out.append((k / n, wilson_interval(k, n)) if n else None)
+        return (*out, common) if common else (None, None, common)
+
+    def seeds_note(used: set[int]) -> str:
+        return "" if used == set(all_seeds) or not used else \
+            f" Partial: training seeds {', '.join(map(str, sorted(used)))} of {', '.join(map(str, all_seeds))} compared."
 
     def compare(a: str, b: str, pairings: list[str], what: str, scope: str = "all") -> str:
         wins = losses = sep = n = 0
+        used: set[int] = set()
         for p in pairings:
-            ra, rb = rate(a, p, scope), rate(b, p, scope)
+            ra, rb, common = pooled(a, p, (b, p), scope)
             if ra and rb:
                 n += 1
+                used |= set(common)
                 wins += ra[0] > rb[0]
                 losses += ra[0] < rb[0]
                 sep += ra[1][0] > rb[1][1]  # a's CI entirely above b's
@@ -332,7 +359,7 @@ def claims(records) -> str:
             "agrees" if wins > n / 2 else "disagrees"
         partial = f" Partial: {n} of {len(pairings)} pairings measured so far." if n < len(pairings) else ""
         return (f"- {what}: {a} is higher on {wins}/{n} pairings ({sep} with non-overlapping 95 % CIs) "
-                f"-> {verdict} with the paper.{partial}")
+                f"-> {verdict} with the paper.{partial}{seeds_note(used)}")
 
     single = [p.name for p in parse_pairings("table1")]
     for scope in ("all", "multi-goal"):
@@ -340,16 +367,21 @@ def claims(records) -> str:
         lines.append(compare("any2policy", "no-alignment", single, "Claim 2 (embodied alignment helps)", scope))
         lines.append(compare("any2policy", "modality-specific", single,
                              "Claim 1 (multi-modal training beats modality-specific)", scope))
-        base = rate("any2policy", "text:image", scope)
-        combos = [p.name for p in parse_pairings("table4")]
-        if base:
-            measured = {p: r[0] for p in combos if (r := rate("any2policy", p, scope))}  # combination -> rate
-            better = sum(r > base[0] for r in measured.values())
-            worse = sum(r < base[0] for r in measured.values())
+        # each combination against text -> image of the same model, over the seeds that have both
+        measured, used = {}, set()
+        for p in (p.name for p in parse_pairings("table4")):
+            rc, rt, common = pooled("any2policy", p, ("any2policy", "text:image"), scope)
+            if rc and rt:
+                measured[p], used = (rc[0], rt[0]), used | set(common)
+        if measured:
+            better = sum(c > t for c, t in measured.values())
+            worse = sum(c < t for c, t in measured.values())
             verdict = "no verdict (all equal)" if not better and not worse else \
                 "agrees" if better > len(measured) / 2 else "disagrees"
+            base = pooled("any2policy", "text:image", ("any2policy", "text:image"), scope)[0]
             lines.append(f"- Claim 3 (more modalities at inference help): {better}/{len(measured)} "
-                         f"combinations beat text -> image ({100 * base[0]:.0f} %) -> {verdict} with the paper.")
+                         f"combinations beat text -> image ({100 * base[0]:.0f} %) -> {verdict} with the paper."
+                         f"{seeds_note(used)}")
         lines.append("")
     lines.append("A disagreement is a finding about this suite and these frozen builtin encoders (geometry, "
                  "no web-scale semantics), not a bug hidden by tuning.")
@@ -372,7 +404,6 @@ def main(argv=None) -> int:
     ap.add_argument("--keep-going", action="store_true", help="continue past a failing data stage")
     args = ap.parse_args(argv)
     from any2policy.common.log import setup_logging
-    from any2policy.eval.records import read_records
     from any2policy.eval.report import CONTROLS, render_markdown, write_report
 
     setup_logging(0)
@@ -391,9 +422,11 @@ def main(argv=None) -> int:
     else:
         status = run_stages(stages, out, args.keep_going)
     seeds = train_seeds(size, args.seed)
-    records = read_records([eval_log(out, s) for s in seeds if eval_log(out, s).is_file()])
+    by_seed = {s: read_records([eval_log(out, s)]) for s in seeds if eval_log(out, s).is_file()}
+    records = [r for recs in by_seed.values() for r in recs]
     header = (f"Size `{args.size}`: suite `{size.suite}`, {size.steps} steps per model (batch {BATCH}, "
-              f"preset sim), training seeds {', '.join(map(str, seeds))} (pooled below; recording and controls: "
+              f"preset sim), training seeds {', '.join(map(str, seeds))} (the tables pool the seeds each model has "
+              f"finished, the claims compare two models on the seeds both have; recording and controls: "
               f"seed {args.seed}), {size.episodes} test episodes per task x pairing per seed.")
     notes = "\n".join([header, "",
                        "| run | status | wall time (s) |", "|---|---|---|"]
@@ -401,8 +434,8 @@ def main(argv=None) -> int:
                          f"{v['seconds']:.0f} |" for k, v in status.items()])
     paths = write_report(records, out / "eval", title=f"Paper tables ({args.size})", notes=notes)
     md = render_markdown(records, title=f"Paper tables on metaworld-any ({args.size})", notes=notes)
-    atomic_write_text(out / "paper_tables.md", md + "\n" + seed_table(out, seeds) + "\n" + claims(records))
-    print(claims(records))
+    atomic_write_text(out / "paper_tables.md", md + "\n" + seed_table(out, seeds) + "\n" + claims(by_seed))
+    print(claims(by_seed))
     print(f"wrote {out / 'paper_tables.md'} and {', '.join(map(str, paths.values()))} "
           f"in {time.perf_counter() - t0:.0f} s; controls: {', '.join(CONTROLS)}")
     return 0

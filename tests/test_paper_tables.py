@@ -147,7 +147,7 @@ def test_claims_are_computed_from_the_log(pt):
     combos = [p.name for p in parse_pairings("table4")]
     for p in combos:
         records += _episodes("any2policy", p, 3)  # every combination below text -> image (9/10)
-    text = pt.claims(records)
+    text = pt.claims({0: records})
     lines = [line for line in text.splitlines() if line.startswith("- Claim")]
     by_claim = {line.split(" (")[0]: line for line in lines[:3]}  # scope "all" comes first
     assert "12/12 pairings" in by_claim["- Claim 2"] and "agrees" in by_claim["- Claim 2"]
@@ -163,7 +163,7 @@ def test_equal_rates_give_no_verdict(pt):
     records = [r for p in table1 for pol in ("any2policy", "no-alignment", "modality-specific")
                for r in _episodes(pol, p, 0)]
     records += [r for p in parse_pairings("table4") for r in _episodes("any2policy", p.name, 0)]
-    claim_lines = [line for line in pt.claims(records).splitlines() if line.startswith("- Claim")]
+    claim_lines = [line for line in pt.claims({0: records}).splitlines() if line.startswith("- Claim")]
     assert claim_lines and all("no verdict" in line for line in claim_lines)
 
 
@@ -235,3 +235,44 @@ def test_lerobot_models_are_cpu_sized_below_the_paper_size(pt, tmp_path, monkeyp
             kw[key] = yaml.safe_load(value)
         cfg = cls(**kw)  # raises on an invalid combination
         assert all(getattr(cfg, k) == v for k, v in kw.items())
+
+
+def test_claims_compare_two_models_only_on_the_training_seeds_both_have(pt):
+    """Part-way through seed 1 any2policy has two seeds and no-alignment one: pooled, any2policy's second
+    seed would decide the claim (15/20 vs 6/10); on the common seed it is lower (5/10 vs 6/10)."""
+    table1 = [p.name for p in parse_pairings("table1")]
+    by_seed = {0: [r for p in table1 for r in _episodes("any2policy", p, 5) + _episodes("no-alignment", p, 6)],
+               1: [r for p in table1 for r in _episodes("any2policy", p, 10)]}
+    claim2 = next(line for line in pt.claims(by_seed).splitlines() if line.startswith("- Claim 2"))
+    assert "higher on 0/12 pairings" in claim2 and "disagrees" in claim2
+    assert "Partial: training seeds 0 of 0, 1 compared." in claim2
+    by_seed[1] += [r for p in table1 for r in _episodes("no-alignment", p, 0)]  # seed 1 finished: 15/20 vs 6/20
+    claim2 = next(line for line in pt.claims(by_seed).splitlines() if line.startswith("- Claim 2"))
+    assert "higher on 12/12 pairings" in claim2 and "agrees" in claim2 and "Partial" not in claim2
+
+
+def test_a_model_trained_again_is_evaluated_again(pt, tmp_path, monkeypatch):
+    """Retraining a model (its folder deleted after a fix) must drop its earlier episodes, which the
+    harness would otherwise keep as done and mix with the new model's; other models' stay."""
+    from any2policy.eval.records import append_record, read_records
+
+    log = pt.eval_log(tmp_path, 0)
+    for r in _episodes("modality-specific", "text:image", 3) + _episodes("modality-specific", "text:video", 3) \
+            + _episodes("any2policy", "text:image", 3):
+        append_record(log, r)
+    stages, _ = pt.build_stages(pt.SIZES["tiny"], tmp_path, workers=2, seed=0, models=["modality-specific[text:image]"])
+    stages = [st for st in stages if st.name.endswith("[text:image]@s0")]
+    evals = []
+    monkeypatch.setattr(pt, "_cli", lambda *args, **kw: evals.append(args[0]))
+    for st in stages:  # both marked done by an earlier run; only the evaluation's outputs exist
+        (tmp_path / "stages").mkdir(exist_ok=True)
+        (tmp_path / "stages" / f"{st.name}.json").write_text('{"seconds": 1, "ok": true}')
+    pt.run_stages(stages, tmp_path, keep_going=False)  # the model folder is gone: trained again
+    assert evals == ["train", "eval"]
+    left = {(r.policy, r.pairing) for r in read_records([log])}
+    assert left == {("modality-specific", "text:video"), ("any2policy", "text:image")}
+
+    evals.clear()
+    (tmp_path / "models" / "seed-0" / "specific-text__image").mkdir(parents=True)
+    pt.run_stages(stages, tmp_path, keep_going=False)  # nothing to redo now
+    assert evals == []

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -77,3 +77,25 @@ def read_records(paths: Iterable[str | os.PathLike]) -> list[EpisodeRecord]:
 
 def done_keys(path: str | os.PathLike) -> set[tuple[str, str, str, int]]:
     return {r.key for r in read_records([path])}
+
+
+def drop_records(path: str | os.PathLike, drop: Callable[[EpisodeRecord], bool]) -> int:
+    """Rewrite the log without the records `drop` selects (atomically); returns how many went.
+
+    Used when a model is trained again: its old episodes would otherwise be kept as "done" (`done_keys`)
+    and mixed with the new model's."""
+    from any2policy.common.io import atomic_write_text
+
+    path = Path(path)
+    if not path.exists():
+        return 0
+    records = read_records([path])
+    kept = [r for r in records if not drop(r)]
+    if len(kept) < len(records):
+        lines = []
+        for r in kept:
+            d = asdict(r)
+            d["return"] = d.pop("ret")
+            lines.append(json.dumps(d, sort_keys=True) + "\n")
+        atomic_write_text(path, "".join(lines))
+    return len(records) - len(kept)
