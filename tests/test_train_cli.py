@@ -206,3 +206,29 @@ def test_the_dataset_path_is_stored_absolute_so_a_run_resumes_from_any_directory
     absolute = cfg_from(tmp_path, str(dataset))
     assert relative.dataset == absolute.dataset == str(dataset.resolve())
     assert config_hash(relative) == config_hash(absolute)
+
+
+def test_a_resume_keeps_a_saved_relative_dataset_path_and_names_what_changed(dataset, reference, tmp_path, monkeypatch):
+    """A run saved with a relative dataset path (before paths were stored absolute) still resumes from
+    its directory: its checkpoints hash that string. A real change is refused with the field named."""
+    import shutil
+
+    import yaml
+
+    from any2policy.train.commands import build_config
+
+    run = tmp_path / "run"
+    shutil.copytree(reference, run)
+    saved = yaml.safe_load((run / "config.yaml").read_text())
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    parser, _ = build_command_parser("train")
+    monkeypatch.chdir(dataset.parent)
+    saved["dataset"] = dataset.name  # as an older run wrote it
+    (run / "config.yaml").write_text(yaml.safe_dump(saved))
+    args = parser.parse_args(train_args(Path(dataset.name), run, tmp_path / "tiny.yaml", "--resume"))
+    assert build_config(args).dataset == dataset.name
+
+    saved["dataset"] = str(dataset)
+    (run / "config.yaml").write_text(yaml.safe_dump(saved))
+    with pytest.raises(ConfigError, match=r"different config .*differs from .*config.yaml: train\.optim\.lr: "):
+        run_in_process(train_args(dataset, run, tmp_path / "tiny.yaml", "--resume", "--lr", "0.5"))

@@ -76,8 +76,11 @@ def build_config(args: argparse.Namespace):
     if not cfg.dataset:
         raise ConfigError("--dataset is required (or `dataset:` in --config)")
     # The path is hashed with the config: stored absolute, a run resumes from any working directory
-    # (`runs/x/dataset` and `/work/runs/x/dataset` made two hashes, and the resume was refused).
-    cfg.dataset = str(Path(cfg.dataset).resolve())
+    # (`runs/x/dataset` and `/work/runs/x/dataset` made two hashes, and the resume was refused). A run
+    # saved with a relative path that still names the same folder keeps it, and so its checkpoints' hash.
+    before = data.get("dataset") if args.resume and saved.is_file() else None
+    same = before and Path(before).resolve() == Path(cfg.dataset).resolve()
+    cfg.dataset = before if same else str(Path(cfg.dataset).resolve())
     if args.encoders:
         cfg.encoders = EncoderConfig.load(args.encoders).to_dict()
     t = cfg.train

@@ -254,3 +254,20 @@ def config_hash(config: Any) -> str:
             del d["aux"]
     blob = json.dumps(strip(d), sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """`key: old -> new` for every hashed field that differs (nested keys dotted), for error messages."""
+    old, new = to_dict(old), to_dict(new)
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return [] if old == new else [f"{prefix or 'config'}: {old!r} -> {new!r}"]
+    out = []
+    for k in sorted(set(old) | set(new), key=str):
+        if k in NON_HASHED_FIELDS:
+            continue
+        a, b = old.get(k, "<unset>"), new.get(k, "<unset>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} -> {b!r}")
+    return out

@@ -36,7 +36,7 @@ from torch import nn
 from any2policy.common.errors import Any2PolicyError, ConfigError
 from any2policy.common.log import get_logger
 from any2policy.train.checkpoint import CheckpointDir, TrainState, load_checkpoint, save_checkpoint
-from any2policy.train.config import TrainConfig, config_hash, save_yaml
+from any2policy.train.config import TrainConfig, config_differences, config_hash, load_yaml, save_yaml
 from any2policy.train.logger import RunLogger, render_card
 from any2policy.train.optim import build_optimizer, build_scheduler
 
@@ -282,8 +282,14 @@ class Trainer:
 
     # -- checkpoints --------------------------------------------------------------------------------
     def _restore(self, path: Path) -> None:
-        self.state, extra = load_checkpoint(path, config_hash=self.config_hash, modules=self.modules,
-                                            optimizers=self.optimizers, schedulers=self.schedulers)
+        try:
+            self.state, extra = load_checkpoint(path, config_hash=self.config_hash, modules=self.modules,
+                                                optimizers=self.optimizers, schedulers=self.schedulers)
+        except ConfigError as e:
+            saved = self.run_dir / "config.yaml"  # the run's config as it was saved: say what changed
+            if not saved.is_file() or not (diff := config_differences(load_yaml(saved), self.run_config)):
+                raise
+            raise ConfigError(f"{e}; differs from {saved}: {'; '.join(diff[:8])}") from None
         if hasattr(self.data, "load_state_dict"):
             self.data.load_state_dict({k[5:]: v for k, v in extra.items() if k.startswith("data.")})
         log.info("resumed %s at step %d", path, self.state.step)
