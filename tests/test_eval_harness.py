@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from any2policy.common.errors import ConfigError
 from any2policy.eval.harness import EvalConfig, evaluate
 from any2policy.eval.pairings import Pairing
 from any2policy.eval.records import read_records
@@ -119,4 +120,44 @@ def test_first_target_tells_which_target_an_episode_went_to(tmp_path):
 
     write_report(read_records([tmp_path / "episodes.jsonl"]), tmp_path)
     md = (tmp_path / "results.md").read_text()
-    assert "| expert | text:image | reach-colors | 2/2 | 2/2 | 0 | 2 / 0 / 0 |" in md
+    assert "| expert-smooth | text:image | reach-colors | 2/2 | 2/2 | 0 | 2 / 0 / 0 |" in md
+
+
+def test_first_target_counts_a_success_and_uses_the_family_radius():
+    """A success is the named target reached even when the end-of-step position has left the ball again
+    (success is tested at every substep); pick-place's ball is Meta-World's 7 cm, not 5."""
+    from any2policy.envs.suite import SimConfig, make_env
+    from any2policy.eval.rollout import FirstTarget
+
+    class Far:  # the object 20 cm from both targets at the end of the step
+        target_radius = 0.05
+
+        def target_distances(self):
+            return np.array([0.2, 0.2]), 1
+
+    first = FirstTarget(Far())
+    first.update(False)
+    assert first.value == "none"
+    first.update(True)
+    assert first.value == "named"
+    cfg = SimConfig(cameras=(), depth_cameras=())
+    for task, radius in (("pick-place-blue", 0.07), ("push-blue", 0.05), ("reach-blue", 0.05)):
+        env = make_env(task, 0, cfg, render=False)
+        env.reset()
+        assert FirstTarget(env).radius == env.target_radius == radius
+        env.close()
+
+
+def test_another_operator_is_another_label_and_changed_settings_are_refused(tmp_path):
+    """`eval --policy expert --operator smooth` into a folder that has the Meta-World expert's episodes
+    logs its own label instead of finding them done; a rerun with another horizon would mix two
+    settings under one label: refused, naming the setting."""
+    base = dict(policy="expert", out=str(tmp_path), tasks=["reach-green"], pairings=["text:image"], episodes=1,
+                max_steps=60, videos_per_pairing=0, seed=300)
+    assert {r.policy for r in evaluate(EvalConfig(**base))} == {"expert"}
+    assert {r.policy for r in evaluate(EvalConfig(**base, operator="smooth"))} == {"expert-smooth"}
+    assert len(read_records([tmp_path / "episodes.jsonl"])) == 2
+    with pytest.raises(ConfigError, match=r"eval_config_expert\.json: the episodes logged as 'expert' .*max_steps 60 -> 40"):
+        evaluate(EvalConfig(**{**base, "max_steps": 40}))
+    evaluate(EvalConfig(**{**base, "episodes": 2}))  # more episodes with the same settings: fine
+    assert len(read_records([tmp_path / "episodes.jsonl"])) == 3

@@ -234,6 +234,34 @@ def test_resume_after_a_kill_keeps_episodes_and_refuses_another_config(tmp_path)
     record_suite(tmp_path, ["reach-green"], 2, cfg, resume=True)
     assert _metadata(tmp_path / "reach-green_ep001.mcap")["episode_index"] == "1"
     assert (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns == first
+    # another --episodes moves the splits (ep001: test of 2, train of 3), and files it does not plan
+    # would join the dataset at convert: both refused
+    with pytest.raises(ConfigError, match=r"reach-green_ep001\.mcap: recorded in the 'test' split, .*'train'"):
+        record_suite(tmp_path, ["reach-green"], 3, cfg, resume=True)
+    with pytest.raises(ConfigError, match=r"1 recording\(s\) this run does not plan, e\.g\. reach-green_ep001\.mcap"):
+        record_suite(tmp_path, ["reach-green"], 1, cfg, resume=True)
+
+
+def test_resume_reads_a_setting_added_since_a_file_was_recorded_at_its_default(tmp_path, monkeypatch):
+    """Files recorded before `sim.operator` existed resume with the default operator (their behaviour)
+    and are refused with another one."""
+    cfg = RecordConfig(sim=TINY, teleop=TeleopConfig.clean(), audio=False)
+    current = RecordConfig.fingerprint
+
+    def older(self):  # the fingerprint as it was written before the operator setting
+        d = json.loads(current(self))
+        del d["sim"]["operator"]
+        return json.dumps(d, sort_keys=True)
+
+    monkeypatch.setattr(RecordConfig, "fingerprint", older)
+    record_suite(tmp_path, ["reach-green"], 1, cfg)
+    monkeypatch.setattr(RecordConfig, "fingerprint", current)
+    assert "operator" not in json.loads(_metadata(tmp_path / "reach-green_ep000.mcap")["record_config"])["sim"]
+    first = (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns
+    record_suite(tmp_path, ["reach-green"], 1, cfg, resume=True)
+    assert (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns == first
+    with pytest.raises(ConfigError, match=r"another configuration than this run asks for \(sim\.operator: 'metaworld' -> 'smooth'"):
+        record_suite(tmp_path, ["reach-green"], 1, replace(cfg, sim=replace(TINY, operator="smooth")), resume=True)
 
 
 def test_record_sim_operator_flag_records_the_smooth_push(tmp_path):
@@ -244,9 +272,34 @@ def test_record_sim_operator_flag_records_the_smooth_push(tmp_path):
                  "--no-depth", "--no-audio", "--clean", "--operator", "smooth", "--out", str(tmp_path), "-q"]) == 0
     meta = _metadata(tmp_path / "push-blue_ep000.mcap")
     assert json.loads(meta["record_config"])["sim"]["operator"] == "smooth" and meta["success"] == "true"
+    assert meta["expert"] == "any2policy.envs.operators.funnel_push"
     env = make_env("push-blue", 0, SimConfig(cameras=(), depth_cameras=(), operator="smooth"), render=False)
     obs = env.reset(seed=int(meta["seed"]), split=meta["split"])
     np.testing.assert_array_equal(env.expert_action(obs), funnel_push(obs.privileged))
     cmds = [msg for stream, _, msg in open_recording(tmp_path / "push-blue_ep000.mcap").messages() if stream == "/cmd"]
     np.testing.assert_allclose(np.asarray(cmds[0].values, np.float32), funnel_push(obs.privileged), atol=1e-6)
     env.close()
+
+
+def test_resume_compares_the_sensors_of_files_recorded_before_the_fingerprint(tmp_path, monkeypatch):
+    """Files without `record_config` (the small run's) are compared on what they carry: teleop, voice,
+    cameras and rates; another resolution is refused, the same settings keep the file."""
+    from any2policy.envs import record
+
+    cfg = RecordConfig(sim=TINY, teleop=TeleopConfig.clean(), audio=False)
+    written = record.episode_metadata
+
+    def without_fingerprint(*args, **kw):
+        meta = written(*args, **kw)
+        meta.pop("record_config")
+        return meta
+
+    monkeypatch.setattr(record, "episode_metadata", without_fingerprint)
+    record_suite(tmp_path, ["reach-green"], 1, cfg)
+    monkeypatch.setattr(record, "episode_metadata", written)
+    assert "record_config" not in _metadata(tmp_path / "reach-green_ep000.mcap")
+    first = (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns
+    record_suite(tmp_path, ["reach-green"], 1, cfg, resume=True)
+    assert (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns == first
+    with pytest.raises(ConfigError, match=r"reach-green_ep000\.mcap: recorded with another configuration.*cameras\.scene"):
+        record_suite(tmp_path, ["reach-green"], 1, replace(cfg, sim=replace(TINY, width=32, height=32)), resume=True)

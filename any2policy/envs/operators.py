@@ -9,7 +9,9 @@ step 4, cosine -0.1 to -0.7, in 18 of 18 test episodes).
 
 :func:`funnel_push` approaches the same grasp along a funnel instead: the hand's target height above the
 puck shrinks with its xy distance, so the action is a continuous function of the state everywhere
-except at the grasp. Grasp and carry are Meta-World's (same offsets, grip effort and switch). Same
+except at the grasp. Grasp and carry are Meta-World's (same offsets, grip effort and switch), except
+that the gripper closes by the hand's distance to the grasp point, 5 mm from the puck centre Meta-World
+measures to (with Meta-World's test: 23 instead of 24 of 24 expert push episodes, seeds 300+). Same
 success test; on 24 scenes it succeeds 24/24 (stock 22/24), in 15 control steps on average (stock 26).
 """
 

@@ -139,7 +139,7 @@ def episode_metadata(env: SuiteEnv, index: int, cfg: RecordConfig, success: bool
         "init_positions": json.dumps(env.init_positions()),
         "metaworld_env": task.metaworld, "metaworld_version": importlib.metadata.version("metaworld"),
         "mujoco_version": importlib.metadata.version("mujoco"),
-        "expert": f"metaworld.policies.{type(env._expert).__name__}",
+        "expert": env.expert_name,
         "teleop": json.dumps(cfg.teleop.as_metadata()), "teleop_events": json.dumps(events),
         "record_config": cfg.fingerprint(),
         "control_hz": env.cfg.control_hz, "joint_state_hz": env.cfg.joint_state_hz,
@@ -290,18 +290,36 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
     if meta.get("task") != job.task or int(meta.get("seed", -1)) != job.seed:
         raise ConfigError(f"{path}: recorded as task {meta.get('task')!r} seed {meta.get('seed')}, this run plans "
                           f"{job.task!r} seed {job.seed} (another --seed?); record into a new folder or drop --resume")
-    old, new = meta.get("record_config"), cfg.fingerprint()
-    if old is None:  # recorded before the fingerprint was written: compare what those files carry
-        old = json.dumps({"teleop": json.loads(meta.get("teleop", "null")), "voice": meta.get("voice")}, sort_keys=True)
-        new = json.dumps({"teleop": cfg.teleop.as_metadata(), "voice": cfg.voice if cfg.audio else ""}, sort_keys=True)
+    if meta.get("split", job.split) != job.split:  # the split of episode i depends on the episode count
+        raise ConfigError(f"{path}: recorded in the {meta.get('split')!r} split, this run plans {job.split!r} for it "
+                          "(another --episodes?); record into a new folder or drop --resume")
+    new = json.loads(cfg.fingerprint())
+    if "record_config" in meta:
+        # a setting added since the file was written is read at its default, the behaviour it had then
+        old = _with_defaults(json.loads(meta["record_config"]), json.loads(RecordConfig().fingerprint()))
+    else:  # recorded before the fingerprint was written: compare what those files carry
+        old = {"teleop": json.loads(meta.get("teleop", "null")), "voice": meta.get("voice"),
+               "cameras": json.loads(meta.get("cameras", "null")), "control_hz": meta.get("control_hz"),
+               "joint_state_hz": meta.get("joint_state_hz")}
+        sim = cfg.sim
+        new = {"teleop": cfg.teleop.as_metadata(), "voice": cfg.voice if cfg.audio else "",
+               "cameras": {c: f"{sim.width}x{sim.height}" for c in sim.cameras},
+               "control_hz": str(sim.control_hz), "joint_state_hz": str(sim.joint_state_hz)}
     if old != new:
-        diff = _differences(json.loads(old), json.loads(new))
+        diff = _differences(old, new)
         raise ConfigError(f"{path}: recorded with another configuration than this run asks for "
                           f"({', '.join(k for k, _, _ in diff)}: {', '.join(f'{a!r} -> {b!r}' for _, a, b in diff[:3])}); "
                           "record into a new folder or drop --resume")
     step = meta.get("success_step", "")
     return EpisodeResult(path.name, job.task, job.index, job.seed, meta.get("split", job.split),
                          meta.get("success") == "true", int(meta.get("steps", 0)), int(step) if step else None, 0.0)
+
+
+def _with_defaults(d, defaults):
+    """`d` with every key it lacks (nested) taken from `defaults`."""
+    if not (isinstance(d, dict) and isinstance(defaults, dict)):
+        return d
+    return {**defaults, **{k: _with_defaults(v, defaults.get(k)) for k, v in d.items()}}
 
 
 def _differences(a, b, prefix: str = "") -> list[tuple[str, object, object]]:
@@ -323,6 +341,11 @@ def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, 
     if resume:
         # From the files themselves, not the manifest: a run killed part-way wrote no manifest, and every
         # episode it finished (each MCAP is written atomically) is kept.
+        planned = {j.file for j in jobs}
+        others = sorted(str(p.relative_to(out)) for p in out.rglob("*.mcap") if str(p.relative_to(out)) not in planned)
+        if others:  # convert reads every MCAP in the folder: they would join the dataset
+            raise ConfigError(f"{out}: {len(others)} recording(s) this run does not plan, e.g. {others[0]} (another "
+                              "--tasks or --episodes?); record into a new folder, or delete them, or drop --resume")
         done = {j.file: r for j in jobs if (r := kept_episode(out / j.file, j, cfg)) is not None}
         if done and manifest_path.exists():  # the recording times, where a finished run noted them
             walls = {e["path"]: e.get("wall_s", 0.0) for e in json.loads(manifest_path.read_text()).get("episodes", [])}

@@ -148,6 +148,8 @@ def _texts(path: str):
 # failed. The operator aims the fingertips at the goal instead, as a person told "put the gripper on the
 # marker" would; the success test is Meta-World's, unchanged.
 AIM_FINGERTIPS = frozenset({"reach-v3"})
+# family base -> the distance (m) to the target within which Meta-World's success test passes
+SUCCESS_RADIUS = {"reach": 0.05, "push": 0.05, "pick-place": 0.07}
 
 
 class SuiteEnv:
@@ -247,6 +249,14 @@ class SuiteEnv:
         self._last = self._observe(obs)
         return self._last, success, done
 
+    @property
+    def expert_name(self) -> str:
+        """What :meth:`expert_action` runs, as each recorded episode's metadata names it."""
+        if self.cfg.operator == "smooth" and self.task.metaworld in SMOOTH_OPERATORS:
+            return f"any2policy.envs.operators.{SMOOTH_OPERATORS[self.task.metaworld].__name__}"
+        name = f"metaworld.policies.{type(self._expert).__name__}"
+        return f"{name} (goal moved to aim the fingertips)" if self.task.metaworld in AIM_FINGERTIPS else name
+
     def expert_action(self, obs: Observation | None = None) -> np.ndarray:
         """The scripted expert's action [4] for `obs` (default: the latest observation)."""
         obs = self._last if obs is None else obs
@@ -266,6 +276,12 @@ class SuiteEnv:
     @property
     def success_step(self) -> int | None:
         return self._success_at
+
+    @property
+    def target_radius(self) -> float:
+        """Distance (m) to its target within which a family task succeeds (Meta-World's own tests)."""
+        fam = self.task.family_spec
+        return SUCCESS_RADIUS.get(fam.base, 0.05) if fam is not None else 0.05
 
     def target_distances(self) -> tuple[np.ndarray, int] | None:
         """Family tasks: (distance [G] in metres from the point that must reach the goal - the fingertips

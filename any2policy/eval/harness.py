@@ -12,6 +12,7 @@ one; a rerun of the same command skips them, so a killed evaluation resumes wher
 from __future__ import annotations
 
 import concurrent.futures as cf
+import json
 import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass, field
@@ -52,6 +53,29 @@ class EvalConfig:
     # the scripted operator behind `--policy expert` and env.expert_action (SimConfig.operator); a
     # learned policy's observations do not depend on it
     operator: str = "metaworld"
+
+
+# Settings that change what an episode of a given (label, task, pairing, seed) does: a rerun into the same
+# folder with another value would keep the earlier episodes as done and mix the two. The policy itself
+# is not among them: one label may cover several runs on different pairings (paper_tables'
+# modality-specific models).
+OUTCOME_SETTINGS = ("max_steps", "mesh_faces", "operator", "temporal_ensemble", "dataset")
+
+
+def check_same_settings(saved: Path, cfg: EvalConfig) -> None:
+    """Refuse to add episodes under `cfg.label` to a log whose earlier ones ran with other settings."""
+    if not saved.is_file():
+        return
+    before = json.loads(saved.read_text())
+
+    def norm(key: str, value: Any) -> Any:
+        return str(Path(value).resolve()) if key == "dataset" and value else value
+
+    changed = [f"{k} {before.get(k)!r} -> {getattr(cfg, k)!r}" for k in OUTCOME_SETTINGS
+               if k in before and norm(k, before[k]) != norm(k, getattr(cfg, k))]
+    if changed:
+        raise ConfigError(f"{saved}: the episodes logged as {cfg.label!r} in this folder ran with other settings "
+                          f"({'; '.join(changed)}); they would be mixed with these: use another --out or --label")
 
 
 @dataclass(frozen=True)
@@ -143,12 +167,16 @@ def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     label = cfg.label or resolve_label(cfg.policy)
+    if not cfg.label and label == "expert" and cfg.operator != "metaworld":
+        label = f"expert-{cfg.operator}"  # another operator is another policy: never "done" by the first's episodes
     cfg.label = label
     tasks = resolve_tasks(cfg)
     cfg.tasks = tasks
-    atomic_write_json(out / f"eval_config_{label}.json", asdict(cfg))
     log_path = out / "episodes.jsonl"
     done = done_keys(log_path)
+    if any(key[0] == label for key in done):
+        check_same_settings(out / f"eval_config_{label}.json", cfg)
+    atomic_write_json(out / f"eval_config_{label}.json", asdict(cfg))
     todo = [j for j in plan_jobs(cfg, tasks, label) if (label, j.task, j.pairing, j.seed) not in done]
     total = len(tasks) * len(cfg.pairings) * cfg.episodes
     if len(todo) < total:

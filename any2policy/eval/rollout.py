@@ -80,14 +80,18 @@ class FirstTarget:
     A policy that follows the instruction goes to the named one, whether or not it then succeeds.
     """
 
-    def __init__(self, env, radius: float = 0.05):  # 5 cm: Meta-World's reach and push success radius
+    def __init__(self, env, radius: float | None = None):
         self._measure = getattr(env, "target_distances", None)
-        self.radius = radius
+        # the family's own success radius (Meta-World: 5 cm for reach and push, 7 cm for pick-place)
+        self.radius = radius if radius is not None else getattr(env, "target_radius", 0.05)
         self.value = "none" if self._measure is not None and self._measure() is not None else ""
 
-    def update(self) -> None:
-        """Call after every control step."""
+    def update(self, success: bool = False) -> None:
+        """Call after every control step, with the step's success flag."""
         if self.value != "none":
+            return
+        if success:  # success is the named target reached; within the control step's substeps, before
+            self.value = "named"  # the end-of-step position measured below may have left the ball again
             return
         dist, named = self._measure()
         inside = np.flatnonzero(dist < self.radius)
@@ -130,7 +134,7 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
         action = np.asarray(policy.act(obs), dtype=np.float32)
         env_obs, ok, done = env.step(action)
         ret += float(getattr(env_obs, "reward", 0.0) or 0.0)
-        target.update()
+        target.update(ok)
         if ok:
             success = True
             break
