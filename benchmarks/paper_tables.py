@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -110,26 +111,43 @@ def _train_episodes(ds: Path) -> list[int]:
     return sorted(e for e, split in episode_splits(ds).items() if split == "train")
 
 
-def _lerobot_train(ds: Path, out: Path, policy: str, steps: int, seed: int, *overrides: str) -> None:
+def _lerobot_last_step(out: Path) -> int:
+    """The step of `lerobot-train`'s last checkpoint in `out` (its `checkpoints/last` link), 0 if none."""
+    last = out / "checkpoints" / "last"
+    cfg = last / "pretrained_model" / "train_config.json"
+    return int(last.resolve().name) if cfg.is_file() and last.resolve().name.isdigit() else 0
+
+
+def _lerobot_train(ds: Path, out: Path, policy: str, steps: int, seed: int, *overrides: str,
+                   save_every: int = 500) -> None:
     """LeRobot's own trainer on the same converted dataset and train episodes (offline: no pretrained backbone).
 
-    `overrides`: further `lerobot-train` flags (they come last, so they win), e.g. a smaller model."""
+    `overrides`: further `lerobot-train` flags (they come last, so they win), e.g. a smaller model.
+    A checkpoint every `save_every` steps: a run stopped part-way (hours on CPU) resumes from its last
+    one through lerobot's own `--resume`, with the same flags."""
     view = lerobot_view(ds)
     cmd = [str(Path(sys.executable).parent / "lerobot-train"), f"--dataset.repo_id=local/{view.name}",
            f"--dataset.root={view}", f"--dataset.episodes={_train_episodes(ds)}", f"--policy.type={policy}",
            "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", f"--steps={steps}",
-           f"--batch_size={BATCH if policy == 'act' else 32}", f"--save_freq={steps}", f"--output_dir={out}",
-           f"--seed={seed}", "--num_workers=0"]
+           f"--batch_size={BATCH if policy == 'act' else 32}", f"--save_freq={min(save_every, steps)}",
+           f"--output_dir={out}", f"--seed={seed}", "--num_workers=0"]
     if policy in ("act", "diffusion"):  # both default to torchvision's ImageNet ResNet-18: a download
         cmd.append("--policy.pretrained_backbone_weights=null")
     cmd += overrides
-    if out.exists():
-        import shutil
-
-        shutil.rmtree(out)  # lerobot-train refuses an existing output dir; a finished run is never re-entered
+    if (done := _lerobot_last_step(out)) > 0:
+        # lerobot reads the run's saved config; the same flags are passed again so nothing differs
+        print(f"    resuming {out} from its step-{done} checkpoint", flush=True)
+        cmd += [f"--config_path={out / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}",
+                "--resume=true"]
+    elif out.exists():
+        shutil.rmtree(out)  # lerobot-train refuses an existing output dir; this one has no checkpoint to keep
     print("$", " ".join(cmd), flush=True)
     if subprocess.run(cmd, env={**os.environ, "HF_HUB_OFFLINE": "1"}, check=False).returncode != 0:
         raise RuntimeError(f"lerobot-train --policy.type={policy} failed")
+    last = (out / "checkpoints" / "last").resolve().name  # finished: the earlier checkpoints (~200 MB each) go
+    for d in (out / "checkpoints").iterdir():
+        if d.name.isdigit() and d.name != last:
+            shutil.rmtree(d)
 
 
 def train_seeds(size: Size, seed: int) -> list[int]:

@@ -65,3 +65,16 @@ def test_lerobot_policy_trains_on_the_view_and_is_evaluated_by_the_harness(pt, d
     assert len(rows) == 1 and rows[0]["policy"] == f"lerobot-{policy}" and rows[0]["pairing"] == "text:image"
     assert rows[0]["steps"] == 6  # an untrained model does not finish the task in 6 steps
     assert f"lerobot-{policy}" in (out / "results.md").read_text()
+
+
+def test_a_stopped_lerobot_training_resumes_from_its_last_checkpoint(pt, dataset, tmp_path, capsys):
+    """ACT takes hours a seed on CPU: a run stopped part-way goes on from its last checkpoint (lerobot's
+    own --resume) instead of starting again; a finished run keeps only its last checkpoint."""
+    run = tmp_path / "lerobot-act"
+    pt._lerobot_train(dataset, run, "act", 2, 0, *TINY["act"], save_every=2)
+    assert pt._lerobot_last_step(run) == 2 and "resuming" not in capsys.readouterr().out
+    pt._lerobot_train(dataset, run, "act", 4, 0, *TINY["act"], save_every=2)  # as if it had been stopped at 2 of 4
+    assert f"resuming {run} from its step-2 checkpoint" in capsys.readouterr().out
+    assert pt._lerobot_last_step(run) == 4
+    state = json.loads((run / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
+    assert state["step"] == 4 and sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000004", "last"]
