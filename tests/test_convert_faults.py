@@ -67,6 +67,9 @@ def test_empty_episode(tmp_path):
     rec = write_rig_mcap(tmp_path / "empty.mcap", seconds=0.5, cmd_window_s=(0.6, 1.0))
     s = _convert([rec], tmp_path / "out")
     assert "empty.mcap: empty episode" in _one_error(s)
+    # ... naming the stream that starts late and the ones that end before it
+    assert "/cmd starts at 0.601 s, after /camera/scene/image_raw (observation.images.scene): data 0.000-0.467 s" \
+        in _one_error(s)
 
 
 def test_duplicate_timestamps_repaired_and_reported(tmp_path):

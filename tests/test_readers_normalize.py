@@ -45,6 +45,19 @@ def test_pointcloud_separate_colour_fields_and_vector_field():
     assert pc.fields["normal"].shape == (4, 3)
 
 
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_pointcloud_packed_rgb_in_either_byte_order(order):
+    """PCL packs 0x00RRGGBB into a float32 `rgb` field; a big-endian cloud stores its bytes reversed."""
+    dt = np.dtype({"names": ["x", "y", "z", "rgb"], "formats": [f"{order}f4"] * 3 + [f"{order}u4"],
+                   "offsets": [0, 4, 8, 12], "itemsize": 16})
+    rec = np.zeros(2, dt)
+    rec["rgb"] = [0xFF0A05, 0x102030]
+    fields = [("x", 0, np.dtype("f4"), 1), ("y", 4, np.dtype("f4"), 1), ("z", 8, np.dtype("f4"), 1),
+              ("rgb", 12, np.dtype("f4"), 1)]
+    pc = unpack_points(rec.tobytes(), fields, 16, 1, 2, 0, order == ">", WHERE)
+    assert pc.rgb.tolist() == [[255, 10, 5], [16, 32, 48]]
+
+
 def test_pointcloud_without_xyz_is_data_error():
     with pytest.raises(DataError, match="no 'z' field"):
         unpack_points(b"\x00" * 8, [("x", 0, np.dtype("f4"), 1), ("y", 4, np.dtype("f4"), 1)], 8, 1, 1, 8, False, WHERE)

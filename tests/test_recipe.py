@@ -70,6 +70,10 @@ def test_contract_example_parses(tmp_path):
      "r.yaml: streams./d.camera_info: a depth stream used for point clouds needs its CameraInfo topic"),
     ({"pointcloud": {"from": "/pc", "frame": "world"}}, "r.yaml: pointcloud.extrinsics: frame: world needs"),
     ({"video_causal": "yes"}, "r.yaml: video_causal: 'yes' should be a bool"),
+    ({"streams": {"/c": {"feature": "observation.images.cam", "sync": "interpolate"}}},
+     "r.yaml: streams./c.sync: interpolate blends vectors (state, action, poses); observation.images.cam takes"),
+    ({"streams": {"/t": {"feature": "instruction.text", "sync": "interpolate"}}},
+     "r.yaml: streams./t.sync: interpolate blends vectors"),
 ])
 def test_errors_name_file_and_key(tmp_path, patch, message):
     import yaml
@@ -113,3 +117,33 @@ def test_not_yaml_and_missing_file(tmp_path):
 def test_auto_recipe_of_a_real_recording(real_data):
     r = Recipe.from_auto(real_data / "kuka_lwr_joint_states_ros1" / "kuka_lwr.bag")
     assert r.features() == ["observation.state"] and r.action.source == "observation.state"
+
+
+def test_fingerprint_follows_the_task_card_content(tmp_path):
+    """Shards bake the card's first paraphrase in as the task text: editing tasks.yaml in place must
+    make `convert --resume` convert again, not reuse shards with the old texts."""
+    card = tmp_path / "tasks.yaml"
+    card.write_text("tasks:\n  open: {text: [open the drawer]}\n")
+    spec = {"name": "x", "fps": 10, "streams": {"/s": {"feature": "observation.state"}}, "instructions": str(card)}
+    before = Recipe.from_dict(spec).fingerprint()
+    card.write_text("tasks:\n  open: {text: [pull the drawer open]}\n")
+    assert Recipe.from_dict(spec).fingerprint() != before
+
+
+def test_a_shard_converted_without_mcap_is_not_reused_for_a_run_that_wants_it(tmp_path):
+    import json
+
+    from any2policy.data.convert import _reusable, recording_stamp
+
+    rec = tmp_path / "a.mcap"
+    rec.write_bytes(b"x")
+    recipe = Recipe.from_dict({"name": "x", "fps": 10, "streams": {"/s": {"feature": "observation.state"}}})
+    shard = tmp_path / "shard"
+    shard.mkdir()
+    (shard / "shard.json").write_text(json.dumps({"recipe": recipe.fingerprint(), "recording": recording_stamp(rec),
+                                                  "episodes": [{"frames": 3}]}))
+    assert _reusable(shard, recipe, rec, write_mcap=False) is not None
+    assert _reusable(shard, recipe, rec, write_mcap=True) is None
+    (shard / "mcap").mkdir()
+    (shard / "mcap" / "seg_0000.mcap").write_bytes(b"m")
+    assert _reusable(shard, recipe, rec, write_mcap=True) is not None

@@ -527,7 +527,10 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
             result.warnings.append(f"{messages.error} -- salvaged the readable prefix "
                                    "(use --on-error fail to reject damaged recordings)")
         if writer is None:
-            raise DataError("empty episode: no span where every stream of the recipe has data", file=str(path))
+            prefix = ": empty (no span where every stream has data: "
+            why = [w.split(prefix, 1)[1].removesuffix(")") for w in aligner.warnings if prefix in w]
+            raise DataError("empty episode: no span where every stream of the recipe has data"
+                            + (f" ({' | '.join(why)})" if why else ""), file=str(path))
         writer.finalize()
         shutil.rmtree(tmp / "spill", ignore_errors=True)
         atomic_write_json(tmp / "shard.json", {
@@ -600,7 +603,7 @@ def load_recipe(opts: ConvertOptions, recordings: list[Path]) -> Recipe:
     return recipe
 
 
-def _reusable(shard: Path, recipe: Recipe, path: Path) -> dict | None:
+def _reusable(shard: Path, recipe: Recipe, path: Path, write_mcap: bool) -> dict | None:
     meta_path = shard / "shard.json"
     if not meta_path.is_file():
         return None
@@ -610,6 +613,8 @@ def _reusable(shard: Path, recipe: Recipe, path: Path) -> dict | None:
         return None
     if meta.get("recipe") != recipe.fingerprint() or meta.get("recording") != recording_stamp(path):
         return None
+    if write_mcap and not all((shard / "mcap" / f"seg_{i:04d}.mcap").is_file() for i in range(len(meta["episodes"]))):
+        return None  # converted with --no-mcap: its episodes' MCAP files were never written
     return meta
 
 
@@ -634,7 +639,7 @@ def convert(opts: ConvertOptions) -> ConvertSummary:
     todo: list[int] = []
     for i, path in enumerate(recordings):
         shard = staging / stable_id(path)
-        meta = _reusable(shard, recipe, path) if opts.resume else None
+        meta = _reusable(shard, recipe, path, opts.write_mcap) if opts.resume else None
         if meta is not None:
             results[i] = ShardResult(source=str(path), shard=shard.name, episodes=len(meta["episodes"]),
                                      frames=sum(r["frames"] for r in meta["episodes"]),

@@ -34,7 +34,7 @@ class StreamSpec:
     topic: str                         # topic / stream name in the recording
     feature: str                       # dataset feature, e.g. observation.images.scene, observation.state
     sync: str = "nearest"              # nearest | interpolate | hold
-    tolerance_s: float = 0.05          # nearest: max |Δt|; interpolate: max gap between the two samples
+    tolerance_s: float = 0.05          # nearest: max |Δt|; interpolate: max |Δt| to each of the two samples
     max_age_s: float | None = None     # hold: oldest sample still valid (None = any age)
     required: bool = True              # a recording without this topic is an error (else: warning + default)
     field: str = "position"            # JointState: position | velocity | effort
@@ -182,9 +182,16 @@ class Recipe:
         joints = spec.get("joints")
         if joints is not None and not (isinstance(joints, list) and all(isinstance(j, str) for j in joints)):
             raise v.err(f"{key}.joints", "must be a list of joint names")
+        sync = v.choice(spec, "sync", SYNC_POLICIES, default_sync, key=key)
+        # only a vector can be blended: an image would come out as float64, a text never, and two point
+        # clouds of different sizes not at all
+        if sync == "interpolate" and (feature.startswith("observation.images.") or "pointcloud" in feature
+                                      or feature in (*TEXT_FEATURES, *AUDIO_FEATURES)):
+            raise v.err(f"{key}.sync", f"interpolate blends vectors (state, action, poses); {feature} takes "
+                                       "nearest or hold")
         return StreamSpec(
             topic=topic, feature=feature,
-            sync=v.choice(spec, "sync", SYNC_POLICIES, default_sync, key=key),
+            sync=sync,
             tolerance_s=v.positive(spec, "tolerance_s", default=0.05, key=key),
             max_age_s=v.positive(spec, "max_age_s", default=None, key=key),
             required=bool(v.get(spec, "required", bool, key=key, default=feature not in TEXT_FEATURES)),
@@ -310,6 +317,9 @@ class Recipe:
         d = asdict(self)
         d.pop("source")
         d["instructions"] = str(d["instructions"]) if d["instructions"] else None
+        # the task card's content, not only its path: shards bake its first paraphrase in as the task text
+        card = Path(self.instructions) if self.instructions else None
+        d["instructions_sha1"] = hashlib.sha1(card.read_bytes()).hexdigest() if card and card.is_file() else None
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -465,6 +465,20 @@ class _EpisodeAligner:
         ep.diagnostics = self._diagnostics(repairs)
         return ep
 
+    def why_empty(self) -> str:
+        """Why no frame came out, naming the streams: the ones without a sample, else the ones whose
+        data ends before the span where every stream has data begins (times in s from the first sample)."""
+        silent = [f"{t} ({s.spec.feature}): no message" for t, s in self.streams.items() if s.first_t is None]
+        if silent:
+            return "; ".join(silent)
+        t0 = max(s.first_t for s in self.streams.values())
+        origin = min(s.first_t for s in self.streams.values())
+        ended = [f"{t} ({s.spec.feature}): data {(s.first_t - origin) / 1e9:.3f}-{(s.last_t - origin) / 1e9:.3f} s"
+                 for t, s in self.streams.items() if s.spec.sync != "hold" and s.last_t < t0]
+        late = next(t for t, s in self.streams.items() if s.first_t == t0)
+        return (f"{late} starts at {(t0 - origin) / 1e9:.3f} s, after " + "; ".join(ended)) if ended \
+            else "the streams never overlap on a grid point"
+
     def _diagnostics(self, repairs: dict[str, _TimeRepair]) -> dict:
         topics = {}
         for topic, s in self.streams.items():
@@ -625,7 +639,7 @@ class Aligner:
                                 file=str(self.file), topic=s.topic)
         done = ep.finish(self.file, repairs, dict(self.metadata))
         if done is None:
-            self.warnings.append(f"episode {ep.index}: empty (no span where every stream has data)")
+            self.warnings.append(f"episode {ep.index}: empty (no span where every stream has data: {ep.why_empty()})")
             return None
         done.camera_info = {f: ci for f, ci in ep.camera_info.items()}
         for w in self.warnings:

@@ -304,7 +304,9 @@ def unpack_points(data: bytes, fields: list[tuple[str, int, np.dtype, int]], poi
     rgb = None
     packed = next((n for n in ("rgb", "rgba") if n in names), None)
     if packed is not None:
-        u = np.ascontiguousarray(pts[packed][keep]).view(np.uint32) if pts[packed].dtype.itemsize == 4 else None
+        # the packed value's bytes in the cloud's own byte order (a native view byte-swaps a big-endian cloud)
+        u = np.ascontiguousarray(pts[packed][keep]).view(np.dtype(np.uint32).newbyteorder(order)).astype(np.uint32) \
+            if pts[packed].dtype.itemsize == 4 else None
         if u is not None:
             rgb = np.stack([(u >> 16) & 255, (u >> 8) & 255, u & 255], axis=1).astype(np.uint8)
     else:
