@@ -52,7 +52,7 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
     start (default: the whole recording); small `chunk_size` makes a truncated copy salvageable.
     `points_hz` > 0 adds a PointCloud2 topic (/points: a coloured 400-point box at 0.6-0.9 m).
     `faults` injects problems: {"nan_joint_at": k,
-    "resize_at": k, "reencode_at": k, "dup_joint_at": k}."""
+    "resize_at": k, "reencode_at": k, "dup_joint_at": k, "info_of_another_size": True}."""
     from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 
     faults = faults or {}
@@ -94,7 +94,8 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
             elif kind == "depth":
                 wr.image("/camera/scene/depth", t, scene_depth_mm(k, h, w))
             elif kind == "info":
-                wr.camera_info("/camera/scene/camera_info", t, K_TINY, width=w, height=h)
+                scale = 2 if faults.get("info_of_another_size") else 1
+                wr.camera_info("/camera/scene/camera_info", t, K_TINY, width=w * scale, height=h * scale)
             elif kind == "joint":
                 pos = np.sin(np.arange(3) + t / S)
                 if faults.get("nan_joint_at") == k:

@@ -62,6 +62,16 @@ def test_depth_without_camera_info(tmp_path):
     assert "noinfo.mcap: /camera/scene/depth: depth without CameraInfo" in _one_error(s)
 
 
+def test_point_clouds_refuse_the_intrinsics_of_another_resolution(tmp_path):
+    """CameraInfo for 64x48 with a 32x24 depth image (another camera's, or the colour stream's at another
+    resolution) would misplace every point: an error naming the depth feature, the CameraInfo topic, time."""
+    rec = write_rig_mcap(tmp_path / "info.mcap", seconds=0.5, faults={"info_of_another_size": True})
+    recipe = rig_recipe(pointcloud={"from": "observation.images.scene_depth", "num_points": 64})
+    s = _convert([rec], tmp_path / "out", recipe=recipe)
+    assert "info.mcap: @ 1.001000000 s: observation.images.scene_depth is 32x24 but its CameraInfo " \
+           "(/camera/scene/camera_info) is for 64x48" in _one_error(s)
+
+
 def test_empty_episode(tmp_path):
     # commands start after the camera and joint states stopped: no span where every stream has data
     rec = write_rig_mcap(tmp_path / "empty.mcap", seconds=0.5, cmd_window_s=(0.6, 1.0))

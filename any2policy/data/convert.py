@@ -184,6 +184,11 @@ def pointcloud_hook(recipe: Recipe):
                 raise DataError(f"point clouds from {pc.source} need its CameraInfo", t_ns=t_ns)
             rgb = frame.get(pc.rgb_from) if pc.rgb_from else None
             depth = frame[pc.source]
+            if info.width and info.height and (info.height, info.width) != depth.shape[:2]:
+                topic = next((st.camera_info for st in recipe.streams if st.feature == pc.source), None)
+                raise DataError(f"{pc.source} is {depth.shape[1]}x{depth.shape[0]} but its CameraInfo ({topic}) is for "
+                                f"{info.width}x{info.height}: another camera's intrinsics would misplace every point",
+                                t_ns=t_ns)
             if rgb is not None and rgb.shape[:2] != depth.shape[:2]:
                 raise DataError(f"{pc.rgb_from} ({rgb.shape[1]}x{rgb.shape[0]}) is not registered to "
                                 f"{pc.source} ({depth.shape[1]}x{depth.shape[0]}): drop pointcloud.rgb_from",
