@@ -204,11 +204,37 @@ def test_foxglove_protobuf_mcap(tmp_path):
 def test_foxglove_compressed_video_codecs(tmp_path, fmt):
     p = tmp_path / f"{fmt}.mcap"
     frames = write_foxglove_video(p, fmt)
-    got = [m for _, _, m in open_recording(p).messages()]
+    messages = list(open_recording(p).messages())
+    got = [m for _, _, m in messages]
     assert len(got) == len(frames) and all(m.encoding == fmt for m in got)
+    # each frame at its own packet's log time (dav1d's frame threading had held them back 1-3 packets)
+    assert [t for _, t, _ in messages] == [T0 + i * 33_000_000 for i in range(len(frames))]
     for i, m in enumerate(got):
         errs = [np.abs(m.pixels.astype(int) - f).mean() for f in frames]
         assert int(np.argmin(errs)) == i and errs[i] < 8, (i, errs)
+
+
+def test_a_video_recorded_from_mid_stream_starts_at_its_first_keyframe(tmp_path, caplog):
+    """A recording started while the encoder ran opens on P-frames whose keyframe it lacks: those are
+    skipped with one warning (they rejected the whole recording), the rest decode at their own times."""
+    from _synth_recordings import encode_video
+    from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+    from google.protobuf.timestamp_pb2 import Timestamp
+    from mcap_protobuf.writer import Writer
+
+    frames, packets = encode_video("h264", 14, size=64)  # keyframes at 0 and 10 (g=10)
+    p = tmp_path / "mid.mcap"
+    with open(p, "wb") as f, Writer(f) as w:
+        for i in range(3, 14):  # the first three packets, keyframe included, were never recorded
+            t = T0 + i * 33_000_000
+            w.write_message("/video", CompressedVideo(timestamp=Timestamp(seconds=t // 10**9, nanos=t % 10**9),
+                                                      frame_id="cam", format="h264", data=packets[i]),
+                            log_time=t, publish_time=t)
+    got = list(open_recording(p).messages())
+    assert [(t - T0) // 33_000_000 for _, t, _ in got] == [10, 11, 12, 13]
+    for i, (_, _, m) in zip(range(10, 14), got):
+        assert int(np.argmin([np.abs(m.pixels.astype(int) - f).mean() for f in frames])) == i
+    assert sum("no keyframe yet" in r.message for r in caplog.records) == 1
 
 
 def test_json_mcap_and_unknown_encoding(tmp_path):

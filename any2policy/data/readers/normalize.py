@@ -236,6 +236,10 @@ class VideoStreamDecoder:
         for name in names:
             try:
                 self.codec = av.CodecContext.create(name, "r")
+                if name == "libdav1d":
+                    # dav1d holds frames back for frame threading: each came out with the log time of a
+                    # packet 1-3 later (the last ones clamped to one time, then dropped as duplicates)
+                    self.codec.options = {"max_frame_delay": "1"}
                 break
             except (av.error.FFmpegError, ValueError):  # decoder not built into this FFmpeg
                 continue
@@ -243,6 +247,7 @@ class VideoStreamDecoder:
             raise DataError(f"no {fmt} decoder in this FFmpeg build (tried {', '.join(names)})", **where)
         self.pending: deque[tuple[int, int | None, str]] = deque()  # (log time, stamp, frame_id) per packet
         self.last_log_t = 0
+        self.decoded = self.skipped = 0  # frames out; packets skipped before the first decodable one
 
     def decode(self, data: bytes, stamp: int | None, frame_id: str, where: dict) -> list[ImageMsg]:
         import av
@@ -251,7 +256,17 @@ class VideoStreamDecoder:
         try:
             frames = self.codec.decode(av.Packet(data))
         except av.error.FFmpegError as e:
-            raise DataError(f"{self.fmt} decoding failed: {e}", **where) from None
+            if self.decoded:
+                raise DataError(f"{self.fmt} decoding failed: {e}", **where) from None
+            # A recording started mid-stream (or a split bag's second file) opens on frames that refer to
+            # a keyframe it does not have: skip them until the first frame decodes.
+            self.pending.pop()
+            if not self.skipped:
+                log.warning("%s: %s @ %.3f s: no keyframe yet, skipping packets until one decodes",
+                            where["file"], where["topic"], where["t_ns"] / 1e9)
+            self.skipped += 1
+            return []
+        self.decoded += len(frames)
         return [self._frame(f) for f in frames]
 
     def flush(self) -> list[tuple[int, ImageMsg]]:
