@@ -267,3 +267,29 @@ def test_depth_nan_is_no_return_and_inf_is_a_data_error():
     assert (frames[4] > 0).sum() == 15
     with pytest.raises(DataError, match=r"rec.mcap: /depth @ 0\.400000000 s: depth contains inf values"):
         rec(float("inf"))
+
+
+def test_two_publishers_on_one_joint_state_topic_are_refused_or_picked_by_joints():
+    """Left and right arms alternating on /state: without `joints` the names change mid-stream and the
+    recording is refused (the state interleaved both arms under the left's names); with `joints` the
+    other publisher's messages are skipped and counted."""
+    from any2policy.data.messages import JointStateMsg
+
+    def arm(names, value):
+        return JointStateMsg(names, np.full(2, value, float), np.zeros(0), np.zeros(0))
+
+    msgs = [("/state", round(i / 100 * S), arm(["l1", "l2"], 1.0) if i % 2 == 0 else arm(["r1", "r2"], 9.0))
+            for i in range(100)]
+    cmds = [("/cmd", int(t * S), vec([0])) for t in np.arange(0, 1.0, 0.05)]
+    with pytest.raises(DataError, match=r"mem: /state @ 0\.010000000 s: names changed from \['l1', 'l2'\] to "
+                                        r"\['r1', 'r2'\] mid-stream"):
+        align_recording(recipe(), "mem", merge(msgs, cmds))
+    r = recipe(streams={"/state": {"feature": "observation.state", "sync": "interpolate", "tolerance_s": 0.05,
+                                   "joints": ["l1", "l2"]}})
+    from any2policy.data.sync import Aligner
+
+    aligner = Aligner(r, "mem")
+    ep, = aligner.episodes(iter(merge(msgs, cmds)))
+    assert np.all(ep.frames["observation.state"] == 1.0) and ep.feature_names["observation.state"] == ["l1", "l2"]
+    assert any("/state: 50 JointState message(s) without the recipe's joints ['l1', 'l2'] skipped" in w
+               for w in aligner.warnings)

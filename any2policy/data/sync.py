@@ -162,7 +162,9 @@ def _signature(value: _Value) -> tuple:
     """What must stay constant within a stream: shape (and dtype) of arrays, vector length."""
     d = value.data
     if isinstance(d, np.ndarray):
-        return (d.shape, d.dtype.str)
+        # a vector's labels too: two publishers on one topic (or a reordered name list) would otherwise
+        # interleave different joints or frames under the first message's names
+        return (d.shape, d.dtype.str, tuple(value.names)) if value.names and d.ndim == 1 else (d.shape, d.dtype.str)
     if isinstance(d, tuple):
         return ("points",)
     return ("text",)
@@ -573,6 +575,7 @@ class Aligner:
         camera_info: dict[str, CameraInfoMsg] = {}   # image feature -> latest intrinsics
         repairs = {s.topic: _TimeRepair() for s in self.specs}
         signatures: dict[str, tuple] = {}
+        lacking: dict[str, int] = {}  # topic -> JointStates skipped for not having the recipe's joints
         encodings: dict[str, str] = {}
         index = 0
         ep = self._new_episode(index, camera_info) if split.mode != "marker" else None
@@ -601,6 +604,10 @@ class Aligner:
                 for feature in self.info_topics[topic]:
                     camera_info[feature] = msg
             spec = self.by_topic.get(topic)
+            if spec is not None and spec.joints and isinstance(msg, JointStateMsg) and \
+                    not set(spec.joints) <= set(msg.name):  # another publisher on the topic (a gripper beside
+                lacking[topic] = lacking.get(topic, 0) + 1  # the arm): not this feature's, and not a duplicate
+                spec = None
             if spec is not None and ep is not None:
                 t = self._time(spec, log_t, msg, repairs[topic])
                 if spec.feature in AUDIO_FEATURES:
@@ -610,7 +617,12 @@ class Aligner:
                     sig = _signature(value)
                     enc = getattr(msg, "encoding", None)
                     if topic in signatures and sig != signatures[topic]:
-                        raise DataError(f"{_sig_text(signatures[topic])} changed to {_sig_text(sig)} mid-stream",
+                        before = signatures[topic]
+                        if len(sig) == len(before) == 3 and sig[:2] == before[:2]:
+                            raise DataError(f"names changed from {list(before[2])} to {list(sig[2])} mid-stream (two "
+                                            "publishers on one topic? pick the joints with the recipe's `joints:`)",
+                                            file=file, topic=topic, t_ns=t)
+                        raise DataError(f"{_sig_text(before)} changed to {_sig_text(sig)} mid-stream",
                                         file=file, topic=topic, t_ns=t)
                     if enc is not None and topic in encodings and enc != encodings[topic]:
                         raise DataError(f"encoding changed from {encodings[topic]} to {enc} mid-stream",
@@ -621,6 +633,9 @@ class Aligner:
                 horizon = log_t - self.skew_ns
                 self._release_until(ep, repairs, horizon)
                 ep.advance(horizon)
+        for topic, n in lacking.items():
+            self.warnings.append(f"{topic}: {n} JointState message(s) without the recipe's joints "
+                                 f"{self.by_topic[topic].joints} skipped (another publisher on the topic)")
         if ep is not None:
             done = self._close(ep, repairs)
             if done is not None:
