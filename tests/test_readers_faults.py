@@ -306,3 +306,26 @@ def test_cut_ros2_bag_on_mcap_storage_is_salvaged(tmp_path):
         for _, _, m in rec.messages(["/cam"]):
             got.append(int(m.frame_id))
     assert 0 < len(got) < 120 and got == list(range(len(got)))
+
+
+def test_a_folder_of_recordings_with_a_csv_beside_them_is_not_one_episode(tmp_path):
+    """recs/ holding run_01.mcap and labels.csv: the MCAP is the recording (the folder was taken for an
+    episode folder, the MCAP never seen, and labels.csv failed as a stream); a CSV without the t_ns
+    header does not make a folder an episode either."""
+    from _synth_recordings import write_json_mcap
+
+    from any2policy.data.readers.registry import discover_recordings
+
+    recs = tmp_path / "recs"
+    recs.mkdir()
+    write_json_mcap(recs / "run_01.mcap")
+    (recs / "labels.csv").write_text("episode,label\nrun_01,good\n")
+    assert discover_recordings(recs) == [recs / "run_01.mcap"]
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "labels.csv").write_text("episode,label\n")
+    assert discover_recordings(notes) == []
+    episode = tmp_path / "episode"
+    episode.mkdir()
+    (episode / "joints.csv").write_text("t_ns,j0\n1,0.5\n")
+    assert discover_recordings(episode) == [episode]

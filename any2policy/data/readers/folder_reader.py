@@ -54,13 +54,27 @@ TYPE_OF = {"image": "sensor_msgs/msg/Image", "camera_info": "sensor_msgs/msg/Cam
            "text": "std_msgs/msg/String", "audio": "audio_common_msgs/msg/AudioData"}
 
 
+def _starts_with_time(p: Path) -> bool:
+    """A .csv / .jsonl of the folder format: its first line is a "t_ns" header / has a "t_ns" key."""
+    try:
+        with open(p, encoding="utf-8", errors="replace") as f:
+            first = f.readline()
+    except OSError:
+        return False
+    return first.split(",", 1)[0].strip() == "t_ns" if p.suffix == ".csv" else '"t_ns"' in first
+
+
 def is_episode_folder(path: Path) -> bool:
-    """True when `path` holds at least one stream of the folder format."""
-    for p in Path(path).iterdir():
+    """True when `path` holds at least one stream of the folder format (and no MCAP or bag files: a
+    folder of recordings with a labels.csv beside them is not one episode)."""
+    children = list(Path(path).iterdir())
+    if any(p.is_file() and p.suffix in (".mcap", ".bag") for p in children):
+        return False
+    for p in children:
         n = p.name
         if (p.is_dir() and n.startswith(("cam_", "depth_"))) or n == "audio.wav" \
-                or n == "instruction.txt" or (p.suffix in (".jsonl", ".csv") and not n.endswith(".timestamps.csv")) \
-                or (n.startswith("cam_") and p.suffix == ".mp4"):
+                or n == "instruction.txt" or (n.startswith("cam_") and p.suffix == ".mp4") \
+                or (p.suffix in (".jsonl", ".csv") and not n.endswith(".timestamps.csv") and _starts_with_time(p)):
             return True
     return False
 
