@@ -162,6 +162,21 @@ def test_gap_segmentation():
     assert len(eps) == 2 and eps[1].t0_ns == 3 * S
 
 
+@pytest.mark.parametrize("split", [{"gap_s": 0.5}, {"marker": "/ep"}])
+def test_an_instruction_published_once_holds_into_later_episodes(split):
+    """A latched instruction sent once at the start: every episode of a gap- or marker-split recording
+    has it (the second episode was dropped as empty, complete camera and state data included); in
+    marker mode even when it was published before the first start marker."""
+    r = recipe(streams={"/instruction": {"feature": "instruction.text"}}, episodes={"split": split})
+    instr = [("/instruction", 0, text("open the drawer"))]
+    a = states(t0=0.01, t1=1.0) + states(t0=3.0, t1=4.0)
+    cmds = [("/cmd", int(t * S), vec([0])) for t in list(np.arange(0.01, 1.0, 0.05)) + list(np.arange(3, 4, 0.05))]
+    marks = [("/ep", int(0.005 * S), text("start")), ("/ep", int(2.9 * S), text("start"))] if "marker" in split else []
+    eps = align_recording(r, "mem", merge(instr, marks, a, cmds))
+    assert len(eps) == 2
+    assert all(set(e.texts["instruction.text"]) == {"open the drawer"} for e in eps)
+
+
 def test_nan_is_a_data_error_naming_topic_and_time():
     st = states()
     st[42] = ("/state", st[42][1], joint([0.0, float("nan")]))

@@ -576,6 +576,9 @@ class Aligner:
         repairs = {s.topic: _TimeRepair() for s in self.specs}
         signatures: dict[str, tuple] = {}
         lacking: dict[str, int] = {}  # topic -> JointStates skipped for not having the recipe's joints
+        # topic -> its latest text: an instruction published once (latched) holds into every later episode
+        # of a gap- or marker-split recording, and one published before the first start marker counts
+        held_text: dict[str, tuple[int, _Value]] = {}
         encodings: dict[str, str] = {}
         index = 0
         ep = self._new_episode(index, camera_info) if split.mode != "marker" else None
@@ -588,7 +591,7 @@ class Aligner:
                     yield done
                     index += 1
                 repairs = {s.topic: _TimeRepair() for s in self.specs}
-                ep = self._new_episode(index, camera_info)
+                ep = self._new_episode(index, camera_info, held_text)
             last_log = log_t
             if split.mode == "marker" and topic == split.marker:
                 if ep is not None:
@@ -598,7 +601,7 @@ class Aligner:
                         index += 1
                 repairs = {s.topic: _TimeRepair() for s in self.specs}
                 ep = None if isinstance(msg, TextMsg) and msg.text.strip().lower() in ("end", "stop") else \
-                    self._new_episode(index, camera_info)
+                    self._new_episode(index, camera_info, held_text)
                 continue
             if topic in self.info_topics and isinstance(msg, CameraInfoMsg):
                 for feature in self.info_topics[topic]:
@@ -608,6 +611,8 @@ class Aligner:
                     not set(spec.joints) <= set(msg.name):  # another publisher on the topic (a gripper beside
                 lacking[topic] = lacking.get(topic, 0) + 1  # the arm): not this feature's, and not a duplicate
                 spec = None
+            if spec is not None and ep is None and spec.feature in TEXT_FEATURES and isinstance(msg, TextMsg):
+                held_text[topic] = (log_t, _Value(msg.text))
             if spec is not None and ep is not None:
                 t = self._time(spec, log_t, msg, repairs[topic])
                 if spec.feature in AUDIO_FEATURES:
@@ -629,6 +634,8 @@ class Aligner:
                                         file=file, topic=topic, t_ns=t)
                     signatures[topic], encodings[topic] = sig, enc
                     self._push(ep, topic, t, value, repairs[topic])
+                    if spec.feature in TEXT_FEATURES:
+                        held_text[topic] = (t, value)
             if ep is not None:
                 horizon = log_t - self.skew_ns
                 self._release_until(ep, repairs, horizon)
@@ -641,9 +648,14 @@ class Aligner:
             if done is not None:
                 yield done
 
-    def _new_episode(self, index: int, camera_info: dict) -> _EpisodeAligner:
-        return _EpisodeAligner(self.recipe, self.specs, str(self.file), index, self.spill_dir, self.hook,
-                               camera_info, self.missing_text, self.action_from, self.on_frame)
+    def _new_episode(self, index: int, camera_info: dict,
+                     held_text: dict[str, tuple[int, _Value]] | None = None) -> _EpisodeAligner:
+        ep = _EpisodeAligner(self.recipe, self.specs, str(self.file), index, self.spill_dir, self.hook,
+                             camera_info, self.missing_text, self.action_from, self.on_frame)
+        for topic, (t, value) in (held_text or {}).items():  # the instruction still in force
+            if topic in ep.streams:
+                ep.release(topic, t, value)
+        return ep
 
     def _close(self, ep: _EpisodeAligner, repairs: dict[str, _TimeRepair]) -> AlignedEpisode | None:
         self._release_until(ep, repairs, 2**62)
