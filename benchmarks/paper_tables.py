@@ -360,7 +360,7 @@ def claims(by_seed: dict[int, list]) -> str:
             f" Partial: training seeds {', '.join(map(str, sorted(used)))} of {', '.join(map(str, all_seeds))} compared."
 
     def compare(a: str, b: str, pairings: list[str], what: str, scope: str = "all") -> str:
-        wins = losses = sep = n = 0
+        wins = losses = sep = sep_against = n = 0
         used: set[int] = set()
         for p in pairings:
             ra, rb, common = pooled(a, p, (b, p), scope)
@@ -370,14 +370,17 @@ def claims(by_seed: dict[int, list]) -> str:
                 wins += ra[0] > rb[0]
                 losses += ra[0] < rb[0]
                 sep += ra[1][0] > rb[1][1]  # a's CI entirely above b's
+                sep_against += rb[1][0] > ra[1][1]
         if not n:
             return f"- {what}: not measured (a model did not train or was not evaluated)."
         # equal rates everywhere (e.g. 0 % for both on a smoke run) say nothing either way
         verdict = "no verdict (equal on every pairing)" if wins == losses == 0 else \
             "agrees" if wins > n / 2 else "disagrees"
+        # a count of small differences is not a result
+        noise = ", within noise: no pairing separated either way" if wins != losses and not sep and not sep_against else ""
         partial = f" Partial: {n} of {len(pairings)} pairings measured so far." if n < len(pairings) else ""
-        return (f"- {what}: {a} is higher on {wins}/{n} pairings ({sep} with non-overlapping 95 % CIs) "
-                f"-> {verdict} with the paper.{partial}{seeds_note(used)}")
+        return (f"- {what}: {a} is higher on {wins}/{n} pairings ({sep} with non-overlapping 95 % CIs, "
+                f"{sep_against} the other way) -> {verdict} with the paper{noise}.{partial}{seeds_note(used)}")
 
     single = [p.name for p in parse_pairings("table1")]
     for scope in ("all", "multi-goal"):

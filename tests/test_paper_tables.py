@@ -155,6 +155,7 @@ def test_claims_are_computed_from_the_log(pt):
     assert f"0/{len(combos)} combinations" in by_claim["- Claim 3"] and "disagrees" in by_claim["- Claim 3"]
     # 9/10 vs 1/10: Wilson intervals [60-98] and [2-40] do not overlap, on every pairing
     assert "(12 with non-overlapping" in by_claim["- Claim 2"] and "Partial" not in by_claim["- Claim 2"]
+    assert "within noise" not in by_claim["- Claim 2"]
 
 
 def test_equal_rates_give_no_verdict(pt):
@@ -245,6 +246,7 @@ def test_claims_compare_two_models_only_on_the_training_seeds_both_have(pt):
                1: [r for p in table1 for r in _episodes("any2policy", p, 10)]}
     claim2 = next(line for line in pt.claims(by_seed).splitlines() if line.startswith("- Claim 2"))
     assert "higher on 0/12 pairings" in claim2 and "disagrees" in claim2
+    assert "within noise: no pairing separated either way" in claim2  # 5/10 vs 6/10 everywhere
     assert "Partial: training seeds 0 of 0, 1 compared." in claim2
     by_seed[1] += [r for p in table1 for r in _episodes("no-alignment", p, 0)]  # seed 1 finished: 15/20 vs 6/20
     claim2 = next(line for line in pt.claims(by_seed).splitlines() if line.startswith("- Claim 2"))
