@@ -130,3 +130,24 @@ def test_csf_sf_target_picks_the_smaller_head_per_sample():
     assert csf.feature_delta(torch.ones(1, 2), torch.full((1, 2), 3.0)).tolist() == [[2.0, 2.0]]
     assert csf.feature_delta(torch.ones(1, 2), torch.full((1, 2), 3.0), "state").tolist() == [[3.0, 3.0]]
     assert float(csf.intrinsic_reward(delta, z[:1])) == 1.0
+
+
+def test_drqv2_noisy_actions_pass_the_gradient_through_the_clamp():
+    """A noisy action past +-1 is clamped in value but not in gradient (DrQ-v2's TruncatedNormal): with
+    a plain clamp ~half of the actor's samples near a saturated mean gave it no gradient."""
+    agent = DrQV2Agent((9, 84, 84), 2, DrQV2Config(hidden=16, feature_dim=8))
+    mu = torch.tensor([[0.95, -0.99]] * 256, requires_grad=True)
+    a = agent._noisy(mu, 0.5, 0.3)
+    assert float(a.abs().max()) < 1.0 and bool((a.abs() > 0.999).any())
+    a.sum().backward()
+    torch.testing.assert_close(mu.grad, torch.ones_like(mu))
+
+
+def test_csf_sf_target_does_not_bootstrap_past_a_terminal_state():
+    from any2policy.objectives import csf
+
+    z = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    psi_next = torch.ones(2, 2, 2)
+    delta = torch.tensor([[0.5, 0.5], [0.5, 0.5]])
+    y = csf.successor_feature_target(delta, psi_next, z, torch.tensor([0.99, 0.0]))  # the replay's γ·d
+    torch.testing.assert_close(y, torch.tensor([[1.49, 1.49], [0.5, 0.5]]))

@@ -110,3 +110,45 @@ def test_replay_state_dict_roundtrip_and_open_episode():
         np.testing.assert_array_equal(x[k], y[k])
     np.testing.assert_array_equal(x["z"][:, 0], x["obs"][:, 0])  # the skill travels with its episode
     assert (x["next_obs"][:, 0] == x["obs"][:, 0]).all()
+
+
+def test_a_wrapped_ring_restored_into_a_larger_one_keeps_every_transition_in_its_episode():
+    """A run resumed with a larger --steps builds a larger ring; the saved one had wrapped. Copied as it
+    was, 14 % of sampled transitions paired a record with an unrelated slot; restored oldest first,
+    every next_obs is its own episode's next step, and the open episode goes on."""
+    small = ReplayBuffer((2,), np.float32, 1, ReplayConfig(capacity=11, n_step=2))
+    for e in range(4):  # 4 x 6 records > 11: wrapped; the last episode stays open
+        small.start_episode(np.array([e, 0], np.float32))
+        for t in range(5 if e < 3 else 3):
+            small.add(np.array([t], np.float32), 1.0, np.array([e, t + 1], np.float32), False)
+    assert small.ptr < small.size == 11
+    big = ReplayBuffer((2,), np.float32, 1, ReplayConfig(capacity=30, n_step=2))
+    big.load_state_dict(small.state_dict())
+    big.add(np.array([3], np.float32), 1.0, np.array([3, 4], np.float32), False)  # the open episode continues
+    b = big.sample(np.random.default_rng(0), 500)
+    assert (b["next_obs"][:, 0] == b["obs"][:, 0]).all()
+    np.testing.assert_array_equal(b["next_obs"][:, 1] - b["obs"][:, 1], np.round(np.log(b["discount"]) / np.log(0.99)))
+    assert {3.0, 4.0} <= set(b["next_obs"][b["obs"][:, 0] == 3, 1])
+
+
+def test_a_dm_control_terminal_state_is_a_termination_not_a_truncation():
+    """dm_control ends most tasks by the time limit (discount 1: bootstrapped), some in a terminal state
+    with discount 0 (lqr): that one is a termination."""
+    env = make_env("dmc:cheetah-run", max_episode_steps=10)
+    env.reset(seed=0)
+    inner = env._env
+    real = inner.step
+
+    def ends(discount):
+        def step(a):
+            ts = real(a)
+            return ts._replace(step_type=2, discount=discount)  # StepType.LAST
+        return step
+
+    inner.step = ends(0.0)
+    _, _, terminated, truncated = env.step(np.zeros(env.action_dim, np.float32))
+    assert terminated and not truncated
+    env.reset(seed=0)
+    inner.step = ends(1.0)
+    _, _, terminated, truncated = env.step(np.zeros(env.action_dim, np.float32))
+    assert truncated and not terminated

@@ -48,13 +48,14 @@ def intrinsic_reward(delta: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
 
 
 def successor_feature_target(delta: torch.Tensor, psi_next_target: torch.Tensor, z: torch.Tensor,
-                             gamma: float) -> torch.Tensor:
+                             gamma: float | torch.Tensor) -> torch.Tensor:
     """``y = Δ + γ ψ̄_{k*}(s', a', z)`` ``[B, d]`` with ``psi_next_target [2, B, d]``; the head is the
-    one whose value ``ψ̄_kᵀ z`` is smaller (clipped double-Q, per sample)."""
+    one whose value ``ψ̄_kᵀ z`` is smaller (clipped double-Q, per sample). `gamma`: a float, or the
+    replay's per-sample discount ``γ·d [B]`` (0 after a terminal state: nothing bootstrapped past it)."""
     q = (psi_next_target * z).sum(-1)  # [2, B]
     k = q.argmin(0)  # [B]
     psi = psi_next_target.gather(0, k[None, :, None].expand(1, *psi_next_target.shape[1:]))[0]
-    return delta + gamma * psi
+    return delta + torch.as_tensor(gamma, dtype=psi.dtype, device=psi.device).reshape(-1, 1) * psi
 
 
 def successor_feature_loss(psi: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -9,7 +9,8 @@ One update (:meth:`DrQV2Agent.update`):
     target  Q̄ ← (1 − τ) Q̄ + τ Q
 
 σ(t) is the exploration std, linear from ``std_start`` to ``std_end`` over ``std_steps`` agent
-steps (DrQ-v2's ``linear(1.0, 0.1, 500000)`` in frames = 250k steps at action repeat 2).
+steps (DrQ-v2's ``linear(1.0, 0.1, 500000)`` for medium tasks: its schedule reads the agent step,
+``global_step``, not frames).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ class DrQV2Config:
     tau: float = 0.01  # Polyak rate of the target critic
     std_start: float = 1.0  # exploration std at step 0
     std_end: float = 0.1  # exploration std after std_steps
-    std_steps: int = 250_000  # agent steps of the linear std schedule
+    std_steps: int = 500_000  # agent steps of the linear std schedule (DrQ-v2 medium; easy 100k, hard 2M)
     std_clip: float = 0.3  # clip of the target-policy / actor noise
     batch_size: int = 256  # transitions per update
     pad: int = 4  # random-shift padding in pixels
@@ -92,7 +93,11 @@ class DrQV2Agent(nn.Module):
         eps = torch.randn_like(mu) * std
         if clip is not None:
             eps = eps.clamp(-clip, clip)
-        return (mu + eps).clamp(-1.0, 1.0)
+        x = mu + eps
+        # clamped in value, straight through in gradient (DrQ-v2's TruncatedNormal): a plain clamp gives
+        # the actor no gradient on every sample past +-1, exactly where a saturating policy needs it
+        bound = 1.0 - 1e-6
+        return x - x.detach() + x.detach().clamp(-bound, bound)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = False, step: int = 0) -> torch.Tensor:

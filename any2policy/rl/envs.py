@@ -152,9 +152,11 @@ class DMCEnv(Env):
             if ts.last():
                 break
         self._t += 1
-        # dm_control episodes end only by the time limit (discount stays 1): a truncation, never a termination.
-        truncated = bool(ts.last()) or self._t >= self.max_episode_steps
-        return self._observe(ts), reward, False, truncated
+        # dm_control episodes end by the time limit (discount stays 1: a truncation, bootstrapped), except
+        # tasks that end in a terminal state with discount 0 (e.g. lqr): a termination.
+        terminated = bool(ts.last()) and ts.discount is not None and float(ts.discount) == 0.0
+        truncated = not terminated and (bool(ts.last()) or self._t >= self.max_episode_steps)
+        return self._observe(ts), reward, terminated, truncated
 
     def true_state(self) -> np.ndarray:
         p = self._env.physics

@@ -127,10 +127,21 @@ class ReplayBuffer:
         return out
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
-        self.ptr, self.size, self._open = (int(x) for x in np.asarray(d["cursor"]))
-        s = self.size
+        """Restore into this buffer, oldest record first: a run resumed with a larger --steps has a larger
+        ring, and a saved ring that had wrapped, copied as it was, would pair the records on both sides of
+        its old wrap point with unrelated slots of the new one."""
+        ptr, s, open_ = (int(x) for x in np.asarray(d["cursor"]))
+        if s > self.cfg.capacity:
+            raise ValueError(f"the checkpoint's replay holds {s} records, more than this buffer's {self.cfg.capacity}")
+        # A saved ring that wrapped was full (its capacity was s) and has its oldest record at ptr. Into a
+        # ring of the same size it goes back as it was (a resumed run samples exactly the same records);
+        # into another size, oldest first.
+        unroll = ptr < s and s != self.cfg.capacity
+        order = (np.arange(s) + ptr) % s if unroll else np.arange(s)
         for name in ("obs", "action", "reward", "discount", "episode", "t"):
-            getattr(self, name)[:s] = np.asarray(d[name])
+            getattr(self, name)[:s] = np.asarray(d[name])[order]
         self.closed = np.asarray(d["closed"], dtype=np.int64).copy()
         for k, v in self.extras.items():
-            v[:s] = np.asarray(d[f"extra.{k}"])
+            v[:s] = np.asarray(d[f"extra.{k}"])[order]
+        self.size, self.ptr = s, (s % self.cfg.capacity if unroll else ptr)
+        self._open = (open_ - ptr) % s if unroll and open_ >= 0 else open_

@@ -105,7 +105,9 @@ class SkillAgent(nn.Module):
             delta = self.delta(s, s_next)
             sz_next = torch.cat([s_next, z], dim=-1)
             a_next, _, _ = self.actor(sz_next)
-            y = csf.successor_feature_target(delta, self.psi_target(sz_next, a_next), z, cfg.gamma)
+            # the replay's γ·d: γ where an episode goes on (every CSF environment of the paper), 0 after
+            # a terminal state (Hopper, Walker2d, Humanoid fall over)
+            y = csf.successor_feature_target(delta, self.psi_target(sz_next, a_next), z, b["discount"])
         sz = torch.cat([s, z], dim=-1)
         loss_psi = csf.successor_feature_loss(self.psi(sz, a), y)
         ctx.optimize(loss_psi, "psi")
