@@ -353,3 +353,23 @@ def test_episode_goals_and_demos_come_from_training_episodes_never_held_out_ones
     # skip_failed leaves the failed episode out of the samples too; without it every train episode stays
     assert CachedBCDataset(root, cache, SampleConfig(skip_failed=True)).episodes == [0]
     assert CachedBCDataset(root, cache, SampleConfig()).episodes == [0, 1]
+
+
+def test_a_task_whose_assets_are_all_held_out_trains_without_that_modality(synth, tmp_path):
+    """Every goal image of task 0 tagged test: training never sees them (they were all used, with a
+    warning, and the evaluation's 'unseen' goal images had been trained on); evaluation still has them."""
+    root = _copy(synth, tmp_path / "ds")
+    side = root / "meta" / "any2policy"
+    ins = json.loads((side / "instructions.json").read_text())
+    for g in ins["0"]["goal_images"]:
+        g["split"] = "test"
+    (side / "instructions.json").write_text(json.dumps(ins))
+    cache = ensure_cache(root, "builtin")
+    train = CachedBCDataset(root, cache, SampleConfig(split="train"))
+    task0 = [train[i] for i in range(len(train)) if int(train[i]["task_index"]) == 0]
+    assert task0 and not any(bool(s["ins.image_goal_present"]) for s in task0)
+    test = CachedBCDataset(root, cache, SampleConfig(split="test", instruction_split="test"))
+    assert all(bool(test[i]["ins.image_goal_present"]) for i in range(len(test)))
+    # instructions are looked up for every task of the dataset, not only the split's (task 1 has no test
+    # episode): a relabelled sample asking for such a sibling still gets its instruction
+    assert {int(test[i]["task_index"]) for i in range(len(test))} == {0} and test._choices[(1, "text")]

@@ -282,6 +282,8 @@ def test_relabelled_samples_train_the_goal_head_and_not_the_actions():
     _, metrics = bc_loss(policy, batch, goal_weight=1.0)
     bc_kept = ((pred[:, 0] - batch["action"]) ** 2).mean(-1)[~flags].mean()
     torch.testing.assert_close(metrics["loss"], bc_kept.detach())  # BC over the unflagged samples only
+    l1_kept = (pred[:, 0] - batch["action"]).abs().mean(-1)[~flags].mean()  # ... and its logged L1 too
+    torch.testing.assert_close(metrics["l1_next_action"], l1_kept.detach())
     torch.testing.assert_close(metrics["goal_mse"], ((goal - batch["goal"]) ** 2).mean().detach())  # goal: all
     base = BCRunConfig(dataset="d", aux={"goal_weight": 0.5})
     assert config_hash(base) == config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_relabel": 0.0}))

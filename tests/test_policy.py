@@ -195,6 +195,21 @@ def test_variants_run_and_keep_masking_invariance(kw):
     torch.testing.assert_close(model(masked), model(without(batch, "video")), atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("use_tokenlearner", [True, False])
+def test_padded_point_cloud_groups_change_nothing(use_tokenlearner):
+    """Padding is removed, not attended: without TokenLearner the point-cloud tokens are the groups
+    themselves, and the padded ones were attended (the action moved with their values)."""
+    torch.manual_seed(0)
+    cfg = tiny_config(use_tokenlearner=use_tokenlearner, image_grid_token=0)
+    model = randomised(Any2Policy(cfg)).eval()
+    batch = synth_batch(2, cfg)
+    pad = ~batch["obs.pointcloud_mask"].bool()
+    assert pad.any()
+    other = dict(batch, **{"obs.pointcloud": torch.where(pad[..., None], torch.randn_like(batch["obs.pointcloud"]) * 5,
+                                                         batch["obs.pointcloud"])})
+    torch.testing.assert_close(model(other), model(batch), atol=1e-6, rtol=1e-6)
+
+
 def test_save_and_load_pretrained_round_trip(tmp_path):
     torch.manual_seed(0)
     model = randomised(Any2Policy(tiny_config(alignment="c")))

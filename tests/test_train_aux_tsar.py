@@ -228,12 +228,18 @@ def test_frame_vector_is_the_mean_of_the_projected_tokens(cached):
                                          feature_dims=dict(cached.cache.dims), state_dim=4, action_dim=3, d_model=16,
                                          n_head=2, n_layer=1, tokenlearner_hidden=8))
     policy.set_stats(torch.zeros(3), torch.ones(3), torch.full((4,), 0.5), torch.full((4,), 2.0))
+    d_img, d_pc = cached.cache.dims["image"], cached.cache.dims["pointcloud"]
+    # the frozen tokens are standardised as the policy does before its projections (TSAR once fed them raw)
+    policy.set_feature_stats({"image": (torch.rand(81, d_img) + 3.0, torch.rand(81, d_img) + 0.5),
+                              "pointcloud": (torch.rand(d_pc) - 2.0, torch.rand(d_pc) + 0.5)})
     seq = SequenceSampler(cached, K, 2).sample(0)
     frames = {k: v[:, 0] for k, v in seq.items() if k.startswith("obs.")}  # the first frame of each window
     h = ProjectedFrames(policy)(frames)
     t = policy.tokenizers
-    expected = torch.cat([t["image"].proj(frames["obs.image"]).mean(1),
-                          masked_mean(t["pointcloud"].proj(frames["obs.pointcloud"]), frames["obs.pointcloud_mask"]),
+    img = (frames["obs.image"] - policy.feat_image_mean) / policy.feat_image_std
+    pc = (frames["obs.pointcloud"] - policy.feat_pointcloud_mean) / policy.feat_pointcloud_std
+    expected = torch.cat([t["image"].proj(img).mean(1),
+                          masked_mean(t["pointcloud"].proj(pc), frames["obs.pointcloud_mask"]),
                           t["state"].proj((frames["obs.state"] - 0.5) / 2.0)], dim=-1)
     assert h.shape == (2, 3 * 16) and not frames["obs.pointcloud_mask"].all()  # some groups are padding
     torch.testing.assert_close(h, expected, rtol=1e-5, atol=1e-6)

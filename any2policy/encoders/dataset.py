@@ -216,7 +216,10 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.goals = self._goals(eps, rows) if self.cfg.goal_key else {}  # goal_key's vector + goal_context's
         self.siblings = self._siblings(eps, rows) if self.cfg.goal_relabel > 0 else {}
         self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
-        self._choices = {(t, m): self._split_items(t, m) for t in set(self.task_of.values()) for m in self.instructions}
+        # every task of the dataset, not only this split's: a relabelled sample may ask for a sibling task
+        # that has no episode here, and must still get its instruction
+        tasks = set(self.task_of.values()) | {int(t) for t in self.cache.manifest.get("tasks", {})}
+        self._choices = {(t, m): self._split_items(t, m) for t in tasks for m in self.instructions}
         self._pool = self._episode_pool(failed) if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
         self.epoch = 0
 
@@ -286,7 +289,11 @@ class CachedBCDataset(torch.utils.data.Dataset):
         items = self.cache.items(task, modality)
         chosen = [i for i in items if i["split"] == self.cfg.instruction_split]
         if items and not chosen:
-            log.warning("task %d has no %s assets in split %r; using all %d", task, modality,
+            if self.cfg.instruction_split == "train":  # held-out assets never become training data
+                log.warning("task %d has no %s assets in the train split (%d held out): trained without that "
+                            "modality", task, modality, len(items))
+                return []
+            log.warning("task %d has no %s assets in split %r; using all %d (seen in training)", task, modality,
                         self.cfg.instruction_split, len(items))
             return items
         return chosen

@@ -40,7 +40,10 @@ class OnlineEncoder:
         if raw.get("image_goal") is not None:
             out["ins.image_goal"] = self.enc.encode_image(np.asarray(raw["image_goal"])[None])  # [1, 81, D]
         if raw.get("video_demo") is not None:
-            tok = self.enc.encode_image(np.asarray(raw["video_demo"])).numpy()  # [T, 81, D]
+            from any2policy.encoders.cache import DEMO_MAX_FRAMES
+
+            # the cache keeps a demo's first DEMO_MAX_FRAMES frames: subsample the same ones here
+            tok = self.enc.encode_image(np.asarray(raw["video_demo"])[:DEMO_MAX_FRAMES]).numpy()  # [T, 81, D]
             tok, mask = subsample_demo(tok, self.cfg.demo_frames)
             out["ins.video_demo"], out["ins.video_demo_mask"] = torch.from_numpy(tok)[None], torch.from_numpy(mask)[None]
         for k in list(out):

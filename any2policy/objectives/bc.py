@@ -45,7 +45,9 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor], goal_weight: 
         real = real & ~batch["goal_relabelled"].bool().reshape(-1, 1)
     loss = (err * real).sum() / real.sum().clamp_min(1)
     with torch.no_grad():
-        first = (pred[:, 0] - target[:, 0]).abs().mean()  # L1 of the action executed next, normalised units
+        # L1 of the action executed next, normalised units, over the samples the loss counts (not relabelled ones)
+        w = real[:, 0].to(pred.dtype)
+        first = ((pred[:, 0] - target[:, 0]).abs().mean(-1) * w).sum() / w.sum().clamp_min(1)
     metrics = {"loss": loss.detach(), "l1_next_action": first}
     if goal_weight > 0:
         if goal is None or "goal" not in batch:

@@ -1,7 +1,8 @@
 """`Any2PolicyConfig`: every architectural choice of the Any2Policy policy, paper defaults first.
 
 The paper (Any2Policy, Sec. 3.1-3.2) fixes the token budgets (TokenLearner: image -> 8, video -> 8,
-point cloud -> 16; at most 8+8+16+2 = 34 fused observation tokens), one fusion transformer block,
+point cloud -> 16, 8+8+16 = 32 fused observation tokens; ours add a separator per modality and a null
+token, 36 slots, and by default 8 per video frame instead of 8 per clip: docs/policy.md), one fusion block,
 16 learnable alignment queries, and an L-block policy transformer with a history-action token. What
 it leaves open (docs/policy.md, "Choices") is a field here with the reading we chose as the default.
 """
@@ -107,8 +108,9 @@ class Any2PolicyConfig:
     modality_dropout: dict[str, float] = field(default_factory=lambda: {
         "image": 0.2, "video": 0.2, "pointcloud": 0.2, "state": 0.0,
         "text": 0.3, "audio": 0.3, "image_goal": 0.3, "video_demo": 0.3})  # per-sample drop probability
-    #                       in training (modality_sampling: independent); at least one instruction and
-    #                       one non-state observation stay
+    #                       in training (modality_sampling: independent; the state's entry also applies
+    #                       under subset, default 0); at least one instruction and one non-state
+    #                       observation stay
 
     def __post_init__(self) -> None:
         self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)

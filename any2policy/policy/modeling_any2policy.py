@@ -253,9 +253,14 @@ class ModalityTokens(nn.Module):
         if not self.frames:  # image / point cloud / text / audio: [B, N, d]
             if self.learner is not None:
                 t = self.learner(t, mask)  # [B, S, d]
+            # without TokenLearner the tokens are the inputs, padding included: keep its mask (a point
+            # cloud's padded groups would otherwise be attended, and normalised zeros are not small)
+            valid = mask.bool() if self.learner is None and mask is not None else \
+                torch.ones(B, t.shape[1], dtype=torch.bool, device=x.device)
             if self.grid is not None:
                 t = torch.cat([t, self.grid(x)[:, None]], dim=1)  # [B, S + 1, d]
-            return t, torch.ones(B, t.shape[1], dtype=torch.bool, device=x.device)
+                valid = torch.cat([valid, torch.ones(B, 1, dtype=torch.bool, device=x.device)], dim=1)
+            return t, valid
         T = t.shape[1]
         if T != self.frames:
             raise ValueError(f"{self.modality}: got {T} frames, the policy was built for {self.frames}")
@@ -483,6 +488,18 @@ class Any2Policy(nn.Module):
             getattr(self, f"{name}_mean").copy_(torch.as_tensor(mean, dtype=torch.float32).flatten())
             getattr(self, f"{name}_std").copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
 
+    def normalize_input(self, m: str, x: torch.Tensor) -> torch.Tensor:
+        """What modality `m`'s projection reads: the state standardised with the dataset's statistics,
+        frozen tokens with their encoder's (`normalize_features`; [.., 81, D] / [.., N, D] against
+        [81, D] / [D] stats), the rest as it is. Auxiliary objectives that reuse the projections call it
+        too, so they train them on the inputs the policy gives them."""
+        if m == "state":
+            return (x - self.state_mean) / self.state_std
+        if self.cfg.normalize_features and m in ENCODER_OF:
+            enc = ENCODER_OF[m]
+            return (x - getattr(self, f"feat_{enc}_mean")) / getattr(self, f"feat_{enc}_std")
+        return x
+
     def feature_encoders(self) -> list[str]:
         """The frozen encoders whose tokens this policy reads (image serves video, goal and demo too)."""
         return sorted({ENCODER_OF[m] for m in self.cfg.observations + self.cfg.instructions if m in ENCODER_OF})
@@ -490,8 +507,9 @@ class Any2Policy(nn.Module):
     def set_feature_stats(self, stats: Mapping[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
         """`{encoder: (mean, std)}` of its tokens over training samples (see `feature_stats`).
 
-        The std gets a floor of a tenth of its mean over entries, so a position that never changes (the
-        table) is not amplified from codec noise into a signal.
+        The std gets a tenth of its mean over entries added to it, so a position that never changes (the
+        table) is not amplified from codec noise into a signal (every standardised feature therefore has
+        a variance somewhat below 1).
         """
         for enc, (mean, std) in stats.items():
             buf_mean, buf_std = getattr(self, f"feat_{enc}_mean"), getattr(self, f"feat_{enc}_std")
@@ -568,12 +586,7 @@ class Any2Policy(nn.Module):
             if idx is not None:
                 x, mask = x[idx], None if mask is None else mask[idx]
                 c = None if cond is None else cond[idx]
-            if m == "state":
-                x = (x - self.state_mean) / self.state_std
-            elif self.cfg.normalize_features:  # [.., 81, D] / [.., N, D] against [81, D] / [D] stats
-                enc = ENCODER_OF[m]
-                x = (x - getattr(self, f"feat_{enc}_mean")) / getattr(self, f"feat_{enc}_std")
-            tok, valid = self.tokenizers[m](x, mask, c)
+            tok, valid = self.tokenizers[m](self.normalize_input(m, x), mask, c)
             if idx is not None:  # back to the whole batch: zero tokens, invalid, for the samples without it
                 tok = tok.new_zeros(B, *tok.shape[1:]).index_copy(0, idx, tok)
                 valid = valid.new_zeros(B, valid.shape[1]).index_copy(0, idx, valid)
@@ -728,7 +741,8 @@ class Any2Policy(nn.Module):
         return model.eval(), meta
 
     def fusion_tokens(self) -> int:
-        """Slots of the fused observation sequence (null + separators + tokens): the paper's '34'."""
+        """Slots of the fused observation sequence: null + one separator per modality + tokens (the
+        paper's 8 + 8 + 16 with video_tokens_per: clip; 8 per frame by default)."""
         return self.obs_slots.n_slots
 
 

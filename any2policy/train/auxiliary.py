@@ -39,21 +39,18 @@ class ProjectedFrames(nn.Module):
         super().__init__()
         self.modalities = tuple(policy.cfg.observations)
         self.proj = nn.ModuleDict({m: policy.tokenizers[m].proj for m in self.modalities})
-        # The policy normalises state with the dataset's statistics before projecting; they are fixed
-        # before training starts (set_stats), and not part of this module's state (the policy saves them).
-        self.register_buffer("state_mean", policy.state_mean.detach().clone(), persistent=False)
-        self.register_buffer("state_std", policy.state_std.detach().clone(), persistent=False)
+        # The policy's own input normalisation (state and frozen-token statistics, read live from its
+        # buffers): trained on raw tokens, the shared projections would learn inputs the policy never gives.
+        self._normalize = policy.normalize_input
         self.out_dim = len(self.modalities) * policy.cfg.d_model
 
     def forward(self, frames: Mapping[str, torch.Tensor]) -> torch.Tensor:
         parts = []
         for m in self.modalities:
-            x = frames[FRAME_KEY[m]]
-            if m == "state":
-                x = (x - self.state_mean) / self.state_std  # [N, S]
-            elif m == "pointcloud":
+            x = self._normalize(m, frames[FRAME_KEY[m]])  # [N, S] / [N, 81, D_img] / [N, 256, D_pc]
+            if m == "pointcloud":
                 x = masked_mean(x, frames["obs.pointcloud_mask"].bool())  # [N, D_pc] over real groups
-            else:
+            elif m != "state":
                 x = x.mean(1)  # [N, D_img]
             # The projection is affine, so projecting the mean token IS the mean of the projected tokens
             # (same value, same gradient) at 1/81 (image) or 1/256 (point cloud) of the multiply-adds.
