@@ -79,3 +79,28 @@ def test_one_episode_per_pairing_end_to_end(tiny, tmp_path):
     md = paths["md"].read_text()
     assert "Table 1 layout" in md and "Table 4 layout" in md and "Video -> Point Cloud" in md
     assert paths["heatmap_tiny_all"].exists() and len(list(tmp_path.glob("videos/tiny/*/*.mp4"))) == 19
+
+
+def test_a_label_names_its_run_and_a_second_policy_under_it_is_refused(tiny, tmp_path):
+    """`--policy RUN/pretrained_model` is labelled RUN (every such path was 'pretrained_model', so a
+    second run's evaluation into the same folder found the first one's episodes done); another policy
+    under a derived label is refused, under an explicit --label (paper_tables' modality-specific
+    models, one pairing each) it is the caller's grouping."""
+    import dataclasses
+    import json
+
+    from any2policy.common.errors import ConfigError
+    from any2policy.eval.harness import EvalConfig, check_same_settings
+    from any2policy.eval.loading import resolve_label
+
+    folder = tiny[0]
+    assert folder.name == "pretrained_model" and resolve_label(str(folder)) == folder.parent.name
+    assert resolve_label(str(folder.parent)) == folder.parent.name
+    saved = tmp_path / "eval_config_x.json"
+    first = EvalConfig(policy=str(folder.parent), out=str(tmp_path), label="x")
+    saved.write_text(json.dumps(dataclasses.asdict(first)))
+    other = dataclasses.replace(first, policy=str(tmp_path / "another-run"))
+    with pytest.raises(ConfigError, match=r"eval_config_x\.json: the episodes logged as 'x' .*policy"):
+        check_same_settings(saved, other, derived_label=True)
+    check_same_settings(saved, other)  # explicit --label: allowed
+    check_same_settings(saved, dataclasses.replace(first, policy=str(folder)), derived_label=True)  # the same run

@@ -116,6 +116,7 @@ def test_first_target_tells_which_target_an_episode_went_to(tmp_path):
     assert {r.task: r.extra.get("first_target") for r in recs} == {"reach-green": "named", "drawer-open": None,
                                                                    "push-blue": "named"}
     assert all(r.success for r in recs)
+    assert all(r.ret > 0 for r in recs)  # Meta-World's reward is summed (it was always 0)
     from any2policy.eval.report import write_report
 
     write_report(read_records([tmp_path / "episodes.jsonl"]), tmp_path)

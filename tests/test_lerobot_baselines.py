@@ -54,6 +54,12 @@ def test_lerobot_policy_trains_on_the_view_and_is_evaluated_by_the_harness(pt, d
     from any2policy.eval.lerobot_policy import LeRobotPolicy
 
     agent = LeRobotPolicy(run)
+    import torch
+
+    agent.seed(7)  # the harness seeds every policy per episode (Diffusion samples noise)
+    x = torch.randn(3)
+    agent.seed(7)
+    assert torch.equal(x, torch.randn(3))
     with pytest.raises(ConfigError, match="text instruction only"):
         agent.reset({"audio": np.zeros(160, np.float32)})
 

@@ -78,6 +78,10 @@ def test_torn_last_line_is_ignored(tmp_path):
     with open(log, "a") as f:
         f.write('{"policy": "p", "task"')  # a kill mid-write
     assert len(read_records([log])) == 1
+    # the resumed run appends after it: the fragment goes, no episode is lost and the log stays readable
+    for seed in (2, 3):
+        append_record(log, EpisodeRecord("p", "t", "", "text:image", seed, False, 10, 0.0))
+    assert [r.seed for r in read_records([log])] == [1, 2, 3]
 
 
 def _report_from_log(records, folder) -> str:

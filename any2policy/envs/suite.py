@@ -172,6 +172,7 @@ class SuiteEnv:
         self._hand = self.model.body("hand").id
         self.joint_samples: list[tuple[int, np.ndarray]] = []  # (t_ns, state [16]) at joint_state_hz
         self.steps = 0
+        self.last_reward = 0.0  # Meta-World reward of the latest control step (summed over its substeps)
         self._success_at: int | None = None
 
     # -- sensing ---------------------------------------------------------------------------------
@@ -236,10 +237,11 @@ class SuiteEnv:
         action = np.clip(np.asarray(action, np.float64).reshape(4), -1.0, 1.0)
         self.joint_samples = []
         self.mw.substep_hook = self._on_substep
-        success = False
+        success, self.last_reward = False, 0.0
         for _ in range(self.cfg.action_repeat):
-            obs, _, _, _, info = self.mw.step(action)
+            obs, reward, _, _, info = self.mw.step(action)
             success = success or bool(info["success"])
+            self.last_reward += float(reward)  # Meta-World's shaped reward, summed over the substeps
         self.mw.substep_hook = None
         self.steps += 1
         if success and self._success_at is None:

@@ -51,7 +51,7 @@ class FamilySpec:
     target_low: tuple[float, float, float]  # region the targets' centres are drawn from (m)
     target_high: tuple[float, float, float]
     on_table: bool  # True: flat pads on the table (the goal is the object's height); False: markers in the air
-    min_separation: float = 0.12  # between target centres (m, xy): more than twice every success radius
+    min_separation: float = 0.12  # between target centres (m, xy): more than twice the family's success radius
     min_object_distance: float = 0.15  # target to the object's start (m, xy): Meta-World's own reset rule
 
     def task(self, target: TargetSpec) -> str:
@@ -81,8 +81,10 @@ _PAD_TARGETS = (
 FAMILIES: dict[str, FamilySpec] = {f.name: f for f in (
     FamilySpec("reach-colors", "reach", _AIR_TARGETS, (-0.2, 0.75, _AIR_Z), (0.2, 0.9, _AIR_Z), on_table=False),
     FamilySpec("push-colors", "push", _PAD_TARGETS, (-0.2, 0.75, 0.0), (0.2, 0.9, 0.0), on_table=True),
+    # pick-place succeeds within 7 cm: 12 cm apart, two success balls overlapped (an object in both
+    # succeeded for either goal)
     FamilySpec("pick-place-colors", "pick-place", _AIR_TARGETS, (-0.2, 0.75, _AIR_Z), (0.2, 0.9, _AIR_Z),
-               on_table=False),
+               on_table=False, min_separation=0.15),
 )}
 
 

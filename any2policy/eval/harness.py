@@ -62,16 +62,22 @@ class EvalConfig:
 OUTCOME_SETTINGS = ("max_steps", "mesh_faces", "operator", "temporal_ensemble", "dataset")
 
 
-def check_same_settings(saved: Path, cfg: EvalConfig) -> None:
-    """Refuse to add episodes under `cfg.label` to a log whose earlier ones ran with other settings."""
+def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = False) -> None:
+    """Refuse to add episodes under `cfg.label` to a log whose earlier ones ran with other settings;
+    with a label derived from the policy (no --label), also from another policy (two runs named alike,
+    two `blind` controls, two ACT checkpoints)."""
     if not saved.is_file():
         return
     before = json.loads(saved.read_text())
 
     def norm(key: str, value: Any) -> Any:
-        return str(Path(value).resolve()) if key == "dataset" and value else value
+        if key not in ("dataset", "policy") or not value or value in ("expert", "random"):
+            return value
+        path = Path(value).resolve()
+        return str(path.parent if key == "policy" and path.name == "pretrained_model" else path)
 
-    changed = [f"{k} {before.get(k)!r} -> {getattr(cfg, k)!r}" for k in OUTCOME_SETTINGS
+    keys = (*OUTCOME_SETTINGS, "policy") if derived_label else OUTCOME_SETTINGS
+    changed = [f"{k} {before.get(k)!r} -> {getattr(cfg, k)!r}" for k in keys
                if k in before and norm(k, before[k]) != norm(k, getattr(cfg, k))]
     if changed:
         raise ConfigError(f"{saved}: the episodes logged as {cfg.label!r} in this folder ran with other settings "
@@ -166,6 +172,7 @@ def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
         raise ConfigError(f"--episodes and --workers must be >= 1 (got {cfg.episodes}, {cfg.workers})")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    derived = not cfg.label
     label = cfg.label or resolve_label(cfg.policy)
     if not cfg.label and label == "expert" and cfg.operator != "metaworld":
         label = f"expert-{cfg.operator}"  # another operator is another policy: never "done" by the first's episodes
@@ -175,7 +182,7 @@ def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
     log_path = out / "episodes.jsonl"
     done = done_keys(log_path)
     if any(key[0] == label for key in done):
-        check_same_settings(out / f"eval_config_{label}.json", cfg)
+        check_same_settings(out / f"eval_config_{label}.json", cfg, derived_label=derived)
     atomic_write_json(out / f"eval_config_{label}.json", asdict(cfg))
     todo = [j for j in plan_jobs(cfg, tasks, label) if (label, j.task, j.pairing, j.seed) not in done]
     total = len(tasks) * len(cfg.pairings) * cfg.episodes

@@ -55,6 +55,13 @@ class LeRobotPolicy:
         self.image_keys = [k for k, f in cfg.input_features.items() if getattr(f.type, "name", "") == "VISUAL"]
         self.task = ""
 
+    def seed(self, seed: int) -> None:
+        """Seed the policy's sampling (Diffusion's noise) per episode, as the harness does for every
+        policy: from torch's global RNG, results moved with --workers, scheduling and resume."""
+        import torch
+
+        torch.manual_seed(int(seed))
+
     def reset(self, instruction: dict[str, Any]) -> None:
         if "text" not in instruction:
             raise ConfigError(f"{self.name} takes a text instruction only (got {', '.join(instruction)})")

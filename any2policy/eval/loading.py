@@ -54,7 +54,10 @@ def resolve_label(spec: str) -> str:
         from any2policy.eval.lerobot_policy import find_pretrained
 
         return "lerobot-" + json.loads((find_pretrained(spec) / "config.json").read_text())["type"]
-    return kind if kind != "any2policy" else Path(spec).name
+    if kind != "any2policy":
+        return kind
+    path = Path(spec).resolve()  # a run folder, or its pretrained_model: the run's name either way
+    return path.parent.name if path.name == "pretrained_model" else path.name
 
 
 def resolve_dataset(cfg) -> Path | None:

@@ -47,10 +47,24 @@ def append_record(path: str | os.PathLike, rec: EpisodeRecord) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     d = asdict(rec)
     d["return"] = d.pop("ret")
+    _drop_torn_line(path)
     with open(path, "a", encoding="utf-8") as f:
         f.write(json.dumps(d, sort_keys=True) + "\n")
         f.flush()
         os.fsync(f.fileno())
+
+
+def _drop_torn_line(path: Path) -> None:
+    """Cut the partial last line a kill left (no newline at the end), so the next record starts a line:
+    appended to the fragment, it was lost, and the line after it made the whole log unreadable."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with open(path, "rb+") as f:
+        f.seek(-1, os.SEEK_END)
+        if f.read(1) == b"\n":
+            return
+        f.seek(0)
+        f.truncate(f.read().rfind(b"\n") + 1)
 
 
 def read_records(paths: Iterable[str | os.PathLike]) -> list[EpisodeRecord]:

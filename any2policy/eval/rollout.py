@@ -133,7 +133,7 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
             policy.privileged(env, env_obs)
         action = np.asarray(policy.act(obs), dtype=np.float32)
         env_obs, ok, done = env.step(action)
-        ret += float(getattr(env_obs, "reward", 0.0) or 0.0)
+        ret += float(getattr(env, "last_reward", 0.0) or 0.0)  # the env's reward for this control step
         target.update(ok)
         if ok:
             success = True
