@@ -4,6 +4,7 @@ any2policy sidecars, a 'how to load' snippet that runs, and the real SO-101 data
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 import yaml
@@ -139,3 +140,17 @@ def test_not_a_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(DataError, match="meta/info.json missing"):
         write_dataset_card(tmp_path)
     assert not (tmp_path / "README.md").exists()
+
+
+def test_card_templates_ship_inside_the_wheel():
+    """The templates live in cards/; a non-editable install has no cards/ folder, so the wheel carries
+    them as any2policy/cards/ (convert and train failed after their work with 'template missing')."""
+    import tomllib
+
+    from any2policy.common.io import card_template
+
+    root = Path(__file__).resolve().parents[1]
+    included = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["hatch"]["build"]["targets"]["wheel"]["force-include"]
+    for name in ("dataset_card.md", "model_card.md"):
+        assert card_template(name).is_file()
+        assert included[f"cards/{name}"] == f"any2policy/cards/{name}" and (root / "cards" / name).is_file()

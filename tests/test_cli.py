@@ -27,3 +27,17 @@ def test_every_subcommand_has_help(name):
 def test_unknown_command_is_a_clear_error():
     out = subprocess.run([sys.executable, "-m", "any2policy.cli", "frobnicate"], capture_output=True, text=True)
     assert out.returncode == 2 and "unknown command" in out.stderr
+
+
+def test_an_output_path_of_the_wrong_kind_is_a_one_line_error(tmp_path, capsys):
+    """`convert --out FILE` and `recipe -o FOLDER` printed a traceback."""
+    from _synth_convert import write_rig_mcap
+
+    from any2policy.cli import main
+
+    rec = write_rig_mcap(tmp_path / "a.mcap", seconds=0.3)
+    (tmp_path / "afile").write_text("x")
+    assert main(["convert", str(rec), "--out", str(tmp_path / "afile"), "-q"]) == 2
+    assert main(["recipe", str(rec), "-o", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "afile: --out is a file, not a folder" in err and "-o is a folder" in err and "Traceback" not in err

@@ -70,6 +70,7 @@ def test_contract_example_parses(tmp_path):
      "r.yaml: streams./d.camera_info: a depth stream used for point clouds needs its CameraInfo topic"),
     ({"pointcloud": {"from": "/pc", "frame": "world"}}, "r.yaml: pointcloud.extrinsics: frame: world needs"),
     ({"video_causal": "yes"}, "r.yaml: video_causal: 'yes' should be a bool"),
+    ({"fps": 29.97}, "r.yaml: fps: 29.97 is not a whole number: LeRobot stores an integer fps"),
     ({"streams": {"/c": {"feature": "observation.images.cam", "sync": "interpolate"}}},
      "r.yaml: streams./c.sync: interpolate blends vectors (state, action, poses); observation.images.cam takes"),
     ({"streams": {"/t": {"feature": "instruction.text", "sync": "interpolate"}}},

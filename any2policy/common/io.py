@@ -96,3 +96,13 @@ def clean_stale_tmp(folder: str | os.PathLike) -> int:
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
         n += 1
     return n
+
+
+def card_template(name: str) -> Path:
+    """A card template of the repository's `cards/` folder: there in a checkout (editable install), and
+    packaged as `any2policy/cards/` in the wheel (pyproject's force-include), where `cards/` is absent."""
+    package = Path(__file__).resolve().parents[1]
+    for folder in (package / "cards", package.parent / "cards"):
+        if (folder / name).is_file():
+            return folder / name
+    return package.parent / "cards" / name  # the caller's "template missing" error names the checkout path

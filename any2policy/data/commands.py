@@ -29,6 +29,7 @@ def _add_recipe(p: argparse.ArgumentParser) -> None:
 
 
 def _run_recipe(args: argparse.Namespace) -> int:
+    from any2policy.common.errors import ConfigError
     from any2policy.common.io import atomic_write_text
     from any2policy.data.autorecipe import auto_recipe_yaml
 
@@ -36,6 +37,8 @@ def _run_recipe(args: argparse.Namespace) -> int:
     if args.output is None:
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
     else:
+        if args.output.is_dir():
+            raise ConfigError(f"{args.output}: -o is a folder; give the recipe file's path, e.g. {args.output / 'recipe.yaml'}")
         atomic_write_text(args.output, text)
     return 0
 

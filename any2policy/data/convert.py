@@ -635,6 +635,8 @@ def convert(opts: ConvertOptions) -> ConvertSummary:
                         file=", ".join(map(str, opts.inputs)))
     recipe = load_recipe(opts, recordings)
     staging = out / STAGING
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: --out is a file, not a folder")
     if out.exists() and not opts.resume and any(out.iterdir()):
         raise ConfigError(f"{out}: output folder exists and is not empty; use --resume or another --out")
     staging.mkdir(parents=True, exist_ok=True)

@@ -137,7 +137,7 @@ class Recipe:
                 instructions = base_dir / instructions
         recipe = cls(
             name=v.get(data, "name", str, required=True),
-            fps=v.positive(data, "fps", required=True),
+            fps=cls._fps(v, data),
             streams=streams,
             robot_type=v.get(data, "robot_type", str),
             time_base=v.choice(data, "time_base", TIME_BASES, "header"),
@@ -199,6 +199,13 @@ class Recipe:
             joints=joints,
             camera_info=v.get(spec, "camera_info", str, key=key),
         )
+
+    @staticmethod
+    def _fps(v: _Validator, data: dict) -> float:
+        fps = v.positive(data, "fps", required=True)
+        if float(fps) != int(fps):  # refused here, once, not by every recording at its first frame
+            raise v.err("fps", f"{fps} is not a whole number: LeRobot stores an integer fps")
+        return fps
 
     @staticmethod
     def _episodes(v: _Validator, raw: Any) -> EpisodeSplit:

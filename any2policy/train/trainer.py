@@ -34,6 +34,7 @@ import torch.distributed as dist
 from torch import nn
 
 from any2policy.common.errors import Any2PolicyError, ConfigError
+from any2policy.common.io import card_template
 from any2policy.common.log import get_logger
 from any2policy.train.checkpoint import CheckpointDir, TrainState, load_checkpoint, save_checkpoint
 from any2policy.train.config import TrainConfig, config_differences, config_hash, load_yaml, save_yaml
@@ -42,7 +43,7 @@ from any2policy.train.optim import build_optimizer, build_scheduler
 
 log = get_logger(__name__)
 
-CARD_TEMPLATE = Path(__file__).resolve().parents[2] / "cards" / "model_card.md"
+CARD_TEMPLATE = card_template("model_card.md")
 
 
 class TrainingDiverged(Any2PolicyError):

@@ -20,9 +20,9 @@ import numpy as np
 import yaml
 
 from any2policy.common.errors import DataError
-from any2policy.common.io import atomic_write_text
+from any2policy.common.io import atomic_write_text, card_template
 
-TEMPLATE = Path(__file__).resolve().parents[3] / "cards" / "dataset_card.md"
+TEMPLATE = card_template("dataset_card.md")
 SIDECAR = Path("meta") / "any2policy"
 _BUILTIN = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
 
