@@ -144,3 +144,34 @@ def test_not_a_recording(tmp_path):
     from any2policy.common.errors import DataError
     with pytest.raises(DataError, match="notes.txt"):
         _convert([tmp_path / "notes.txt"], tmp_path / "out")
+
+
+def test_a_dead_video_encoder_fails_the_recording_instead_of_hanging(tmp_path):
+    """The converter waits while a camera's encoder queue is full; a dead encoder thread (disk full, an
+    encoding error) never empties it: a DataError naming the camera, not an endless wait."""
+    import queue
+    import threading
+
+    from any2policy.common.errors import DataError
+    from any2policy.data.writers.lerobot import LeRobotWriter
+
+    full = queue.Queue(maxsize=1)
+    full.put(object())
+    results = queue.Queue()
+    results.put(("error", "No space left on device"))
+    dead = threading.Thread(target=lambda: None)
+    dead.start()
+    dead.join()
+
+    import types
+
+    key = "observation.images.scene"
+    encoder = types.SimpleNamespace(_frame_queues={key: full}, _threads={key: dead}, _result_queues={key: results})
+    writer = LeRobotWriter.__new__(LeRobotWriter)  # only the encoder wait is exercised
+    writer._encoder, writer._episode_frames = encoder, 12
+    with pytest.raises(DataError, match=r"observation.images.scene: lerobot's video encoder stopped "
+                                        r"\(error: No space left on device\) after 12 frames"):
+        writer._wait_for_encoder_room()
+    encoder._threads = {key: threading.current_thread()}  # alive, but stuck
+    with pytest.raises(DataError, match="made no progress for 0 s"):
+        writer._wait_for_encoder_room(timeout_s=0.01)

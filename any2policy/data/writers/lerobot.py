@@ -21,6 +21,7 @@ point-cloud arrays are carried but unused by ACT).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -241,11 +242,28 @@ class LeRobotWriter:
             self.ds.clear_episode_buffer()
             self._episode_frames = 0
 
-    def _wait_for_encoder_room(self) -> None:
+    def _wait_for_encoder_room(self, timeout_s: float = 600.0) -> None:
+        """Block while a camera's encoder queue is full (lerobot would drop the frame), failing when its
+        encoder thread has died (disk full, an encoding error: its queue would never empty again) or
+        has made no room for `timeout_s`."""
         queues = getattr(self._encoder, "_frame_queues", None)
         if not queues:
             return
-        while any(q.maxsize and q.qsize() >= q.maxsize for q in queues.values()):
+        threads = getattr(self._encoder, "_threads", {})
+        deadline = time.monotonic() + timeout_s
+        while full := [k for k, q in queues.items() if q.maxsize and q.qsize() >= q.maxsize]:
+            for key in full:
+                thread = threads.get(key)
+                if thread is not None and not thread.is_alive():
+                    why = "it exited"
+                    with contextlib.suppress(Exception):
+                        status, msg = self._encoder._result_queues[key].get_nowait()
+                        why = f"{status}: {msg}"
+                    raise DataError(f"{key}: lerobot's video encoder stopped ({why}) after "
+                                    f"{self._episode_frames} frames of this episode")
+            if time.monotonic() > deadline:
+                raise DataError(f"{', '.join(full)}: lerobot's video encoder made no progress for {timeout_s:.0f} s "
+                                f"(frame {self._episode_frames} of this episode)")
             time.sleep(0.002)
 
     def finalize(self) -> None:
