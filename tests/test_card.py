@@ -154,3 +154,15 @@ def test_card_templates_ship_inside_the_wheel():
     for name in ("dataset_card.md", "model_card.md"):
         assert card_template(name).is_file()
         assert included[f"cards/{name}"] == f"any2policy/cards/{name}" and (root / "cards" / name).is_file()
+
+
+def test_the_card_says_how_depth_is_stored():
+    """PNG depth (depth_codec: image) is lossless uint16 mm; lerobot's depth videos are 12-bit log codes
+    (the card called every depth 'native depth videos')."""
+    from any2policy.data.writers.card import _feature_summary
+
+    png = {"features": {"observation.images.scene_depth": {"dtype": "image", "shape": [128, 128, 1]}}}
+    video = {"features": {"observation.images.scene_depth": {"dtype": "video", "shape": [128, 128, 1],
+                                                             "info": {"is_depth_map": True}}}}
+    assert "lossless 16-bit PNG" in _feature_summary(png, []) and "video" not in _feature_summary(png, [])
+    assert "12-bit, log-quantised" in _feature_summary(video, ["av1"]) and "PNG" not in _feature_summary(video, ["av1"])

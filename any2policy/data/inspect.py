@@ -72,7 +72,7 @@ def dataset_text(root: Path) -> str:
         vinfo = feat.get("info") or {}
         note = ""
         if feat.get("dtype") == "video":
-            note = str(vinfo.get("video.codec", "?")) + (", depth (lossless)" if vinfo.get("is_depth_map") else "")
+            note = str(vinfo.get("video.codec", "?")) + (", depth (12-bit log-quantised)" if vinfo.get("is_depth_map") else "")
             why = video_leak(feat)
             note += f", LEAKS LATER FRAMES: {why}" if why else ", causal"
             if why:

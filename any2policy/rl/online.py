@@ -194,7 +194,8 @@ def train_rl(cfg: RLConfig, out: str | Path, *, resume: bool = False, card: dict
                    f"(action repeat {cfg.env.action_repeat}), seed {cfg.seed}.",
         "architecture": _describe(agent), "encoders": "none (all networks trained from scratch)",
         "dataset": f"online interaction with {cfg.env.name}", "num_samples": cfg.steps,
-        "instructions": "n/a", "observations": "pixels 84x84, 3 stacked frames" if cfg.env.pixels else "state",
+        "instructions": "n/a", "observations": f"pixels {cfg.env.image_size}x{cfg.env.image_size}, {cfg.env.frame_stack} stacked frames"
+        if cfg.env.pixels else "state",
         "usage": "`any2policy rl ... --resume` continues the run; weights are in `checkpoints/`.",
         "limitations": "Evaluated only in simulation; returns are from few seeds (see metrics.csv).",
         **(card or {})}

@@ -79,8 +79,13 @@ def _feature_summary(info: dict, codecs: list[str]) -> str:
     parts = []
     if codecs:
         parts.append(f"Cameras are stored as videos ({', '.join(codecs)})")
-    if any((f.get("info") or {}).get("is_depth_map") for f in feats.values()):
-        parts.append("depth maps as lerobot's native depth videos (read back as float32 mm)")
+    depth = [f for f in feats.values() if (f.get("info") or {}).get("is_depth_map") or f.get("dtype") == "image"
+             and len(f.get("shape", [])) == 3 and f["shape"][-1] == 1]
+    if any(f.get("dtype") == "video" for f in depth):
+        parts.append("depth maps as lerobot's native depth videos (12-bit, log-quantised; lerobot's default range 0.01-10 m, "
+                     "read back as float32 mm)")
+    if any(f.get("dtype") == "image" for f in depth):
+        parts.append("depth maps as lossless 16-bit PNG images (uint16 mm)")
     if "observation.pointcloud" in feats:
         parts.append("the point cloud as a fixed-size float32 array with a validity mask")
     return ("; ".join(parts) + ".") if parts else ""
