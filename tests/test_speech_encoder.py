@@ -127,6 +127,12 @@ def test_cli_fits_on_a_dataset_writes_a_usable_config_and_keeps_a_finished_fit(t
     assert yaml_path == str(out / "encoders.yaml")
     stamp = (out / WEIGHTS).stat().st_mtime_ns
     assert main(args) == 0 and (out / WEIGHTS).stat().st_mtime_ns == stamp  # kept, not refitted
+    # ... but not once the dataset's sentences changed (re-converted in place): fitted again
+    side = ds / "meta" / "any2policy" / "instructions.json"
+    tasks = json.loads(side.read_text())
+    tasks["0"]["texts"][0] = "open the top drawer"
+    side.write_text(json.dumps(tasks))
+    assert main(args) == 0 and (out / WEIGHTS).stat().st_mtime_ns != stamp
     cache = build_cache(ds, yaml_path)
     assert cache.dims["audio"] == 256
     plain = build_cache(ds, "builtin")

@@ -53,13 +53,14 @@ def add_fit_speech_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_fit_speech(args: argparse.Namespace) -> int:
     import dataclasses
+    import hashlib
     import json
 
     import torch
     import yaml
 
     from any2policy.common.errors import ConfigError
-    from any2policy.common.io import atomic_write_text
+    from any2policy.common.io import atomic_write_json, atomic_write_text
     from any2policy.common.log import get_logger
     from any2policy.encoders.config import EncoderConfig
     from any2policy.encoders.factory import create_encoders
@@ -73,11 +74,18 @@ def run_fit_speech(args: argparse.Namespace) -> int:
     cfg = SpeechFitConfig(utterances=args.utterances, steps=args.steps, seed=args.seed)
     base = EncoderConfig.load(args.encoders)
     done = out / META
-    if done.is_file() and not args.force and json.loads(done.read_text()).get("config") == \
-            json.loads(json.dumps(dataclasses.asdict(cfg))):
-        log.info("%s: fitted earlier with the same settings; kept (--force fits again)", out)
+    data = dataset_speech(args.dataset)
+    # what the fit is for, besides its own settings: the text space it fits into and the sentences and
+    # voices it is fitted on (another --encoders or a re-converted dataset reused a stale fit)
+    inputs = {"text_encoder": base.to_dict().get("text"), "held_out_voices": sorted(data.held_out_voices),
+              "sentences_sha1": hashlib.sha1(json.dumps(sorted(map(str, data.sentences))).encode()).hexdigest()}
+    inputs_file = out / "fit_inputs.json"
+    same = done.is_file() and inputs_file.is_file() and \
+        json.loads(done.read_text()).get("config") == json.loads(json.dumps(dataclasses.asdict(cfg))) and \
+        json.loads(inputs_file.read_text()) == json.loads(json.dumps(inputs))
+    if same and not args.force:
+        log.info("%s: fitted earlier with the same settings, text encoder and sentences; kept (--force fits again)", out)
     else:
-        data = dataset_speech(args.dataset)
         log.info("fit-speech: %d training sentences of %d tasks; held-out voices %s are never spoken",
                  len(data.sentences), len(data.train_by_task), ", ".join(data.held_out_voices) or "none")
         text = create_encoders(base).text
@@ -88,6 +96,7 @@ def run_fit_speech(args: argparse.Namespace) -> int:
                  meta["synth_seconds"], meta["curve"][-1][1], meta["curve"][-1][2],
                  "" if not chk else f"; held-out texts in held-out voices: nearest task right "
                                     f"{chk['nearest_task_correct']}/{chk['clips']}, cosine {chk['mean_cosine_to_own_text']}")
+        atomic_write_json(inputs_file, inputs)
     enc = base.to_dict()
     enc["name"] = f"{base.name}+speech"
     enc["audio"]["path"] = str(out)
