@@ -162,3 +162,22 @@ def test_another_operator_is_another_label_and_changed_settings_are_refused(tmp_
         evaluate(EvalConfig(**{**base, "max_steps": 40}))
     evaluate(EvalConfig(**{**base, "episodes": 2}))  # more episodes with the same settings: fine
     assert len(read_records([tmp_path / "episodes.jsonl"])) == 3
+
+
+def test_pairings_a_policy_was_not_trained_for_are_refused(tmp_path):
+    """A text -> image model run with --pairs all used to report cells like audio -> point cloud that were
+    'no instruction, image' under another name; LeRobot's policies take the task text and cameras only."""
+    import json
+
+    from any2policy.eval.harness import check_pairings
+
+    run = tmp_path / "specific-text__image" / "pretrained_model"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"type": "any2policy", "policy": {
+        "instructions": ["text"], "observations": ["image", "state"]}}))
+    ok = EvalConfig(policy=str(run.parent), out=str(tmp_path), pairings=["text:image"])
+    check_pairings(ok)
+    with pytest.raises(ConfigError, match=r"cannot take pairing\(s\) audio:image, text:pointcloud \(trained on "
+                                          r"text -> image, state\)"):
+        check_pairings(dataclasses.replace(ok, pairings=["text:image", "audio:image", "text:pointcloud"]))
+    check_pairings(dataclasses.replace(ok, policy="expert", pairings=["audio:pointcloud"]))  # the expert takes any

@@ -84,6 +84,32 @@ def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = Fals
                           f"({'; '.join(changed)}); they would be mixed with these: use another --out or --label")
 
 
+def check_pairings(cfg: EvalConfig) -> None:
+    """Refuse pairings the policy was not trained to take: an Any2Policy run silently leaves out the
+    modalities it lacks (a text -> image model's "audio -> point cloud" cell would be "no instruction,
+    image" under another name), and LeRobot's policies read the task text and the cameras only."""
+    from any2policy.eval.loading import policy_kind
+
+    kind = policy_kind(cfg.policy)
+    if kind == "lerobot":
+        trained, what = ({"text"}, {"image"}), "LeRobot policies take the task text and the cameras"
+    elif kind == "any2policy":
+        path = Path(cfg.policy)
+        config = next((p / "config.json" for p in (path, path / "pretrained_model") if (p / "config.json").is_file()), None)
+        if config is None:
+            return  # the loader names the missing checkpoint
+        pol = json.loads(config.read_text()).get("policy", {})
+        trained = (set(pol.get("instructions") or ()), set(pol.get("observations") or ()))
+        what = f"trained on {', '.join(sorted(trained[0]))} -> {', '.join(sorted(trained[1]))}"
+    else:  # expert, random and the controls ignore what they are not built to read, by design
+        return
+    bad = [p for p in cfg.pairings
+           if not (set(Pairing.parse(p).instructions) <= trained[0] and set(Pairing.parse(p).observations) <= trained[1])]
+    if bad:
+        raise ConfigError(f"--policy {cfg.policy}: cannot take pairing(s) {', '.join(bad)} ({what}); "
+                          "choose --pairs among the modalities it has")
+
+
 @dataclass(frozen=True)
 class Job:
     task: str  # suite task
@@ -168,6 +194,7 @@ def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
 
     for p in cfg.pairings:
         Pairing.parse(p)  # fail on a bad name before any worker starts
+    check_pairings(cfg)
     if cfg.episodes < 1 or cfg.workers < 1:
         raise ConfigError(f"--episodes and --workers must be >= 1 (got {cfg.episodes}, {cfg.workers})")
     out = Path(cfg.out)
