@@ -181,3 +181,22 @@ def test_pairings_a_policy_was_not_trained_for_are_refused(tmp_path):
                                           r"text -> image, state\)"):
         check_pairings(dataclasses.replace(ok, pairings=["text:image", "audio:image", "text:pointcloud"]))
     check_pairings(dataclasses.replace(ok, policy="expert", pairings=["audio:pointcloud"]))  # the expert takes any
+
+
+def test_rollouts_render_at_the_dataset_resolution(tmp_path):
+    """A suite recorded with --resolution 224 was evaluated at the default 128 px."""
+    import json
+
+    from any2policy.eval.loading import dataset_resolution
+
+    info = tmp_path / "meta" / "info.json"
+    info.parent.mkdir(parents=True)
+    feats = {"observation.images.scene": {"dtype": "video", "shape": [224, 224, 3]},
+             "observation.images.scene_depth": {"dtype": "image", "shape": [224, 224, 1]},
+             "observation.state": {"dtype": "float32", "shape": [16]}}
+    info.write_text(json.dumps({"features": feats}))
+    assert dataset_resolution(tmp_path) == {"height": 224, "width": 224} and dataset_resolution(None) == {}
+    feats["observation.images.gripper"] = {"dtype": "video", "shape": [64, 64, 3]}
+    info.write_text(json.dumps({"features": feats}))
+    with pytest.raises(ConfigError, match="different sizes"):
+        dataset_resolution(tmp_path)

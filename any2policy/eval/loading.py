@@ -211,6 +211,23 @@ def dataset_recipe(dataset: Path | None):
     return None
 
 
+def dataset_resolution(dataset: Path | None) -> dict[str, int]:
+    """`{width, height}` of the dataset's colour cameras (so the rollouts render what the policy was
+    trained on: a suite recorded with --resolution 224 was evaluated at 128), {} without a dataset."""
+    info = dataset / "meta" / "info.json" if dataset is not None else None
+    if info is None or not info.is_file():
+        return {}
+    feats = json.loads(info.read_text()).get("features", {})
+    sizes = {tuple(f["shape"][:2]) for k, f in feats.items()
+             if k.startswith("observation.images.") and len(f.get("shape", [])) == 3 and f["shape"][-1] == 3}
+    if len(sizes) > 1:
+        raise ConfigError(f"{info}: the cameras have different sizes {sorted(sizes)}; the simulated rig renders one")
+    if not sizes:
+        return {}
+    (height, width), = sizes
+    return {"height": int(height), "width": int(width)}
+
+
 def build_context(cfg) -> dict[str, Any]:
     """Everything a worker needs to run episodes of `cfg` (policy, envs, instructions, observations)."""
     from any2policy.envs.suite import SimConfig, make_env
@@ -218,7 +235,7 @@ def build_context(cfg) -> dict[str, Any]:
     from any2policy.eval.rollout import ObservationBuilder
 
     dataset = resolve_dataset(cfg)
-    sim = SimConfig(mesh_faces=cfg.mesh_faces, operator=cfg.operator,
+    sim = SimConfig(mesh_faces=cfg.mesh_faces, operator=cfg.operator, **dataset_resolution(dataset),
                     **({"max_steps": cfg.max_steps} if cfg.max_steps else {}))
     max_steps = sim.max_steps
 
