@@ -175,3 +175,39 @@ def test_a_dead_video_encoder_fails_the_recording_instead_of_hanging(tmp_path):
     encoder._threads = {key: threading.current_thread()}  # alive, but stuck
     with pytest.raises(DataError, match="made no progress for 0 s"):
         writer._wait_for_encoder_room(timeout_s=0.01)
+
+
+@pytest.mark.parametrize("fail_at", [2, 9])  # while moving the old entries aside / the new ones in
+def test_a_kill_while_publishing_keeps_the_previous_dataset(tmp_path, good, monkeypatch, fail_at):
+    """Publishing deleted the previous dataset and then moved the new one in: a kill in between left
+    neither. The previous entries now go aside first, and the next conversion puts them back."""
+    import json
+    import os
+
+    import any2policy.data.convert as conv
+
+    def published(out):  # what a reader finds in OUT (info.json and the episode files it names)
+        info = json.loads((out / "meta" / "info.json").read_text())
+        return info["total_episodes"], sorted(p.relative_to(out).as_posix() for p in (out / "data").rglob("*.parquet"))
+
+    out = tmp_path / "out"
+    assert _convert([good], out).episodes == 1
+    before = published(out)
+    other = write_rig_mcap(tmp_path / "other.mcap", seconds=0.6, seed=3)
+    calls, real = [], os.replace
+
+    def dies(src, dst):  # the publish's renames: old entries aside, then new ones in
+        if "previous" in str(dst) or "merged" in str(src):
+            calls.append(dst)
+            if len(calls) == fail_at:
+                raise KeyboardInterrupt("killed")
+        return real(src, dst)
+
+    monkeypatch.setattr(conv.os, "replace", dies)
+    with pytest.raises(KeyboardInterrupt):
+        _convert([good, other], out, resume=True)
+    monkeypatch.setattr(conv.os, "replace", real)
+    conv._recover_publish(out)
+    assert published(out) == before and before[0] == 1
+    assert _convert([good, other], out, resume=True).episodes == 2  # the new one publishes on resume
+    assert published(out)[0] == 2 and not (out / ".staging" / "previous").exists()

@@ -637,6 +637,8 @@ def convert(opts: ConvertOptions) -> ConvertSummary:
     staging = out / STAGING
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: --out is a file, not a folder")
+    if out.is_dir():
+        _recover_publish(out)
     if out.exists() and not opts.resume and any(out.iterdir()):
         raise ConfigError(f"{out}: output folder exists and is not empty; use --resume or another --out")
     staging.mkdir(parents=True, exist_ok=True)
@@ -756,9 +758,9 @@ def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: 
         root = tmp / "ds"
         merge_datasets([staging / r.shard / "ds" for r, _ in kept], recipe.repo_id, root, workers=opts.workers)
         _write_sidecar(root, staging, kept, opts)
+    if opts.write_assets:  # inside the merged dataset: published together, or not at all
+        _write_assets(staging / "merged" / "ds", recipe)
     _publish(staging / "merged" / "ds", out)
-    if opts.write_assets:
-        _write_assets(out, recipe)
     return [r for r, _ in kept]
 
 
@@ -799,15 +801,44 @@ def _write_sidecar(root: Path, staging: Path, kept: list[tuple[ShardResult, dict
 
 
 def _publish(merged: Path, out: Path) -> None:
-    """Move the merged dataset's entries into OUT (replacing a previous conversion's)."""
-    for name in PUBLISHED:
-        dst = out / name
-        if dst.is_dir():
-            shutil.rmtree(dst)
-        elif dst.exists():
-            dst.unlink()
-    for entry in sorted(merged.iterdir()):
-        os.replace(entry, out / entry.name)
+    """Move the merged dataset's entries into OUT, replacing a previous conversion's.
+
+    The previous entries are moved aside first (same file system: renames), and only deleted once every
+    new one is in. A kill in between leaves the `publishing` marker, and the next conversion into OUT
+    puts the previous dataset back (:func:`_recover_publish`) before anything else; the new one is
+    merged again from its shards (`--resume`)."""
+    previous, marker = out / STAGING / "previous", out / STAGING / "publishing"
+    shutil.rmtree(previous, ignore_errors=True)
+    previous.mkdir(parents=True)
+    new = sorted(p.name for p in merged.iterdir())
+    atomic_write_json(marker, {"phase": "aside", "new": new})
+    for name in sorted(set(PUBLISHED) | set(new)):
+        if (out / name).exists():
+            os.replace(out / name, previous / name)
+    atomic_write_json(marker, {"phase": "in", "new": new})  # from here OUT may hold new entries
+    for name in new:
+        os.replace(merged / name, out / name)
+    marker.unlink()
+    shutil.rmtree(previous)
+
+
+def _recover_publish(out: Path) -> None:
+    """Undo a publish a kill cut short: the previous dataset back in OUT, the new one's entries out."""
+    previous, marker = out / STAGING / "previous", out / STAGING / "publishing"
+    if marker.is_file():
+        log.warning("%s: a conversion was killed while publishing; putting the previous dataset back", out)
+        state = json.loads(marker.read_text())
+        if state["phase"] == "in":  # some new entries are in: take them out (they come again from the shards)
+            for name in state["new"]:
+                dst = out / name
+                if dst.is_dir():
+                    shutil.rmtree(dst)
+                elif dst.exists():
+                    dst.unlink()
+        for entry in sorted(previous.iterdir()) if previous.is_dir() else []:
+            os.replace(entry, out / entry.name)
+        marker.unlink()
+    shutil.rmtree(previous, ignore_errors=True)
 
 
 def _write_assets(out: Path, recipe: Recipe) -> None:
