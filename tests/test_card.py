@@ -166,3 +166,13 @@ def test_the_card_says_how_depth_is_stored():
                                                              "info": {"is_depth_map": True}}}}
     assert "lossless 16-bit PNG" in _feature_summary(png, []) and "video" not in _feature_summary(png, [])
     assert "12-bit, log-quantised" in _feature_summary(video, ["av1"]) and "PNG" not in _feature_summary(video, ["av1"])
+
+
+def test_recordings_sharing_a_file_name_are_two_sources():
+    """robotA/episode_000 and robotB/episode_000: the card counted one recording with two episodes."""
+    from any2policy.data.writers.card import _sources
+
+    text = _sources({"0": {"source": "/logs/robotA/episode_000"}, "1": {"source": "/logs/robotB/episode_000"},
+                     "2": {"source": "/logs/robotB/episode_000"}})
+    assert text.startswith("2 recording(s):")
+    assert "`robotA/episode_000`: 1 episode(s)" in text and "`robotB/episode_000`: 2 episode(s)" in text

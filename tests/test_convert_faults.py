@@ -211,3 +211,28 @@ def test_a_kill_while_publishing_keeps_the_previous_dataset(tmp_path, good, monk
     assert published(out) == before and before[0] == 1
     assert _convert([good, other], out, resume=True).episodes == 2  # the new one publishes on resume
     assert published(out)[0] == 2 and not (out / ".staging" / "previous").exists()
+
+
+def test_a_frame_of_another_shape_is_a_data_error_naming_the_feature():
+    """A later episode with another state width reached lerobot's frame check as a bare ValueError,
+    reported as an internal error: now a DataError naming the feature, the shapes and the frame."""
+    import types
+
+    import numpy as np
+    from lerobot.datasets.feature_utils import validate_frame
+
+    from any2policy.common.errors import DataError
+    from any2policy.data.writers.lerobot import LeRobotWriter
+
+    features = {"observation.state": {"dtype": "float32", "shape": (3,), "names": None}}
+    writer = LeRobotWriter.__new__(LeRobotWriter)
+    writer.features, writer._encoder, writer._episode_frames = features, None, 4
+    writer.ds = types.SimpleNamespace(add_frame=lambda frame: validate_frame(frame, features))
+    with pytest.raises(DataError, match=r"frame 4 of the episode does not fit the dataset's features: "
+                                        r"observation.state has shape \(4,\), the dataset \(3,\)"):
+        writer.add_frame({"observation.state": np.zeros(4, np.float32)}, "open the drawer")
+    with pytest.raises(DataError, match=r"does not fit the dataset's features: The feature 'observation.state' "
+                                        r"of dtype 'float64' is not of the expected dtype 'float32'"):
+        writer.ds = types.SimpleNamespace(add_frame=lambda frame: validate_frame(
+            {**frame, "observation.state": frame["observation.state"].astype(np.float64)}, features))
+        writer.add_frame({"observation.state": np.zeros(3, np.float32)}, "open the drawer")

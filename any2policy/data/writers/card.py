@@ -11,6 +11,7 @@ meant to write, so the card cannot drift from the dataset. The template is ``car
 from __future__ import annotations
 
 import json
+import os
 import string
 from collections import Counter
 from pathlib import Path
@@ -162,7 +163,10 @@ def _sync_rows(sync: dict) -> tuple[list[str], str]:
 def _sources(episodes_meta: dict) -> str:
     if not episodes_meta:
         return "Not recorded (this dataset has no `meta/any2policy/episodes.json`)."
-    by_source = Counter(Path(str(e.get("source", "?"))).name for e in episodes_meta.values())
+    paths = [Path(str(e.get("source", "?"))) for e in episodes_meta.values()]
+    # named relative to the folder they share: robotA/episode_000 and robotB/episode_000 are two recordings
+    common = Path(os.path.commonpath([str(p) for p in paths])) if len(set(paths)) > 1 else None
+    by_source = Counter(str(p.relative_to(common)) if common is not None and p != common else p.name for p in paths)
     lines = [f"{len(by_source)} recording(s):", ""]
     lines += [f"- `{_md(name)}`: {n} episode(s)" for name, n in sorted(by_source.items())]
     return "\n".join(lines)

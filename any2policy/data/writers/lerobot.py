@@ -208,10 +208,18 @@ class LeRobotWriter:
                 if feature is not None:  # a text feature the dataset does not declare is not stored
                     values[key] = value
             else:
-                values[key] = _frame_value(key, value, feature)
+                try:
+                    values[key] = _frame_value(key, value, feature)
+                except ValueError:
+                    raise DataError(f"frame {self._episode_frames} of the episode does not fit the dataset's features: "
+                                    f"{key} has shape {tuple(np.shape(value))}, the dataset {tuple(feature['shape'])}") from None
         values["task"] = task
         self._wait_for_encoder_room()
-        self.ds.add_frame(values)
+        try:
+            self.ds.add_frame(values)
+        except ValueError as e:  # lerobot's validate_frame: a shape or dtype the dataset does not declare
+            raise DataError(f"frame {self._episode_frames} of the episode does not fit the dataset's features: "
+                            + " ".join(line.strip() for line in str(e).splitlines() if line.strip())) from None
         self._episode_frames += 1
 
     def save_episode(self, source) -> int:
