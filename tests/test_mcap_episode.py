@@ -245,3 +245,22 @@ def test_errors_and_a_failed_write_keeps_the_old_file(tmp_path):
     empty = AlignedEpisode(source=tmp_path / "x", index_in_source=0, fps=10, t0_ns=0, frames={})
     with pytest.raises(DataError, match="no frames"):
         write_episode_mcap(tmp_path / "empty.mcap", empty)
+
+
+def test_the_cloud_is_labelled_with_the_depth_camera_it_was_made_from(tmp_path):
+    """With two depth cameras and clouds from the second, the cloud was labelled with the first one's
+    frame (Foxglove drew it from the wrong camera)."""
+    import dataclasses
+
+    ep = make_episode()
+    ep.frames["observation.images.wrist_depth"] = ep.frames["observation.images.scene_depth"].copy()
+    ep.frames = {"observation.images.a_depth": ep.frames.pop("observation.images.wrist_depth"), **ep.frames}
+    ep.camera_info = {**ep.camera_info, "observation.images.a_depth": dataclasses.replace(
+        ep.camera_info["observation.images.scene_depth"], frame_id="a_cam")}
+    path = tmp_path / "two.mcap"
+    write_episode_mcap(path, ep, McapEpisodeConfig(pointcloud_depth="observation.images.scene_depth"))
+    topics, _ = read_episode_mcap(path)
+    assert topics["/observation/pointcloud"][0][1].frame_id == "scene_cam"
+    write_episode_mcap(path, ep, McapEpisodeConfig())  # no source named: the first depth camera, as before
+    topics, _ = read_episode_mcap(path)
+    assert topics["/observation/pointcloud"][0][1].frame_id == "a_cam"

@@ -324,7 +324,8 @@ def mcap_config(recipe: Recipe):
     from any2policy.data.writers.mcap_episode import McapEpisodeConfig
 
     pc = recipe.pointcloud
-    return McapEpisodeConfig(pointcloud_frame="world" if pc is not None and pc.frame == "world" else None)
+    return McapEpisodeConfig(pointcloud_frame="world" if pc is not None and pc.frame == "world" else None,
+                             pointcloud_depth=pc.source if pc is not None else None)
 
 
 class _Salvage:

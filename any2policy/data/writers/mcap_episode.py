@@ -71,7 +71,8 @@ class McapEpisodeConfig:
     audio_chunk_s: float = 0.1            # RawAudio message length; Foxglove plays messages back to back
     chunk_size: int = 1 << 20             # MCAP chunk size in bytes (1 MiB measured fastest with zstd)
     compression: str = "zstd"             # chunk compression: "zstd" | "lz4" (faster, larger) | "none"
-    pointcloud_frame: str | None = None   # frame_id of the cloud; None = the depth camera's frame
+    pointcloud_frame: str | None = None   # frame_id of the cloud; None = its depth camera's frame
+    pointcloud_depth: str | None = None   # the depth feature the cloud is made from (None: the first one)
 
     def __post_init__(self) -> None:
         if self.image_format not in IMAGE_FORMATS:
@@ -275,7 +276,9 @@ def write_episode_mcap(path: str | Path, episode: AlignedEpisode, cfg: McapEpiso
     def count(topic: str) -> None:
         counts[topic] = counts.get(topic, 0) + 1
 
-    cloud_frame = cfg.pointcloud_frame or (_frame_id(episode, depths[0]) if depths else "camera")
+    # the camera the cloud was made from (with two depth cameras the first one's frame was used)
+    depth = cfg.pointcloud_depth if cfg.pointcloud_depth in depths else (depths[0] if depths else None)
+    cloud_frame = cfg.pointcloud_frame or (_frame_id(episode, depth) if depth else "camera")
     with atomic_path(path) as tmp, open(tmp, "wb") as stream:
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                        "none": CompressionType.NONE}[cfg.compression]
