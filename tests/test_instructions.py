@@ -256,3 +256,16 @@ def test_goal_images_and_demos_from_png_image_features(tmp_path):
     got = InstructionAssets(root).for_task(0)
     np.testing.assert_array_equal(got["goal_images"][0], frame_pixels(1, 3))  # PNG is lossless
     assert [identify(f) for f in got["demo_videos"][0]] == [(0, 0), (0, 1), (0, 2)]
+
+
+def test_held_out_goals_and_demos_come_from_test_episodes():
+    """tasks.yaml's held-out ordinal 4 is a training episode at `small` (14 train, 2 val, 4 test of 20):
+    the 'unseen' goal image was the last frame of an episode the policy imitated. A held-out pick takes
+    a test episode instead; training picks stay where the card put them."""
+    from any2policy.data.instructions import _held_out_from_test
+
+    rows = [{"episode_index": i, "split": "train" if i < 14 else "val" if i < 16 else "test"} for i in range(20)]
+    picks = [(k, rows[o]) for k, o in enumerate([0, 1, 2, 3, 4])]
+    out = _held_out_from_test(picks, {4}, rows)
+    assert [r["episode_index"] for _, r in out] == [0, 1, 2, 3, 16] and out[4][1]["split"] == "test"
+    assert _held_out_from_test(picks, {4}, rows[:14]) == picks  # no test episode: kept as it is

@@ -347,6 +347,22 @@ def _pick(ordinals: list[int], task_episodes: list[dict], task: str, kind: str) 
     return out
 
 
+def _held_out_from_test(picks: list[tuple[int, dict]], held: set[int], task_rows: list[dict]) -> list[tuple[int, dict]]:
+    """Held-out goal images / demo videos come from the task's test-split episodes: the card's ordinals
+    count all episodes, and at `small` its episode 4 is a training episode (an image the policy had
+    imitated, presented as an unseen goal). Each held-out pick whose episode is not a test episode
+    takes the next test episode instead (kept as it is when the task has none)."""
+    tests = [r for r in task_rows if r.get("split") == "test"]
+    used = {id(r) for _, r in picks}
+    spare = iter([r for r in tests if id(r) not in used])
+    out = []
+    for k, row in picks:
+        if k in held and row.get("split") != "test":
+            row = next(spare, row)
+        out.append((k, row))
+    return out
+
+
 def _default_camera(src: FrameSource, wanted: str | None) -> str:
     if wanted:
         return wanted
@@ -438,7 +454,8 @@ def _build_task(tmp_dir: Path, task_index: int, name: str | None, task_rows: lis
                                    "split": "test" if r.get("split") == "test" else "train"})
 
     if ts and ts.goal_images:
-        for k, row in _pick(ts.goal_images.episodes, task_rows, name, "goal image"):
+        for k, row in _held_out_from_test(_pick(ts.goal_images.episodes, task_rows, name, "goal image"),
+                                          set(held.goal_images), task_rows):
             src = _episode_frames(row, root, meta)
             cam = _default_camera(src, ts.goal_images.camera or (ts.demo_videos.camera if ts.demo_videos else None))
             frame = {"last": src.length - 1, "first": 0}.get(ts.goal_images.frame, ts.goal_images.frame)
@@ -451,7 +468,8 @@ def _build_task(tmp_dir: Path, task_index: int, name: str | None, task_rows: lis
                                          "frame_index": int(frame) % src.length, "camera": cam,
                                          "split": split_of(k in held.goal_images)})
     if ts and ts.demo_videos:
-        for k, row in _pick(ts.demo_videos.episodes, task_rows, name, "demo video"):
+        for k, row in _held_out_from_test(_pick(ts.demo_videos.episodes, task_rows, name, "demo video"),
+                                          set(held.demo_videos), task_rows):
             src = _episode_frames(row, root, meta)
             cam = _default_camera(src, ts.demo_videos.camera)
             n = min(src.length, ts.demo_videos.max_frames)
