@@ -132,3 +132,14 @@ def test_first_targets_are_counted_per_family_and_pairing(tmp_path):
     line = next(x for x in summary_lines(records) if x.startswith("p "))
     assert line.endswith("families, first target named/another/none: 1 / 2 / 1")
     assert "first target" not in next(x for x in summary_lines(records) if x.startswith("old "))
+
+
+def test_a_control_run_on_several_pairings_counts_each_scene_once():
+    """The same blind episode logged under three pairings is one scene: pooled, its n tripled and the
+    margin's yardstick looked three times as sure."""
+    from any2policy.eval.report import control_rates
+
+    recs = [EpisodeRecord("blind", "drawer-open", "", pairing, seed, seed == 0, 10, 0.0)
+            for pairing in ("text:image", "text:video", "text:pointcloud") for seed in range(4)]
+    recs.append(EpisodeRecord("blind", "drawer-open", "", "text:image", 9, True, 10, 0.0))
+    assert control_rates(recs)[("blind", "all")] == 2 / 5  # seeds 0..3 once each, plus seed 9

@@ -70,17 +70,23 @@ def summarise(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str, str], Ce
             for k, rs in sorted(groups.items())}
 
 
-def control_rates(cells: dict[tuple[str, str, str], Cell]) -> dict[tuple[str, str], float]:
-    """(control policy, scope) -> success rate over all the pairings it was run on.
+def control_rates(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str], float]:
+    """(control policy, scope) -> success rate over the scenes (task, seed) it was run on.
 
-    A blind policy ignores instruction and observation, so its pairing is immaterial; an
-    instruction-blind one ignores the instruction. Pooling their episodes over pairings is exact.
+    A blind policy ignores instruction and observation, and an instruction-blind one the instruction,
+    so the same scene run on several pairings is one episode, not several: it is counted once (pooled
+    over pairings, a control's n grew with every pairing it was run on, and its interval shrank).
     """
+    scenes: dict[tuple[str, str, int], EpisodeRecord] = {}
+    for r in records:
+        if r.policy in CONTROLS:
+            scenes.setdefault((r.policy, r.task, r.seed), r)
     pooled: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
-    for (policy, _pairing, scope), c in cells.items():
-        if policy in CONTROLS:
-            pooled[(policy, scope)][0] += c.successes
-            pooled[(policy, scope)][1] += c.n
+    for r in scenes.values():
+        for scope in (*SCOPES, f"task:{r.task}"):
+            if _in_scope(r, scope):
+                pooled[(r.policy, scope)][0] += int(r.success)
+                pooled[(r.policy, scope)][1] += 1
     return {k: s / n for k, (s, n) in pooled.items() if n}
 
 
@@ -245,7 +251,7 @@ def cells_to_csv(cells, controls) -> str:
 
 def render_markdown(records: Sequence[EpisodeRecord], title: str = "Evaluation", notes: str = "") -> str:
     cells = summarise(records)
-    controls = control_rates(cells)
+    controls = control_rates(records)
     policies = policies_in(records)
     mains = [p for p in policies if p not in CONTROLS] or policies
     scopes = [s for s in SCOPES if any(k[2] == s for k in cells)]
@@ -340,7 +346,7 @@ def summary_lines(records: Sequence[EpisodeRecord]) -> list[str]:
     """One terminal line per policy x pairing: successes, rate, CI, margin over controls, and on the
     multi-goal families which target the episodes reached first (named / another / none)."""
     cells = summarise(records)
-    controls = control_rates(cells)
+    controls = control_rates(records)
     first: dict[tuple[str, str], Counter] = defaultdict(Counter)
     for (p, pairing, _), u in scene_use(records).items():
         first[(p, pairing)].update(u.first)
@@ -359,7 +365,7 @@ def write_report(records: Sequence[EpisodeRecord], out: Path, title: str = "Eval
     """Write results.md, results.csv and the plots into `out`; returns the paths written."""
     out = Path(out)
     cells = summarise(records)
-    controls = control_rates(cells)
+    controls = control_rates(records)
     paths = {"md": out / "results.md", "csv": out / "results.csv"}
     atomic_write_text(paths["md"], render_markdown(records, title, notes))
     atomic_write_text(paths["csv"], cells_to_csv(cells, controls))
