@@ -82,7 +82,9 @@ def test_front_matter_is_a_valid_hugging_face_dataset_card(dataset):
 @pytest.mark.xdist_group("card")
 def test_summary_features_and_tasks_tables(dataset):
     _, card = dataset
-    assert "| episodes | 3 (test: 1, train: 2) |" in card
+    # lerobot's info.json says all-train (its splits are index ranges): the card says where the split is
+    assert "| episodes | 3 (test: 1, train: 2; per episode in `meta/any2policy/episodes.json` - lerobot's " \
+           "`meta/info.json` lists every episode as train, so give `lerobot-train --dataset.episodes` the train ones) |" in card
     assert "| frames | 12 at 10 fps (0.0 min) |" in card
     assert "| success | 2 / 3 episodes |" in card
     feats = {r[0]: r for r in table(card, "Features")}

@@ -207,6 +207,10 @@ def render_dataset_card(root: Path, extra: dict | None = None) -> str:
     splits = Counter(str(e.get("split", "train")) for e in episodes_meta.values())
     split_text = ", ".join(f"{k}: {v}" for k, v in sorted(splits.items())) or \
         ", ".join(f"{k}: {v}" for k, v in (info.get("splits") or {}).items()) or "no splits"
+    if len(splits) > 1 and set(info.get("splits") or {}) <= {"train"}:
+        # lerobot's splits are index ranges; ours interleave per task, so info.json says all-train
+        split_text += ("; per episode in `meta/any2policy/episodes.json` - lerobot's `meta/info.json` lists every "
+                       "episode as train, so give `lerobot-train --dataset.episodes` the train ones")
     outcomes = [e.get("success") for e in episodes_meta.values() if e.get("success") is not None]
     success = f"{sum(map(bool, outcomes))} / {len(outcomes)} episodes" if outcomes else "not recorded"
     n_sources = len({str(e.get("source")) for e in episodes_meta.values()})
