@@ -36,6 +36,7 @@ from any2policy.common.io import atomic_write_json, atomic_write_text
 from any2policy.demo import Stage, _cli
 from any2policy.eval.pairings import Pairing, parse_pairings
 from any2policy.eval.records import drop_records, read_records
+from any2policy.policy.configuration_any2policy import Any2PolicyConfig
 
 
 @dataclass
@@ -69,7 +70,10 @@ SIZES = {
     "small": Size("small", steps=3000, episodes=5, control_steps=3000, act_steps=3000, lerobot_flags=CPU_LEROBOT),
     "paper": Size("paper", steps=20000, episodes=10, control_steps=5000, act_steps=20000),
 }
-ALIGNMENTS = ("a", "b", "c")  # the readings of the paper's alignment sentence (docs/policy.md)
+# The readings of the paper's alignment sentence (docs/policy.md) trained as models of their own: all but
+# the policy's default, which IS the any2policy model (same config, same seed: session 15 trained
+# alignment-a beside it and got the same 40 of 180 successes, episode for episode).
+ALIGNMENTS = tuple(r for r in ("a", "b", "c") if r != Any2PolicyConfig().alignment)
 # The goal-head row: Any2Policy plus a head trained on the simulator's target position (labels a real rig
 # rarely has, so its own row), goals relabelled across each family scene, and the head's estimate fed to
 # the actions as a teacher-forced goal token (docs/results.md, session 13).

@@ -118,7 +118,8 @@ def test_each_model_is_evaluated_right_after_it_trains_and_models_can_be_chosen(
 
     chosen = pt.select_models("no-alignment,modality-specific")
     assert chosen[0] == "no-alignment" and len(chosen) == 13 and all(c.startswith("modality-specific[") for c in chosen[1:])
-    assert pt.select_models("alignment") == ["alignment-a", "alignment-b", "alignment-c"]
+    # the default reading (a) is the any2policy model itself: not trained twice
+    assert pt.select_models("alignment") == ["alignment-b", "alignment-c"] and "alignment-a" not in pt.model_labels()
     with pytest.raises(SystemExit, match="unknown model 'act'"):
         pt.select_models("act")
     stages, evals = pt.build_stages(pt.SIZES["tiny"], tmp_path, workers=2, seed=0, models=["any2policy"])
