@@ -143,3 +143,15 @@ def test_a_control_run_on_several_pairings_counts_each_scene_once():
             for pairing in ("text:image", "text:video", "text:pointcloud") for seed in range(4)]
     recs.append(EpisodeRecord("blind", "drawer-open", "", "text:image", 9, True, 10, 0.0))
     assert control_rates(recs)[("blind", "all")] == 2 / 5  # seeds 0..3 once each, plus seed 9
+
+
+def test_cells_using_training_instruction_assets_are_listed(tmp_path):
+    """A task without a held-out goal image is evaluated with a training one (flagged per episode):
+    results.md says which cells mix them in; with none, no such section."""
+    held = [EpisodeRecord("any2policy", "reach-blue", "reach-colors", "image_goal:image", s, False, 10, 0.0)
+            for s in range(3)]
+    seen = [EpisodeRecord("any2policy", "reach-blue", "reach-colors", "image_goal:image", 10 + s, False, 10, 0.0,
+                          extra={"image_goal_split": "train"}) for s in range(2)]
+    md = _report_from_log(held + seen, tmp_path / "a")
+    assert "## Instructions seen in training" in md and "| any2policy | image_goal:image | image_goal | 2 of 5 |" in md
+    assert "Instructions seen in training" not in _report_from_log(held, tmp_path / "b")

@@ -269,8 +269,28 @@ def render_markdown(records: Sequence[EpisodeRecord], title: str = "Evaluation",
                  "multi-goal": "multi-goal families (only the instruction tells the goal)"}[scope]
         parts.append(pairing_table(cells, controls, mains, scope, f"Table 1 layout - {label}"))
         parts.append(combination_table(cells, controls, mains, scope, f"Table 4 layout - {label}"))
-    parts += [controls_table(cells, scopes), scene_use_table(records), per_task_table(cells, policies)]
+    parts += [controls_table(cells, scopes), scene_use_table(records), seen_assets_table(records),
+              per_task_table(cells, policies)]
     return "\n".join(p for p in parts if p is not None) + "\n"
+
+
+def seen_assets_table(records: Sequence[EpisodeRecord]) -> str | None:
+    """Episodes whose instruction was a training asset (the task had no held-out one of that modality:
+    `extra["<modality>_split"] == "train"`), per policy and pairing; None when every one was held out."""
+    seen: Counter = Counter()
+    total: Counter = Counter()
+    for r in records:
+        total[(r.policy, r.pairing)] += 1
+        mods = sorted(k.removesuffix("_split") for k, v in r.extra.items() if k.endswith("_split") and v == "train")
+        if mods:
+            seen[(r.policy, r.pairing, ", ".join(mods))] += 1
+    if not seen:
+        return None
+    lines = ["## Instructions seen in training", "",
+             "These cells mix held-out and training instruction assets (tasks without a held-out one).", "",
+             "| policy | pairing | modalities | episodes |", "|---|---|---|---|"]
+    lines += [f"| {p} | {pairing} | {mods} | {n} of {total[(p, pairing)]} |" for (p, pairing, mods), n in sorted(seen.items())]
+    return "\n".join(lines) + "\n"
 
 
 def plot_heatmap(cells, policy: str, scope: str, path: Path) -> bool:
