@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from any2policy.common.dicts import nested_differences, with_defaults
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_json, clean_stale_tmp
 from any2policy.common.log import get_logger, progress
@@ -296,7 +297,7 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
     new = json.loads(cfg.fingerprint())
     if "record_config" in meta:
         # a setting added since the file was written is read at its default, the behaviour it had then
-        old = _with_defaults(json.loads(meta["record_config"]), json.loads(RecordConfig().fingerprint()))
+        old = with_defaults(json.loads(meta["record_config"]), json.loads(RecordConfig().fingerprint()))
     else:  # recorded before the fingerprint was written: compare what those files carry
         old = {"teleop": json.loads(meta.get("teleop", "null")), "voice": meta.get("voice"),
                "cameras": json.loads(meta.get("cameras", "null")), "control_hz": meta.get("control_hz"),
@@ -306,27 +307,13 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
                "cameras": {c: f"{sim.width}x{sim.height}" for c in sim.cameras},
                "control_hz": str(sim.control_hz), "joint_state_hz": str(sim.joint_state_hz)}
     if old != new:
-        diff = _differences(old, new)
+        diff = nested_differences(old, new)
         raise ConfigError(f"{path}: recorded with another configuration than this run asks for "
                           f"({', '.join(k for k, _, _ in diff)}: {', '.join(f'{a!r} -> {b!r}' for _, a, b in diff[:3])}); "
                           "record into a new folder or drop --resume")
     step = meta.get("success_step", "")
     return EpisodeResult(path.name, job.task, job.index, job.seed, meta.get("split", job.split),
                          meta.get("success") == "true", int(meta.get("steps", 0)), int(step) if step else None, 0.0)
-
-
-def _with_defaults(d, defaults):
-    """`d` with every key it lacks (nested) taken from `defaults`."""
-    if not (isinstance(d, dict) and isinstance(defaults, dict)):
-        return d
-    return {**defaults, **{k: _with_defaults(v, defaults.get(k)) for k, v in d.items()}}
-
-
-def _differences(a, b, prefix: str = "") -> list[tuple[str, object, object]]:
-    """(dotted key, value in a, value in b) wherever two nested dicts differ, keys sorted."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        return [d for key in sorted(set(a) | set(b)) for d in _differences(a.get(key), b.get(key), f"{prefix}{key}.")]
-    return [] if a == b else [(prefix.rstrip("."), a, b)]
 
 
 def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, seed: int = 0,

@@ -66,6 +66,8 @@ def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = Fals
     """Refuse to add episodes under `cfg.label` to a log whose earlier ones ran with other settings;
     with a label derived from the policy (no --label), also from another policy (two runs named alike,
     two `blind` controls, two ACT checkpoints)."""
+    from any2policy.eval.loading import run_folder
+
     if not saved.is_file():
         return
     before = json.loads(saved.read_text())
@@ -73,8 +75,7 @@ def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = Fals
     def norm(key: str, value: Any) -> Any:
         if key not in ("dataset", "policy") or not value or value in ("expert", "random"):
             return value
-        path = Path(value).resolve()
-        return str(path.parent if key == "policy" and path.name == "pretrained_model" else path)
+        return str(run_folder(value) if key == "policy" else Path(value).resolve())
 
     keys = (*OUTCOME_SETTINGS, "policy") if derived_label else OUTCOME_SETTINGS
     changed = [f"{k} {before.get(k)!r} -> {getattr(cfg, k)!r}" for k in keys
@@ -88,14 +89,14 @@ def check_pairings(cfg: EvalConfig) -> None:
     """Refuse pairings the policy was not trained to take: an Any2Policy run silently leaves out the
     modalities it lacks (a text -> image model's "audio -> point cloud" cell would be "no instruction,
     image" under another name), and LeRobot's policies read the task text and the cameras only."""
-    from any2policy.eval.loading import policy_kind
+    from any2policy.eval.loading import policy_kind, run_folder
 
     kind = policy_kind(cfg.policy)
     if kind == "lerobot":
         trained, what = ({"text"}, {"image"}), "LeRobot policies take the task text and the cameras"
     elif kind == "any2policy":
-        path = Path(cfg.policy)
-        config = next((p / "config.json" for p in (path, path / "pretrained_model") if (p / "config.json").is_file()), None)
+        run = run_folder(cfg.policy)
+        config = next((p / "config.json" for p in (run, run / "pretrained_model") if (p / "config.json").is_file()), None)
         if config is None:
             return  # the loader names the missing checkpoint
         pol = json.loads(config.read_text()).get("policy", {})
@@ -103,8 +104,9 @@ def check_pairings(cfg: EvalConfig) -> None:
         what = f"trained on {', '.join(sorted(trained[0]))} -> {', '.join(sorted(trained[1]))}"
     else:  # expert, random and the controls ignore what they are not built to read, by design
         return
-    bad = [p for p in cfg.pairings
-           if not (set(Pairing.parse(p).instructions) <= trained[0] and set(Pairing.parse(p).observations) <= trained[1])]
+    pairings = {name: Pairing.parse(name) for name in cfg.pairings}
+    bad = [name for name, p in pairings.items()
+           if not (set(p.instructions) <= trained[0] and set(p.observations) <= trained[1])]
     if bad:
         raise ConfigError(f"--policy {cfg.policy}: cannot take pairing(s) {', '.join(bad)} ({what}); "
                           "choose --pairs among the modalities it has")
@@ -201,7 +203,7 @@ def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
     out.mkdir(parents=True, exist_ok=True)
     derived = not cfg.label
     label = cfg.label or resolve_label(cfg.policy)
-    if not cfg.label and label == "expert" and cfg.operator != "metaworld":
+    if derived and label == "expert" and cfg.operator != "metaworld":
         label = f"expert-{cfg.operator}"  # another operator is another policy: never "done" by the first's episodes
     cfg.label = label
     tasks = resolve_tasks(cfg)

@@ -54,10 +54,13 @@ def resolve_label(spec: str) -> str:
         from any2policy.eval.lerobot_policy import find_pretrained
 
         return "lerobot-" + json.loads((find_pretrained(spec) / "config.json").read_text())["type"]
-    if kind != "any2policy":
-        return kind
-    path = Path(spec).resolve()  # a run folder, or its pretrained_model: the run's name either way
-    return path.parent.name if path.name == "pretrained_model" else path.name
+    return run_folder(spec).name if kind == "any2policy" else kind
+
+
+def run_folder(spec: str | Path) -> Path:
+    """A training run's folder from `--policy RUN` or `--policy RUN/pretrained_model` (resolved)."""
+    path = Path(spec).resolve()
+    return path.parent if path.name == "pretrained_model" else path
 
 
 def resolve_dataset(cfg) -> Path | None:

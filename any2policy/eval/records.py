@@ -45,13 +45,18 @@ def append_record(path: str | os.PathLike, rec: EpisodeRecord) -> None:
     """Append one line and fsync: a kill loses at most the episode in flight."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    d = asdict(rec)
-    d["return"] = d.pop("ret")
     _drop_torn_line(path)
     with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(d, sort_keys=True) + "\n")
+        f.write(_line(rec))
         f.flush()
         os.fsync(f.fileno())
+
+
+def _line(rec: EpisodeRecord) -> str:
+    """One record as its log line (`ret` is written as `return`)."""
+    d = asdict(rec)
+    d["return"] = d.pop("ret")
+    return json.dumps(d, sort_keys=True) + "\n"
 
 
 def _drop_torn_line(path: Path) -> None:
@@ -106,10 +111,5 @@ def drop_records(path: str | os.PathLike, drop: Callable[[EpisodeRecord], bool])
     records = read_records([path])
     kept = [r for r in records if not drop(r)]
     if len(kept) < len(records):
-        lines = []
-        for r in kept:
-            d = asdict(r)
-            d["return"] = d.pop("ret")
-            lines.append(json.dumps(d, sort_keys=True) + "\n")
-        atomic_write_text(path, "".join(lines))
+        atomic_write_text(path, "".join(map(_line, kept)))
     return len(records) - len(kept)

@@ -18,6 +18,7 @@ from typing import Any
 
 import yaml
 
+from any2policy.common.dicts import nested_differences
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_text
 from any2policy.objectives.tsar import TSARConfig
@@ -256,18 +257,7 @@ def config_hash(config: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+def config_differences(old: Any, new: Any) -> list[str]:
     """`key: old -> new` for every hashed field that differs (nested keys dotted), for error messages."""
-    old, new = to_dict(old), to_dict(new)
-    if not (isinstance(old, dict) and isinstance(new, dict)):
-        return [] if old == new else [f"{prefix or 'config'}: {old!r} -> {new!r}"]
-    out = []
-    for k in sorted(set(old) | set(new), key=str):
-        if k in NON_HASHED_FIELDS:
-            continue
-        a, b = old.get(k, "<unset>"), new.get(k, "<unset>")
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += config_differences(a, b, f"{prefix}{k}.")
-        elif a != b:
-            out.append(f"{prefix}{k}: {a!r} -> {b!r}")
-    return out
+    return [f"{key or 'config'}: {a!r} -> {b!r}"
+            for key, a, b in nested_differences(to_dict(old), to_dict(new), skip=NON_HASHED_FIELDS, missing="<unset>")]
