@@ -223,17 +223,25 @@ def _image_margin(records) -> str:
 
     The blind control (state only) is the bar the demo must clear; the instruction-blind one (scene +
     state, no instruction) says how much of that the instruction is worth, and it has often been higher
-    (docs/results.md), so it is printed too rather than left to the table."""
+    (docs/results.md), so it is printed too rather than left to the table. Each control is compared on the
+    scenes (task, seed) it shares with the policy's episodes: the controls run on more seeds a task than
+    the policy (`control_episodes`), and their other seeds say nothing about the policy's."""
+    from any2policy.eval.report import CONTROLS, control_scenes
+
     mine = [r for r in records if r.policy == "any2policy" and "image" in r.pairing.split(":")[1].split("+")]
-    if not mine or not any(r.policy == "blind" for r in records):
+    scenes = control_scenes(records)
+    if not mine or not any(ctl == "blind" for ctl, _, _ in scenes):
         return "image-observation pairings vs blind control: not measured (a stage is missing)"
     a = sum(r.success for r in mine) / len(mine)
     parts = []
-    for control in ("blind", "instruction-blind"):
-        ctl = [r for r in records if r.policy == control]
-        if ctl:
-            b = sum(r.success for r in ctl) / len(ctl)
-            parts.append(f"{control} control {100 * b:.0f} % of {len(ctl)} -> margin {100 * (a - b):+.0f} points")
+    for control in CONTROLS:
+        shared = [(r.success, scenes[(control, r.task, r.seed)].success) for r in mine
+                  if (control, r.task, r.seed) in scenes]
+        if shared:
+            ours, theirs = (sum(x) / len(shared) for x in zip(*shared))
+            on = "" if len(shared) == len(mine) else f" (any2policy {100 * ours:.0f} % there)"
+            parts.append(f"{control} control {100 * theirs:.0f} % on the same {len(shared)} scenes{on} -> margin "
+                         f"{100 * (ours - theirs):+.0f} points")
     return f"image-observation pairings: {100 * a:.0f} % of {len(mine)} episodes vs " + "; ".join(parts)
 
 

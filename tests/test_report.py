@@ -155,3 +155,25 @@ def test_cells_using_training_instruction_assets_are_listed(tmp_path):
     md = _report_from_log(held + seen, tmp_path / "a")
     assert "## Instructions seen in training" in md and "| any2policy | image_goal:image | image_goal | 2 of 5 |" in md
     assert "Instructions seen in training" not in _report_from_log(held, tmp_path / "b")
+
+
+def test_margins_are_paired_on_the_scenes_both_were_run_on(tmp_path):
+    """A control run on more seeds than the policy is compared on the shared ones: pooled, seeds the policy
+    never saw moved its margin. A cell with episodes the control never ran says over how many it is."""
+    from any2policy.eval.report import control_margins
+
+    pol = [EpisodeRecord("any2policy", "drawer-open", "", "text:image", s, s < 2, 10, 0.0) for s in range(4)]
+    # blind wins seeds 0 and 4-7: pooled 5/8 = 62 %, on the policy's seeds 0-3 only 1/4
+    blind = [EpisodeRecord("blind", "drawer-open", "", "text:image", s, s == 0 or s >= 4, 10, 0.0) for s in range(8)]
+    m = control_margins(pol + blind)[("any2policy", "text:image", "all", "blind")]
+    assert (m.points, m.scenes) == (pytest.approx(2 / 4 - 1 / 4), 4)
+    paths = write_report(pol + blind, tmp_path / "a")
+    row = next(r for r in csv.DictReader(paths["csv"].read_text().splitlines())
+               if (r["policy"], r["scope"]) == ("any2policy", "all"))
+    assert float(row["margin_vs_blind"]) == pytest.approx(0.25) and row["margin_scenes_vs_blind"] == "4"
+    assert row["margin_vs_instruction_blind"] == ""  # never run: no margin, not a margin over 0
+    assert "50 [15-85] (+25 vs blind)" in paths["md"].read_text()
+    # the control ran on only seeds 0-1 of the policy's 0-3: margin over 2 of 4, and the cell says so
+    md = _report_from_log(pol + blind[:2], tmp_path / "b")
+    assert "50 [15-85] (+50 vs blind on 2/4)" in md
+    assert "| blind | all | 2/2 |" not in md and "| blind | all | 1/2 |" in md

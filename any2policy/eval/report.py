@@ -70,24 +70,65 @@ def summarise(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str, str], Ce
             for k, rs in sorted(groups.items())}
 
 
-def control_rates(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str], float]:
-    """(control policy, scope) -> success rate over the scenes (task, seed) it was run on.
+def control_scenes(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str, int], EpisodeRecord]:
+    """(control policy, task, seed) -> its episode: each scene a control was run on, once.
 
     A blind policy ignores instruction and observation, and an instruction-blind one the instruction,
-    so the same scene run on several pairings is one episode, not several: it is counted once (pooled
-    over pairings, a control's n grew with every pairing it was run on, and its interval shrank).
-    """
+    so the same scene run on several pairings is one episode, not several: the first logged counts (pooled
+    over pairings, a control's n grew with every pairing it was run on, and its interval shrank)."""
     scenes: dict[tuple[str, str, int], EpisodeRecord] = {}
     for r in records:
         if r.policy in CONTROLS:
             scenes.setdefault((r.policy, r.task, r.seed), r)
+    return scenes
+
+
+def control_counts(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str], tuple[int, int]]:
+    """(control policy, scope) -> (successes, scenes), each scene (task, seed) once."""
     pooled: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
-    for r in scenes.values():
+    for r in control_scenes(records).values():
         for scope in (*SCOPES, f"task:{r.task}"):
             if _in_scope(r, scope):
                 pooled[(r.policy, scope)][0] += int(r.success)
                 pooled[(r.policy, scope)][1] += 1
-    return {k: s / n for k, (s, n) in pooled.items() if n}
+    return {k: (s, n) for k, (s, n) in pooled.items()}
+
+
+def control_rates(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str], float]:
+    """(control policy, scope) -> success rate over the scenes it was run on, each once."""
+    return {k: s / n for k, (s, n) in control_counts(records).items() if n}
+
+
+@dataclass(frozen=True)
+class Margin:
+    """A policy's success rate minus a control's, on the scenes (task, seed) both were run on."""
+
+    points: float  # mean of (policy success - control success) over the shared scenes, as a fraction
+    scenes: int  # episodes of the policy's cell whose scene the control was also run on
+
+
+def control_margins(records: Sequence[EpisodeRecord]) -> dict[tuple[str, str, str, str], Margin]:
+    """(policy, pairing, scope, control) -> Margin, paired scene by scene.
+
+    Subtracting the control's pooled rate compared different scenes whenever the two were run on different
+    tasks or seeds (the demo runs each control on 4 seeds a task and the policy on 2: the margin mixed in
+    seeds the policy never saw). Paired, a cell's margin is over exactly the scenes it shares with the
+    control; a cell with none shared has no margin."""
+    scenes = control_scenes(records)
+    acc: dict[tuple[str, str, str, str], list[int]] = defaultdict(lambda: [0, 0])
+    for r in records:
+        if r.policy in CONTROLS:
+            continue
+        for ctl in CONTROLS:
+            other = scenes.get((ctl, r.task, r.seed))
+            if other is None:
+                continue
+            for scope in (*SCOPES, f"task:{r.task}"):
+                if _in_scope(r, scope):
+                    a = acc[(r.policy, r.pairing, scope, ctl)]
+                    a[0] += int(r.success) - int(other.success)
+                    a[1] += 1
+    return {k: Margin(d / n, n) for k, (d, n) in acc.items()}
 
 
 def policies_in(records: Iterable[EpisodeRecord]) -> list[str]:
@@ -99,18 +140,21 @@ def policies_in(records: Iterable[EpisodeRecord]) -> list[str]:
     return [p for p in seen if p not in CONTROLS] + [p for p in seen if p in CONTROLS]
 
 
-def fmt_cell(c: Cell | None, controls: dict[tuple[str, str], float] | None = None) -> str:
-    """`57 [38-74]` (percent, 95 % Wilson) and ` (+23 blind / +10 ins-blind)` margins when known."""
+def fmt_cell(c: Cell | None, margins: dict[tuple[str, str, str, str], Margin] | None = None) -> str:
+    """`57 [38-74]` (percent, 95 % Wilson) and ` (+23 vs blind, +10 vs ins-blind)` margins when known; a margin
+    over fewer scenes than the cell has says so (`+23 vs blind on 30/45`)."""
     if c is None or c.n == 0:
         return "-"
     lo, hi = c.ci
     s = f"{100 * c.rate:.0f} [{100 * lo:.0f}-{100 * hi:.0f}]"
-    if controls and c.policy not in CONTROLS:
-        margins = [f"{100 * (c.rate - controls[(ctl, c.scope)]):+.0f} {short}"
-                   for ctl, short in (("blind", "vs blind"), ("instruction-blind", "vs ins-blind"))
-                   if (ctl, c.scope) in controls]
-        if margins:
-            s += " (" + ", ".join(margins) + ")"
+    if margins and c.policy not in CONTROLS:
+        parts = []
+        for ctl, short in (("blind", "vs blind"), ("instruction-blind", "vs ins-blind")):
+            m = margins.get((c.policy, c.pairing, c.scope, ctl))
+            if m is not None:
+                parts.append(f"{100 * m.points:+.0f} {short}" + (f" on {m.scenes}/{c.n}" if m.scenes < c.n else ""))
+        if parts:
+            s += " (" + ", ".join(parts) + ")"
     return s
 
 
@@ -120,7 +164,7 @@ def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
-def pairing_table(cells, controls, policies: Sequence[str], scope: str, title: str) -> str:
+def pairing_table(cells, margins, policies: Sequence[str], scope: str, title: str) -> str:
     """Table 1/2 layout: two blocks of six single pairings, one row per policy."""
     blocks = [[Pairing((i,), (o,)) for i in INSTRUCTIONS[:2] for o in OBSERVATIONS],
               [Pairing((i,), (o,)) for i in INSTRUCTIONS[2:] for o in OBSERVATIONS]]
@@ -129,37 +173,37 @@ def pairing_table(cells, controls, policies: Sequence[str], scope: str, title: s
         present = [p for p in block if any((pol, p.name, scope) in cells for pol in policies)]
         if not present:
             continue
-        rows = [[pol] + [fmt_cell(cells.get((pol, p.name, scope)), controls) for p in present]
+        rows = [[pol] + [fmt_cell(cells.get((pol, p.name, scope)), margins) for p in present]
                 for pol in policies]
         out += [_md_table(["Instruction -> Observation"] + [p.label for p in present], rows), ""]
     return "\n".join(out) if len(out) > 2 else ""
 
 
-def combination_table(cells, controls, policies: Sequence[str], scope: str, title: str) -> str:
+def combination_table(cells, margins, policies: Sequence[str], scope: str, title: str) -> str:
     """Table 4 layout: the Text -> Image baseline, then each combination, one column per policy."""
     combos = [Pairing.parse("text:image")] + table4_pairings()
     present = [p for p in combos if any((pol, p.name, scope) in cells for pol in policies)]
     if not any(not p.is_single for p in present):
         return ""
     rows = [["+".join(p.instructions), "+".join(p.observations)]
-            + [fmt_cell(cells.get((pol, p.name, scope)), controls) for pol in policies] for p in present]
+            + [fmt_cell(cells.get((pol, p.name, scope)), margins) for pol in policies] for p in present]
     return "\n".join([f"### {title}", "", _md_table(["Instruction", "Observation", *policies], rows), ""])
 
 
-def controls_table(cells, scopes: Sequence[str]) -> str:
-    ctl = sorted({p for (p, _, _) in cells if p in CONTROLS})
-    if not ctl:
-        return ""
+def controls_table(records: Sequence[EpisodeRecord], scopes: Sequence[str]) -> str:
+    counts = control_counts(records)
     rows = []
-    for p in ctl:
+    for p in sorted({p for (p, _) in counts}):
         for scope in scopes:
-            n = sum(c.n for (pp, _, s), c in cells.items() if pp == p and s == scope)
-            k = sum(c.successes for (pp, _, s), c in cells.items() if pp == p and s == scope)
+            k, n = counts.get((p, scope), (0, 0))
             if n:
                 lo, hi = wilson_interval(k, n)
                 rows.append([p, scope, f"{k}/{n}", f"{100 * k / n:.0f} [{100 * lo:.0f}-{100 * hi:.0f}]"])
+    if not rows:
+        return ""
     return "\n".join(["### Controls (what a policy scores without the instruction / without seeing)", "",
-                      _md_table(["Control", "Tasks", "Successes", "Success % [95 % CI]"], rows), ""])
+                      "Each scene (task, seed) counted once, whatever pairings it was run on.", "",
+                      _md_table(["Control", "Tasks", "Successes (scenes)", "Success % [95 % CI]"], rows), ""])
 
 
 @dataclass(frozen=True)
@@ -235,30 +279,33 @@ def per_task_table(cells, policies: Sequence[str]) -> str:
     return "\n".join(["### Per task", "", _md_table(["Policy", "Task", *pairings], rows), ""])
 
 
-def cells_to_csv(cells, controls) -> str:
+def cells_to_csv(cells, margins: dict[tuple[str, str, str, str], Margin]) -> str:
+    """One row per cell; margins are paired over the scenes shared with each control (`*_scenes`)."""
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["policy", "pairing", "scope", "n", "successes", "success_rate", "ci_low", "ci_high",
-                "margin_vs_blind", "margin_vs_instruction_blind", "mean_steps", "mean_return", "wall_s"])
+                "margin_vs_blind", "margin_vs_instruction_blind", "margin_scenes_vs_blind",
+                "margin_scenes_vs_instruction_blind", "mean_steps", "mean_return", "wall_s"])
     for c in cells.values():
         lo, hi = c.ci
-        m = [f"{c.rate - controls[(ctl, c.scope)]:.4f}" if (ctl, c.scope) in controls else ""
-             for ctl in CONTROLS]
+        ms = [margins.get((c.policy, c.pairing, c.scope, ctl)) for ctl in CONTROLS]
         w.writerow([c.policy, c.pairing, c.scope, c.n, c.successes, f"{c.rate:.4f}", f"{lo:.4f}", f"{hi:.4f}",
-                    *m, f"{c.mean_steps:.1f}", f"{c.mean_return:.3f}", f"{c.wall_s:.1f}"])
+                    *[f"{m.points:.4f}" if m else "" for m in ms], *[m.scenes if m else "" for m in ms],
+                    f"{c.mean_steps:.1f}", f"{c.mean_return:.3f}", f"{c.wall_s:.1f}"])
     return buf.getvalue()
 
 
 def render_markdown(records: Sequence[EpisodeRecord], title: str = "Evaluation", notes: str = "") -> str:
     cells = summarise(records)
-    controls = control_rates(records)
+    margins = control_margins(records)
     policies = policies_in(records)
     mains = [p for p in policies if p not in CONTROLS] or policies
     scopes = [s for s in SCOPES if any(k[2] == s for k in cells)]
     n_per = sorted({c.n for (p, _, s), c in cells.items() if s == "all"})
     parts = [f"# {title}", "",
              f"{len(records)} episodes; episodes per policy x pairing: {', '.join(map(str, n_per))}. "
-             "Cells: success % [95 % Wilson interval]" + (" (margin over controls, points)" if controls else "")
+             "Cells: success % [95 % Wilson interval]"
+             + (" (margin over the controls in points, paired on the scenes both were run on)" if margins else "")
              + ". Recomputed from `episodes.jsonl`.", ""]
     if notes:
         parts += [notes, ""]
@@ -267,9 +314,9 @@ def render_markdown(records: Sequence[EpisodeRecord], title: str = "Evaluation",
             continue  # only one task group: `all` already is it
         label = {"all": "all tasks", "stock": "stock single-scene tasks",
                  "multi-goal": "multi-goal families (only the instruction tells the goal)"}[scope]
-        parts.append(pairing_table(cells, controls, mains, scope, f"Table 1 layout - {label}"))
-        parts.append(combination_table(cells, controls, mains, scope, f"Table 4 layout - {label}"))
-    parts += [controls_table(cells, scopes), scene_use_table(records), seen_assets_table(records),
+        parts.append(pairing_table(cells, margins, mains, scope, f"Table 1 layout - {label}"))
+        parts.append(combination_table(cells, margins, mains, scope, f"Table 4 layout - {label}"))
+    parts += [controls_table(records, scopes), scene_use_table(records), seen_assets_table(records),
               per_task_table(cells, policies)]
     return "\n".join(p for p in parts if p is not None) + "\n"
 
@@ -366,7 +413,7 @@ def summary_lines(records: Sequence[EpisodeRecord]) -> list[str]:
     """One terminal line per policy x pairing: successes, rate, CI, margin over controls, and on the
     multi-goal families which target the episodes reached first (named / another / none)."""
     cells = summarise(records)
-    controls = control_rates(records)
+    margins = control_margins(records)
     first: dict[tuple[str, str], Counter] = defaultdict(Counter)
     for (p, pairing, _), u in scene_use(records).items():
         first[(p, pairing)].update(u.first)
@@ -376,7 +423,7 @@ def summary_lines(records: Sequence[EpisodeRecord]) -> list[str]:
             f = first.get((p, pairing))
             tail = f"  families, first target named/another/none: {' / '.join(str(f[o]) for o in FIRST_TARGETS)}" \
                 if f and sum(f.values()) else ""
-            lines.append(f"{c.policy:<18} {c.pairing:<40} {c.successes:>3}/{c.n:<3} {fmt_cell(c, controls)}{tail}")
+            lines.append(f"{c.policy:<18} {c.pairing:<40} {c.successes:>3}/{c.n:<3} {fmt_cell(c, margins)}{tail}")
     return lines
 
 
@@ -388,7 +435,7 @@ def write_report(records: Sequence[EpisodeRecord], out: Path, title: str = "Eval
     controls = control_rates(records)
     paths = {"md": out / "results.md", "csv": out / "results.csv"}
     atomic_write_text(paths["md"], render_markdown(records, title, notes))
-    atomic_write_text(paths["csv"], cells_to_csv(cells, controls))
+    atomic_write_text(paths["csv"], cells_to_csv(cells, control_margins(records)))
     for pol in [p for p in policies_in(records) if p not in CONTROLS]:
         for scope in [s for s in SCOPES if any(k[0] == pol and k[2] == s for k in cells)]:
             slug = f"{pol}_{scope}".replace("/", "-")
