@@ -46,12 +46,12 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
                    depth: bool = True, camera_info: bool = True, h: int = 24, w: int = 32, seed: int = 0,
                    metadata: dict | None = None, faults: dict | None = None,
                    cmd_window_s: tuple[float, float] | None = None, chunk_size: int = 1 << 20,
-                   points_hz: float = 0) -> Path:
+                   points_hz: float = 0, points_frame: str = "") -> Path:
     """A small rig recording: RGB + depth + CameraInfo @ cam_hz, joint states @ joint_hz, commands @ cmd_hz,
     an instruction string and its audio. `cmd_window_s` = (start, end) of the commands relative to the
     start (default: the whole recording); small `chunk_size` makes a truncated copy salvageable.
-    `points_hz` > 0 adds a PointCloud2 topic (/points: a coloured 400-point box at 0.6-0.9 m).
-    `faults` injects problems: {"nan_joint_at": k,
+    `points_hz` > 0 adds a PointCloud2 topic (/points: a coloured 400-point box at 0.6-0.9 m, in the
+    header frame `points_frame`). `faults` injects problems: {"nan_joint_at": k, "points_frame_at": (k, frame),
     "resize_at": k, "reencode_at": k, "dup_joint_at": k, "info_of_another_size": True}."""
     from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 
@@ -105,7 +105,9 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
                     wr.joint_state("/joint_states", t, names, pos)
             elif kind == "points":
                 xyz = rng.uniform([-0.2, -0.2, 0.6], [0.2, 0.2, 0.9], (400, 3)).astype(np.float32)
-                wr.pointcloud2("/points", t, xyz, rgb=rng.integers(0, 256, (400, 3), dtype=np.uint8))
+                at, other = faults.get("points_frame_at", (-1, ""))
+                wr.pointcloud2("/points", t, xyz, rgb=rng.integers(0, 256, (400, 3), dtype=np.uint8),
+                               frame_id=other if k >= at >= 0 else points_frame)
             elif kind == "cmd":
                 wr.float_array("/cmd", t, np.cos(np.arange(4) + k * 0.1))
     return path

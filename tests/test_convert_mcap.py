@@ -128,3 +128,32 @@ def test_one_camera_info_topic_calibrates_every_feature_that_names_it():
                  [("/depth", t, depth(k)) for k, t in enumerate(times)])
     (ep,) = align_recording(recipe, "mem.mcap", msgs)
     assert set(ep.camera_info) == {"observation.images.scene", "observation.images.scene_depth"}
+
+
+def test_a_native_cloud_keeps_its_header_frame_in_the_episode_mcap(tmp_path):
+    """A PointCloud2's frame_id was dropped: the episode MCAP labelled the lidar's points with the depth
+    camera's frame (Foxglove drew them from the camera). A frame that changes mid-episode is refused."""
+    from _synth_convert import write_rig_mcap
+
+    from any2policy.common.errors import DataError
+    from any2policy.data.writers.mcap_episode import read_episode_mcap
+
+    recs = tmp_path / "recs"
+    recs.mkdir()
+    write_rig_mcap(recs / "r0.mcap", seconds=1.0, points_hz=10, points_frame="rig_lidar")
+    recipe = Recipe.from_dict(rig_recipe(pointcloud={"from": "/points", "num_points": 64, "voxel_size": 0.0}))
+    s = convert(ConvertOptions(inputs=[recs], out=tmp_path / "ds", recipe=recipe, write_mcap=True, write_assets=False))
+    assert s.exit_code == 0 and s.episodes == 1, s.text()
+    messages, _ = read_episode_mcap(tmp_path / "ds" / "mcap" / "episode_000000.mcap")
+    clouds = [m for _, m in messages["/observation/pointcloud"]]
+    assert clouds and {c.frame_id for c in clouds} == {"rig_lidar"}
+    assert {m.frame_id for _, m in messages["/observation/images/scene_depth"]} != {"rig_lidar"}  # the depth camera's own
+
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    write_rig_mcap(bad / "r0.mcap", seconds=1.0, points_hz=10, points_frame="rig_lidar",
+                   faults={"points_frame_at": (4, "base_link")})
+    s = convert(ConvertOptions(inputs=[bad], out=tmp_path / "ds_bad", recipe=recipe, write_mcap=True,
+                               write_assets=False))
+    assert s.exit_code != 0
+    assert "frame_id changed from 'rig_lidar' to 'base_link'" in s.text() and "/points" in s.text()

@@ -41,6 +41,7 @@ class AlignedEpisode:
     task_name: str | None = None      # key into tasks.yaml (e.g. "drawer-open"), if known
     feature_names: dict[str, list[str]] = field(default_factory=dict)  # e.g. state/action labels
     camera_info: dict[str, CameraInfoMsg] = field(default_factory=dict)  # image feature -> intrinsics
+    pointcloud_frame: str = ""        # frame_id of a native PointCloud2 stream ("" = none / not given)
     audio: dict[str, AudioMsg] = field(default_factory=dict)  # episode-level audio (spoken instruction)
     metadata: dict = field(default_factory=dict)     # recording metadata (task, seed, success, ...)
     diagnostics: dict = field(default_factory=dict)  # sync diagnostics (see sync.py)

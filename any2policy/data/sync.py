@@ -261,6 +261,7 @@ class _EpisodeAligner:
         self.grid_streams = list(self.streams.values())
         self.spill_dir, self.hook = spill_dir, hook
         self.camera_info = camera_info  # shared, updated by the caller as CameraInfo arrives
+        self.cloud_frame = ""           # the native cloud's frame_id (the first message's header)
         self.missing_text = missing_text
         self.t0: int | None = None
         self.k = 0                      # next grid index to fill
@@ -615,6 +616,8 @@ class Aligner:
                 held_text[topic] = (log_t, _Value(msg.text))
             if spec is not None and ep is not None:
                 t = self._time(spec, log_t, msg, repairs[topic])
+                if isinstance(msg, PointCloudMsg) and msg.frame_id:
+                    self._cloud_frame(ep, spec, msg.frame_id, t)
                 if spec.feature in AUDIO_FEATURES:
                     self._audio(ep, spec, msg)
                 elif not isinstance(msg, (CameraInfoMsg, AudioInfoMsg)):
@@ -669,9 +672,19 @@ class Aligner:
             self.warnings.append(f"episode {ep.index}: empty (no span where every stream has data: {ep.why_empty()})")
             return None
         done.camera_info = {f: ci for f, ci in ep.camera_info.items()}
+        done.pointcloud_frame = ep.cloud_frame
         for w in self.warnings:
             done.diagnostics.setdefault("warnings", []).append(w)
         return done
+
+    def _cloud_frame(self, ep: _EpisodeAligner, spec: StreamSpec, frame_id: str, t: int) -> None:
+        """Keep the native cloud's frame for the episode MCAP (Foxglove places the points by it); one that
+        changes mid-episode is an error: the points of one feature would sit in two frames."""
+        if not ep.cloud_frame:
+            ep.cloud_frame = frame_id
+        elif frame_id != ep.cloud_frame:
+            raise DataError(f"point cloud frame_id changed from {ep.cloud_frame!r} to {frame_id!r} within an episode "
+                            f"(two publishers on one topic?)", file=str(self.file), topic=spec.topic, t_ns=t)
 
     def _time(self, spec: StreamSpec, log_t: int, msg, rep: _TimeRepair) -> int:
         if self.recipe.time_base == "log":

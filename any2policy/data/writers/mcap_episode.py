@@ -217,6 +217,17 @@ def _frame_id(episode: AlignedEpisode, feature: str) -> str:
     return feature.rsplit(".", 1)[-1]
 
 
+def _cloud_source_frame(episode: AlignedEpisode, cfg: McapEpisodeConfig, depths: list[str]) -> str:
+    """The frame the cloud's points are in: the depth camera it was made from (the named one: with two
+    depth cameras the first one's frame was used), else the native PointCloud2's header frame (it was
+    labelled with a depth camera's, or "camera"), else the first depth camera's."""
+    if cfg.pointcloud_depth in depths:
+        return _frame_id(episode, cfg.pointcloud_depth)
+    if episode.pointcloud_frame:
+        return episode.pointcloud_frame
+    return _frame_id(episode, depths[0]) if depths else "camera"
+
+
 def _transforms(episode: AlignedEpisode) -> list[dict]:
     """Static transforms the recording metadata carries: ``metadata["transforms"]`` =
     ``[{parent, child, translation [3], rotation_xyzw [4]}]`` (e.g. a camera's extrinsics)."""
@@ -276,9 +287,7 @@ def write_episode_mcap(path: str | Path, episode: AlignedEpisode, cfg: McapEpiso
     def count(topic: str) -> None:
         counts[topic] = counts.get(topic, 0) + 1
 
-    # the camera the cloud was made from (with two depth cameras the first one's frame was used)
-    depth = cfg.pointcloud_depth if cfg.pointcloud_depth in depths else (depths[0] if depths else None)
-    cloud_frame = cfg.pointcloud_frame or (_frame_id(episode, depth) if depth else "camera")
+    cloud_frame = cfg.pointcloud_frame or _cloud_source_frame(episode, cfg, depths)
     with atomic_path(path) as tmp, open(tmp, "wb") as stream:
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                        "none": CompressionType.NONE}[cfg.compression]
