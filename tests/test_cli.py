@@ -41,3 +41,20 @@ def test_an_output_path_of_the_wrong_kind_is_a_one_line_error(tmp_path, capsys):
     assert main(["recipe", str(rec), "-o", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "afile: --out is a file, not a folder" in err and "-o is a folder" in err and "Traceback" not in err
+
+
+def test_log_lines_go_to_the_stderr_of_the_moment(monkeypatch):
+    """The handler kept the stderr of the first set-up: once that stream was swapped and closed (pytest's
+    capture of an earlier test, a notebook cell), every message became a '--- Logging error ---' traceback."""
+    import io
+
+    from any2policy.common.log import get_logger, setup_logging
+
+    first = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", first)
+    setup_logging(0)
+    first.close()
+    now = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", now)
+    get_logger("test").info("converting 3 recordings")
+    assert now.getvalue() == "any2policy.test: converting 3 recordings\n"

@@ -10,13 +10,27 @@ import sys
 _CONFIGURED = False
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to `sys.stderr` as it is when a record is emitted, not as it was at set-up: where stderr is
+    swapped (a notebook, a test runner capturing each test), a handler that kept the first stream wrote
+    to a closed file and printed "--- Logging error ---" with a traceback instead of the message."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:  # StreamHandler.__init__ / setStream assign it: always sys.stderr
+        pass
+
+
 def setup_logging(verbosity: int = 0) -> None:
     """0 = info, 1+ = debug, -1 = warnings only. Third-party chatter is kept at warning level."""
     global _CONFIGURED
     level = logging.DEBUG if verbosity > 0 else logging.WARNING if verbosity < 0 else logging.INFO
     root = logging.getLogger("any2policy")
     if not _CONFIGURED:
-        handler = logging.StreamHandler(sys.stderr)
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
         root.addHandler(handler)
         root.propagate = False
