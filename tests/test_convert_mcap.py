@@ -135,7 +135,6 @@ def test_a_native_cloud_keeps_its_header_frame_in_the_episode_mcap(tmp_path):
     camera's frame (Foxglove drew them from the camera). A frame that changes mid-episode is refused."""
     from _synth_convert import write_rig_mcap
 
-    from any2policy.common.errors import DataError
     from any2policy.data.writers.mcap_episode import read_episode_mcap
 
     recs = tmp_path / "recs"
