@@ -57,6 +57,11 @@ def test_checkpoint_loads_and_selects_actions(trained):
     a2 = policy.select_action(batch)
     assert a1.shape == (1, 3) and torch.isfinite(a1).all()
     assert not torch.allclose(a1, a2)  # the second step sees the previous action (history token)
+    # the frozen tokens' statistics came from the 3 x 2 training samples and were saved with the weights
+    assert int(policy.feature_stats_seen) == 6
+    for enc in ("image", "text"):
+        assert not torch.equal(getattr(policy.model, f"feat_{enc}_mean"), torch.zeros_like(getattr(policy.model, f"feat_{enc}_mean")))
+        assert not torch.equal(getattr(policy.model, f"feat_{enc}_std"), torch.ones_like(getattr(policy.model, f"feat_{enc}_std")))
     # weights round-trip: the loaded policy predicts what a fresh forward of the same weights predicts
     policy.reset()
     torch.testing.assert_close(policy.select_action(batch), a1)

@@ -390,3 +390,26 @@ def test_film_conditions_the_observation_tokens_on_the_instruction():
     cache = model.encode_instruction(batch)
     torch.testing.assert_close(model.encode_observation(batch, cache)[0], obs)
     torch.testing.assert_close(model(batch, cache), model(batch))
+
+
+def test_feature_moments_gathered_batch_by_batch_equal_one_pass():
+    """The LeRobot plugin standardises tokens from moments added batch by batch: they must give the
+    statistics of all the samples at once (masked video frames and absent instructions left out)."""
+    from any2policy.policy.modeling_any2policy import feature_moments, feature_stats
+
+    g = torch.Generator().manual_seed(0)
+    batch = {"obs.image": torch.randn(6, 81, 5, generator=g) * 3 + 1, "ins.text": torch.randn(6, 1, 4, generator=g),
+             "ins.text_present": torch.tensor([1, 1, 0, 1, 1, 1]), "obs.video": torch.randn(6, 2, 81, 5, generator=g),
+             "obs.video_mask": torch.tensor([[1, 0], [1, 1], [1, 1], [0, 1], [1, 1], [1, 0]])}
+    mods = ("image", "video", "text")
+    whole = feature_stats(batch, mods)
+    parts = [feature_moments({k: v[i:i + 2] for k, v in batch.items()}, mods) for i in (0, 2, 4)]
+    added = {enc: sum((p[enc] for p in parts[1:]), parts[0][enc]) for enc in parts[0]}
+    assert added["image"].n == 6 + 9 and added["text"].n == 5
+    for enc, (mean, std) in whole.items():
+        m, s = added[enc].mean_std()
+        torch.testing.assert_close(m, mean)
+        torch.testing.assert_close(s, std)
+    # and they are what they say: per position over images + valid video frames
+    x = torch.cat([batch["obs.image"], batch["obs.video"][batch["obs.video_mask"].bool()]])
+    torch.testing.assert_close(whole["image"][1], x.std(0))

@@ -41,19 +41,38 @@ def batch_key(m: str) -> str:
     return f"{'ins' if m in ('text', 'audio', 'image_goal', 'video_demo') else 'obs'}.{m}"
 
 
-def feature_stats(batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-    """`{encoder: (mean, std)}` of the frozen tokens in a collated batch of training samples.
+@dataclass
+class FeatureMoments:
+    """Count, sum and sum of squares of one encoder's tokens (float64), so statistics gathered batch by
+    batch add up to those of all the samples at once (`a + b`)."""
+
+    n: int
+    sum: torch.Tensor  # [81, D] (image encoder) or [D]
+    sumsq: torch.Tensor
+
+    def __add__(self, other: FeatureMoments) -> FeatureMoments:
+        return FeatureMoments(self.n + other.n, self.sum + other.sum, self.sumsq + other.sumsq)
+
+    def mean_std(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, unbiased std) as float32 (needs n > 1)."""
+        mean = self.sum / self.n
+        var = ((self.sumsq - self.n * mean.square()) / (self.n - 1)).clamp_min(0)
+        return mean.float(), var.sqrt().float()
+
+
+def feature_moments(batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...]) -> dict[str, FeatureMoments]:
+    """`{encoder: FeatureMoments}` of the frozen tokens in a collated batch of training samples.
 
     Only real tokens count: valid video / demo frames, real point-cloud groups, present text / speech.
     Image-encoder tokens (image, video, goal, demo) are pooled per grid position -> `[81, D]`; the
     others per channel -> `[D]`.
     """
-    rows: dict[str, list[torch.Tensor]] = {}
+    out: dict[str, FeatureMoments] = {}
     for m in modalities:
         enc, key = ENCODER_OF.get(m), batch_key(m)
         if enc is None or key not in batch:
             continue
-        x = batch[key].float()
+        x = batch[key].double()
         keep = batch[f"{key}_present"].bool().reshape(-1) if f"{key}_present" in batch else torch.ones(len(x), dtype=torch.bool)
         x = x[keep]
         mask = batch[MASK_KEY[m]][keep].bool() if MASK_KEY.get(m) in batch else torch.ones(x.shape[:2], dtype=torch.bool)
@@ -61,13 +80,14 @@ def feature_stats(batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...]
             x = x[mask]
         elif enc != "image":  # text / audio [B, 1, D] -> [B, D]
             x = x.flatten(0, -2)
-        rows.setdefault(enc, []).append(x)
-    out = {}
-    for enc, xs in rows.items():
-        x = torch.cat(xs)
-        if len(x) > 1:
-            out[enc] = (x.mean(0), x.std(0))
+        mom = FeatureMoments(len(x), x.sum(0), x.square().sum(0))
+        out[enc] = out[enc] + mom if enc in out else mom
     return out
+
+
+def feature_stats(batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """`{encoder: (mean, std)}` of the frozen tokens in a collated batch (see `feature_moments`)."""
+    return {enc: m.mean_std() for enc, m in feature_moments(batch, modalities).items() if m.n > 1}
 
 
 # ---------------------------------------------------------------------------------------------------

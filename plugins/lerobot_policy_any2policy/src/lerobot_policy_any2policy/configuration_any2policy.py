@@ -29,6 +29,9 @@ class Any2PolicyConfig(PreTrainedConfig):
     chunk_size: int = 1  # H predicted actions per step (1 = the paper)
     n_action_steps: int = 1  # actions of each chunk executed before predicting again
     modality_dropout: float = 0.0  # per-sample drop probability of image / text in training
+    # Frozen tokens are standardised per encoder, as `any2policy train` does from its cache: here from
+    # the first `stats_samples` training samples (a running estimate until then, fixed after; saved).
+    stats_samples: int = 512
     # Optimiser: the paper's real-robot recipe (AdamW 3e-5, wd 1e-6, grad clip 1.0, 2 % warm-up).
     optimizer_lr: float = 3e-5  # peak learning rate
     optimizer_weight_decay: float = 1e-6  # AdamW weight decay

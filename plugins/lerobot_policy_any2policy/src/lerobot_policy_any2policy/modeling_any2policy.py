@@ -4,7 +4,9 @@ A lerobot batch (one camera `[B, 3, H, W]` float 0..1, `observation.state` norma
 processor, `task` strings, `action [B, 1+H, A]` with the previous action first) is turned into
 Any2Policy tokens on the fly by the frozen any2policy encoders, then trained with the same BC loss as
 `any2policy train`. Actions are normalised by lerobot's processor, so the inner model's own action /
-state statistics stay at identity.
+state statistics stay at identity. The frozen tokens' statistics, which `any2policy train` takes from
+its feature cache before the first step, are gathered here from the first `stats_samples` training
+samples: lerobot's loop has no pass over the data before training.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from any2policy.encoders import create_encoders
 from any2policy.objectives.bc import bc_loss
 from any2policy.policy import Any2Policy
 from any2policy.policy.configuration_any2policy import Any2PolicyConfig as CoreConfig
+from any2policy.policy.modeling_any2policy import FeatureMoments, feature_moments
 from lerobot_policy_any2policy.configuration_any2policy import Any2PolicyConfig
 
 STATE = "observation.state"
@@ -50,6 +53,10 @@ class Any2PolicyPolicy(PreTrainedPolicy):
             chunk_size=config.chunk_size,
             modality_dropout={"image": config.modality_dropout, "text": config.modality_dropout})
         self.model = Any2Policy(core)
+        # training samples whose tokens set the standardisation so far (saved: a finished estimate is
+        # not redone on resume; one cut short by a resume starts again from the samples after it)
+        self.register_buffer("feature_stats_seen", torch.zeros((), dtype=torch.long))
+        self._moments: dict[str, FeatureMoments] = {}
         self._text_cache: dict[str, Tensor] = {}
         self.reset()
 
@@ -76,9 +83,24 @@ class Any2PolicyPolicy(PreTrainedPolicy):
     def get_optim_params(self) -> dict:
         return self.model.parameters()
 
+    def _gather_feature_stats(self, tokens: dict[str, Tensor]) -> None:
+        """Running token statistics over the first `stats_samples` training samples, then fixed.
+
+        Without them the projections read raw encoder outputs (identity statistics) where `any2policy
+        train` gives them standardised ones: the same policy trained two ways saw different inputs."""
+        if not self.training or not self.model.cfg.normalize_features or \
+                int(self.feature_stats_seen) >= self.config.stats_samples:
+            return
+        for enc, m in feature_moments(tokens, self.model.cfg.observations + self.model.cfg.instructions).items():
+            self._moments[enc] = self._moments[enc] + m if enc in self._moments else m
+        self.feature_stats_seen += len(tokens["obs.image"])
+        self.model.set_feature_stats({e: m.mean_std() for e, m in self._moments.items() if m.n > 1})
+
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         act, pad = batch["action"], batch["action_is_pad"]  # [B, 1+H, A], [B, 1+H]
-        sample = {**self._tokens(batch), "prev_action": act[:, 0], "prev_action_valid": ~pad[:, 0],
+        tokens = self._tokens(batch)
+        self._gather_feature_stats(tokens)
+        sample = {**tokens, "prev_action": act[:, 0], "prev_action_valid": ~pad[:, 0],
                   "action": act[:, 1:], "action_is_pad": pad[:, 1:]}
         loss, metrics = bc_loss(self.model, sample)
         return loss, {k: float(v) for k, v in metrics.items() if k != "loss"}
