@@ -250,3 +250,34 @@ def test_hf_backend_never_downloads(monkeypatch):
     monkeypatch.setattr(socket.socket, "connect", no_network)
     with pytest.raises(MissingCheckpoint, match="facebook/dinov2-small"):
         create_encoders({"image": {"backend": "hf", "path": "facebook/dinov2-small"}}, reuse=False)
+
+
+def test_imagebind_audio_embeds_three_windows_over_the_whole_clip(monkeypatch):
+    """ImageBind's audio transform takes 3 windows of 2 s spread over the clip and the model averages
+    them; one 2 s crop dropped the end of a spoken instruction. Checked with a stand-in `imagebind.data`
+    (the package is not installed here) that records the windows it is given."""
+    import sys
+    import types
+
+    from any2policy.encoders.imagebind import ImageBindAudioEncoder, audio_clip_bounds
+
+    assert audio_clip_bounds(16000 * 5) == [(0, 32000), (24000, 56000), (48000, 80000)]  # 0, 1.5, 3 s
+    assert audio_clip_bounds(8000) == [(0, 32000)] * 3  # shorter than a window: all at the start
+
+    seen = []
+    data = types.SimpleNamespace(waveform2melspec=lambda w, sr, bins, frames: (
+        seen.append((w.shape, float(w[0, 0]))), torch.full((1, bins, frames), float(w[0, 0])))[1])
+    monkeypatch.setitem(sys.modules, "imagebind", types.SimpleNamespace(data=data))
+
+    class Model(torch.nn.Module):  # ImageBind's forward: [B, S, 1, 128, 204] -> mean over the S clips
+        def forward(self, inputs):
+            x = inputs["audio"]
+            return {"audio": x.flatten(2).mean(-1).mean(1, keepdim=True).expand(-1, 1024)}
+
+    enc = ImageBindAudioEncoder(Model(), types.SimpleNamespace(AUDIO="audio"))
+    wave = np.arange(16000 * 5, dtype=np.float32) / (16000 * 5)  # a ramp: each window starts at its own value
+    out = enc(wave[None])
+    assert out.shape == (1, 1, 1024)
+    assert [s for s, _ in seen] == [torch.Size([1, 32000])] * 3
+    np.testing.assert_allclose([v for _, v in seen], [0.0, 0.3, 0.6], atol=1e-6)
+    np.testing.assert_allclose(float(out[0, 0, 0]), (np.mean([0.0, 0.3, 0.6]) + 4.268) / 9.138, rtol=1e-5)

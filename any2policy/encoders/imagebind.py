@@ -97,8 +97,24 @@ class ImageBindTextEncoder(TextEncoder):
         return self.model({self.mt.TEXT: tokens})[self.mt.TEXT][:, None].float().cpu()
 
 
+def audio_clip_bounds(n_samples: int, sample_rate: int = 16000, clip_s: float = 2.0,
+                      clips: int = 3) -> list[tuple[int, int]]:
+    """Sample ranges of ImageBind's audio clips: `clips` windows of `clip_s`, evenly spaced from the start
+    to the end of the waveform (all at 0 when it is shorter than one window; the mel step pads them).
+
+    ImageBind embeds each window and averages the embeddings; one 2 s crop dropped the rest of an
+    instruction (spoken ones here last 2-4 s)."""
+    dur, step = n_samples / sample_rate, max(1, clips - 1)
+    starts = [max(dur - clip_s, 0.0) * i / step for i in range(clips)]
+    return [(round(t * sample_rate), round((t + clip_s) * sample_rate)) for t in starts]
+
+
 class ImageBindAudioEncoder(AudioEncoder):
-    """16 kHz clips -> ImageBind's 128-bin mel clips -> pooled, projected, normalised -> `[B, 1, 1024]`."""
+    """16 kHz clips -> ImageBind's 128-bin mel windows (3 x 2 s) -> embedded, averaged, normalised ->
+    `[B, 1, 1024]`."""
+
+    clips = 3  # ImageBind's clips_per_video for audio
+    clip_s = 2.0  # its clip_duration
 
     def __init__(self, model, modality_type):
         super().__init__()
@@ -110,11 +126,11 @@ class ImageBindAudioEncoder(AudioEncoder):
     def forward(self, audio) -> torch.Tensor:
         out = []
         for w in as_float_waves(audio):
-            # ImageBind's own transform: 2 s clips, 128 mel bins x 204 frames, normalised with its statistics.
-            mel = self.data.waveform2melspec(w[None], 16000, 128, 204)  # [1, 128, 204]
-            mel = (mel - (-4.268)) / 9.138
-            x = mel[None, None].to(module_device(self))  # [B=1, clips=1, 1, 128, 204]
-            out.append(self.model({self.mt.AUDIO: x})[self.mt.AUDIO].float().cpu())
+            # ImageBind's own transform: 128 mel bins x 204 frames per 2 s window, its normalisation
+            mels = [(self.data.waveform2melspec(w[None, a:b], 16000, 128, 204) - (-4.268)) / 9.138  # [1, 128, 204]
+                    for a, b in audio_clip_bounds(len(w), 16000, self.clip_s, self.clips)]
+            x = torch.stack(mels)[None].to(module_device(self))  # [B=1, clips, 1, 128, 204]
+            out.append(self.model({self.mt.AUDIO: x})[self.mt.AUDIO].float().cpu())  # the model averages clips
         return torch.stack(out)
 
 
