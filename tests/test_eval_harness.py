@@ -200,3 +200,26 @@ def test_rollouts_render_at_the_dataset_resolution(tmp_path):
     info.write_text(json.dumps({"features": feats}))
     with pytest.raises(ConfigError, match="different sizes"):
         dataset_resolution(tmp_path)
+
+
+def test_a_combination_gets_the_assets_its_modalities_get_alone():
+    """Which paraphrase / voice / goal image / demo an episode uses depends on (task, seed) only: with one
+    stream drawn along the pairing, text+audio heard another voice than audio alone, so a combination and
+    its single pairings were not compared on the same instruction."""
+    from any2policy.eval.loading import InstructionProvider
+    from any2policy.eval.pairings import Pairing
+
+    pools = {"texts": [f"t{i}" for i in range(5)], "audio": [f"a{i}" for i in range(7)],
+             "goal_images": [f"g{i}" for i in range(3)], "demo_videos": [f"d{i}" for i in range(4)]}
+    provide = InstructionProvider(None, assets={"drawer-open": pools})
+    combos = [Pairing.parse(p) for p in ("text+audio:image", "audio+image_goal:image", "image_goal+video_demo:image",
+                                         "video_demo+text+audio:video")]
+    drawn = set()
+    for seed in range(20):
+        alone = {m: provide("drawer-open", Pairing((m,), ("image",)), seed)[1][m]
+                 for m in ("text", "audio", "image_goal", "video_demo")}
+        for c in combos:
+            _, used = provide("drawer-open", c, seed)
+            assert {m: used[m] for m in c.instructions} == {m: alone[m] for m in c.instructions}, (seed, c.name)
+        drawn.add(alone["audio"])
+    assert len(drawn) > 3  # the pools are really drawn from across seeds, not always index 0

@@ -108,7 +108,7 @@ class InstructionProvider:
 
     With a dataset, assets come from its test split (`InstructionAssets(root).for_task(i, split="test")`);
     which one of several is used is drawn from the episode seed, so every pairing of the same seed gets
-    the same paraphrase / voice. Without a dataset (the scripted expert, a random policy) only text and
+    the same paraphrase / voice / goal image / demo, alone or in a combination. Without a dataset (the scripted expert, a random policy) only text and
     speech exist: the task's held-out paraphrase from tasks.yaml, spoken by espeak-ng.
     """
 
@@ -162,14 +162,16 @@ class InstructionProvider:
         from any2policy.envs.positions import stable_hash
 
         assets = self._for_task(task)
-        rng = np.random.default_rng([stable_hash(task), int(seed)])
         out, used = {}, {}
         for m in pairing.instructions:
             pool = assets.get(self.KEYS[m]) or []
             if len(pool) == 0:
                 raise ConfigError(f"task {task!r} has no held-out {m} instruction "
                                   f"({'dataset ' + str(self.dataset) if self.dataset else 'no dataset given'})")
-            k = int(rng.integers(len(pool)))
+            # A fresh stream per modality, seeded by (task, seed) alone: a combination gets the very
+            # asset each of its modalities gets alone (one stream shared along the pairing gave the second
+            # modality the stream's second draw, so text+audio spoke another voice than audio did).
+            k = int(np.random.default_rng([stable_hash(task), int(seed)]).integers(len(pool)))
             out[m] = pool[k]
             used[m] = k
             if assets.get(f"{self.KEYS[m]}_split") == "train":
