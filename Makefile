@@ -8,7 +8,7 @@ export PYOPENGL_PLATFORM ?= osmesa
 export HF_HUB_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: demo test env lint bench clean
+.PHONY: demo test env lint clean
 
 env: $(STAMP)
 

@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("any2policy.eval.commands", "Evaluate a policy per instruction x observation pairing in MuJoCo."),
     "rl": ("any2policy.rl.commands", "Online RL (SAC / DrQ-v2, optional TSAR auxiliary) in MuJoCo."),
     "skills": ("any2policy.rl.commands", "Unsupervised skill discovery (CSF / DIAYN-style) in MuJoCo."),
-    "demo": ("any2policy.demo", "The main job end to end: record -> convert -> cache -> train -> eval."),
+    "demo": ("any2policy.demo", "The main job end to end: record -> convert -> fit speech -> cache -> train (+ controls) -> eval."),
 }
 
 

@@ -4,7 +4,7 @@ Why not ``mujoco.Renderer`` or gymnasium's renderer: we need RGB *and* depth of 
 one ``mjr_render`` (half the cost of two renders), and we need each environment to own its GL context
 and make it current before every render. With OSMesa every context created in a process is a
 different framebuffer, and a renderer that does not switch contexts silently draws through the last
-one created (measured: wrong images, no error, see ``/work/shared/notes/environment.md``).
+one created (measured: wrong images, no error, see ``docs/environment.md``).
 
 One shortcut a CPU renderer needs: Meta-World's Sawyer meshes have ~68k triangles, and on llvmpipe their
 vertex work is nearly all of a frame (measured at 128x128: 17 ms per scene render, 1.6 ms with no geoms

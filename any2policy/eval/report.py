@@ -1,6 +1,6 @@
 """Reports recomputed from the per-episode log only: results.csv, results.md, heatmap, bar chart.
 
-Layouts follow the paper (`/work/shared/seeds/any2policy.txt`): Table 1/2 put the 12 instruction ->
+Layouts follow the Any2Policy paper: Table 1/2 put the 12 instruction ->
 observation pairings in two rows of six (Text/Audio, then Image/Video instructions), one line per
 policy; Table 4 lists modality combinations against the Text -> Image baseline. Every cell is a
 success rate in percent with its 95 % Wilson interval, and - when control policies were evaluated -
