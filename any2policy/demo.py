@@ -239,9 +239,12 @@ def _image_margin(records) -> str:
                   if (control, r.task, r.seed) in scenes]
         if shared:
             ours, theirs = (sum(x) / len(shared) for x in zip(*shared))
-            on = "" if len(shared) == len(mine) else f" (any2policy {100 * ours:.0f} % there)"
-            parts.append(f"{control} control {100 * theirs:.0f} % on the same {len(shared)} scenes{on} -> margin "
-                         f"{100 * (ours - theirs):+.0f} points")
+            on = "" if len(shared) == len(mine) else f" (any2policy {100 * ours:.0f} % on them)"
+            parts.append(f"{control} control {100 * theirs:.0f} % on the scenes of {len(shared)} of them{on} -> "
+                         f"margin {100 * (ours - theirs):+.0f} points")
+    if not parts:
+        return (f"image-observation pairings: {100 * a:.0f} % of {len(mine)} episodes; no control was run on "
+                "their scenes (task, seed): no margin")
     return f"image-observation pairings: {100 * a:.0f} % of {len(mine)} episodes vs " + "; ".join(parts)
 
 

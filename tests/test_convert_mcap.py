@@ -132,7 +132,7 @@ def test_one_camera_info_topic_calibrates_every_feature_that_names_it():
 
 def test_a_native_cloud_keeps_its_header_frame_in_the_episode_mcap(tmp_path):
     """A PointCloud2's frame_id was dropped: the episode MCAP labelled the lidar's points with the depth
-    camera's frame (Foxglove drew them from the camera). A frame that changes mid-episode is refused."""
+    camera's frame (Foxglove drew them from the camera). A frame that changes mid-episode is reported."""
     from _synth_convert import write_rig_mcap
 
     from any2policy.data.writers.mcap_episode import read_episode_mcap
@@ -154,5 +154,8 @@ def test_a_native_cloud_keeps_its_header_frame_in_the_episode_mcap(tmp_path):
                    faults={"points_frame_at": (4, "base_link")})
     s = convert(ConvertOptions(inputs=[bad], out=tmp_path / "ds_bad", recipe=recipe, write_mcap=True,
                                write_assets=False))
-    assert s.exit_code != 0
-    assert "frame_id changed from 'rig_lidar' to 'base_link'" in s.text() and "/points" in s.text()
+    # the points are kept (the frame is only their label); the change is reported once, the first kept
+    assert s.exit_code == 0 and s.episodes == 1, s.text()
+    assert s.text().count("/points frame_id changed from 'rig_lidar' to 'base_link'") == 1, s.text()
+    messages, _ = read_episode_mcap(tmp_path / "ds_bad" / "mcap" / "episode_000000.mcap")
+    assert {m.frame_id for _, m in messages["/observation/pointcloud"]} == {"rig_lidar"}

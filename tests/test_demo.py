@@ -68,13 +68,16 @@ def test_acceptance_line_gives_the_margin_over_both_controls():
                + eps("any2policy", "text:pointcloud", 10, 10)  # not an image observation: left out
                + eps("blind", "text:image", 1, 10) + eps("instruction-blind", "text:image", 6, 10))
     assert _image_margin(records) == (
-        "image-observation pairings: 40 % of 20 episodes vs blind control 10 % on the same 20 scenes -> margin "
-        "+30 points; instruction-blind control 60 % on the same 20 scenes -> margin -20 points")
+        "image-observation pairings: 40 % of 20 episodes vs blind control 10 % on the scenes of 20 of them -> margin "
+        "+30 points; instruction-blind control 60 % on the scenes of 20 of them -> margin -20 points")
     # a control run on other seeds too is compared on the shared ones only: seeds 10-19 all succeed, and
     # pooled they would have lifted the blind rate to 55 % and turned the margin negative
     more = records + [EpisodeRecord("blind", "drawer-open", "", "text:image", 10 + i, True, 5, 0.0) for i in range(10)]
-    assert "blind control 10 % on the same 20 scenes -> margin +30 points" in _image_margin(more)
+    assert "blind control 10 % on the scenes of 20 of them -> margin +30 points" in _image_margin(more)
     # the policy's episodes without a control scene are left out of the margin, and it says so
     fewer = [r for r in records if not (r.policy == "blind" and r.seed >= 5)]
-    assert "blind control 20 % on the same 10 scenes (any2policy 80 % there) -> margin +60 points" in _image_margin(fewer)
+    assert "blind control 20 % on the scenes of 10 of them (any2policy 80 % on them) -> margin +60 points" in \
+        _image_margin(fewer)
+    elsewhere = [r for r in records if r.policy == "any2policy"] + eps("blind", "text:image", 1, 30)[20:]
+    assert _image_margin(elsewhere).endswith("no control was run on their scenes (task, seed): no margin")
     assert "not measured" in _image_margin(eps("any2policy", "text:image", 5, 10))

@@ -65,3 +65,26 @@ def test_checkpoint_loads_and_selects_actions(trained):
     # weights round-trip: the loaded policy predicts what a fresh forward of the same weights predicts
     policy.reset()
     torch.testing.assert_close(policy.select_action(batch), a1)
+
+
+def test_token_statistics_on_resume_and_from_older_checkpoints(trained):
+    """A checkpoint saved before the plugin gathered statistics was trained on raw tokens: it loads with
+    nothing to gather (inputs must not switch mid-training). A resume cut short of stats_samples gathers
+    again from its first batch (the sums were not saved)."""
+    from lerobot_policy_any2policy.modeling_any2policy import Any2PolicyPolicy
+
+    _, out, _ = trained
+    ckpt = out / "checkpoints" / "000003" / "pretrained_model"
+    policy = Any2PolicyPolicy.from_pretrained(ckpt)
+    old = {k: v for k, v in policy.state_dict().items() if k != "feature_stats_seen"}
+    fresh = Any2PolicyPolicy.from_pretrained(ckpt)
+    fresh.feature_stats_seen.zero_()
+    fresh.load_state_dict(old, strict=False)
+    assert int(fresh.feature_stats_seen) == fresh.config.stats_samples
+
+    resumed = Any2PolicyPolicy.from_pretrained(ckpt).train()  # seen = 6 of 512, no sums in memory
+    dims = resumed.model.cfg.feature_dims
+    tokens = {"obs.image": torch.randn(4, 81, dims["image"]), "ins.text": torch.randn(4, 1, dims["text"])}
+    resumed._gather_feature_stats(tokens)
+    assert int(resumed.feature_stats_seen) == 4  # started over: these 4 samples alone
+    torch.testing.assert_close(resumed.model.feat_image_mean, tokens["obs.image"].mean(0))

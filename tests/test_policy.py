@@ -413,3 +413,18 @@ def test_feature_moments_gathered_batch_by_batch_equal_one_pass():
     # and they are what they say: per position over images + valid video frames
     x = torch.cat([batch["obs.image"], batch["obs.video"][batch["obs.video_mask"].bool()]])
     torch.testing.assert_close(whole["image"][1], x.std(0))
+
+
+def test_tokens_that_never_changed_are_centred_not_amplified():
+    """A single-task dataset's text token is the same in every sample: its std is 0, and a floor of 1e-7
+    multiplied any other instruction at inference by 1e7. Such an encoder is centred with unit scale."""
+    from any2policy.policy import Any2Policy, Any2PolicyConfig
+
+    cfg = Any2PolicyConfig(observations=("image",), instructions=("text",), feature_dims={"image": 8, "text": 4},
+                           action_dim=2, d_model=16, n_head=2, n_layer=1)
+    model = Any2Policy(cfg)
+    text = torch.tensor([0.5, -1.0, 2.0, 0.0])
+    model.set_feature_stats({"text": (text, torch.zeros(4)), "image": (torch.zeros(81, 8), torch.full((81, 8), 0.5))})
+    other = torch.tensor([[[0.6, -1.0, 2.0, 0.1]]])
+    torch.testing.assert_close(model.normalize_input("text", other), other - text)
+    torch.testing.assert_close(model.feat_image_std, torch.full((81, 8), 0.55))  # the usual rule elsewhere

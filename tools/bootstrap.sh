@@ -34,7 +34,10 @@ if [ -z "$PY" ]; then
     fi
   done
 fi
-# Neither: the distribution's own python3.12 where it has one (Ubuntu 24.04, Debian 13).
+# Neither: the distribution's own python3.12 where it has one (Ubuntu 24.04).
+if [ -z "$PY" ] && command -v apt-cache >/dev/null 2>&1; then
+  [ -n "$APT_UPDATED" ] || { $SUDO apt-get update -qq; APT_UPDATED=1; }  # cleared lists would hide it
+fi
 if [ -z "$PY" ] && command -v apt-cache >/dev/null 2>&1 && apt-cache show python3.12 >/dev/null 2>&1; then
   echo "bootstrap: installing python3.12 from apt"
   apt_install python3.12 python3.12-venv

@@ -262,6 +262,7 @@ class _EpisodeAligner:
         self.spill_dir, self.hook = spill_dir, hook
         self.camera_info = camera_info  # shared, updated by the caller as CameraInfo arrives
         self.cloud_frame = ""           # the native cloud's frame_id (the first message's header)
+        self.other_cloud_frames: set[str] = set()  # later frame_ids seen on it (reported once each)
         self.missing_text = missing_text
         self.t0: int | None = None
         self.k = 0                      # next grid index to fill
@@ -678,13 +679,16 @@ class Aligner:
         return done
 
     def _cloud_frame(self, ep: _EpisodeAligner, spec: StreamSpec, frame_id: str, t: int) -> None:
-        """Keep the native cloud's frame for the episode MCAP (Foxglove places the points by it); one that
-        changes mid-episode is an error: the points of one feature would sit in two frames."""
+        """Keep the native cloud's frame for the episode MCAP (Foxglove places the points by it). One that
+        changes mid-episode (two lidars on one topic) is reported once per episode and the first kept:
+        the points are data either way, the frame only their label in the episode MCAP."""
         if not ep.cloud_frame:
             ep.cloud_frame = frame_id
-        elif frame_id != ep.cloud_frame:
-            raise DataError(f"point cloud frame_id changed from {ep.cloud_frame!r} to {frame_id!r} within an episode "
-                            f"(two publishers on one topic?)", file=str(self.file), topic=spec.topic, t_ns=t)
+        elif frame_id != ep.cloud_frame and frame_id not in ep.other_cloud_frames:
+            ep.other_cloud_frames.add(frame_id)
+            self.warnings.append(f"episode {ep.index}: {spec.topic} frame_id changed from {ep.cloud_frame!r} to "
+                                 f"{frame_id!r} at {t / 1e9:.3f} s (two publishers?); the episode MCAP labels "
+                                 f"its cloud {ep.cloud_frame!r}")
 
     def _time(self, spec: StreamSpec, log_t: int, msg, rep: _TimeRepair) -> int:
         if self.recipe.time_base == "log":

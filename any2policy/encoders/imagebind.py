@@ -110,8 +110,8 @@ def audio_clip_bounds(n_samples: int, sample_rate: int = 16000, clip_s: float = 
 
 
 class ImageBindAudioEncoder(AudioEncoder):
-    """16 kHz clips -> ImageBind's 128-bin mel windows (3 x 2 s) -> embedded, averaged, normalised ->
-    `[B, 1, 1024]`."""
+    """16 kHz clips -> ImageBind's 128-bin mel windows (3 x 2 s) -> embedded by its audio head (normalised,
+    scaled) and averaged over the windows by its forward -> `[B, 1, 1024]`."""
 
     clips = 3  # ImageBind's clips_per_video for audio
     clip_s = 2.0  # its clip_duration
@@ -142,5 +142,8 @@ def build_imagebind(modality: str, cfg) -> tuple[torch.nn.Module, str]:
     enc = {"image": lambda: ImageBindVisionEncoder(model, mt, cfg.image.grid),
            "text": lambda: ImageBindTextEncoder(model, mt),
            "audio": lambda: ImageBindAudioEncoder(model, mt)}[modality]()
-    return enc, file_digest(p)
+    # the audio windowing is part of what the tokens are: a cache or checkpoint of one-crop tokens must
+    # not match three-window ones
+    tag = f":audio-{ImageBindAudioEncoder.clips}x{ImageBindAudioEncoder.clip_s:g}s" if modality == "audio" else ""
+    return enc, file_digest(p) + tag
 

@@ -395,8 +395,8 @@ def plot_combinations(cells, controls, policy: str, scope: str, path: Path) -> b
     ax.set_yticks(range(len(combos)), [p.name.replace(":", " -> ") for p in combos], fontsize=8)
     ax.invert_yaxis()
     for ctl, style in (("blind", "--"), ("instruction-blind", ":")):
-        if (ctl, scope) in controls:
-            ax.axvline(100 * controls[(ctl, scope)], color="tab:red", linestyle=style, label=ctl)
+        if (ctl, scope) in controls:  # the control's own rate over all its scenes (the table's margins are paired)
+            ax.axvline(100 * controls[(ctl, scope)], color="tab:red", linestyle=style, label=f"{ctl} (all its scenes)")
     if any((c, scope) in controls for c in CONTROLS):
         ax.legend(fontsize=8)
     ax.set_xlim(0, 100)

@@ -72,10 +72,10 @@ def feature_moments(batch: Mapping[str, torch.Tensor], modalities: tuple[str, ..
         enc, key = ENCODER_OF.get(m), batch_key(m)
         if enc is None or key not in batch:
             continue
-        x = batch[key].double()
-        keep = batch[f"{key}_present"].bool().reshape(-1) if f"{key}_present" in batch else torch.ones(len(x), dtype=torch.bool)
+        x = batch[key].detach().to("cpu", torch.float64)  # float64 sums; on CPU (mps has no float64)
+        keep = batch[f"{key}_present"].cpu().bool().reshape(-1) if f"{key}_present" in batch else torch.ones(len(x), dtype=torch.bool)
         x = x[keep]
-        mask = batch[MASK_KEY[m]][keep].bool() if MASK_KEY.get(m) in batch else torch.ones(x.shape[:2], dtype=torch.bool)
+        mask = batch[MASK_KEY[m]].cpu()[keep].bool() if MASK_KEY.get(m) in batch else torch.ones(x.shape[:2], dtype=torch.bool)
         if m in MASK_KEY:  # video / demo [B, t, 81, D] -> valid frames [F, 81, D]; cloud [B, 256, D] -> real groups [G, D]
             x = x[mask]
         elif enc != "image":  # text / audio [B, 1, D] -> [B, D]
@@ -541,7 +541,12 @@ class Any2Policy(nn.Module):
                 std = (std.square() + (mean - pooled).square()).mean(0).sqrt().expand_as(std)
                 mean = pooled.expand_as(mean)
             buf_mean.copy_(mean)
-            buf_std.copy_(std + 0.1 * std.mean().clamp_min(1e-6))
+            if float(std.mean()) < 1e-6:
+                # tokens that never changed in training (one task text in a single-task dataset): centred,
+                # not scaled - a floor of 1e-7 multiplied any other instruction at inference by 1e7
+                buf_std.fill_(1.0)
+            else:
+                buf_std.copy_(std + 0.1 * std.mean())
 
     def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
         return (a - self.action_mean) / self.action_std

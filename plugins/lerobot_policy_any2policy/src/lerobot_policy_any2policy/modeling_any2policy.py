@@ -54,7 +54,7 @@ class Any2PolicyPolicy(PreTrainedPolicy):
             modality_dropout={"image": config.modality_dropout, "text": config.modality_dropout})
         self.model = Any2Policy(core)
         # training samples whose tokens set the standardisation so far (saved: a finished estimate is
-        # not redone on resume; one cut short by a resume starts again from the samples after it)
+        # not redone on resume; one cut short by a resume is gathered again from the start)
         self.register_buffer("feature_stats_seen", torch.zeros((), dtype=torch.long))
         self._moments: dict[str, FeatureMoments] = {}
         self._text_cache: dict[str, Tensor] = {}
@@ -91,10 +91,19 @@ class Any2PolicyPolicy(PreTrainedPolicy):
         if not self.training or not self.model.cfg.normalize_features or \
                 int(self.feature_stats_seen) >= self.config.stats_samples:
             return
+        if not self._moments:  # a fresh start, or a resume cut short: its sums were not saved
+            self.feature_stats_seen.zero_()
         for enc, m in feature_moments(tokens, self.model.cfg.observations + self.model.cfg.instructions).items():
             self._moments[enc] = self._moments[enc] + m if enc in self._moments else m
         self.feature_stats_seen += len(tokens["obs.image"])
         self.model.set_feature_stats({e: m.mean_std() for e, m in self._moments.items() if m.n > 1})
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # A checkpoint from before the plugin standardised tokens was trained on raw ones: it loads with its
+        # (identity) statistics kept and nothing gathered, instead of switching inputs mid-training.
+        if prefix + "feature_stats_seen" not in state_dict:
+            self.feature_stats_seen.fill_(self.config.stats_samples)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         act, pad = batch["action"], batch["action_is_pad"]  # [B, 1+H, A], [B, 1+H]
