@@ -304,13 +304,58 @@ def seed_table(out: Path, seeds: list[int]) -> str:
     return "\n".join(lines) + "\n"
 
 
+HEARTBEAT_S = 30.0  # how often a running stage's seconds so far are saved (a kill loses at most this)
+
+
+class _StageClock:
+    """Wall seconds of one stage over every invocation: the run spans sessions, and a stage killed part-way
+    (a 3-hour training, an evaluation that resumes per episode) used to report only its last piece.
+
+    While the stage runs, its seconds so far (earlier invocations + this one) are saved to
+    ``stages/<name>.partial.json`` every HEARTBEAT_S; the next invocation starts from them."""
+
+    def __init__(self, marks: Path, name: str):
+        import threading
+
+        self.path = marks / f"{name}.partial.json"
+        self.earlier = float(json.loads(self.path.read_text())["seconds"]) if self.path.exists() else 0.0
+        self.t0 = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        self._thread.start()
+
+    @property
+    def seconds(self) -> float:
+        return self.earlier + time.perf_counter() - self.t0
+
+    def _beat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            self.save()
+
+    def save(self) -> None:
+        atomic_write_json(self.path, {"seconds": round(self.seconds, 1)})
+
+    def stop(self, finished: bool) -> float:
+        """Stop beating; a finished stage's partial record goes (its mark holds the total)."""
+        self._stop.set()
+        self._thread.join()
+        total = round(self.seconds, 1)
+        if finished:
+            self.path.unlink(missing_ok=True)
+        else:
+            self.save()
+        return total
+
+
 def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, dict]:
-    """Run unfinished stages; a failing model (e.g. Diffusion not training) is reported, not fatal."""
+    """Run unfinished stages; a failing model (e.g. Diffusion not training) is reported, not fatal.
+    A stage's `seconds` add up every invocation it took (see `_StageClock`)."""
     marks, status, ran = out / "stages", {}, set()
     for i, st in enumerate(stages, 1):
         mark = marks / f"{st.name}.json"
         if st.needs in ran and st.clear:  # what it needs was redone: its own earlier output is stale
             mark.unlink(missing_ok=True)
+            (marks / f"{st.name}.partial.json").unlink(missing_ok=True)
             st.clear()
         if mark.exists() and all(p.exists() for p in st.outputs):
             status[st.name] = json.loads(mark.read_text())
@@ -321,14 +366,18 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
             print(f"[{i}/{len(stages)}] {st.name}: skipped, {st.needs} did not finish", flush=True)
             continue
         print(f"[{i}/{len(stages)}] {st.describe} ...", flush=True)
-        t0 = time.perf_counter()
+        marks.mkdir(parents=True, exist_ok=True)
+        clock = _StageClock(marks, st.name)
         try:
             ran.add(st.name)
             st.run()
-            status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": True}
+            status[st.name] = {"stage": st.name, "seconds": clock.stop(finished=True), "ok": True}
             atomic_write_json(mark, status[st.name])
-        except Exception as e:
-            status[st.name] = {"stage": st.name, "seconds": round(time.perf_counter() - t0, 1), "ok": False,
+        except BaseException as e:
+            seconds = clock.stop(finished=False)
+            if not isinstance(e, Exception):
+                raise  # Ctrl-C: the seconds so far are saved for the next invocation
+            status[st.name] = {"stage": st.name, "seconds": seconds, "ok": False,
                                "error": str(e).splitlines()[0] if str(e) else type(e).__name__}
             print(f"    FAILED: {status[st.name]['error']}", flush=True)
             if not keep_going and st.name.split("@")[0] in ("record", "convert", "speech", "cache", "train-any2policy"):
@@ -413,6 +462,11 @@ def claims(by_seed: dict[int, list]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _status_word(v: dict) -> str:
+    ok = v.get("ok", True)
+    return "ok" if ok else "stopped part-way (resumes)" if ok is None else "FAILED: " + v.get("error", "")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", choices=list(SIZES), default="tiny", help="cost knob (default: %(default)s)")
@@ -446,6 +500,10 @@ def main(argv=None) -> int:
         status = {m.stem: json.loads(m.read_text()) for m in marks if m.exists()}
     else:
         status = run_stages(stages, out, args.keep_going)
+    for st in stages:  # stages stopped part-way: their seconds so far
+        part = out / "stages" / f"{st.name}.partial.json"
+        if st.name not in status and part.exists():
+            status[st.name] = {"stage": st.name, "seconds": json.loads(part.read_text())["seconds"], "ok": None}
     seeds = train_seeds(size, args.seed)
     by_seed = {s: read_records([eval_log(out, s)]) for s in seeds if eval_log(out, s).is_file()}
     records = [r for recs in by_seed.values() for r in recs]
@@ -454,9 +512,8 @@ def main(argv=None) -> int:
               f"finished, the claims compare two models on the seeds both have; recording and controls: "
               f"seed {args.seed}), {size.episodes} test episodes per task x pairing per seed.")
     notes = "\n".join([header, "",
-                       "| run | status | wall time (s) |", "|---|---|---|"]
-                      + [f"| {k} | {'ok' if v.get('ok', True) else 'FAILED: ' + v.get('error', '')} | "
-                         f"{v['seconds']:.0f} |" for k, v in status.items()])
+                       "| run | status | wall time (s, every invocation added up) |", "|---|---|---|"]
+                      + [f"| {k} | {_status_word(v)} | {v['seconds']:.0f} |" for k, v in status.items()])
     paths = write_report(records, out / "eval", title=f"Paper tables ({args.size})", notes=notes)
     md = render_markdown(records, title=f"Paper tables on metaworld-any ({args.size})", notes=notes)
     atomic_write_text(out / "paper_tables.md", md + "\n" + seed_table(out, seeds) + "\n" + claims(by_seed))

@@ -179,9 +179,11 @@ def test_report_only_writes_the_tables_of_a_run_in_progress(pt, tmp_path, capsys
         append_record(pt.eval_log(tmp_path, 0), r)
     atomic_write_json(tmp_path / "stages" / "train-any2policy@s0.json",
                       {"stage": "train-any2policy@s0", "seconds": 1200.0, "ok": True})
+    atomic_write_json(tmp_path / "stages" / "train-no-alignment@s0.partial.json", {"seconds": 700.4})
     assert pt.main(["--size", "tiny", "--out", str(tmp_path), "--report-only"]) == 0
     md = (tmp_path / "paper_tables.md").read_text()
     assert "| train-any2policy@s0 | ok | 1200 |" in md
+    assert "| train-no-alignment@s0 | stopped part-way (resumes) | 700 |" in md
     assert "Claim 2 (embodied alignment helps): any2policy is higher on 1/1 pairings" in md
     assert "Partial: 1 of 12 pairings measured so far." in md
     assert not (tmp_path / "recordings").exists()  # nothing was run
@@ -279,3 +281,27 @@ def test_a_model_trained_again_is_evaluated_again(pt, tmp_path, monkeypatch):
     (tmp_path / "models" / "seed-0" / "specific-text__image").mkdir(parents=True)
     pt.run_stages(stages, tmp_path, keep_going=False)  # nothing to redo now
     assert evals == []
+
+
+def test_a_stage_resumed_in_a_later_invocation_reports_all_its_time(pt, tmp_path, monkeypatch):
+    """The run spans sessions: a stage killed part-way reported only its last invocation's seconds
+    (an evaluation resumed for its last episodes showed 3 s). Its seconds so far are saved while it runs."""
+    import json
+    import time as _time
+
+    from any2policy.demo import Stage
+
+    monkeypatch.setattr(pt, "HEARTBEAT_S", 0.02)
+
+    def killed() -> None:
+        _time.sleep(0.3)
+        raise RuntimeError("killed")
+
+    pt.run_stages([Stage("train-x@s0", "train x", killed, [tmp_path / "x"])], tmp_path, keep_going=True)
+    partial = json.loads((tmp_path / "stages" / "train-x@s0.partial.json").read_text())["seconds"]
+    assert partial >= 0.3
+    status = pt.run_stages([Stage("train-x@s0", "train x", lambda: _time.sleep(0.1), [tmp_path])], tmp_path,
+                           keep_going=True)
+    assert status["train-x@s0"]["ok"] and status["train-x@s0"]["seconds"] >= partial + 0.1
+    assert json.loads((tmp_path / "stages" / "train-x@s0.json").read_text())["seconds"] == status["train-x@s0"]["seconds"]
+    assert not (tmp_path / "stages" / "train-x@s0.partial.json").exists()
