@@ -192,7 +192,8 @@ def stage_lerobot_alone(rec: Path, out: Path, depth_codec: str, pointcloud_hz: f
     cfg = LeRobotWriterConfig(repo_id="local/bench", fps=FPS, robot_type="synthetic-arm", depth_codec=depth_codec,
                               streaming_encoding=streaming)
     if not streaming:
-        cfg.depth_preset = None  # lerobot's defaults all the way
+        cfg.depth_preset = None  # lerobot's defaults all the way: its depth preset and its (non-causal) RGB
+        cfg.video_causal = False
     shutil.rmtree(out, ignore_errors=True)
     t, c = time.time(), _cpu()
     w = LeRobotWriter(out, cfg, lerobot_features(ep, cfg))
@@ -207,9 +208,10 @@ def stage_floor(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float) ->
     from lerobot.configs.video import DepthEncoderConfig, RGBEncoderConfig
     from lerobot.datasets.depth_utils import quantize_depth
 
-    from any2policy.data.writers.lerobot import LeRobotWriterConfig
+    from any2policy.data.writers.lerobot import LeRobotWriterConfig, rgb_encoder_config
 
     ep = align_to_spill(rec, out.parent / "spill_floor", depth_codec, pointcloud_hz)
+    rgb = rgb_encoder_config(LeRobotWriterConfig(repo_id="", fps=FPS)) or RGBEncoderConfig()  # the converter's
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
     preset = LeRobotWriterConfig(repo_id="", fps=FPS).depth_preset  # the converter's depth preset
@@ -224,7 +226,7 @@ def stage_floor(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float) ->
                 Image.fromarray(np.rint(arr[k] * 1000).astype(np.uint16)).save(out / f"{k:06d}.tiff",
                                                                                  compression="raw")
             continue
-        enc = DepthEncoderConfig(preset=preset) if depth else RGBEncoderConfig()
+        enc = DepthEncoderConfig(preset=preset) if depth else rgb
         with av.open(str(out / f"{key}.mp4"), "w") as c:
             s = c.add_stream(enc.vcodec, FPS, options=enc.get_codec_options(as_strings=True))
             s.pix_fmt, s.width, s.height = enc.pix_fmt, W, H
@@ -336,7 +338,7 @@ def main(argv=None) -> int:
         preset = LeRobotWriterConfig(repo_id="", fps=FPS).depth_preset
         print(f"dataset: {FPS} fps, depth_codec={codec}"
               + (f" (lossless HEVC, x265 preset {preset})" if codec == "hevc" else " (uint16 mm images)")
-              + ", RGB libsvtav1 (lerobot default), "
+              + ", RGB libsvtav1 (causal: low-delay prediction, no temporal filter), "
               + (f"point clouds 1024 pts @ {pc_hz:g} Hz" if pc_hz else "no point clouds"))
 
         wall, rss, cpu = in_child(stage_convert, rec, work / "ours", codec, pc_hz)
@@ -350,7 +352,7 @@ def main(argv=None) -> int:
             in_child(stage_lerobot_alone, rec, work / "lerobot_default", codec, pc_hz, False)
             lr_d, lr_d_cpu = inner_time()
             print(f"lerobot add_frame/save_episode alone, aligned frames, lerobot defaults (PNG frames, then "
-                  f"encode; x265 default preset): {lr_d:7.1f} s  CPU {lr_d_cpu:6.1f} s   ours / lerobot = "
+                  f"encode; x265 default preset, non-causal RGB): {lr_d:7.1f} s  CPU {lr_d_cpu:6.1f} s   ours / lerobot = "
                   f"{wall / lr_d:4.2f}x wall")
         in_child(stage_floor, rec, work / "floor", codec, pc_hz)
         fl, fl_cpu = inner_time()

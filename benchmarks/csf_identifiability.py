@@ -45,7 +45,8 @@ def main() -> None:
     for env_name in args.envs:
         env_cfg = EnvConfig(name=env_name, full_state=True, max_episode_steps=200)
         env = make_env(env_cfg)
-        # random policy + untrained φ
+        # random policy + untrained φ, seeded: its R² must not depend on what ran before it
+        torch.manual_seed(args.seed)
         agent = SkillAgent(env.obs_shape[0], env.action_dim, SkillAgentConfig(hidden=args.hidden, skill_dim=args.skill_dim))
         skills = sample_skills(np.random.default_rng(12345), 48, args.skill_dim)
         rng = np.random.default_rng(args.seed)

@@ -130,13 +130,13 @@ def main() -> int:
         for label, what, r in rows:
             print(f"  {label:<40} {what:<40} {r:9.1f}")
 
-        root = args.dataset
-        if root is None:
-            if not REAL.is_dir():
-                print(f"no dataset: {REAL} missing; pass --dataset")
-                return 1
-            root = tmp / "so101"
-            shutil.copytree(REAL, root, ignore=shutil.ignore_patterns("cache"))
+        src = args.dataset or REAL
+        if not Path(src).is_dir():
+            print(f"no dataset: {src} missing; pass --dataset")
+            return 1
+        # a scratch copy without its cache: a dataset that has one would time a no-op (and get a cache written)
+        root = tmp / Path(src).name
+        shutil.copytree(src, root, ignore=shutil.ignore_patterns("cache"))
         frames = None
         t = time.perf_counter()
         cache = ensure_cache(root, "builtin")

@@ -37,10 +37,14 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch
 
 from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
+from any2policy.envs.tasks import get_task
 from any2policy.eval.loading import dataset_tasks
 from any2policy.policy.modeling_any2policy import Any2Policy
+from any2policy.train.config import from_dict
 
-KEEP = ("obs.image", "obs.state", "ins.text", "action", "prev_")
+# what the policy reads of a collated batch: every observation it was trained on, the text instruction,
+# the action targets (other instruction modalities are not sampled: they would tell the goal themselves)
+KEEP = ("obs.", "ins.text", "action", "prev_")
 
 
 def family_figures(policy: Any2Policy, frames: dict[str, list[dict]], goals: list[str]) -> tuple[float, int, int]:
@@ -128,18 +132,24 @@ def main() -> None:
     if "text" not in policy.cfg.instructions:
         sys.exit(f"{path}: the policy takes no text instruction")
     cache = ensure_cache(args.dataset, meta.get("encoders", "builtin"))
-    ds = CachedBCDataset(args.dataset, cache, SampleConfig(
-        observations=("image", "state"), instructions=("text",), chunk_size=policy.cfg.chunk_size,
-        video_frames=policy.cfg.video_frames, split=args.split, instruction_split="test"))
+    # the policy's own sampling (camera, observations, video window, chunk), with the text instruction alone:
+    # probing a video / point-cloud policy on image + state only measured another input set
+    trained = dict(meta.get("sample") or {"observations": policy.cfg.observations, "chunk_size": policy.cfg.chunk_size,
+                                          "video_frames": policy.cfg.video_frames})
+    trained.pop("goal_relabel", None)  # read the frames as recorded
+    ds = CachedBCDataset(args.dataset, cache, from_dict(SampleConfig, {
+        **trained, "observations": tuple(trained.get("observations", policy.cfg.observations)),
+        "instructions": ("text",), "split": args.split, "instruction_split": "test"}, where="sample"))
     names = {i: n for n, i in dataset_tasks(args.dataset).items()}
     frames = collections.defaultdict(list)
     for i in range(len(ds)):
         x = ds[i]
         frames[names[int(x["task_index"])]].append(x)
-    families = collections.defaultdict(list)  # "reach-blue" -> family "reach"
-    for task in sorted(frames):
-        if "-" in task:
-            families[task.rsplit("-", 1)[0]].append(task)
+    families = collections.defaultdict(list)  # "reach-blue" -> family "reach" (multi-goal families only:
+    for task in sorted(frames):                # drawer-open / -close share a prefix, not a scene)
+        spec = get_task(task).family_spec
+        if spec is not None:
+            families[spec.base].append(task)
     paraphrases = text_separation(args.dataset, meta.get("encoders", "builtin"))
     for fam, goals in families.items():
         if len(goals) < 2:

@@ -53,6 +53,13 @@ def make_shards(recordings: list[Path], staging: Path, workers: int) -> list[Pat
 
 def timed_merge(shards: list[Path], out: Path, group: int | None, workers: int, profile: Path | None) -> dict:
     """Merge in a forked child; returns wall/CPU seconds, peak RSS (MiB) and mp4 count."""
+    # imported before the fork and the clock: each child would otherwise time importing lerobot and
+    # datasets (seconds of CPU), which inflated the seconds per shard of small merges
+    import lerobot.datasets.aggregate  # noqa: F401
+
+    import datasets  # noqa: F401
+    from any2policy.data.writers.lerobot import merge_datasets
+
     r, w = os.pipe()
     t0 = time.perf_counter()
     pid = os.fork()

@@ -3,7 +3,7 @@ without TokenLearner.
 
     .venv/bin/python benchmarks/policy.py [--threads 2] [--iters 20] [--dataset DIR]
 
-1. Training throughput: forward + backward + AdamW step of the default-size policy (d 256, L 4) on a
+1. Training throughput: forward + backward + optimiser step (the `sim` preset: Adam, grad clip 1.0) of the default-size policy (d 256, L 4) on a
    batch of 64 cached-feature samples (contract §5 shapes; with --dataset, real samples from that
    dataset's feature cache through the DataLoader, so reading the cache is included).
 2. Control latency: `Any2PolicyAgent.act` per observation set with the instruction cached, raw inputs
@@ -51,10 +51,11 @@ def train_throughput(cfg: Any2PolicyConfig, batches, iters: int, B: int) -> floa
     model = Any2Policy(cfg).train()
     opt = build_optimizer(model, OptimConfig.preset("sim"))
     it = iter(batches)
-    for _ in range(2):  # warm-up
+    for _ in range(2):  # warm-up: the same step as the timed ones
         loss, _ = bc_loss(model, next(it))
         opt.zero_grad()
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
     t = time.perf_counter()
     for _ in range(iters):

@@ -113,9 +113,10 @@ def push_phases(traces: list[ExpertTrace], successes: list[bool]) -> dict[str, i
 
 def goal_keys(run: Path) -> tuple[str, ...]:
     """The episode vectors a run's goal head was trained on: its `aux.goal_key`, then `aux.goal_context`."""
+    from any2policy.eval.loading import run_folder
     from any2policy.train.config import AuxConfig, from_dict, load_yaml
 
-    aux = from_dict(AuxConfig, load_yaml(Path(run) / "config.yaml").get("aux", {}), where="aux")  # its defaults
+    aux = from_dict(AuxConfig, load_yaml(run_folder(run) / "config.yaml").get("aux", {}), where="aux")  # its defaults
     return (aux.goal_key, *aux.goal_context)
 
 
@@ -154,8 +155,10 @@ def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
     current: dict[str, object] = {}
     if oracle:
         oracle_goal(ctx["policy"].agent.policy, lambda: current["env"], oracle)
+    from any2policy.envs.tasks import get_task
+
     for task in tasks:
-        fam = task.rsplit("-", 1)[0]
+        fam = get_task(task).family_spec.base  # "reach" / "push" / "pick-place"
         for seed in seeds:
             env = current["env"] = _env_for(ctx, task, seed)
             instruction, _ = ctx["instructions"](task, pairing, seed)
@@ -184,7 +187,11 @@ def main() -> None:
     ap.add_argument("--families", default="reach,push", help="comma-separated families (default: %(default)s)")
     ap.add_argument("--pairs", default="text:image", help="comma-separated pairings (default: %(default)s)")
     ap.add_argument("--episodes", type=int, default=6, help="test episodes per task x pairing (default: %(default)s)")
-    ap.add_argument("--seed", type=int, default=10000, help="first test seed (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=EvalConfig.seed,
+                    help="first test seed, as `any2policy eval --seed` (default: %(default)s)")
+    ap.add_argument("--mesh-faces", type=int, default=EvalConfig.mesh_faces,
+                    help="triangles per mesh the renderer draws; match the recording, as for `any2policy eval` "
+                         "(default: %(default)s)")
     ap.add_argument("--near", type=float, default=0.08, help="'near' radius in metres (default: %(default)s)")
     ap.add_argument("--operator", choices=OPERATORS, default="metaworld",
                     help="the scripted operator the agreement is measured against: the one the data was recorded "
@@ -195,8 +202,12 @@ def main() -> None:
     torch.set_num_threads(2)
     ctx = build_context(EvalConfig(policy=args.policy, out=str(ROOT / "runs" / "rollout_endpoints"),
                                    dataset=str(args.dataset), episodes=args.episodes, seed=args.seed,
-                                   operator=args.operator))
-    tasks = sorted(t for t in dataset_tasks(args.dataset) if t.rsplit("-", 1)[0] in args.families.split(","))
+                                   operator=args.operator, mesh_faces=args.mesh_faces))
+    from any2policy.envs.tasks import get_task
+
+    # the multi-goal families' tasks only: the stock `reach` / `push` of the paper suite have no targets
+    tasks = sorted(t for t in dataset_tasks(args.dataset)
+                   if get_task(t).family_spec is not None and get_task(t).family_spec.base in args.families.split(","))
     for pair in args.pairs.split(","):
         traces: dict[str, list[ExpertTrace]] = {}
         seeds = range(args.seed, args.seed + args.episodes)

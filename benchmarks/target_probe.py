@@ -57,14 +57,41 @@ def render_layouts(family: str, n: int, scale: float, height: tuple[float, float
     return np.stack(frames), np.stack(pos)
 
 
-def ridge_mae(x: np.ndarray, y: np.ndarray, n_train: int, lam: float) -> np.ndarray:
-    """Mean absolute error [3] (x, y, z) on the last N_TEST rows of a ridge fit on the first n_train."""
-    xtr, ytr, xte, yte = x[:n_train], y[:n_train], x[-N_TEST:], y[-N_TEST:]
+LAMBDAS = (1e1, 1e2, 1e3, 1e4)
+
+
+def ridge_predict(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, lam: float) -> np.ndarray:
+    """Ridge regression fitted on (xtr, ytr), predicting xte (features standardised on xtr)."""
     mu, sd = xtr.mean(0), xtr.std(0) + 1e-6
     a, b = (xtr - mu) / sd, (xte - mu) / sd
-    alpha = np.linalg.solve(a @ a.T + lam * np.eye(n_train), ytr - ytr.mean(0))  # dual form: features >> rows
-    pred = b @ (a.T @ alpha) + ytr.mean(0)
-    return np.abs(pred - yte).reshape(len(yte), -1, 3).mean(axis=(0, 1))
+    alpha = np.linalg.solve(a @ a.T + lam * np.eye(len(a)), ytr - ytr.mean(0))  # dual form: features >> rows
+    return b @ (a.T @ alpha) + ytr.mean(0)
+
+
+def mae(pred: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Mean absolute error [3] (x, y, z) over layouts and targets."""
+    return np.abs(pred - y).reshape(len(y), -1, 3).mean(axis=(0, 1))
+
+
+def choose_lambda(xtr: np.ndarray, ytr: np.ndarray, folds: int = 5) -> float:
+    """The ridge strength with the lowest cross-validated error on the training layouts alone (picking it
+    by the held-out error, as this script once did, reported the best of four fits to the test set)."""
+    idx = np.array_split(np.arange(len(xtr)), folds)
+    def cv(lam: float) -> float:
+        err = 0.0
+        for k in idx:
+            rest = np.setdiff1d(np.arange(len(xtr)), k)
+            err += float(mae(ridge_predict(xtr[rest], ytr[rest], xtr[k], lam), ytr[k]).sum()) * len(k)
+        return err
+    return min(LAMBDAS, key=cv)
+
+
+def ridge_mae(x: np.ndarray, y: np.ndarray, n_train: int) -> tuple[np.ndarray, float]:
+    """(MAE [3] on the last N_TEST rows, lambda) of a ridge fit on the first n_train, its lambda chosen by
+    cross-validation on those n_train only."""
+    xtr, ytr, xte, yte = x[:n_train], y[:n_train], x[-N_TEST:], y[-N_TEST:]
+    lam = choose_lambda(xtr, ytr)
+    return mae(ridge_predict(xtr, ytr, xte, lam), yte), lam
 
 
 def main() -> None:
@@ -94,8 +121,8 @@ def main() -> None:
           f"MAE x y z (cm) on {N_TEST} held-out layouts")
     print(f"  predict the mean:        {cm(base)}")
     for n in sizes:
-        best = min((ridge_mae(tokens, pos, n, lam) for lam in (1e1, 1e2, 1e3, 1e4)), key=lambda e: float(e.sum()))
-        print(f"  ridge on {n:>4} layouts:    {cm(best)}")
+        err, lam = ridge_mae(tokens, pos, n)
+        print(f"  ridge on {n:>4} layouts:    {cm(err)}   (lambda {lam:g}, 5-fold CV on the training layouts)")
 
 
 if __name__ == "__main__":

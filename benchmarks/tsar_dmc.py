@@ -24,15 +24,30 @@ from any2policy.common.mujoco_setup import setup_mujoco
 TASKS = ["dmc:cheetah-run", "dmc:walker-walk", "dmc:reacher-hard"]
 
 
-def update_seconds(aux: str, obs_dim: int, action_dim: int, batch: int, hidden: int, reps: int = 20) -> float:
-    """Wall seconds of one agent update on random data (the same batch sizes as the runs)."""
-    from any2policy.objectives.tsar import TSARConfig
-    from any2policy.rl.sac import SACAgent, SACConfig
+def logged_wall(rows: list[dict]) -> float:
+    """A run's training seconds from its metrics.csv: the logger's `wall_s` restarts at every resume, so
+    the pieces are added up (setup and the final checkpoint are not in it, for a fresh or a resumed run)."""
+    total, last = 0.0, 0.0
+    for r in rows:
+        if r.get("wall_s") in (None, ""):
+            continue
+        w = float(r["wall_s"])
+        if w < last:  # a resumed process started its clock again
+            total += last
+        last = w
+    return total + last
 
-    tsar = TSARConfig(batch_size=batch) if aux == "tsar" else None
-    agent = SACAgent(obs_dim, action_dim, SACConfig(hidden=hidden, batch_size=batch), tsar)
+
+def update_seconds(sac, tsar, obs_dim: int, action_dim: int, reps: int = 20) -> float:
+    """Wall seconds of one agent update on random data, with the runs' own SAC and TSAR configs
+    (`tsar` None: plain SAC): batch sizes, widths and TSAR's reward horizon per task."""
+    from any2policy.objectives.tsar import TSARConfig
+    from any2policy.rl.sac import SACAgent
+
+    batch = sac.batch_size
+    agent = SACAgent(obs_dim, action_dim, sac, tsar)
     opts = agent.optimizers()
-    k = TSARConfig().seq_len
+    k = (tsar or TSARConfig()).seq_len
     b = {"transitions": {"obs": torch.randn(batch, obs_dim), "next_obs": torch.randn(batch, obs_dim),
                          "action": torch.rand(batch, action_dim) * 2 - 1, "reward": torch.randn(batch),
                          "discount": torch.full((batch,), 0.99)},
@@ -88,24 +103,22 @@ def main() -> None:
                 cfg.collector.seq_batch_size = cfg.tsar.batch_size = args.batch_size
                 cfg.sac.hidden = args.hidden
                 final = run / "checkpoints" / f"step_{args.steps:08d}.safetensors"
-                if final.is_file():  # finished earlier: read its log back
-                    with open(run / "metrics.csv", newline="") as f:
-                        rows = list(csv.DictReader(f))
-                    walls.append(float(rows[-1]["wall_s"]))
-                else:
-                    t = time.perf_counter()
-                    rows = train_rl(cfg, run, resume=True).logger.rows()
-                    walls.append(time.perf_counter() - t)
+                if not final.is_file():  # else finished earlier: its log is read back
+                    train_rl(cfg, run, resume=True)
+                with open(run / "metrics.csv", newline="") as f:
+                    rows = list(csv.DictReader(f))
+                walls.append(logged_wall(rows))  # one definition for fresh, resumed and read-back runs
                 last = [r for r in rows if r.get("eval/return") not in (None, "")]
                 returns.append(float(last[-1]["eval/return"]))
-            sec = update_seconds(aux, env.obs_shape[0], env.action_dim, args.batch_size, args.hidden)
+            sec = update_seconds(cfg.sac, cfg.tsar if aux == "tsar" else None, env.obs_shape[0], env.action_dim)
             results.append({"task": task, "agent": "sac" + ("+tsar" if aux == "tsar" else ""), "steps": args.steps,
                             "seeds": args.seeds, "returns": returns, "mean": statistics.mean(returns),
                             "sd": statistics.stdev(returns) if len(returns) > 1 else 0.0,
                             "wall_s_per_run": statistics.mean(walls), "update_s": sec})
     base = {r["task"]: r["update_s"] for r in results if r["agent"] == "sac"}
     print(f"\nSAC vs SAC+TSAR, {args.steps} agent steps, seeds {args.seeds}, batch {args.batch_size}, "
-          f"hidden {args.hidden}, {args.eval_episodes} eval episodes (wall time includes this machine's load)\n")
+          f"hidden {args.hidden}, {args.eval_episodes} eval episodes; wall s / run = the training loop's logged "
+          f"seconds, resumed pieces added up, setup excluded (it includes this machine's load)\n")
     print("| task | agent | eval return (mean ± sd) | per-seed | wall s / run | s / update | TSAR overhead |")
     print("|---|---|---|---|---|---|---|")
     for r in results:

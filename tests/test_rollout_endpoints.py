@@ -59,6 +59,7 @@ def test_the_expert_ends_at_the_named_target_and_a_random_policy_does_not():
 def test_goal_keys_are_the_runs_goal_key_then_its_context(tmp_path):
     (tmp_path / "config.yaml").write_text("aux:\n  goal_key: init_positions.goal\n  goal_context: [init_positions.object]\n")
     assert _module().goal_keys(tmp_path) == ("init_positions.goal", "init_positions.object")
+    assert _module().goal_keys(tmp_path / "pretrained_model") == ("init_positions.goal", "init_positions.object")
     (tmp_path / "config.yaml").write_text("aux:\n  goal_weight: 1.0\n")
     assert _module().goal_keys(tmp_path) == ("init_positions.goal",)
 
