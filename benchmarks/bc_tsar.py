@@ -57,7 +57,7 @@ def train(args: argparse.Namespace, run: Path, seed: int, aux: str) -> None:
 
 @torch.no_grad()
 def held_out_loss(run: Path, dataset: str, batch: int = 64) -> float:
-    """Mean normalised action MSE of RUN/pretrained_model over every frame of the test split."""
+    """Mean normalised action MSE of RUN/pretrained_model over every unpadded action of the test split."""
     from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
     from any2policy.policy.modeling_any2policy import Any2Policy
 
@@ -68,8 +68,10 @@ def held_out_loss(run: Path, dataset: str, batch: int = 64) -> float:
     total, n = 0.0, 0
     for b in torch.utils.data.DataLoader(ds, batch_size=batch):
         loss, _ = bc_loss(policy, b)
-        total, n = total + float(loss) * len(b["action"]), n + len(b["action"])
-    return total / n
+        # bc_loss averages over the unpadded chunk entries: weight each batch by those, not by its size
+        real = int((~b["action_is_pad"].bool()).sum()) if "action_is_pad" in b else len(b["action"])
+        total, n = total + float(loss) * real, n + real
+    return total / max(n, 1)
 
 
 def _ms(xs: list[float]) -> str:
