@@ -226,7 +226,7 @@ def _image_margin(records) -> str:
     (docs/results.md), so it is printed too rather than left to the table. Each control is compared on the
     scenes (task, seed) it shares with the policy's episodes: the controls run on more seeds a task than
     the policy (`control_episodes`), and their other seeds say nothing about the policy's."""
-    from any2policy.eval.report import CONTROLS, control_scenes
+    from any2policy.eval.report import CONTROLS, control_scenes, paired_with_control
 
     mine = [r for r in records if r.policy == "any2policy" and "image" in r.pairing.split(":")[1].split("+")]
     scenes = control_scenes(records)
@@ -235,8 +235,7 @@ def _image_margin(records) -> str:
     a = sum(r.success for r in mine) / len(mine)
     parts = []
     for control in CONTROLS:
-        shared = [(r.success, scenes[(control, r.task, r.seed)].success) for r in mine
-                  if (control, r.task, r.seed) in scenes]
+        shared = paired_with_control(mine, scenes, control)
         if shared:
             ours, theirs = (sum(x) / len(shared) for x in zip(*shared))
             on = "" if len(shared) == len(mine) else f" (any2policy {100 * ours:.0f} % on them)"

@@ -314,11 +314,22 @@ class _StageClock:
     While the stage runs, its seconds so far (earlier invocations + this one) are saved to
     ``stages/<name>.partial.json`` every HEARTBEAT_S; the next invocation starts from them."""
 
+    @staticmethod
+    def partial(marks: Path, name: str) -> Path:
+        """Where a stage's seconds so far are kept."""
+        return marks / f"{name}.partial.json"
+
+    @classmethod
+    def saved(cls, marks: Path, name: str) -> float | None:
+        """The seconds an unfinished stage ran so far, None if it never started."""
+        path = cls.partial(marks, name)
+        return float(json.loads(path.read_text())["seconds"]) if path.exists() else None
+
     def __init__(self, marks: Path, name: str):
         import threading
 
-        self.path = marks / f"{name}.partial.json"
-        self.earlier = float(json.loads(self.path.read_text())["seconds"]) if self.path.exists() else 0.0
+        self.path = self.partial(marks, name)
+        self.earlier = self.saved(marks, name) or 0.0
         self.t0 = time.perf_counter()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, daemon=True)
@@ -355,7 +366,7 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
         mark = marks / f"{st.name}.json"
         if st.needs in ran and st.clear:  # what it needs was redone: its own earlier output is stale
             mark.unlink(missing_ok=True)
-            (marks / f"{st.name}.partial.json").unlink(missing_ok=True)
+            _StageClock.partial(marks, st.name).unlink(missing_ok=True)
             st.clear()
         if mark.exists() and all(p.exists() for p in st.outputs):
             status[st.name] = json.loads(mark.read_text())
@@ -501,9 +512,9 @@ def main(argv=None) -> int:
     else:
         status = run_stages(stages, out, args.keep_going)
     for st in stages:  # stages stopped part-way: their seconds so far
-        part = out / "stages" / f"{st.name}.partial.json"
-        if st.name not in status and part.exists():
-            status[st.name] = {"stage": st.name, "seconds": json.loads(part.read_text())["seconds"], "ok": None}
+        so_far = _StageClock.saved(out / "stages", st.name)
+        if st.name not in status and so_far is not None:
+            status[st.name] = {"stage": st.name, "seconds": so_far, "ok": None}
     seeds = train_seeds(size, args.seed)
     by_seed = {s: read_records([eval_log(out, s)]) for s in seeds if eval_log(out, s).is_file()}
     records = [r for recs in by_seed.values() for r in recs]

@@ -162,6 +162,7 @@ class InstructionProvider:
         from any2policy.envs.positions import stable_hash
 
         assets = self._for_task(task)
+        episode_seed = [stable_hash(task), int(seed)]
         out, used = {}, {}
         for m in pairing.instructions:
             pool = assets.get(self.KEYS[m]) or []
@@ -171,7 +172,7 @@ class InstructionProvider:
             # A fresh stream per modality, seeded by (task, seed) alone: a combination gets the very
             # asset each of its modalities gets alone (one stream shared along the pairing gave the second
             # modality the stream's second draw, so text+audio spoke another voice than audio did).
-            k = int(np.random.default_rng([stable_hash(task), int(seed)]).integers(len(pool)))
+            k = int(np.random.default_rng(episode_seed).integers(len(pool)))
             out[m] = pool[k]
             used[m] = k
             if assets.get(f"{self.KEYS[m]}_split") == "train":

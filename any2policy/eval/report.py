@@ -107,6 +107,14 @@ class Margin:
     scenes: int  # episodes of the policy's cell whose scene the control was also run on
 
 
+def paired_with_control(episodes: Iterable[EpisodeRecord], scenes: dict[tuple[str, str, int], EpisodeRecord],
+                        control: str) -> list[tuple[bool, bool]]:
+    """(episode's success, the control's on the same scene) for every episode whose scene (task, seed)
+    `control` was run on (`scenes`: :func:`control_scenes`)."""
+    return [(bool(r.success), bool(scenes[(control, r.task, r.seed)].success)) for r in episodes
+            if (control, r.task, r.seed) in scenes]
+
+
 def control_margins(records: Sequence[EpisodeRecord]) -> dict[tuple[str, str, str, str], Margin]:
     """(policy, pairing, scope, control) -> Margin, paired scene by scene.
 
@@ -115,20 +123,19 @@ def control_margins(records: Sequence[EpisodeRecord]) -> dict[tuple[str, str, st
     seeds the policy never saw). Paired, a cell's margin is over exactly the scenes it shares with the
     control; a cell with none shared has no margin."""
     scenes = control_scenes(records)
-    acc: dict[tuple[str, str, str, str], list[int]] = defaultdict(lambda: [0, 0])
+    cells: dict[tuple[str, str, str], list[EpisodeRecord]] = defaultdict(list)
     for r in records:
-        if r.policy in CONTROLS:
-            continue
-        for ctl in CONTROLS:
-            other = scenes.get((ctl, r.task, r.seed))
-            if other is None:
-                continue
+        if r.policy not in CONTROLS:
             for scope in (*SCOPES, f"task:{r.task}"):
                 if _in_scope(r, scope):
-                    a = acc[(r.policy, r.pairing, scope, ctl)]
-                    a[0] += int(r.success) - int(other.success)
-                    a[1] += 1
-    return {k: Margin(d / n, n) for k, (d, n) in acc.items()}
+                    cells[(r.policy, r.pairing, scope)].append(r)
+    out = {}
+    for key, episodes in cells.items():
+        for ctl in CONTROLS:
+            pairs = paired_with_control(episodes, scenes, ctl)
+            if pairs:
+                out[(*key, ctl)] = Margin(sum(a - b for a, b in pairs) / len(pairs), len(pairs))
+    return out
 
 
 def policies_in(records: Iterable[EpisodeRecord]) -> list[str]:
