@@ -110,8 +110,10 @@ def test_first_target_tells_which_target_an_episode_went_to(tmp_path):
     assert first[("drawer-open", "Pause")] == [("", False)] * 2
 
     # (the expert behind --policy expert is the operator asked for: here the smooth push operator)
+    # The expert's straight path can cross another target on its way (push-blue at seeds 301 and 311,
+    # reach-green at 330): its "another" is then right. Seeds 320-321 leave both paths clear.
     cfg = EvalConfig(policy="expert", out=str(tmp_path), tasks=["reach-green", "drawer-open", "push-blue"],
-                     pairings=["text:image"], episodes=2, max_steps=80, videos_per_pairing=0, seed=300, operator="smooth")
+                     pairings=["text:image"], episodes=2, max_steps=80, videos_per_pairing=0, seed=320, operator="smooth")
     recs = evaluate(cfg)
     assert {r.task: r.extra.get("first_target") for r in recs} == {"reach-green": "named", "drawer-open": None,
                                                                    "push-blue": "named"}

@@ -8,7 +8,7 @@ import yaml
 
 from any2policy.common.errors import ConfigError
 from any2policy.common.mujoco_setup import setup_mujoco
-from any2policy.envs.positions import PositionSampler, cell_split
+from any2policy.envs.positions import PositionSampler, cell_split, layout_split
 from any2policy.envs.render import camera_extrinsics
 from any2policy.envs.suite import CAMERAS, SimConfig, make_env, sample_positions
 from any2policy.envs.tasks import FAMILIES, SUITE_DIR, TASKS, family_tasks
@@ -139,12 +139,42 @@ def test_positions_are_fresh_per_seed_and_split_disjoint():
     for split in ("train", "val", "test"):
         s = PositionSampler(low, high, split, "drawer-open", 0)
         draws = [s.draw() for _ in range(50)]
-        assert all(cell_split(v, s.cell_m) == split for v in draws)
+        assert all(layout_split(v, s.cells) == split for v in draws)
         assert len({float(v[0]) for v in draws}) == 50  # fresh positions, not 50 presets
-    cell_m = PositionSampler(low, high, "train", "drawer-open", 0).cell_m
+    ((_, cell_m),) = PositionSampler(low, high, "train", "drawer-open", 0).cells
     cells = {split: {tuple(np.floor(PositionSampler(low, high, split, "drawer-open", k).draw() / cell_m).astype(int))
                      for k in range(60)} for split in ("train", "test")}
     assert len(cells["test"]) > 5 and not cells["train"] & cells["test"]
+
+
+def test_multi_goal_targets_are_split_one_by_one():
+    """A test layout's object and every target lie in cells no training layout's object or target can
+    occupy (hashing the whole 12-D vector left test targets ~1 cm from training ones)."""
+    env = make_env("reach-blue", 0, render=False)
+    low, high = env.mw.reset_space()
+    env.close()
+    assert low.size == 12  # object + 3 targets
+    draw = {split: [PositionSampler(low, high, split, "reach-colors", k).draw() for k in range(40)]
+            for split in ("train", "val", "test")}
+    ((_, obj_m), *target_cells) = PositionSampler(low, high, "test", "reach-colors", 0).cells
+    assert len(target_cells) == 3 and len({m for _, m in target_cells}) == 1  # one grid for every target
+    cell_m = target_cells[0][1]
+
+    def target_cells_of(split):
+        return {tuple(np.floor(v[3 * k:3 * k + 3] / cell_m).astype(int)) for v in draw[split] for k in (1, 2, 3)}
+
+    train, test = target_cells_of("train"), target_cells_of("test")
+    assert len(test) > 10 and not train & test
+    for split, vecs in draw.items():
+        assert all(cell_split(v[3 * k:3 * k + 3], m) == split
+                   for v in vecs for k, m in zip(range(4), (obj_m, cell_m, cell_m, cell_m)))
+    # the nearest training target to each test target is at least one cell edge away on some axis
+    tr = np.array([v[3 * k:3 * k + 3] for v in draw["train"] for k in (1, 2, 3)])
+    te = np.array([v[3 * k:3 * k + 3] for v in draw["test"] for k in (1, 2, 3)])
+    same_cell = np.all(np.floor(te[:, None] / cell_m) == np.floor(tr[None] / cell_m), axis=-1)
+    assert not same_cell.any()
+    sampler = PositionSampler(low, high, "val", "reach-colors", 5)
+    assert layout_split(sampler.draw(), sampler.cells) == "val"  # a four-part val layout is cheap to draw
 
 
 def test_family_scenes_do_not_leak_the_goal():

@@ -2,10 +2,17 @@
 
 ``gym.make('Meta-World/MT1', ...)`` only cycles through 50 preset positions per task, so evaluation
 on it re-visits training layouts. Here every episode draws its own reset vector uniformly from the
-task's own ``_random_reset_space`` (the ranges Meta-World samples from), and the space is cut into
-2 cm cells, each cell owned by exactly one split (by a fixed hash of its integer coordinates, 7/1/2).
-A draw is kept only if its cell belongs to the episode's split, so test layouts come from cells that
-no training episode can ever visit, wherever the sampling lands.
+task's own ``_random_reset_space`` (the ranges Meta-World samples from). Space is cut into 2 cm cells,
+each cell owned by exactly one split (by a fixed hash of its integer coordinates, 7/1/2).
+
+The rule is applied to every **3-D part** of the reset vector on its own (the object's start, the goal,
+each target of a multi-goal scene): a layout belongs to a split only if each of its parts lies in a cell
+of that split. Hashing the whole vector instead (12-D for a three-target scene) kept the 12-D cells apart
+but not the positions that matter: a test layout's target typically sat ~1 cm from some training
+layout's target. Now no test object or target starts in a cell that any training episode's object or
+target can occupy. Because the reset space is a box, the parts are independent, and each one is drawn
+by rejection within its own sub-box (drawing the whole vector until every part agreed would need
+~1/0.1^4 tries for a val layout of four parts).
 
 A task's own reset constraints (e.g. reach/push/pick-place re-sample until object and goal are
 >= 0.15 m apart) stay in Meta-World's ``reset_model``: it simply asks for another vector, and the
@@ -57,9 +64,25 @@ def split_of_episode(index: int) -> str:
     return "train" if r < 7 else "val" if r < 8 else "test"
 
 
+def layout_parts(dim: int) -> list[slice]:
+    """The 3-D parts of a reset vector [dim] that are split on their own: object, goal, each target.
+
+    Every Meta-World reset space in the suite is a stack of 3-D positions; anything else is one part."""
+    return [slice(k, k + 3) for k in range(0, dim, 3)] if dim % 3 == 0 else [slice(0, dim)]
+
+
+def layout_split(vec: np.ndarray, cells: list[tuple[slice, float]]) -> str | None:
+    """The split owning every part of reset vector `vec`, None when its parts' cells disagree.
+
+    `cells`: (part, cell edge) per part with an extent (``PositionSampler.cells``)."""
+    owners = {cell_split(np.asarray(vec)[part], cell_m) for part, cell_m in cells}
+    return owners.pop() if len(owners) == 1 else None
+
+
 @dataclass
 class PositionSampler:
-    """A seeded stream of reset vectors inside [low, high] whose cells belong to `split`.
+    """A seeded stream of reset vectors inside [low, high] whose every part (:func:`layout_parts`) lies in
+    a cell of `split`.
 
     `key` names the stream (the task, or the family for multi-goal scenes, so that one seed gives one
     layout whichever goal of the family is asked).
@@ -76,12 +99,23 @@ class PositionSampler:
         if self.split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
         self.low, self.high = np.asarray(self.low, np.float64), np.asarray(self.high, np.float64)
-        self.cell_m = cell_size(self.low, self.high)
+        # (part, cell edge) for every part that varies; a fixed part is the same in every split
+        self.cells = [(p, cell_size(self.low[p], self.high[p])) for p in layout_parts(self.low.size)
+                      if np.any(self.high[p] - self.low[p] > 1e-9)]
+        if not self.cells:
+            raise ValueError(f"{self.key}: the reset space has no extent: every episode would start the same")
         self._rng = np.random.default_rng([stable_hash(self.key), SPLITS.index(self.split), int(self.seed)])
 
     def draw(self) -> np.ndarray:
-        for _ in range(self.max_draws):
-            vec = self._rng.uniform(self.low, self.high)
-            if cell_split(vec, self.cell_m) == self.split:
-                return vec
-        raise RuntimeError(f"{self.key}: no {self.split} cell found in the reset space after {self.max_draws} draws")
+        """The next reset vector [D]: each varying part drawn uniformly over its sub-box until its cell is
+        the split's (the box's parts are independent, so this is the uniform law on the split's layouts)."""
+        vec = self._rng.uniform(self.low, self.high)
+        for part, cell_m in self.cells:
+            for _ in range(self.max_draws):
+                if cell_split(vec[part], cell_m) == self.split:
+                    break
+                vec[part] = self._rng.uniform(self.low[part], self.high[part])
+            else:
+                raise RuntimeError(f"{self.key}: no {self.split} cell found for reset-vector coordinates "
+                                   f"{part.start}-{part.stop - 1} after {self.max_draws} draws")
+        return vec
