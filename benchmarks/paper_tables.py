@@ -14,24 +14,33 @@ harness on the same test seeds. Each trained model and each evaluation is a resu
 OUT/stages): rerun the same command after an interruption. The result is OUT/paper_tables.md (+ .csv,
 plots), with the wall time of every run and a plain statement of where the numbers agree with the
 paper's three claims and where they do not.
+
+A run on this CPU outlives its machine (a `small` run is ~40 core-hours; a session's folders do not
+survive it). `--record DIR` keeps the run's results - stage markers, per-episode logs, tables and a
+fingerprint of the dataset - in DIR, a folder the repository commits (docs/records/). A later run with the
+same `--record` on a fresh machine records and converts the dataset again, refuses to go on when its
+fingerprint differs, and trains only the models the record has not evaluated yet.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from any2policy.common.errors import Any2PolicyError
 from any2policy.common.io import atomic_write_json, atomic_write_text
 from any2policy.demo import Stage, _cli
 from any2policy.eval.pairings import Pairing, parse_pairings
@@ -80,6 +89,7 @@ ALIGNMENTS = tuple(r for r in ("a", "b", "c") if r != Any2PolicyConfig().alignme
 GOAL_HEAD_FLAGS = ("--goal-weight", "10", "--goal-relabel", "0.5")
 GOAL_HEAD_POLICY = "  goal_token: true\n  goal_token_teacher: 1.0\n"
 BATCH = 64
+DATA_STAGES = ("record", "convert", "speech", "cache")  # the dataset every model trains on, in order
 
 
 def _train(ds: Path, out: Path, steps: int, seed: int, config: Path, encoders: str, *extra: str, procs: int = 2) -> None:
@@ -203,7 +213,7 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     demo = DemoConfig(out=str(out), size=size.suite, workers=workers, train_steps=size.steps, batch_size=BATCH,
                       control_steps=size.control_steps, seed=seed)
     base = {s.name: s for s in demo_stages(demo)}
-    stages = [base[name] for name in ("record", "convert", "speech", "cache") if name in base]
+    stages = [base[name] for name in DATA_STAGES if name in base]
     ds = out / "dataset"
     # Every model starts from the demo's policy config (all modalities, CPU-sized); the flags below only
     # narrow the modalities (modality-specific) or swap the alignment (Table 2).
@@ -358,17 +368,103 @@ class _StageClock:
         return total
 
 
-def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, dict]:
+# What a record keeps (paths relative to OUT): small text files. Models and data are rebuilt, not kept.
+RECORD_GLOBS = ("stages/train-*.json", "stages/eval-*.json", "eval/seed-*/episodes.jsonl", "paper_tables.md",
+                "eval/results.md", "eval/results.csv", "dataset_fingerprint.json")
+FINGERPRINT = "dataset_fingerprint.json"
+
+
+def dataset_fingerprint(ds: Path) -> str:
+    """sha256 over every frame's episode, frame index, action and robot state and the task strings of a
+    converted dataset: what a policy trained on it learns from. Values, not file bytes (a parquet file
+    names the library version that wrote it)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    h = hashlib.sha256()
+    files = sorted((ds / "data").rglob("*.parquet"))
+    if not files:
+        raise Any2PolicyError(f"{ds}: no data/*.parquet to fingerprint (was the dataset converted?)")
+    for f in files:
+        table = pq.read_table(f, columns=["episode_index", "frame_index", "action", "observation.state"])
+        for col in table.column_names:
+            h.update(col.encode())
+            h.update(np.asarray(table[col].to_pylist(), np.float64).tobytes())
+    tasks = pq.read_table(ds / "meta" / "tasks.parquet").to_pylist()
+    h.update(json.dumps(tasks, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def check_fingerprint(ds: Path, out: Path, record: Path | None) -> str:
+    """Fingerprint OUT's dataset; raise when the record's episodes were logged on another dataset."""
+    fp = dataset_fingerprint(ds)
+    for where in (out, record):
+        path = where / FINGERPRINT if where is not None else None
+        if path is not None and path.is_file() and (kept := json.loads(path.read_text())["sha256"]) != fp:
+            raise Any2PolicyError(
+                f"{ds}: dataset fingerprint {fp[:12]} differs from {path}'s {kept[:12]}: the episodes logged "
+                f"there come from another dataset (another commit's recorder or converter?). Start a new --record "
+                f"folder, or run from the commit that recorded it.")
+    atomic_write_json(out / FINGERPRINT, {"sha256": fp, "dataset": ds.name})
+    return fp
+
+
+def _record_files(root: Path) -> list[Path]:
+    return sorted({p.relative_to(root) for g in RECORD_GLOBS for p in root.glob(g) if p.is_file()})
+
+
+IMPORTED = "stages/from-record.json"  # names of the stages whose markers came from a record
+
+
+def import_record(record: Path, out: Path) -> int:
+    """Copy into OUT the record's files OUT lacks (OUT's own are newer: the run writes there first).
+    The stage markers copied are listed in OUT/stages/from-record.json (see :func:`run_stages`)."""
+    copied = []
+    for rel in _record_files(record) if record.is_dir() else []:
+        if not (out / rel).exists():
+            (out / rel).parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(out / rel, (record / rel).read_text())
+            copied.append(rel)
+    marks = [rel.stem for rel in copied if rel.parent == Path("stages")]
+    if marks:
+        earlier = json.loads((out / IMPORTED).read_text()) if (out / IMPORTED).is_file() else []
+        atomic_write_json(out / IMPORTED, sorted({*earlier, *marks}))
+    return len(copied)
+
+
+def export_record(out: Path, record: Path) -> None:
+    """Copy OUT's record files into the record folder (each written atomically)."""
+    for rel in _record_files(out):
+        (record / rel).parent.mkdir(parents=True, exist_ok=True)
+        text = (out / rel).read_text()
+        if not (record / rel).is_file() or (record / rel).read_text() != text:
+            atomic_write_text(record / rel, text)
+
+
+def run_stages(stages: list[Stage], out: Path, keep_going: bool,
+               after_each: Callable[[], None] | None = None) -> dict[str, dict]:
     """Run unfinished stages; a failing model (e.g. Diffusion not training) is reported, not fatal.
-    A stage's `seconds` add up every invocation it took (see `_StageClock`)."""
+    A stage's `seconds` add up every invocation it took (see `_StageClock`). `after_each` runs after
+    every stage that ran (e.g. :func:`export_record`).
+
+    A finished stage is skipped when its outputs exist. A stage whose marker came from a record
+    (:func:`import_record`) is skipped without them when a finished later stage needs it: a model whose
+    evaluation the record holds is not trained again because its checkpoint stayed on another machine.
+    On the machine that trained it, deleting a model's folder still trains it again."""
     marks, status, ran = out / "stages", {}, set()
+
+    def finished(st: Stage) -> bool:
+        return (marks / f"{st.name}.json").exists() and all(p.exists() for p in st.outputs)
+
+    imported = set(json.loads((out / IMPORTED).read_text())) if (out / IMPORTED).is_file() else set()
+    used = {st.needs for st in stages if st.needs in imported and finished(st)}
     for i, st in enumerate(stages, 1):
         mark = marks / f"{st.name}.json"
         if st.needs in ran and st.clear:  # what it needs was redone: its own earlier output is stale
             mark.unlink(missing_ok=True)
             _StageClock.partial(marks, st.name).unlink(missing_ok=True)
             st.clear()
-        if mark.exists() and all(p.exists() for p in st.outputs):
+        if finished(st) or (st.name in used and mark.exists()):
             status[st.name] = json.loads(mark.read_text())
             print(f"[{i}/{len(stages)}] {st.name}: done earlier ({status[st.name]['seconds']:.0f} s)", flush=True)
             continue
@@ -391,8 +487,11 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool) -> dict[str, di
             status[st.name] = {"stage": st.name, "seconds": seconds, "ok": False,
                                "error": str(e).splitlines()[0] if str(e) else type(e).__name__}
             print(f"    FAILED: {status[st.name]['error']}", flush=True)
-            if not keep_going and st.name.split("@")[0] in ("record", "convert", "speech", "cache", "train-any2policy"):
+            if not keep_going and st.name.split("@")[0] in (*DATA_STAGES, "train-any2policy"):
                 raise
+        finally:
+            if after_each is not None:
+                after_each()
     return status
 
 
@@ -492,6 +591,9 @@ def main(argv=None) -> int:
     ap.add_argument("--report-only", action="store_true",
                     help="run nothing: write the tables from what the stages have logged so far (a run in progress)")
     ap.add_argument("--keep-going", action="store_true", help="continue past a failing data stage")
+    ap.add_argument("--record", default="",
+                    help="keep the run's results (markers, episode logs, tables, dataset fingerprint) in this folder "
+                         "too, and continue from what it holds (e.g. docs/records/paper_tables_small)")
     args = ap.parse_args(argv)
     from any2policy.common.log import setup_logging
     from any2policy.eval.report import CONTROLS, render_markdown, write_report
@@ -505,12 +607,20 @@ def main(argv=None) -> int:
     out = Path(args.out or f"runs/paper_tables_{args.size}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    record = Path(args.record).resolve() if args.record else None
+    if record is not None and (n := import_record(record, out)):
+        print(f"continuing from the record {record}: {n} files copied into {out}", flush=True)
     stages, _ = build_stages(size, out, args.workers, args.seed, select_models(args.models))
     if args.report_only:
         marks = [out / "stages" / f"{st.name}.json" for st in stages]
         status = {m.stem: json.loads(m.read_text()) for m in marks if m.exists()}
     else:
-        status = run_stages(stages, out, args.keep_going)
+        n_data = sum(st.name in DATA_STAGES for st in stages)
+        status = run_stages(stages[:n_data], out, args.keep_going)
+        fp = check_fingerprint(out / "dataset", out, record)  # before any model: a record must match its data
+        print(f"dataset fingerprint {fp[:12]}", flush=True)
+        save = (lambda: export_record(out, record)) if record is not None else None
+        status |= run_stages(stages[n_data:], out, args.keep_going, after_each=save)
     for st in stages:  # stages stopped part-way: their seconds so far
         so_far = _StageClock.saved(out / "stages", st.name)
         if st.name not in status and so_far is not None:
@@ -528,6 +638,8 @@ def main(argv=None) -> int:
     paths = write_report(records, out / "eval", title=f"Paper tables ({args.size})", notes=notes)
     md = render_markdown(records, title=f"Paper tables on metaworld-any ({args.size})", notes=notes)
     atomic_write_text(out / "paper_tables.md", md + "\n" + seed_table(out, seeds) + "\n" + claims(by_seed))
+    if record is not None and not args.report_only:
+        export_record(out, record)
     print(claims(by_seed))
     print(f"wrote {out / 'paper_tables.md'} and {', '.join(map(str, paths.values()))} "
           f"in {time.perf_counter() - t0:.0f} s; controls: {', '.join(CONTROLS)}")

@@ -305,3 +305,83 @@ def test_a_stage_resumed_in_a_later_invocation_reports_all_its_time(pt, tmp_path
     assert status["train-x@s0"]["ok"] and status["train-x@s0"]["seconds"] >= partial + 0.1
     assert json.loads((tmp_path / "stages" / "train-x@s0.json").read_text())["seconds"] == status["train-x@s0"]["seconds"]
     assert not (tmp_path / "stages" / "train-x@s0.partial.json").exists()
+
+
+def _write_dataset(root: Path, actions: list[list[float]]) -> Path:
+    """A converted dataset's data and task table, as far as the fingerprint reads them."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "meta").mkdir()
+    n = len(actions)
+    pq.write_table(pa.table({"episode_index": [0] * n, "frame_index": list(range(n)), "action": actions,
+                             "observation.state": [[0.5, 0.25]] * n}), root / "data" / "chunk-000" / "file-000.parquet")
+    pq.write_table(pa.table({"task_index": [0], "task": ["reach the blue marker"]}), root / "meta" / "tasks.parquet")
+    return root
+
+
+def test_a_run_continues_from_its_record_on_a_fresh_machine(pt, tmp_path, monkeypatch):
+    """A `small` run outlives a session's machine: its record (markers, episode logs) is all that
+    survives. On a fresh folder, the models the record evaluated are neither trained nor evaluated
+    again; a model it trained but did not evaluate is trained again (its checkpoint is gone)."""
+    import json
+
+    from any2policy.demo import Stage
+    from any2policy.eval.records import append_record, read_records
+
+    record, ran = tmp_path / "record", []
+
+    def plan(out: Path) -> list[Stage]:
+        log = pt.eval_log(out, 0)
+
+        def train(name: str) -> None:
+            ran.append(f"train-{name}")
+            (out / "models" / name).mkdir(parents=True)
+
+        def evaluate(name: str) -> None:
+            ran.append(f"eval-{name}")
+            for r in _episodes(name, "text:image", 3):
+                append_record(log, r)
+
+        stages = []
+        for name in ("a", "b"):
+            stages.append(Stage(f"train-{name}@s0", f"train {name}", lambda n=name: train(n), [out / "models" / name]))
+            stages.append(Stage(f"eval-{name}@s0", f"evaluate {name}", lambda n=name: evaluate(n), [log],
+                                needs=f"train-{name}@s0"))
+        return stages
+
+    first = tmp_path / "machine-1"
+    stages = plan(first)
+    # machine 1 trains and evaluates a, trains b, and is gone before b's evaluation
+    pt.run_stages(stages[:3], first, keep_going=False, after_each=lambda: pt.export_record(first, record))
+    assert ran == ["train-a", "eval-a", "train-b"]
+    assert sorted(p.name for p in (record / "stages").iterdir()) == ["eval-a@s0.json", "train-a@s0.json",
+                                                                       "train-b@s0.json"]
+    assert len(read_records([pt.eval_log(record, 0)])) == 10
+
+    second, ran[:] = tmp_path / "machine-2", []
+    assert pt.import_record(record, second) == 4
+    assert json.loads((second / pt.IMPORTED).read_text()) == ["eval-a@s0", "train-a@s0", "train-b@s0"]
+    pt.run_stages(plan(second), second, keep_going=False, after_each=lambda: pt.export_record(second, record))
+    assert ran == ["train-b", "eval-b"]  # a: evaluated in the record; b: its checkpoint stayed on machine 1
+    assert {r.policy for r in read_records([pt.eval_log(record, 0)])} == {"a", "b"}
+    assert pt.import_record(record, second) == 0  # the folder's own files are newer: nothing overwritten
+
+
+def test_a_record_refuses_a_different_dataset(pt, tmp_path):
+    """The record's episodes are only worth continuing on the dataset they were logged on: the
+    fingerprint reads actions and states, so another recorder or converter is caught, by name."""
+    from any2policy.common.errors import Any2PolicyError
+
+    out, record = tmp_path / "out", tmp_path / "record"
+    ds = _write_dataset(tmp_path / "dataset", [[0.1, 0.2], [0.3, 0.4]])
+    fp = pt.check_fingerprint(ds, out, record)
+    pt.export_record(out, record)
+    assert pt.check_fingerprint(ds, tmp_path / "fresh", record) == fp  # the same data on a fresh machine
+    other = _write_dataset(tmp_path / "other", [[0.1, 0.2], [0.3, 0.41]])
+    assert pt.dataset_fingerprint(other) != fp
+    with pytest.raises(Any2PolicyError, match=r"dataset_fingerprint\.json"):
+        pt.check_fingerprint(other, tmp_path / "fresh2", record)
+    with pytest.raises(Any2PolicyError, match="no data"):
+        pt.dataset_fingerprint(tmp_path / "missing")
