@@ -241,8 +241,8 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
 
     # the controls first: cheap, and every margin in the tables is measured against them
     stages.append(base["controls"])
-    for kind in ("blind", "instruction-blind"):
-        add_eval(kind, seed, out / "controls" / kind, "text:image")
+    for kind in ("blind", "instruction-blind"):  # trained again (a fresh machine): its old episodes go
+        add_eval(kind, seed, out / "controls" / kind, "text:image", needs="controls")
 
     # Every row at the first training seed before any second seed (a stopped run has the whole table once);
     # then our further seeds, LeRobot's last: CPU-sized, each of its models still takes ~2-3 h to train here.
@@ -369,8 +369,9 @@ class _StageClock:
 
 
 # What a record keeps (paths relative to OUT): small text files. Models and data are rebuilt, not kept.
-RECORD_GLOBS = ("stages/train-*.json", "stages/eval-*.json", "eval/seed-*/episodes.jsonl", "paper_tables.md",
-                "eval/results.md", "eval/results.csv", "dataset_fingerprint.json")
+RECORD_GLOBS = ("stages/controls.json", "stages/train-*.json", "stages/eval-*.json", "eval/seed-*/episodes.jsonl",
+                "eval/seed-*/eval_config_*.json", "paper_tables.md", "eval/results.md", "eval/results.csv",
+                "dataset_fingerprint.json")
 FINGERPRINT = "dataset_fingerprint.json"
 
 
@@ -410,21 +411,42 @@ def check_fingerprint(ds: Path, out: Path, record: Path | None) -> str:
 
 
 def _record_files(root: Path) -> list[Path]:
-    return sorted({p.relative_to(root) for g in RECORD_GLOBS for p in root.glob(g) if p.is_file()})
+    """The record's files under `root` (relative); a stage's partial clock is the machine's own, not kept."""
+    return sorted({p.relative_to(root) for g in RECORD_GLOBS for p in root.glob(g)
+                   if p.is_file() and not p.name.endswith(".partial.json")})
+
+
+def _lines(path: Path) -> list[str]:
+    return [ln for ln in path.read_text().splitlines() if ln.strip()]
 
 
 IMPORTED = "stages/from-record.json"  # names of the stages whose markers came from a record
 
 
 def import_record(record: Path, out: Path) -> int:
-    """Copy into OUT the record's files OUT lacks (OUT's own are newer: the run writes there first).
-    The stage markers copied are listed in OUT/stages/from-record.json (see :func:`run_stages`)."""
+    """Copy into OUT the record's files OUT lacks; returns how many were copied.
+
+    OUT's own files are newer (the run writes there first and exports after every stage). An episode log
+    both hold must be one the other continues (the record's lines a prefix of OUT's, or the reverse:
+    the longer is kept); two logs that differ otherwise came from two runs, and merging them would mix
+    models, so it stops. The stage markers copied are listed in OUT/stages/from-record.json
+    (see :func:`run_stages`)."""
     copied = []
     for rel in _record_files(record) if record.is_dir() else []:
-        if not (out / rel).exists():
-            (out / rel).parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(out / rel, (record / rel).read_text())
-            copied.append(rel)
+        theirs, ours = record / rel, out / rel
+        if ours.exists() and rel.name == "episodes.jsonl":
+            a, b = _lines(theirs), _lines(ours)
+            if b[:len(a)] == a:
+                continue  # OUT continues the record
+            if a[:len(b)] != b:
+                raise Any2PolicyError(
+                    f"{ours} and the record's {theirs} hold different episodes (two runs): continue in one of "
+                    f"them - delete {out} to continue from the record, or give another --record folder")
+        elif ours.exists():
+            continue
+        ours.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(ours, theirs.read_text())
+        copied.append(rel)
     marks = [rel.stem for rel in copied if rel.parent == Path("stages")]
     if marks:
         earlier = json.loads((out / IMPORTED).read_text()) if (out / IMPORTED).is_file() else []
@@ -433,12 +455,16 @@ def import_record(record: Path, out: Path) -> int:
 
 
 def export_record(out: Path, record: Path) -> None:
-    """Copy OUT's record files into the record folder (each written atomically)."""
-    for rel in _record_files(out):
+    """Make the record folder mirror OUT's record files (each written atomically): new and changed files
+    are copied, and a file OUT no longer has goes (a marker removed because its model is trained again)."""
+    mine = _record_files(out)
+    for rel in mine:
         (record / rel).parent.mkdir(parents=True, exist_ok=True)
         text = (out / rel).read_text()
         if not (record / rel).is_file() or (record / rel).read_text() != text:
             atomic_write_text(record / rel, text)
+    for rel in set(_record_files(record)) - set(mine) if record.is_dir() else ():
+        (record / rel).unlink()
 
 
 def run_stages(stages: list[Stage], out: Path, keep_going: bool,
@@ -474,6 +500,9 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool,
             continue
         print(f"[{i}/{len(stages)}] {st.describe} ...", flush=True)
         marks.mkdir(parents=True, exist_ok=True)
+        if st.name in imported:  # run here now: from now on its marker is this machine's own
+            imported.discard(st.name)
+            atomic_write_json(out / IMPORTED, sorted(imported))
         clock = _StageClock(marks, st.name)
         try:
             ran.add(st.name)
@@ -617,9 +646,10 @@ def main(argv=None) -> int:
     else:
         n_data = sum(st.name in DATA_STAGES for st in stages)
         status = run_stages(stages[:n_data], out, args.keep_going)
-        fp = check_fingerprint(out / "dataset", out, record)  # before any model: a record must match its data
-        print(f"dataset fingerprint {fp[:12]}", flush=True)
-        save = (lambda: export_record(out, record)) if record is not None else None
+        save = None
+        if record is not None:  # before any model: the record's episodes must come from this dataset
+            print(f"dataset fingerprint {check_fingerprint(out / 'dataset', out, record)[:12]}", flush=True)
+            save = lambda: export_record(out, record)
         status |= run_stages(stages[n_data:], out, args.keep_going, after_each=save)
     for st in stages:  # stages stopped part-way: their seconds so far
         so_far = _StageClock.saved(out / "stages", st.name)

@@ -32,10 +32,11 @@ from any2policy.envs.tasks import family_tasks
 def whole_vector_draw(low: np.ndarray, high: np.ndarray, split: str, seed: int) -> np.ndarray:
     """The pre-session-17 rule: a reset vector is kept when the cell of the whole vector is the split's."""
     rng, cell_m = np.random.default_rng([SPLITS.index(split), seed]), cell_size(low, high)
-    while True:
+    for _ in range(100_000):
         vec = rng.uniform(low, high)
         if cell_split(vec, cell_m) == split:
             return vec
+    raise RuntimeError(f"no {split} cell found in the reset space")
 
 
 RULES = ("per part (now)", "whole vector (until session 17)")

@@ -210,7 +210,9 @@ def test_a_model_whose_training_failed_is_not_evaluated(pt, tmp_path, capsys):
     # the built plan ties each evaluation to its own training stage
     built, _ = pt.build_stages(pt.SIZES["tiny"], tmp_path, workers=2, seed=0)
     for st in built:
-        if st.name.startswith("eval-") and st.name not in ("eval-blind@s0", "eval-instruction-blind@s0"):
+        if st.name in ("eval-blind@s0", "eval-instruction-blind@s0"):
+            assert st.needs == "controls"  # controls trained again: their old episodes go
+        elif st.name.startswith("eval-"):
             assert st.needs == "train-" + st.name[len("eval-"):]
 
 
@@ -367,6 +369,37 @@ def test_a_run_continues_from_its_record_on_a_fresh_machine(pt, tmp_path, monkey
     assert ran == ["train-b", "eval-b"]  # a: evaluated in the record; b: its checkpoint stayed on machine 1
     assert {r.policy for r in read_records([pt.eval_log(record, 0)])} == {"a", "b"}
     assert pt.import_record(record, second) == 0  # the folder's own files are newer: nothing overwritten
+    assert json.loads((second / pt.IMPORTED).read_text()) == ["eval-a@s0", "train-a@s0"]  # b is this machine's
+
+    # the record mirrors the folder: a marker removed there (its model to be trained again) goes, and a
+    # stage's partial clock (this machine's) is never kept
+    (second / "stages" / "eval-b@s0.json").unlink()
+    (second / "stages" / "train-c@s0.partial.json").write_text('{"seconds": 5}')
+    pt.export_record(second, record)
+    assert not (record / "stages" / "eval-b@s0.json").exists()
+    assert not (record / "stages" / "train-c@s0.partial.json").exists()
+
+
+def test_a_record_and_a_folder_with_other_episodes_are_not_mixed(pt, tmp_path):
+    """A folder that ran on its own and a record that went on elsewhere hold two runs' episodes under
+    the same model names: merging them would mix models, so the import stops and names both files.
+    A log that one of them only continues is taken, the longer one."""
+    from any2policy.common.errors import Any2PolicyError
+    from any2policy.eval.records import append_record, read_records
+
+    record, out = tmp_path / "record", tmp_path / "out"
+    for r in _episodes("a", "text:image", 2, n=4):
+        append_record(pt.eval_log(record, 0), r)
+    for r in _episodes("a", "text:image", 2, n=2):  # the record's first two episodes: it continued them
+        append_record(pt.eval_log(out, 0), r)
+    pt.import_record(record, out)
+    assert len(read_records([pt.eval_log(out, 0)])) == 4
+    pt.import_record(record, out)  # OUT now continues the record: nothing to do
+    other = tmp_path / "other"
+    for r in _episodes("a", "text:image", 0, n=3):  # the same episodes, another model's outcomes
+        append_record(pt.eval_log(other, 0), r)
+    with pytest.raises(Any2PolicyError, match="hold different episodes"):
+        pt.import_record(record, other)
 
 
 def test_a_record_refuses_a_different_dataset(pt, tmp_path):
@@ -385,3 +418,23 @@ def test_a_record_refuses_a_different_dataset(pt, tmp_path):
         pt.check_fingerprint(other, tmp_path / "fresh2", record)
     with pytest.raises(Any2PolicyError, match="no data"):
         pt.dataset_fingerprint(tmp_path / "missing")
+
+
+def test_report_only_from_a_record_on_a_fresh_machine(pt, tmp_path):
+    """`--report-only --record DIR` on a folder that has nothing: the tables come from the record's logs
+    and markers, nothing runs, and the record itself is left as it was."""
+    from any2policy.common.io import atomic_write_json
+    from any2policy.eval.records import append_record
+
+    record, out = tmp_path / "record", tmp_path / "out"
+    for r in _episodes("any2policy", "text:image", 4) + _episodes("no-alignment", "text:image", 2):
+        append_record(pt.eval_log(record, 0), r)
+    atomic_write_json(record / "stages" / "train-any2policy@s0.json",
+                      {"stage": "train-any2policy@s0", "seconds": 1200.0, "ok": True})
+    before = sorted(p.relative_to(record) for p in record.rglob("*"))
+    assert pt.main(["--size", "tiny", "--out", str(out), "--report-only", "--record", str(record)]) == 0
+    md = (out / "paper_tables.md").read_text()
+    assert "| train-any2policy@s0 | ok | 1200 |" in md
+    assert "Claim 2 (embodied alignment helps): any2policy is higher on 1/1 pairings" in md
+    assert not (out / "recordings").exists()
+    assert sorted(p.relative_to(record) for p in record.rglob("*")) == before
