@@ -468,10 +468,11 @@ def export_record(out: Path, record: Path) -> None:
 
 
 def run_stages(stages: list[Stage], out: Path, keep_going: bool,
-               after_each: Callable[[], None] | None = None) -> dict[str, dict]:
+               after_each: Callable[[], None] | None = None, number: tuple[int, int] = (0, 0)) -> dict[str, dict]:
     """Run unfinished stages; a failing model (e.g. Diffusion not training) is reported, not fatal.
     A stage's `seconds` add up every invocation it took (see `_StageClock`). `after_each` runs after
-    every stage that ran (e.g. :func:`export_record`).
+    every stage that ran (e.g. :func:`export_record`). `number`: (stages before these, stages in all), for
+    the progress lines of a plan run in parts.
 
     A finished stage is skipped when its outputs exist. A stage whose marker came from a record
     (:func:`import_record`) is skipped without them when a finished later stage needs it: a model whose
@@ -484,7 +485,8 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool,
 
     imported = set(json.loads((out / IMPORTED).read_text())) if (out / IMPORTED).is_file() else set()
     used = {st.needs for st in stages if st.needs in imported and finished(st)}
-    for i, st in enumerate(stages, 1):
+    total = number[1] or len(stages)
+    for i, st in enumerate(stages, number[0] + 1):
         mark = marks / f"{st.name}.json"
         if st.needs in ran and st.clear:  # what it needs was redone: its own earlier output is stale
             mark.unlink(missing_ok=True)
@@ -492,13 +494,13 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool,
             st.clear()
         if finished(st) or (st.name in used and mark.exists()):
             status[st.name] = json.loads(mark.read_text())
-            print(f"[{i}/{len(stages)}] {st.name}: done earlier ({status[st.name]['seconds']:.0f} s)", flush=True)
+            print(f"[{i}/{total}] {st.name}: done earlier ({status[st.name]['seconds']:.0f} s)", flush=True)
             continue
         if st.needs and not status.get(st.needs, {}).get("ok"):
             status[st.name] = {"stage": st.name, "seconds": 0.0, "ok": False, "error": f"skipped: {st.needs} did not finish"}
-            print(f"[{i}/{len(stages)}] {st.name}: skipped, {st.needs} did not finish", flush=True)
+            print(f"[{i}/{total}] {st.name}: skipped, {st.needs} did not finish", flush=True)
             continue
-        print(f"[{i}/{len(stages)}] {st.describe} ...", flush=True)
+        print(f"[{i}/{total}] {st.describe} ...", flush=True)
         marks.mkdir(parents=True, exist_ok=True)
         if st.name in imported:  # run here now: from now on its marker is this machine's own
             imported.discard(st.name)
@@ -645,12 +647,12 @@ def main(argv=None) -> int:
         status = {m.stem: json.loads(m.read_text()) for m in marks if m.exists()}
     else:
         n_data = sum(st.name in DATA_STAGES for st in stages)
-        status = run_stages(stages[:n_data], out, args.keep_going)
+        status = run_stages(stages[:n_data], out, args.keep_going, number=(0, len(stages)))
         save = None
         if record is not None:  # before any model: the record's episodes must come from this dataset
             print(f"dataset fingerprint {check_fingerprint(out / 'dataset', out, record)[:12]}", flush=True)
             save = lambda: export_record(out, record)
-        status |= run_stages(stages[n_data:], out, args.keep_going, after_each=save)
+        status |= run_stages(stages[n_data:], out, args.keep_going, after_each=save, number=(n_data, len(stages)))
     for st in stages:  # stages stopped part-way: their seconds so far
         so_far = _StageClock.saved(out / "stages", st.name)
         if st.name not in status and so_far is not None:
