@@ -433,6 +433,10 @@ def import_record(record: Path, out: Path) -> int:
     (see :func:`run_stages`)."""
     copied = []
     for rel in _record_files(record) if record.is_dir() else []:
+        if rel.name.startswith("eval_config_"):
+            # kept for the reader only: an evaluation the record did not finish is run again with its
+            # model trained again (and the episodes cleared), and it names this machine's paths
+            continue
         theirs, ours = record / rel, out / rel
         if ours.exists() and rel.name == "episodes.jsonl":
             a, b = _lines(theirs), _lines(ours)
@@ -464,7 +468,8 @@ def export_record(out: Path, record: Path) -> None:
         if not (record / rel).is_file() or (record / rel).read_text() != text:
             atomic_write_text(record / rel, text)
     for rel in set(_record_files(record)) - set(mine) if record.is_dir() else ():
-        (record / rel).unlink()
+        if not rel.name.startswith("eval_config_"):  # not imported (see import_record): not a removal
+            (record / rel).unlink()
 
 
 def run_stages(stages: list[Stage], out: Path, keep_going: bool,

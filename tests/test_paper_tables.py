@@ -362,12 +362,17 @@ def test_a_run_continues_from_its_record_on_a_fresh_machine(pt, tmp_path, monkey
                                                                        "train-b@s0.json"]
     assert len(read_records([pt.eval_log(record, 0)])) == 10
 
+    (first / "eval" / "seed-0" / "eval_config_a.json").write_text('{"dataset": "/machine-1/dataset"}')
+    pt.export_record(first, record)
+    assert (record / "eval" / "seed-0" / "eval_config_a.json").is_file()  # for the reader
     second, ran[:] = tmp_path / "machine-2", []
-    assert pt.import_record(record, second) == 4
+    assert pt.import_record(record, second) == 4  # not the settings file: it names machine 1's paths
+    assert not (second / "eval" / "seed-0" / "eval_config_a.json").exists()
     assert json.loads((second / pt.IMPORTED).read_text()) == ["eval-a@s0", "train-a@s0", "train-b@s0"]
     pt.run_stages(plan(second), second, keep_going=False, after_each=lambda: pt.export_record(second, record))
     assert ran == ["train-b", "eval-b"]  # a: evaluated in the record; b: its checkpoint stayed on machine 1
     assert {r.policy for r in read_records([pt.eval_log(record, 0)])} == {"a", "b"}
+    assert (record / "eval" / "seed-0" / "eval_config_a.json").is_file()  # machine 2 never had it: kept
     assert pt.import_record(record, second) == 0  # the folder's own files are newer: nothing overwritten
     assert json.loads((second / pt.IMPORTED).read_text()) == ["eval-a@s0", "train-a@s0"]  # b is this machine's
 
