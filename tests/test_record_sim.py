@@ -281,12 +281,27 @@ def test_record_sim_operator_flag_records_the_smooth_push(tmp_path):
     env.close()
 
 
-def test_resume_compares_the_sensors_of_files_recorded_before_the_fingerprint(tmp_path, monkeypatch):
-    """Files without `record_config` (the small run's) are compared on what they carry: teleop, voice,
-    cameras and rates; another resolution is refused, the same settings keep the file."""
+def test_resume_refuses_files_recorded_under_the_old_split_rule(tmp_path, monkeypatch):
+    """Until session 17 a layout's split hashed the whole reset vector, and a training target could start
+    in what is now a test cell: such files are not resumed into one dataset with new ones. Files that
+    name no rule (written before it was recorded) and files without any fingerprint are that old."""
     from any2policy.envs import record
 
     cfg = RecordConfig(sim=TINY, teleop=TeleopConfig.clean(), audio=False)
+    current = RecordConfig.fingerprint
+
+    def before_the_rule(self):
+        d = json.loads(current(self))
+        del d["split_rule"]
+        return json.dumps(d, sort_keys=True)
+
+    monkeypatch.setattr(RecordConfig, "fingerprint", before_the_rule)
+    record_suite(tmp_path, ["reach-green"], 1, cfg)
+    monkeypatch.setattr(RecordConfig, "fingerprint", current)
+    with pytest.raises(ConfigError, match=r"reach-green_ep000\.mcap: recorded with another configuration.*"
+                                          r"'whole-vector' -> 'per-part'"):
+        record_suite(tmp_path, ["reach-green"], 1, cfg, resume=True)
+
     written = record.episode_metadata
 
     def without_fingerprint(*args, **kw):
@@ -295,11 +310,11 @@ def test_resume_compares_the_sensors_of_files_recorded_before_the_fingerprint(tm
         return meta
 
     monkeypatch.setattr(record, "episode_metadata", without_fingerprint)
-    record_suite(tmp_path, ["reach-green"], 1, cfg)
+    record_suite(tmp_path / "older", ["reach-green"], 1, cfg)
     monkeypatch.setattr(record, "episode_metadata", written)
-    assert "record_config" not in _metadata(tmp_path / "reach-green_ep000.mcap")
-    first = (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns
-    record_suite(tmp_path, ["reach-green"], 1, cfg, resume=True)
-    assert (tmp_path / "reach-green_ep000.mcap").stat().st_mtime_ns == first
-    with pytest.raises(ConfigError, match=r"reach-green_ep000\.mcap: recorded with another configuration.*cameras\.scene"):
-        record_suite(tmp_path, ["reach-green"], 1, replace(cfg, sim=replace(TINY, width=32, height=32)), resume=True)
+    with pytest.raises(ConfigError, match=r"reach-green_ep000\.mcap: recorded before split rule 'per-part'"):
+        record_suite(tmp_path / "older", ["reach-green"], 1, cfg, resume=True)
+    record_suite(tmp_path / "new", ["reach-green"], 1, cfg)  # this rule's own files are kept
+    first = (tmp_path / "new" / "reach-green_ep000.mcap").stat().st_mtime_ns
+    record_suite(tmp_path / "new", ["reach-green"], 1, cfg, resume=True)
+    assert (tmp_path / "new" / "reach-green_ep000.mcap").stat().st_mtime_ns == first

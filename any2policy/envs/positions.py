@@ -27,6 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# Which rule decided a layout's split: written into every recorded episode, so a recording made under
+# another rule is not resumed into one dataset with these (its training layouts may sit in test cells now).
+SPLIT_RULE = "per-part"  # recordings that name no rule used "whole-vector" (one hash over the vector)
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.7, 0.1, 0.2)  # the paper's 7/1/2 episode split
 CELL_M = 0.02  # cell edge in metres: two layouts in one cell are "the same position"

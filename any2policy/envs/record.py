@@ -41,7 +41,7 @@ from any2policy.common.dicts import nested_differences, with_defaults
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_json, clean_stale_tmp
 from any2policy.common.log import get_logger, progress
-from any2policy.envs.positions import SPLIT_FRACTIONS
+from any2policy.envs.positions import SPLIT_FRACTIONS, SPLIT_RULE
 from any2policy.envs.suite import JOINT_NAMES, SimConfig, SuiteEnv, make_env
 from any2policy.envs.tasks import FAMILIES, MT10, TASKS, family_tasks, get_task
 from any2policy.envs.teleop import TeleopConfig, Teleoperator
@@ -111,7 +111,7 @@ class RecordConfig:
         """Everything that shapes a recorded episode besides its task and seed, as canonical JSON: written
         into every episode, and compared before `--resume` keeps an episode."""
         return json.dumps({"sim": asdict(self.sim), "teleop": self.teleop.as_metadata(),
-                           "voice": self.voice, "audio": self.audio}, sort_keys=True)
+                           "voice": self.voice, "audio": self.audio, "split_rule": SPLIT_RULE}, sort_keys=True)
 
 
 @dataclass
@@ -294,18 +294,15 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
     if meta.get("split", job.split) != job.split:  # the split of episode i depends on the episode count
         raise ConfigError(f"{path}: recorded in the {meta.get('split')!r} split, this run plans {job.split!r} for it "
                           "(another --episodes?); record into a new folder or drop --resume")
+    if "record_config" not in meta:  # recorded before the fingerprint existed, so before the split rule too
+        raise ConfigError(f"{path}: recorded before split rule {SPLIT_RULE!r}: its layout was split on the whole "
+                          "reset vector, so a training layout may lie in a test cell now; record into a new folder "
+                          "or drop --resume")
     new = json.loads(cfg.fingerprint())
-    if "record_config" in meta:
-        # a setting added since the file was written is read at its default, the behaviour it had then
-        old = with_defaults(json.loads(meta["record_config"]), json.loads(RecordConfig().fingerprint()))
-    else:  # recorded before the fingerprint was written: compare what those files carry
-        old = {"teleop": json.loads(meta.get("teleop", "null")), "voice": meta.get("voice"),
-               "cameras": json.loads(meta.get("cameras", "null")), "control_hz": meta.get("control_hz"),
-               "joint_state_hz": meta.get("joint_state_hz")}
-        sim = cfg.sim
-        new = {"teleop": cfg.teleop.as_metadata(), "voice": cfg.voice if cfg.audio else "",
-               "cameras": {c: f"{sim.width}x{sim.height}" for c in sim.cameras},
-               "control_hz": str(sim.control_hz), "joint_state_hz": str(sim.joint_state_hz)}
+    old = json.loads(meta["record_config"])
+    old.setdefault("split_rule", "whole-vector")  # written since the rule changed (session 17)
+    # a setting added since the file was written is read at its default, the behaviour it had then
+    old = with_defaults(old, json.loads(RecordConfig().fingerprint()))
     if old != new:
         diff = nested_differences(old, new)
         raise ConfigError(f"{path}: recorded with another configuration than this run asks for "
