@@ -675,7 +675,7 @@ def main(argv=None) -> int:
     paths = write_report(records, out / "eval", title=f"Paper tables ({args.size})", notes=notes)
     md = render_markdown(records, title=f"Paper tables on metaworld-any ({args.size})", notes=notes)
     atomic_write_text(out / "paper_tables.md", md + "\n" + seed_table(out, seeds) + "\n" + claims(by_seed))
-    if record is not None and not args.report_only:
+    if record is not None:  # the tables too (--report-only: the record's tables are brought up to date)
         export_record(out, record)
     print(claims(by_seed))
     print(f"wrote {out / 'paper_tables.md'} and {', '.join(map(str, paths.values()))} "

@@ -427,7 +427,7 @@ def test_a_record_refuses_a_different_dataset(pt, tmp_path):
 
 def test_report_only_from_a_record_on_a_fresh_machine(pt, tmp_path):
     """`--report-only --record DIR` on a folder that has nothing: the tables come from the record's logs
-    and markers, nothing runs, and the record itself is left as it was."""
+    and markers, nothing runs, and the record gains the tables and nothing else."""
     from any2policy.common.io import atomic_write_json
     from any2policy.eval.records import append_record
 
@@ -442,4 +442,6 @@ def test_report_only_from_a_record_on_a_fresh_machine(pt, tmp_path):
     assert "| train-any2policy@s0 | ok | 1200 |" in md
     assert "Claim 2 (embodied alignment helps): any2policy is higher on 1/1 pairings" in md
     assert not (out / "recordings").exists()
-    assert sorted(p.relative_to(record) for p in record.rglob("*")) == before
+    after = sorted(p.relative_to(record) for p in record.rglob("*"))
+    assert set(after) - set(before) == {Path("paper_tables.md"), Path("eval/results.md"), Path("eval/results.csv")}
+    assert (record / "paper_tables.md").read_text() == md
