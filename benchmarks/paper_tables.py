@@ -2,7 +2,7 @@
 no-alignment ablation (Table 2), the alignment readings, LeRobot ACT on the same dataset, modality
 combinations (Table 4), and the controls that say what a success rate is worth.
 
-    .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, 69 min on 2 cores
+    .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, 69 min on 2 cores (session 6)
     .venv/bin/python benchmarks/paper_tables.py --size small --out runs/paper_tables_small   # hours on 2 cores
     .venv/bin/python benchmarks/paper_tables.py --size paper --out runs/paper_tables         # days on 2 cores (3 seeds)
     .venv/bin/python benchmarks/paper_tables.py --size small --report-only   # the tables of a run in progress
