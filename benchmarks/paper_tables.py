@@ -423,6 +423,17 @@ def _lines(path: Path) -> list[str]:
 IMPORTED = "stages/from-record.json"  # names of the stages whose markers came from a record
 
 
+def _imported(out: Path) -> set[str]:
+    """The stages of OUT whose markers came from a record (:data:`IMPORTED`)."""
+    return set(json.loads((out / IMPORTED).read_text())) if (out / IMPORTED).is_file() else set()
+
+
+def _for_the_reader(rel: Path) -> bool:
+    """Evaluation settings: kept in the record for the reader, never copied back (they name the machine's
+    paths; an evaluation the record did not finish is cleared and rerun with its model trained again)."""
+    return rel.name.startswith("eval_config_")
+
+
 def import_record(record: Path, out: Path) -> int:
     """Copy into OUT the record's files OUT lacks; returns how many were copied.
 
@@ -433,9 +444,7 @@ def import_record(record: Path, out: Path) -> int:
     (see :func:`run_stages`)."""
     copied = []
     for rel in _record_files(record) if record.is_dir() else []:
-        if rel.name.startswith("eval_config_"):
-            # kept for the reader only: an evaluation the record did not finish is run again with its
-            # model trained again (and the episodes cleared), and it names this machine's paths
+        if _for_the_reader(rel):
             continue
         theirs, ours = record / rel, out / rel
         if ours.exists() and rel.name == "episodes.jsonl":
@@ -453,8 +462,7 @@ def import_record(record: Path, out: Path) -> int:
         copied.append(rel)
     marks = [rel.stem for rel in copied if rel.parent == Path("stages")]
     if marks:
-        earlier = json.loads((out / IMPORTED).read_text()) if (out / IMPORTED).is_file() else []
-        atomic_write_json(out / IMPORTED, sorted({*earlier, *marks}))
+        atomic_write_json(out / IMPORTED, sorted(_imported(out) | set(marks)))
     return len(copied)
 
 
@@ -468,7 +476,7 @@ def export_record(out: Path, record: Path) -> None:
         if not (record / rel).is_file() or (record / rel).read_text() != text:
             atomic_write_text(record / rel, text)
     for rel in set(_record_files(record)) - set(mine) if record.is_dir() else ():
-        if not rel.name.startswith("eval_config_"):  # not imported (see import_record): not a removal
+        if not _for_the_reader(rel):  # never imported, so its absence here is no removal
             (record / rel).unlink()
 
 
@@ -488,7 +496,7 @@ def run_stages(stages: list[Stage], out: Path, keep_going: bool,
     def finished(st: Stage) -> bool:
         return (marks / f"{st.name}.json").exists() and all(p.exists() for p in st.outputs)
 
-    imported = set(json.loads((out / IMPORTED).read_text())) if (out / IMPORTED).is_file() else set()
+    imported = _imported(out)
     used = {st.needs for st in stages if st.needs in imported and finished(st)}
     total = number[1] or len(stages)
     for i, st in enumerate(stages, number[0] + 1):
