@@ -38,7 +38,7 @@ class DemoConfig:
     out: str = "runs/demo"  # everything goes under here
     size: str = "small"  # simulated suite size (record-sim --size)
     record_episodes: int = 0  # episodes per task (0 = the size's default; small: 20, i.e. 14 train episodes)
-    train_layouts: str = "task"  # multi-goal training scenes: per goal (task) or shared by the family's goals
+    train_layouts: str = "family"  # multi-goal training scenes: shared by the family's goals (family) or per goal
     workers: int = 2  # processes for record / convert / cache / eval
     # Measured on 2 cores: 0.26 s per step at global batch 64 over 2 torchrun processes with one torch
     # thread each (two threads per process oversubscribe the cores: 20x slower), a 2-frame video

@@ -281,10 +281,12 @@ def test_record_sim_operator_flag_records_the_smooth_push(tmp_path):
     env.close()
 
 
-def test_resume_refuses_files_recorded_under_the_old_split_rule(tmp_path, monkeypatch):
-    """Until session 17 a layout's split hashed the whole reset vector, and a training target could start
-    in what is now a test cell: such files are not resumed into one dataset with new ones. Files that
-    name no rule (written before it was recorded) and files without any fingerprint are that old."""
+@pytest.mark.parametrize("rule,change", [("split_rule", "'whole-vector' -> 'per-part'"),
+                                         ("layout_rule", "'separation' -> 'clear-path'")])
+def test_resume_refuses_files_recorded_under_an_old_rule(tmp_path, monkeypatch, rule, change):
+    """Files recorded before a rule was named used the old one: a layout split on the whole reset vector
+    (a training target could start in what is now a test cell), or family layouts without clear paths.
+    They are not resumed into one dataset with new ones; nor are files without any fingerprint."""
     from any2policy.envs import record
 
     cfg = RecordConfig(sim=TINY, teleop=TeleopConfig.clean(), audio=False)
@@ -292,14 +294,13 @@ def test_resume_refuses_files_recorded_under_the_old_split_rule(tmp_path, monkey
 
     def before_the_rule(self):
         d = json.loads(current(self))
-        del d["split_rule"]
+        del d[rule]
         return json.dumps(d, sort_keys=True)
 
     monkeypatch.setattr(RecordConfig, "fingerprint", before_the_rule)
     record_suite(tmp_path, ["reach-green"], 1, cfg)
     monkeypatch.setattr(RecordConfig, "fingerprint", current)
-    with pytest.raises(ConfigError, match=r"reach-green_ep000\.mcap: recorded with another configuration.*"
-                                          r"'whole-vector' -> 'per-part'"):
+    with pytest.raises(ConfigError, match=r"reach-green_ep000\.mcap: recorded with another configuration.*" + change):
         record_suite(tmp_path, ["reach-green"], 1, cfg, resume=True)
 
     written = record.episode_metadata

@@ -178,12 +178,14 @@ def test_multi_goal_targets_are_split_one_by_one():
 
 
 def test_family_scenes_do_not_leak_the_goal():
-    """Test episodes: the same first frame whichever goal is asked (one layout per seed). Training
-    episodes draw a layout per task (three times the scenes to learn from). Every seed shows all targets."""
+    """Test episodes: the same first frame whichever goal is asked (one layout per seed). With
+    `train_layouts="task"` training episodes draw a layout per task. Every seed shows all targets."""
+    from dataclasses import replace
+
     fam = FAMILIES["push-colors"]
     firsts = {"test": [], "train": []}
     for task in family_tasks("push-colors"):
-        env = make_env(task, 21, SMALL)
+        env = make_env(task, 21, replace(SMALL, train_layouts="task"))
         for split, frames in firsts.items():
             frames.append(env.reset(seed=21, split=split).images["scene"])
         if task.endswith("yellow"):
@@ -198,14 +200,15 @@ def test_family_scenes_do_not_leak_the_goal():
 
 
 def test_shared_training_layouts_show_each_scene_once_per_goal():
-    """`train_layouts="family"`: a training seed gives one scene for every goal (the demos then differ only
-    in the instruction); the default draws per goal. Test scenes are shared either way."""
+    """`train_layouts="family"` (the default): a training seed gives one scene for every goal (the demos then
+    differ only in the instruction); "task" draws per goal. Test scenes are shared either way."""
     from dataclasses import replace
 
-    shared = replace(SMALL, train_layouts="family")
+    shared, per_task = replace(SMALL, train_layouts="family"), replace(SMALL, train_layouts="task")
+    assert SimConfig().train_layouts == "family"
     firsts = {"family": [], "task": [], "test": []}
     for task in family_tasks("reach-colors"):
-        for cfg, runs in ((shared, (("family", "train"), ("test", "test"))), (SMALL, (("task", "train"),))):
+        for cfg, runs in ((shared, (("family", "train"), ("test", "test"))), (per_task, (("task", "train"),))):
             env = make_env(task, 5, cfg)
             for key, split in runs:
                 firsts[key].append(env.reset(seed=5, split=split).images["scene"])
@@ -303,6 +306,33 @@ def test_ignoring_the_instruction_fails_the_family():
             wins[task] += env.succeeded
         env.close()
     assert wins == {"reach-yellow": 4, "reach-blue": 0}
+
+
+def test_family_layouts_leave_a_clear_straight_path_to_every_target():
+    """`FamilySpec.clear_path`: on every drawn layout the straight xy path to each target (from the hand's
+    start for reach, the puck's for push) passes the other targets farther than the success radius; the
+    rule itself refuses a layout whose path runs through a target."""
+    from any2policy.envs.families import clear_paths
+
+    start = np.array([0.0, 0.6])
+    assert not clear_paths(start, np.array([[0.0, 0.75], [0.0, 0.9]]), 0.07)  # the second path crosses the first
+    assert clear_paths(start, np.array([[-0.15, 0.8], [0.15, 0.8]]), 0.07)
+    for task in ("reach-blue", "push-blue"):
+        env = make_env(task, 0, SMALL, render=False)
+        fam = env.task.family_spec
+        for split in ("train", "test"):
+            for seed in range(12):
+                env.reset(seed=seed, split=split)
+                layout = env.mw.layout
+                targets = layout[3:].reshape(-1, 3)[:, :2]
+                begin = layout[:2] if fam.on_table else np.asarray(env.mw.hand_init_pos)[:2]
+                for j, goal in enumerate(targets):
+                    v = goal - begin
+                    for k, other in enumerate(targets):
+                        if k != j:
+                            t = np.clip((other - begin) @ v / (v @ v), 0, 1)
+                            assert np.linalg.norm(other - (begin + t * v)) >= fam.clear_path > 0.05
+        env.close()
 
 
 def _expert_rollout(task: str, seed: int, cfg: SimConfig, render: bool, steps: int):

@@ -38,10 +38,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cameras", default="scene,gripper", help="cameras to record (scene first)")
     p.add_argument("--no-depth", action="store_true", help="do not record the scene depth")
     p.add_argument("--no-audio", action="store_true", help="do not record the spoken instruction")
-    p.add_argument("--train-layouts", choices=("task", "family"), default="task",
-                   help="multi-goal families: training scenes drawn per goal (task) or shared by every goal of "
-                        "the family (family: each scene once per goal, so only the instruction tells the demos "
-                        "apart); test scenes are always shared (default: %(default)s)")
+    p.add_argument("--train-layouts", choices=("task", "family"), default="family",
+                   help="multi-goal families: each training scene demonstrated once per goal from the same reset "
+                        "(family: only the instruction tells the demos apart), or a scene of its own per goal "
+                        "(task); test scenes are always shared (default: %(default)s)")
     p.add_argument("--mesh-faces", type=int, default=800,
                    help="triangles per mesh the renderer draws (0 = full meshes, 3.5x slower on CPU; default 800)")
     p.add_argument("--resume", action="store_true", help="keep episodes an earlier run of the same command finished")
@@ -72,8 +72,8 @@ def run(args) -> int:
         raise ConfigError(f"--suite {args.suite!r}: only metaworld-any exists")
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    tasks, episodes = resolve_tasks([t for t in args.tasks.split(",") if t] or None, args.size)
-    episodes = args.episodes or episodes
+    episodes = resolve_tasks([t for t in args.tasks.split(",") if t] or None, args.size, args.episodes)
+    tasks = list(episodes)
     results = record_suite(args.out, tasks, episodes, config_from_args(args), seed=args.seed,
                            workers=args.workers, resume=args.resume)
     ok = sum(r.success for r in results)

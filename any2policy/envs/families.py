@@ -28,6 +28,9 @@ import mujoco
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
 SubstepHook = Callable[[], None]
+# The family layout rule recordings name (`record_config`): "clear-path" = separation + a clear straight
+# path to every target (`clear_paths`); recordings that name none were drawn under "separation" alone.
+LAYOUT_RULE = "clear-path"
 
 
 class SuiteMixin:
@@ -97,7 +100,10 @@ class MultiGoalMixin:
         if np.any(np.linalg.norm(targets - obj, axis=1) < fam.min_object_distance):
             return False
         d = np.linalg.norm(targets[:, None] - targets[None], axis=-1)
-        return bool(np.all(d[np.triu_indices(len(targets), 1)] >= fam.min_separation))
+        if not np.all(d[np.triu_indices(len(targets), 1)] >= fam.min_separation):
+            return False
+        start = obj if fam.on_table else np.asarray(self.hand_init_pos, np.float64)[:2]
+        return clear_paths(start, targets, fam.clear_path)
 
     def _get_state_rand_vec(self) -> np.ndarray:
         assert self._sampler is not None, "set_sampler() before reset()"
@@ -129,6 +135,18 @@ class MultiGoalMixin:
     def target_positions(self) -> np.ndarray:
         """[n_targets, 3] world positions of the target geoms (after reset)."""
         return np.stack([self.data.geom(f"target_{t.colour}").xpos.copy() for t in self.family.targets])
+
+
+def clear_paths(start: np.ndarray, targets: np.ndarray, clearance: float) -> bool:
+    """Whether the straight segment from `start` [2] to each of `targets` [n, 2] stays at least `clearance`
+    from every other target (xy, metres)."""
+    seg = targets - start  # [n, 2]
+    for j, (a, v) in enumerate(zip(targets, seg)):
+        t = np.clip((targets - start) @ v / max(float(v @ v), 1e-12), 0.0, 1.0)  # [n]: nearest point's fraction
+        gap = np.linalg.norm(targets - (start + t[:, None] * v), axis=1)
+        if np.any(np.delete(gap, j) < clearance):
+            return False
+    return True
 
 
 @cache

@@ -32,6 +32,7 @@ import importlib.metadata
 import json
 import struct
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -41,6 +42,7 @@ from any2policy.common.dicts import nested_differences, with_defaults
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_json, clean_stale_tmp
 from any2policy.common.log import get_logger, progress
+from any2policy.envs.families import LAYOUT_RULE
 from any2policy.envs.positions import SPLIT_FRACTIONS, SPLIT_RULE
 from any2policy.envs.suite import JOINT_NAMES, SimConfig, SuiteEnv, make_env
 from any2policy.envs.tasks import FAMILIES, MT10, TASKS, family_tasks, get_task
@@ -67,14 +69,16 @@ def topic_depth(cam: str) -> str:
 
 
 # -- suite sizes ------------------------------------------------------------------------------------
-# tiny: CI, seconds. small: `make demo`, a few minutes on 2 cores; two families (6 goal tasks) plus three
-# stock scenes, enough episodes per goal for a policy to learn to follow the instruction. paper: every
-# task, 30 episodes each (RoboAny's 30 trajectories per task).
-SIZES: dict[str, tuple[tuple[str, ...], int]] = {
-    "tiny": (("drawer-open", *family_tasks("reach-colors")), 2),
+# size -> (tasks, episodes per stock task, episodes per goal of a family). tiny: CI, seconds. small:
+# `make demo`, a few minutes on 2 cores: two families (6 goal tasks) plus three stock scenes. A family
+# scene is demonstrated once per goal from the same reset, and 60 episodes per goal give 42 training
+# scenes (the 7/1/2 split), each shown with all three instructions. paper: every task, 30 episodes each
+# (RoboAny's 30 trajectories per task).
+SIZES: dict[str, tuple[tuple[str, ...], int, int]] = {
+    "tiny": (("drawer-open", *family_tasks("reach-colors")), 2, 2),
     "small": (("drawer-open", "button-press-topdown", "window-open", *family_tasks("reach-colors"),
-               *family_tasks("push-colors")), 20),
-    "paper": (tuple(TASKS), 30),
+               *family_tasks("push-colors")), 20, 60),
+    "paper": (tuple(TASKS), 30, 30),
 }
 DEFAULT_TASKS = MT10 + tuple(t for f in FAMILIES for t in family_tasks(f))
 
@@ -111,7 +115,8 @@ class RecordConfig:
         """Everything that shapes a recorded episode besides its task and seed, as canonical JSON: written
         into every episode, and compared before `--resume` keeps an episode."""
         return json.dumps({"sim": asdict(self.sim), "teleop": self.teleop.as_metadata(),
-                           "voice": self.voice, "audio": self.audio, "split_rule": SPLIT_RULE}, sort_keys=True)
+                           "voice": self.voice, "audio": self.audio, "split_rule": SPLIT_RULE,
+                           "layout_rule": LAYOUT_RULE}, sort_keys=True)
 
 
 @dataclass
@@ -134,7 +139,8 @@ def episode_metadata(env: SuiteEnv, index: int, cfg: RecordConfig, success: bool
     task = env.task
     meta = {
         "suite": SUITE, "task": task.name, "family": task.family, "goal": task.goal,
-        "episode_index": index, "seed": env.seed, "split": env.split, "success": str(bool(success)).lower(),
+        "episode_index": index, "seed": env.seed, "split": env.split, "scene_id": env.scene_id,
+        "success": str(bool(success)).lower(),
         "success_step": "" if env.success_step is None else env.success_step, "steps": steps,
         "instruction": env.instruction_text, "voice": cfg.voice if cfg.audio else "",
         "init_positions": json.dumps(env.init_positions()),
@@ -235,13 +241,15 @@ class Job:
     file: str
 
 
-def plan(tasks: list[str], episodes: int, base_seed: int) -> list[Job]:
-    """Every (task, episode) of a suite, in a fixed order (task-major: a worker reuses its scene)."""
+def plan(tasks: list[str], episodes: int | Mapping[str, int], base_seed: int) -> list[Job]:
+    """Every (task, episode) of a suite, in a fixed order (task-major: a worker reuses its scene).
+
+    `episodes`: one count for every task, or a count per task (`resolve_tasks`)."""
     jobs = []
     for task in tasks:
-        for i in range(episodes):
-            jobs.append(Job(task, i, episode_seed(base_seed, i), episode_split(i, episodes),
-                            f"{task}_ep{i:03d}.mcap"))
+        n = episodes[task] if isinstance(episodes, Mapping) else episodes
+        for i in range(n):
+            jobs.append(Job(task, i, episode_seed(base_seed, i), episode_split(i, n), f"{task}_ep{i:03d}.mcap"))
     return jobs
 
 
@@ -257,17 +265,20 @@ def _run(job_and_out: tuple[Job, str]) -> EpisodeResult:
     return _WORKER["recorder"].record(job.task, job.index, job.seed, job.split, Path(out) / job.file)
 
 
-def resolve_tasks(tasks: list[str] | None, size: str) -> tuple[list[str], int]:
+def resolve_tasks(tasks: list[str] | None, size: str, episodes: int = 0) -> dict[str, int]:
+    """task -> episodes to record: the size's tasks (or `tasks`; a family name stands for all of its goals)
+    at the size's counts for stock tasks and family goals, or `episodes` for every task when > 0."""
     if size not in SIZES:
         raise ConfigError(f"--size must be one of {', '.join(SIZES)}, got {size!r}")
-    size_tasks, size_episodes = SIZES[size]
+    size_tasks, stock_episodes, family_episodes = SIZES[size]
     names: list[str] = []
     for name in tasks or size_tasks:
-        if name.removesuffix("-v3") in FAMILIES:  # a family name stands for all of its goals
+        if name.removesuffix("-v3") in FAMILIES:
             names += family_tasks(name.removesuffix("-v3"))
         else:
             names.append(get_task(name).name)
-    return list(dict.fromkeys(names)), size_episodes
+    return {n: episodes or (family_episodes if get_task(n).family_spec is not None else stock_episodes)
+            for n in dict.fromkeys(names)}
 
 
 def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | None:
@@ -300,7 +311,8 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
                           "or drop --resume")
     new = json.loads(cfg.fingerprint())
     old = json.loads(meta["record_config"])
-    old.setdefault("split_rule", "whole-vector")  # written since the rule changed (session 17)
+    old.setdefault("split_rule", "whole-vector")  # recordings that name no rule were split on the whole vector
+    old.setdefault("layout_rule", "separation")  # ... and drew family layouts without the clear-path rule
     # a setting added since the file was written is read at its default, the behaviour it had then
     old = with_defaults(old, json.loads(RecordConfig().fingerprint()))
     if old != new:
@@ -313,7 +325,7 @@ def kept_episode(path: Path, job: Job, cfg: RecordConfig) -> EpisodeResult | Non
                          meta.get("success") == "true", int(meta.get("steps", 0)), int(step) if step else None, 0.0)
 
 
-def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, seed: int = 0,
+def record_suite(out: Path, tasks: list[str], episodes: int | Mapping[str, int], cfg: RecordConfig, seed: int = 0,
                  workers: int = 1, resume: bool = False) -> list[EpisodeResult]:
     """Record every episode into `out`; writes `out/suite.json` (the manifest, failed demos flagged)."""
     out = Path(out)
@@ -335,7 +347,7 @@ def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, 
             walls = {e["path"]: e.get("wall_s", 0.0) for e in json.loads(manifest_path.read_text()).get("episodes", [])}
             done = {k: replace(r, wall_s=walls.get(k, 0.0)) for k, r in done.items()}
     todo = [j for j in jobs if j.file not in done]
-    log.info("recording %d episodes (%d tasks x %d) into %s with %d worker(s)%s", len(todo), len(tasks), episodes,
+    log.info("recording %d episodes of %d tasks into %s with %d worker(s)%s", len(todo), len(tasks),
              out, workers, f"; {len(done)} kept from an earlier run" if done else "")
     results: dict[str, EpisodeResult] = {}
     bar = progress(total=len(todo), desc="record-sim", unit="ep")
@@ -359,7 +371,9 @@ def record_suite(out: Path, tasks: list[str], episodes: int, cfg: RecordConfig, 
     bar.close()
     ordered = [results[j.file] if j.file in results else done[j.file] for j in jobs]
     atomic_write_json(manifest_path, {
-        "suite": SUITE, "tasks": tasks, "episodes_per_task": episodes, "seed": seed,
+        "suite": SUITE, "tasks": tasks,
+        "episodes_per_task": dict(episodes) if isinstance(episodes, Mapping) else {t: episodes for t in tasks},
+        "seed": seed,
         "config": {"sim": asdict(cfg.sim), "teleop": cfg.teleop.as_metadata(), "voice": cfg.voice},
         "metaworld_version": importlib.metadata.version("metaworld"),
         "episodes": [asdict(r) for r in ordered],

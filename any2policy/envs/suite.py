@@ -63,9 +63,10 @@ class SimConfig:
     max_steps: int = 100  # control steps (5 s) before an episode ends as failed
     post_success_steps: int = 6  # control steps kept after the first success (0.3 s), then done
     tasks_yaml: str = str(TASKS_YAML)  # paraphrases / voices of the tasks
-    # Where a family's *training* layouts come from (see layout_key): "task" = each goal's own stream, "family"
-    # = one stream per family, so training episode i shows the same scene for every goal of the family.
-    train_layouts: str = "task"
+    # Where a family's *training* layouts come from (see layout_key): "family" = one stream per family, so
+    # training episode i shows the same scene for every goal of the family (the recording protocol: one
+    # reset, then each instruction in turn); "task" = each goal's own stream.
+    train_layouts: str = "family"
     # The scripted operator: "metaworld" = Meta-World's policies (reach aimed at the fingertips, see
     # AIM_FINGERTIPS); "smooth" = the same, but push by the funnel approach of envs/operators.py.
     operator: str = "metaworld"
@@ -111,17 +112,15 @@ class Observation:
         return self.state[len(JOINT_NAMES):]
 
 
-def layout_key(task: TaskSpec, split: str, train_layouts: str = "task") -> str:
+def layout_key(task: TaskSpec, split: str, train_layouts: str = "family") -> str:
     """Which stream a reset's positions are drawn from: the task's own, or its family's.
 
-    Evaluation episodes (val / test) of a family share one layout per seed whichever goal is asked,
-    so the same first frame differs only in the instruction. Training episodes draw per task by default
-    (`train_layouts="task"`): a family's goals then bring three times as many distinct layouts. The
-    price: every training scene is shown with one goal only, so a policy can fit the demos by
-    recognising the scene and never read the instruction (measured: swapping the instruction moved
-    the reach actions by 0.003, benchmarks/instruction_use.py). `train_layouts="family"` shows each
-    training scene once per goal: pairs that differ only in the instruction, which only the
-    instruction can explain.
+    Evaluation episodes (val / test) of a family share one layout per seed whichever goal is asked, so
+    the same first frame differs only in the instruction. Training episodes do too by default
+    (`train_layouts="family"`): each training scene is demonstrated once per goal from the same reset,
+    pairs of demos that only the instruction tells apart. With `train_layouts="task"` each goal draws its
+    own training scenes; a policy can then fit the demos by recognising the scene and never read the
+    instruction (swapping the instruction moved its reach actions by 0.003, benchmarks/instruction_use.py).
     """
     fam = task.family_spec
     shared = split != "train" or train_layouts == "family"
@@ -205,6 +204,12 @@ class SuiteEnv:
         """The paraphrase this episode's operator reads (held-out texts for test episodes)."""
         return instruction_for(self.task.name, self.split, self.seed, self.cfg.tasks_yaml)
 
+    @property
+    def scene_id(self) -> str:
+        """Which reset this episode starts from: `<layout stream>:<split>:<seed>`. Episodes with the same
+        scene id start from the same layout (a family's goals demonstrated in one scene share it)."""
+        return f"{layout_key(self.task, self.split, self.cfg.train_layouts)}:{self.split}:{self.seed}"
+
     def reset(self, seed: int | None = None, split: str | None = None) -> Observation:
         """Start the episode of (task, split, seed): fresh positions from the split's cells.
 
@@ -259,10 +264,18 @@ class SuiteEnv:
         name = f"metaworld.policies.{type(self._expert).__name__}"
         return f"{name} (goal moved to aim the fingertips)" if self.task.metaworld in AIM_FINGERTIPS else name
 
-    def expert_action(self, obs: Observation | None = None) -> np.ndarray:
-        """The scripted expert's action [4] for `obs` (default: the latest observation)."""
+    def expert_action(self, obs: Observation | None = None, goal_index: int | None = None) -> np.ndarray:
+        """The scripted expert's action [4] for `obs` (default: the latest observation).
+
+        `goal_index` (family tasks): steer to that target of the scene instead of the asked one, as an
+        operator told another goal would (the success test stays the asked goal's); None or the asked
+        index: the expert of the recordings, unchanged.
+        """
         obs = self._last if obs is None else obs
         privileged = obs.privileged
+        if goal_index is not None and goal_index != self.task.goal_index:
+            privileged = privileged.copy()
+            privileged[-3:] = self.goal_point(goal_index)  # the goal slot every scripted expert steers to
         if self.cfg.operator == "smooth" and self.task.metaworld in SMOOTH_OPERATORS:
             return SMOOTH_OPERATORS[self.task.metaworld](privileged)
         if self.task.metaworld in AIM_FINGERTIPS:
@@ -284,6 +297,19 @@ class SuiteEnv:
         """Distance (m) to its target within which a family task succeeds (Meta-World's own tests)."""
         fam = self.task.family_spec
         return SUCCESS_RADIUS.get(fam.base, 0.05) if fam is not None else 0.05
+
+    def goal_point(self, index: int) -> np.ndarray:
+        """Family tasks: the goal point [3] (m) of target `index` as Meta-World's success test would use it
+        were that target asked: its centre, at the object's height for a pad on the table, as in
+        `target_distances` (the asked target's is the env's own goal, `mw._target_pos`)."""
+        fam = self.task.family_spec
+        if fam is None or not 0 <= index < len(fam.targets):
+            raise ConfigError(f"task {self.task.name}: no target {index} (a family task has 0..{len(fam.targets) - 1})"
+                              if fam is not None else f"task {self.task.name} is a stock task: it has one goal")
+        point = self.mw.target_positions()[index]
+        if fam.on_table:
+            point[2] = self.mw._target_pos[2]
+        return point
 
     def target_distances(self) -> tuple[np.ndarray, int] | None:
         """Family tasks: (distance [G] in metres from the point that must reach the goal - the fingertips

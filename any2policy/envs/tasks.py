@@ -53,6 +53,10 @@ class FamilySpec:
     on_table: bool  # True: flat pads on the table (the goal is the object's height); False: markers in the air
     min_separation: float = 0.12  # between target centres (m, xy): more than twice the family's success radius
     min_object_distance: float = 0.15  # target to the object's start (m, xy): Meta-World's own reset rule
+    # The straight xy path to each target (from the hand's start for reach, the object's start otherwise)
+    # passes every other target at least this far away (m): more than the success radius, so going
+    # straight to the named target never meets another one's success test on the way.
+    clear_path: float = 0.07
 
     def task(self, target: TargetSpec) -> str:
         return f"{self.base}-{target.colour}"
