@@ -225,3 +225,38 @@ def test_a_combination_gets_the_assets_its_modalities_get_alone():
             assert {m: used[m] for m in c.instructions} == {m: alone[m] for m in c.instructions}, (seed, c.name)
         drawn.add(alone["audio"])
     assert len(drawn) > 3  # the pools are really drawn from across seeds, not always index 0
+
+
+def test_the_training_seed_comes_from_the_run_or_the_flag(tmp_path):
+    """An Any2Policy run's config.yaml train.seed, a control's seed, else 0; --train-seed overrides it and
+    is part of what makes an episode done: another seed of the same label is run, not skipped."""
+    import argparse
+    import json
+
+    from any2policy.eval.commands import add_arguments
+    from any2policy.eval.loading import resolve_tasks, resolve_train_seed
+
+    run = tmp_path / "run"
+    (run / "pretrained_model").mkdir(parents=True)
+    (run / "config.yaml").write_text("train:\n  seed: 3\n")
+    assert resolve_train_seed(str(run)) == resolve_train_seed(str(run / "pretrained_model")) == 3
+    ctl = tmp_path / "ctl"
+    ctl.mkdir()
+    (ctl / "control.json").write_text(json.dumps({"kind": "blind", "config": {"seed": 2}}))
+    assert resolve_train_seed(str(ctl)) == 2 and resolve_train_seed("expert") == 0
+    (run / "config.yaml").write_text("train:\n  seed: three\n")
+    with pytest.raises(ConfigError, match="training seed 'three' is not an integer; give --train-seed"):
+        resolve_train_seed(str(run))
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(["--policy", "expert", "--out", "x", "--swap", "--train-seed", "4"])
+    assert args.swap and args.train_seed == 4
+    assert resolve_tasks(EvalConfig(policy="expert", out="", tasks=["drawer-open", "push-colors"])) == \
+        ["drawer-open", "push-yellow", "push-blue", "push-green"]  # a family name: its goals
+    base = dict(policy="expert", out=str(tmp_path / "ev"), tasks=["drawer-open"], episodes=1, max_steps=3,
+                videos_per_pairing=0)
+    assert [r.train_seed for r in evaluate(EvalConfig(**base, train_seed=5))] == [5]
+    assert [r.train_seed for r in evaluate(EvalConfig(**base, train_seed=6))] == [6]
+    assert sorted(r.train_seed for r in read_records([tmp_path / "ev" / "episodes.jsonl"])) == [5, 6]
+    assert [r.train_seed for r in evaluate(EvalConfig(**base))] == [0]  # the expert's own: 0

@@ -130,7 +130,8 @@ def test_first_targets_are_counted_per_family_and_pairing(tmp_path):
     assert "| p | text:image | reach-colors | 1/4 | 1/4 | 0 | 1 / 2 / 1 |" in md
     assert "| old | text:image | reach-colors | 0/1 | 0/1 | 0 | - |" in md
     line = next(x for x in summary_lines(records) if x.startswith("p "))
-    assert line.endswith("families, first target named/another/none: 1 / 2 / 1")
+    assert line.endswith("families, first target named/another/none: 1 / 2 / 1 (named in 1 of 3 reaching one); "
+                         "scenes with a success 1/4, 0 beyond one per scene")
     assert "first target" not in next(x for x in summary_lines(records) if x.startswith("old "))
 
 
@@ -172,8 +173,52 @@ def test_margins_are_paired_on_the_scenes_both_were_run_on(tmp_path):
                if (r["policy"], r["scope"]) == ("any2policy", "all"))
     assert float(row["margin_vs_blind"]) == pytest.approx(0.25) and row["margin_scenes_vs_blind"] == "4"
     assert row["margin_vs_instruction_blind"] == ""  # never run: no margin, not a margin over 0
-    assert "50 [15-85] (+25 vs blind)" in paths["md"].read_text()
+    # its interval: the differences 0, +1, 0, 0 of the 4 shared scenes, resampled
+    assert "50 [15-85] (+25 [+0, +75] vs blind)" in paths["md"].read_text()
     # the control ran on only seeds 0-1 of the policy's 0-3: margin over 2 of 4, and the cell says so
     md = _report_from_log(pol + blind[:2], tmp_path / "b")
-    assert "50 [15-85] (+50 vs blind on 2/4)" in md
+    assert "50 [15-85] (+50 [+0, +100] vs blind on 2/4)" in md
     assert "| blind | all | 2/2 |" not in md and "| blind | all | 1/2 |" in md
+
+
+def test_old_logs_read_and_swap_episodes_stay_out_of_the_cells(tmp_path):
+    """A line written before the swap control and the training seed reads as an own-instruction episode of
+    training seed 0; a swap episode of the same scene is another episode (resume) and counts in the swap
+    gap only, never in a cell's success rate, its margins or its scene use."""
+    import json
+
+    from any2policy.eval.report import scene_use, summarise, swap_gaps
+
+    log = tmp_path / "episodes.jsonl"
+    log.write_text(json.dumps({"policy": "p", "task": "reach-blue", "family": "reach-colors", "pairing": "text:image",
+                               "seed": 1, "success": True, "steps": 5, "return": 0.0}) + "\n")
+    (old,) = read_records([log])
+    assert (old.condition, old.instruction_task, old.train_seed, old.instructed) == ("own", "", 0, "reach-blue")
+    append_record(log, EpisodeRecord("p", "reach-blue", "reach-colors", "text:image", 1, False, 100, 0.0,
+                                     condition="swap", instruction_task="reach-green"))
+    recs = read_records([log])
+    assert len({r.key for r in recs}) == 2
+    cell = summarise(recs)[("p", "text:image", "all")]
+    assert (cell.n, cell.successes) == (1, 1) and scene_use(recs)[("p", "text:image", "reach-colors")].episodes == 1
+    gap = swap_gaps(recs)[("p", "text:image", "family:reach-colors")]
+    assert (gap.pairs, gap.own_successes, gap.swap_successes, gap.gap.estimate) == (1, 1, 0, 1.0)
+
+
+def test_margins_pair_on_training_seeds_and_clustered_cells_show_the_bootstrap(tmp_path):
+    """The policy at training seeds 0 and 1, the control at seed 0 only: the margin is over the seed-0
+    episodes (`on 6/12`). A family cell (three goals a scene) pooling two seeds shows the bootstrap interval
+    beside Wilson's; results.csv has both, the margins' intervals and the counts of seeds and units."""
+    goals = ("reach-yellow", "reach-blue", "reach-green")
+    pol = [EpisodeRecord("p", t, "reach-colors", "text:image", s, ts == 0, 10, 0.0, train_seed=ts)
+           for ts in (0, 1) for s in (1, 2) for t in goals]
+    blind = [EpisodeRecord("blind", t, "reach-colors", "text:image", s, False, 10, 0.0) for s in (1, 2) for t in goals]
+    paths = write_report(pol + blind, tmp_path)
+    md = paths["md"].read_text()
+    row = next(r for r in csv.DictReader(paths["csv"].read_text().splitlines()) if (r["policy"], r["scope"]) == ("p", "all"))
+    assert (row["train_seeds"], row["units"], row["margin_scenes_vs_blind"]) == ("2", "4", "6")
+    assert float(row["margin_vs_blind"]) == 1.0 and float(row["margin_low_vs_blind"]) == 1.0
+    # seed 0 all won, seed 1 all lost: resampling the seeds gives 0 %, 50 % or 100 %
+    assert (float(row["boot_low"]), float(row["boot_high"])) == (0.0, 1.0)
+    lo, hi = wilson_interval(6, 12)
+    assert f"50 [{100 * lo:.0f}-{100 * hi:.0f}] {{0-100}} (+100 [+100, +100] vs blind on 6/12)" in md
+    assert "bootstrap interval} where episodes share a test scene" in md

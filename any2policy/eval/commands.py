@@ -16,7 +16,8 @@ def add_arguments(p) -> None:
                         "or `expert` / `random`")
     p.add_argument("--out", required=True, help="output folder (episodes.jsonl, results.md/.csv, plots, videos)")
     p.add_argument("--suite", default=d.suite, help="simulated suite (default: %(default)s)")
-    p.add_argument("--tasks", default="", help="comma-separated task names (default: the dataset's tasks)")
+    p.add_argument("--tasks", default="", help="comma-separated task names, a family name for all its goals "
+                   "(e.g. reach-colors,drawer-open; default: the dataset's tasks)")
     p.add_argument("--size", default=d.size, help="suite size for the task list when no dataset names it")
     p.add_argument("--pairs", default="text:image",
                    help="all | table1 | table4 | comma-separated INSTRUCTIONS:OBSERVATIONS, e.g. "
@@ -37,6 +38,12 @@ def add_arguments(p) -> None:
                    "before simplified meshes existed; default: %(default)s)")
     p.add_argument("--operator", choices=OPERATORS, default=d.operator,
                    help="scripted operator behind `--policy expert` (as `record-sim --operator`; default: %(default)s)")
+    p.add_argument("--swap", action="store_true",
+                   help="the swap control: also run every family episode with a sibling goal's instruction (same "
+                   "scene, success on the asked goal); the report gives the swap gap")
+    p.add_argument("--train-seed", type=int, default=None, metavar="SEED",
+                   help="training seed logged with every episode (the bootstrap's upper level; default: the run's "
+                   "config.yaml train.seed, a control's seed, else 0)")
     p.add_argument("--no-report", action="store_true", help="only append to episodes.jsonl (several policies, one report)")
 
 
@@ -49,7 +56,8 @@ def run(args) -> int:
                      pairings=[p.name for p in parse_pairings(args.pairs)], episodes=args.episodes, seed=args.seed,
                      workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
                      dataset=args.dataset, label=args.label, device=args.device,
-                     temporal_ensemble=args.temporal_ensemble, mesh_faces=args.mesh_faces, operator=args.operator)
+                     temporal_ensemble=args.temporal_ensemble, mesh_faces=args.mesh_faces, operator=args.operator,
+                     swap=args.swap, train_seed=args.train_seed)
     mine = evaluate(cfg)
     for line in summary_lines(mine):
         print(line)

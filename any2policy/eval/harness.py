@@ -7,6 +7,10 @@ unseen initial states (a paired design: differences between pairings are not pla
 environment draws its object/goal placement from the task's *test* split (`any2policy.envs`), disjoint
 from the positions recorded for training. Finished episodes are appended to `episodes.jsonl` one by
 one; a rerun of the same command skips them, so a killed evaluation resumes where it stopped.
+
+With `swap`, every episode of a multi-goal family task is run a second time with the instruction of a
+sibling goal of the same family (`swap_sibling`), on the same scene, success still measured on the asked
+goal: a policy that follows its instruction fails it (the swap gap, `report.swap_gaps`).
 """
 
 from __future__ import annotations
@@ -53,6 +57,11 @@ class EvalConfig:
     # the scripted operator behind `--policy expert` and env.expert_action (SimConfig.operator); a
     # learned policy's observations do not depend on it
     operator: str = "metaworld"
+    # the swap control: also run every family episode with a sibling goal's instruction (`swap_sibling`)
+    swap: bool = False
+    # training seed of the evaluated model, logged per episode (the bootstrap's upper level); None = the
+    # run's own (`loading.resolve_train_seed`: config.yaml train.seed, control.json's seed, else 0)
+    train_seed: int | None = None
 
 
 # Settings that change what an episode of a given (label, task, pairing, seed) does: a rerun into the same
@@ -114,10 +123,31 @@ def check_pairings(cfg: EvalConfig) -> None:
 
 @dataclass(frozen=True)
 class Job:
-    task: str  # suite task
+    task: str  # suite task (the asked goal: success is measured on it)
     pairing: str  # Pairing.name
     seed: int  # env seed
     video: str  # relative mp4 path to write, "" = none
+    instruction_task: str = ""  # swap control: the sibling task whose instruction is given; "" = the task's own
+
+    @property
+    def condition(self) -> str:
+        return "swap" if self.instruction_task else "own"
+
+
+def swap_sibling(task: str, seed: int) -> str | None:
+    """The sibling goal whose instruction the swap episode of (task, seed) is given; None for a stock task.
+
+    Within one scene (seed) the siblings are the family's goals cyclically shifted by 1 + seed % (G - 1):
+    every goal gets another goal's instruction and every instruction is given once per scene; over
+    consecutive seeds each goal is given each of its siblings' instructions equally often.
+    """
+    from any2policy.envs.tasks import family_tasks, get_task
+
+    spec = get_task(task)
+    goals = family_tasks(spec.family) if spec.family_spec is not None else []
+    if len(goals) < 2:
+        return None
+    return goals[(spec.goal_index + 1 + seed % (len(goals) - 1)) % len(goals)]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -157,42 +187,57 @@ def _env_for(ctx: dict, task: str, seed: int):
 
 def _run_job(job: Job, ctx: dict | None = None) -> EpisodeRecord:
     """One episode in this worker's context (or in `ctx`, e.g. a context a test assembled)."""
+    from any2policy.envs.tasks import get_task
     from any2policy.eval.rollout import run_episode, write_video
 
     ctx = _WORKER if ctx is None else ctx
     cfg: EvalConfig = ctx["cfg"]
     pairing = Pairing.parse(job.pairing)
     env = _env_for(ctx, job.task, job.seed)
-    instruction, used = ctx["instructions"](job.task, pairing, job.seed)
-    out = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], job.seed, ctx["max_steps"],
-                      record_video=bool(job.video))
+    source = job.instruction_task or job.task
+    # a swap episode draws the sibling's assets exactly as the sibling's own episode of this seed does
+    instruction, used = ctx["instructions"](source, pairing, job.seed)
+    policy = ctx["policy"]
+    if getattr(policy, "reads_text", False) and "text" not in instruction:
+        # the scripted expert finds its goal in the text only: give it the text of the same task and seed
+        text, _ = ctx["instructions"](source, Pairing(("text",), pairing.observations), job.seed)
+        instruction = {**instruction, "text": text["text"]}
+    named = get_task(source).goal_index if job.instruction_task else None
+    out = run_episode(env, policy, instruction, pairing, ctx["builder"], job.seed, ctx["max_steps"],
+                      record_video=bool(job.video), named_goal=named)
     if job.video and out.frames:
         write_video(Path(cfg.out) / job.video, out.frames, fps=ctx["fps"])
     return EpisodeRecord(policy=ctx["label"], task=job.task, family=ctx["family_of"](job.task),
                          pairing=job.pairing, seed=job.seed, success=out.success, steps=out.steps, ret=out.ret,
                          wall_s=round(out.wall_s, 3), video=job.video if out.frames else "",
-                         extra={**used, **({"first_target": out.first_target} if out.first_target else {})})
+                         extra={**used, **({"first_target": out.first_target} if out.first_target else {})},
+                         condition=job.condition, instruction_task=source, train_seed=int(cfg.train_seed or 0))
 
 
 # ------------------------------------------------------------------------------------------------
 # driver side
 
 def plan_jobs(cfg: EvalConfig, tasks: list[str], label: str) -> list[Job]:
-    """Every (task, pairing, seed); the first episodes of the first task of each pairing keep a video."""
+    """Every (task, pairing, seed), and with `cfg.swap` its swap episode on a family task; the first
+    episodes of the first task of each pairing keep a video (own instruction only)."""
     jobs = []
     for p in cfg.pairings:
         for ti, task in enumerate(tasks):
             for i in range(cfg.episodes):
+                seed = cfg.seed + i
                 video = ""
                 if ti == 0 and i < cfg.videos_per_pairing:
-                    video = f"videos/{label}/{p.replace(':', '__')}/{task}_seed{cfg.seed + i}.mp4"
-                jobs.append(Job(task, p, cfg.seed + i, video))
+                    video = f"videos/{label}/{p.replace(':', '__')}/{task}_seed{seed}.mp4"
+                jobs.append(Job(task, p, seed, video))
+                sibling = swap_sibling(task, seed) if cfg.swap else None
+                if sibling:
+                    jobs.append(Job(task, p, seed, "", instruction_task=sibling))
     return jobs
 
 
 def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
     """Run every missing episode of `cfg` and return all records of this policy label in `cfg.out`."""
-    from any2policy.eval.loading import resolve_label, resolve_tasks
+    from any2policy.eval.loading import resolve_label, resolve_tasks, resolve_train_seed
 
     for p in cfg.pairings:
         Pairing.parse(p)  # fail on a bad name before any worker starts
@@ -208,18 +253,22 @@ def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
     cfg.label = label
     tasks = resolve_tasks(cfg)
     cfg.tasks = tasks
+    if cfg.train_seed is None:
+        cfg.train_seed = resolve_train_seed(cfg.policy)
     log_path = out / "episodes.jsonl"
     done = done_keys(log_path)
     if any(key[0] == label for key in done):
         check_same_settings(out / f"eval_config_{label}.json", cfg, derived_label=derived)
     atomic_write_json(out / f"eval_config_{label}.json", asdict(cfg))
-    todo = [j for j in plan_jobs(cfg, tasks, label) if (label, j.task, j.pairing, j.seed) not in done]
-    total = len(tasks) * len(cfg.pairings) * cfg.episodes
+    jobs = plan_jobs(cfg, tasks, label)
+    todo = [j for j in jobs if (label, j.task, j.pairing, j.seed, j.condition, cfg.train_seed) not in done]
+    total = len(jobs)
     if len(todo) < total:
         log.info("%s: %d of %d episodes already in %s, running the other %d", label, total - len(todo), total,
                  log_path, len(todo))
-    log.info("evaluating %s on %d tasks x %d pairings x %d episodes with %d worker(s)", label, len(tasks),
-             len(cfg.pairings), cfg.episodes, cfg.workers)
+    log.info("evaluating %s (training seed %d) on %d tasks x %d pairings x %d episodes%s with %d worker(s)", label,
+             cfg.train_seed, len(tasks), len(cfg.pairings), cfg.episodes,
+             " (+ the swap control on the family tasks)" if cfg.swap else "", cfg.workers)
     bar = progress(total=len(todo), desc=f"eval {label}", unit="ep")
     wins = 0
 
@@ -242,4 +291,4 @@ def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
             for fut in cf.as_completed([pool.submit(_run_job, j) for j in todo]):
                 record(fut.result())
     bar.close()
-    return [r for r in read_records([log_path]) if r.policy == label]
+    return [r for r in read_records([log_path]) if r.policy == label and r.train_seed == cfg.train_seed]

@@ -57,6 +57,27 @@ def resolve_label(spec: str) -> str:
     return run_folder(spec).name if kind == "any2policy" else kind
 
 
+def resolve_train_seed(spec: str) -> int:
+    """The training seed of the model behind --policy: an Any2Policy run's `config.yaml` `train.seed`, a
+    control's `control.json` config seed, a LeRobot checkpoint's `train_config.json` seed; else 0 (the
+    expert, a random policy, a run that records none)."""
+    kind = policy_kind(spec)
+    seed: Any = None
+    if kind == "any2policy":
+        seed = (_run_config(run_folder(spec)).get("train") or {}).get("seed")
+    elif kind == "control":
+        meta = json.loads((Path(spec) / "control.json").read_text())
+        seed = meta.get("seed", (meta.get("config") or {}).get("seed"))
+    elif kind == "lerobot":
+        from any2policy.eval.lerobot_policy import find_pretrained
+
+        train_config = find_pretrained(spec) / "train_config.json"
+        seed = json.loads(train_config.read_text()).get("seed") if train_config.is_file() else None
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+        raise ConfigError(f"--policy {spec}: its training seed {seed!r} is not an integer; give --train-seed")
+    return int(seed or 0)
+
+
 def run_folder(spec: str | Path) -> Path:
     """A training run's folder from `--policy RUN` or `--policy RUN/pretrained_model` (resolved)."""
     path = Path(spec).resolve()
@@ -89,10 +110,11 @@ def resolve_dataset(cfg) -> Path | None:
 
 
 def resolve_tasks(cfg) -> list[str]:
-    from any2policy.envs.tasks import get_task
+    """The task names of --tasks (a family name, e.g. `reach-colors`, stands for its goals), else the dataset's."""
+    from any2policy.envs.tasks import FAMILIES, family_tasks, get_task
 
     if cfg.tasks:
-        names = list(cfg.tasks)
+        names = list(dict.fromkeys(t for n in cfg.tasks for t in (family_tasks(n) if n in FAMILIES else [n])))
     else:
         root = resolve_dataset(cfg)
         if root is None:
@@ -155,7 +177,9 @@ class InstructionProvider:
         if task not in texts:
             raise ConfigError(f"task {task!r} has no paraphrases in tasks.yaml")
         held = texts[task].for_split("test")
-        return {"texts": held, "audio": [speak(held[0], voices[-1])]}
+        # kept: espeak runs once per task, not once per draw (the expert draws its text beside a non-text pairing)
+        self._given[task] = {"texts": held, "audio": [speak(held[0], voices[-1])]}
+        return self._given[task]
 
     def __call__(self, task: str, pairing: Pairing, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
         """({modality: raw asset}, {modality: which asset index}) for this episode."""

@@ -30,10 +30,21 @@ class EpisodeRecord:
     wall_s: float = 0.0  # seconds for this rollout (rendering + policy)
     video: str = ""  # rollout mp4 relative to the eval folder, "" when not saved
     extra: dict = field(default_factory=dict)  # anything else worth keeping (instruction used, ...)
+    # "own": the instruction of `task`; "swap": a sibling goal's of the same family (the swap control),
+    # success still measured on `task`'s goal
+    condition: str = "own"
+    instruction_task: str = ""  # the task whose instruction assets were given ("" in logs before the swap control)
+    train_seed: int = 0  # training seed of the evaluated model (the bootstrap's upper level)
 
     @property
-    def key(self) -> tuple[str, str, str, int]:
-        return (self.policy, self.task, self.pairing, self.seed)
+    def key(self) -> tuple[str, str, str, int, str, int]:
+        """What makes an episode done on resume: one per (policy, task, pairing, seed, condition, training seed)."""
+        return (self.policy, self.task, self.pairing, self.seed, self.condition, self.train_seed)
+
+    @property
+    def instructed(self) -> str:
+        """The task whose instruction the policy was given."""
+        return self.instruction_task or self.task
 
     @property
     def group(self) -> str:
@@ -94,7 +105,8 @@ def read_records(paths: Iterable[str | os.PathLike]) -> list[EpisodeRecord]:
     return out
 
 
-def done_keys(path: str | os.PathLike) -> set[tuple[str, str, str, int]]:
+def done_keys(path: str | os.PathLike) -> set[tuple[str, str, str, int, str, int]]:
+    """The `EpisodeRecord.key` of every episode in the log."""
     return {r.key for r in read_records([path])}
 
 

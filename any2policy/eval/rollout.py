@@ -73,30 +73,33 @@ class ObservationBuilder:
 
 class FirstTarget:
     """Which target of a multi-goal scene an episode's moved point (fingertips or object) comes within
-    `radius` of first: "named" (the asked one), "another" or "none"; "" for a stock task (a single goal).
+    `radius` of first: "named" (the one the instruction names), "asked" (the goal success is measured on,
+    where the instruction names another: the swap control), "another" or "none"; "" for a stock task.
 
     Every goal of a family is tested on the same scenes, so a policy that ignores the instruction goes to
     the same target whichever goal is asked: its first target is the named one in about 1 of 3 episodes.
     A policy that follows the instruction goes to the named one, whether or not it then succeeds.
     """
 
-    def __init__(self, env, radius: float | None = None):
+    def __init__(self, env, radius: float | None = None, named: int | None = None):
         self._measure = getattr(env, "target_distances", None)
         # the family's own success radius (Meta-World: 5 cm for reach and push, 7 cm for pick-place)
         self.radius = radius if radius is not None else getattr(env, "target_radius", 0.05)
+        self.named = named  # index of the target the instruction names (None: the asked one)
         self.value = "none" if self._measure is not None and self._measure() is not None else ""
 
     def update(self, success: bool = False) -> None:
         """Call after every control step, with the step's success flag."""
         if self.value != "none":
             return
-        if success:  # success is the named target reached; within the control step's substeps, before
-            self.value = "named"  # the end-of-step position measured below may have left the ball again
+        dist, asked = self._measure()
+        named = asked if self.named is None else self.named
+        if success:  # success is the asked target reached; within the control step's substeps, before
+            self.value = "named" if named == asked else "asked"  # the end-of-step position may have left it
             return
-        dist, named = self._measure()
         inside = np.flatnonzero(dist < self.radius)
         if inside.size:
-            self.value = "named" if named in inside else "another"
+            self.value = "named" if named in inside else "asked" if asked in inside else "another"
 
 
 @dataclass
@@ -107,12 +110,16 @@ class EpisodeOutcome:
     wall_s: float  # seconds
     frames: list[np.ndarray] = field(default_factory=list)  # scene RGB per step when recording a video
     first_observation: dict[str, Any] | None = None  # the policy observation at t = 0 (for skew tests)
-    first_target: str = ""  # multi-goal scenes: FirstTarget.value ("named" / "another" / "none"); "" stock
+    first_target: str = ""  # multi-goal scenes: FirstTarget.value ("named" / "asked" / "another" / "none"); "" stock
 
 
 def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairing, builder: ObservationBuilder,
-                seed: int, max_steps: int, record_video: bool = False, keep_first: bool = False) -> EpisodeOutcome:
-    """Roll `policy` out in `env` (already made for this seed) for at most `max_steps` control steps."""
+                seed: int, max_steps: int, record_video: bool = False, keep_first: bool = False,
+                named_goal: int | None = None) -> EpisodeOutcome:
+    """Roll `policy` out in `env` (already made for this seed) for at most `max_steps` control steps.
+
+    `named_goal`: on a family scene, the target the instruction names when it is not the asked one (the
+    swap control), for the first-target outcome; success is the asked goal's either way."""
     t0 = time.perf_counter()
     env_obs = env.reset()
     builder.start_episode()
@@ -122,7 +129,7 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
     success, ret, steps = False, 0.0, 0
     frames: list[np.ndarray] = []
     first = None
-    target = FirstTarget(env)
+    target = FirstTarget(env, named=named_goal)
     for steps in range(1, max_steps + 1):
         obs = builder(env_obs, pairing)
         if keep_first and first is None:
