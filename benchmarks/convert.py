@@ -185,7 +185,11 @@ def align_to_spill(rec: Path, spill: Path, depth_codec: str, pointcloud_hz: floa
 
 def stage_lerobot_alone(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float, streaming: bool) -> None:
     """lerobot's own writer on already-aligned frames (alignment + point clouds done before the clock),
-    with the settings the converter uses (streaming encoder, depth preset) or lerobot's defaults."""
+    with the settings the converter uses (streaming encoder, depth preset) or lerobot's defaults.
+
+    Through the converter's ``LeRobotWriter``, so ``save_episode`` runs with the same exact-output fast
+    paths as in a conversion (``distinct_column_stats``, ``batched_image_embedding``): the ratio
+    compares the rest of the converter with one and the same writer."""
     from any2policy.data.writers.lerobot import LeRobotWriter, LeRobotWriterConfig, lerobot_features
 
     ep = align_to_spill(rec, out.parent / f"spill_lr{int(streaming)}", depth_codec, pointcloud_hz)

@@ -269,3 +269,21 @@ def test_held_out_goals_and_demos_come_from_test_episodes():
     out = _held_out_from_test(picks, {4}, rows)
     assert [r["episode_index"] for _, r in out] == [0, 1, 2, 3, 16] and out[4][1]["split"] == "test"
     assert _held_out_from_test(picks, {4}, rows[:14]) == picks  # no test episode: kept as it is
+
+
+@pytest.mark.xdist_group("instructions")
+def test_speech_synthesised_in_parallel_is_each_texts_own_speech(dataset):
+    """Every text is spoken up front, a few espeak-ng processes at a time: each wav is what one
+    ``tts.speak`` call gives; the caller's torch thread count is left as it was."""
+    import torch
+
+    root, _, _, index = dataset
+    spec = load_tasks_yaml(root.parent / "tasks.yaml")
+    for entry in index.values():
+        voices = (spec.tasks[entry["name"]].voices or spec.voices) if entry["name"] in spec.tasks else spec.voices
+        spoken = [a for a in entry["audio"] if a["voice"] != "recorded"]
+        assert len(spoken) == len(entry["texts"]) * len(voices)
+        for a in spoken:
+            pcm, _ = tts.read_wav(root / a["path"])
+            np.testing.assert_array_equal(pcm, tts.speak(entry["texts"][a["text_index"]], voice=a["voice"]))
+    assert torch.get_num_threads() == 1  # conftest's setting, restored after the decoding

@@ -211,3 +211,17 @@ def test_repeated_points_become_padding_not_duplicates():
     assert len(np.unique(np.flatnonzero(mask))) == mask.sum() and not pts[~mask].any()
     pts, mask = process_points(xyz, None, PointCloudConfig(num_points=10, voxel_size=0.01))
     assert mask.sum() == 4  # the voxel grid merges the copies first
+
+
+def test_workspace_crop_is_numpys_all_of_the_six_comparisons():
+    """The crop's per-column test keeps exactly the points that ``np.all(lo <= xyz <= hi, axis=1)`` keeps,
+    points on the box faces and non-finite coordinates included."""
+    from any2policy.data.pointcloud import _inside
+
+    rng = np.random.default_rng(5)
+    lo, hi = np.array([-0.4, 0.3, -0.01], np.float32), np.array([0.4, 1.0, 0.45], np.float32)
+    xyz = rng.uniform(-1, 1.5, (5000, 3)).astype(np.float32)
+    xyz[:50] = np.where(rng.random((50, 3)) < 0.5, lo, hi)  # exactly on a face or corner
+    xyz[50:60, 1] = np.nan
+    xyz[60:70, 2] = np.inf
+    np.testing.assert_array_equal(_inside(xyz, lo, hi), np.all((xyz >= lo) & (xyz <= hi), axis=1))

@@ -59,14 +59,14 @@ def test_recorded_episode_becomes_a_multimodal_lerobot_dataset(converted):
 
 
 def test_shared_scene_episodes_decode_to_the_same_first_frame(tmp_path):
-    """Two goals of one family shown the same training scene (`--train-layouts family`): identical first
+    """Two goals of one family shown the same training scene (`--train-layouts family`, the default): identical first
     frames as rendered must stay identical in the dataset's video, whatever the arm did next. With
     lerobot's default AV1 settings they did not (docs/convert.md, "Causal video")."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rec, out = tmp_path / "rec", tmp_path / "dataset"
     assert main(["record-sim", "--tasks", "reach-green,reach-blue", "--episodes", "1", "--clean",
-                 "--train-layouts", "family", "--out", str(rec), "-q"]) == 0
+                 "--out", str(rec), "-q"]) == 0  # the default: one scene, demonstrated for each goal
     assert main(["convert", str(rec), "--recipe", str(SUITE_DIR / "recipe.yaml"), "--out", str(out), "--no-mcap",
                  "-q"]) == 0
     ds = LeRobotDataset("local/metaworld-any", root=out)
@@ -78,3 +78,7 @@ def test_shared_scene_episodes_decode_to_the_same_first_frame(tmp_path):
     assert ds[starts[0]]["instruction.text"] != ds[starts[1]]["instruction.text"]  # two goals asked
     assert not np.allclose(second[0].numpy(), second[1].numpy(), atol=0.05)  # the arms part at once
     np.testing.assert_array_equal(first[0].numpy(), first[1].numpy())
+    # the recording names the scene both started from, and the converter keeps it per episode
+    episodes = json.loads((out / "meta" / "any2policy" / "episodes.json").read_text())
+    scenes = {r["task_name"]: r["scene_id"] for r in episodes.values()}
+    assert scenes["reach-green"] == scenes["reach-blue"] == f"reach-colors:train:{episode_seed(0, 0)}"

@@ -235,14 +235,31 @@ def task_for(metadata, spoken: str, recipe: Recipe, tasks: dict[str, list[str]])
     return recipe.name.replace("-", " ").replace("_", " "), None
 
 
+_TASK_TEXTS: dict[tuple, dict[str, list[str]]] = {}
+
+
 def load_task_texts(recipe: Recipe) -> dict[str, list[str]]:
-    """Task name -> paraphrases from the recipe's tasks.yaml (the modalities' loader), {} without one."""
+    """Task name -> paraphrases from the recipe's tasks.yaml (the modalities' loader), {} without one.
+
+    Parsed once per process and file version (path, size, mtime): every shard asks for it, and the
+    parent parses it before forking the workers, which inherit the result."""
     if recipe.instructions is None:
         return {}
     from any2policy.data.instructions import load_tasks_yaml
 
-    spec = load_tasks_yaml(recipe.instructions)
-    return {name: list(t.texts) for name, t in spec.tasks.items()}
+    path = Path(recipe.instructions)
+    try:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    except OSError:
+        key = None  # missing: load_tasks_yaml says so
+    if key is None or key not in _TASK_TEXTS:
+        spec = load_tasks_yaml(path)
+        texts = {name: list(t.texts) for name, t in spec.tasks.items()}
+        if key is None:
+            return texts
+        _TASK_TEXTS[key] = texts
+    return {name: list(texts) for name, texts in _TASK_TEXTS[key].items()}
 
 
 def is_static_tf_topic(topic: str) -> bool:
@@ -551,6 +568,7 @@ def _episode_row(path: Path, ep: AlignedEpisode, n: int, task: str, task_name: s
     """shard.json's row of a written episode; writes its recorded audio and (optionally) its MCAP."""
     row = {"source": str(path), "index_in_source": ep.index_in_source, "frames": n, "task": task,
            "task_name": task_name, "t0_ns": ep.t0_ns, "metadata": _jsonable(ep.metadata),
+           "scene_id": scene_of(ep.metadata, recipe.episodes.scene_id),
            "diagnostics": ep.diagnostics,
            "camera_info": {f: _camera_info_json(ci) for f, ci in ep.camera_info.items()}}
     if ep.audio:
@@ -584,6 +602,14 @@ def _camera_info_json(ci) -> dict:
     return {"width": int(ci.width), "height": int(ci.height), "K": np.asarray(ci.K, float).reshape(3, 3).tolist(),
             "D": np.asarray(ci.D, float).ravel().tolist(), "distortion_model": ci.distortion_model,
             "frame": ci.frame_id}
+
+
+def scene_of(metadata, path: str) -> str | None:
+    """The scene id at the dotted `path` of a recording's metadata (`episode.scene_id`), or None."""
+    node = metadata
+    for part in path.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    return None if node in (None, "") else str(node)
 
 
 def _jsonable(obj):
@@ -697,13 +723,39 @@ def _run_shards(paths: list[Path], indices: list[int], recipe: Recipe, staging: 
         import multiprocessing as mp
 
         # fork: workers inherit the already imported libraries (a cold lerobot/torch import costs
-        # 20-50 s here). The pool is created before the progress bar, so no thread exists at fork time.
+        # 9-20 s of CPU here, once per process), so import them first. The pool is created before the
+        # progress bar, so no Python thread exists at fork time.
+        preload(recipe)
         with ProcessPoolExecutor(max_workers=opts.workers, mp_context=mp.get_context("fork")) as pool:
             futures = {pool.submit(convert_recording, *a): i for i, a in zip(indices, args)}
             with progress(total=len(paths), desc="recordings", unit="rec") as bar:
                 for fut in as_completed(futures):
                     bar.update()
                     yield futures[fut], fut.result()
+
+
+# What a shard imports on first use, beyond this module: lerobot (with torch, HF datasets, PyAV), the
+# readers, aligner, point clouds and writers. Not cv2: importing it starts OpenCV's thread pool, which a
+# fork would not carry over (it costs ~30 ms in each worker instead).
+PRELOAD = ("lerobot.datasets", "lerobot.datasets.aggregate", "lerobot.datasets.dataset_metadata",
+           "any2policy.data.readers.registry", "any2policy.data.readers.mcap_reader",
+           "any2policy.data.readers.rosbag_reader", "any2policy.data.sync", "any2policy.data.pointcloud",
+           "any2policy.data.instructions", "any2policy.data.writers.lerobot",
+           "any2policy.data.writers.mcap_episode", "fpsample", "soundfile")
+
+
+def preload(recipe: Recipe | None = None) -> None:
+    """Import what the shards (and the merge) use, and parse the recipe's tasks.yaml, in this process:
+    worker processes forked afterwards inherit them instead of each paying the cold import (~9 CPU-s
+    for lerobot + torch on this machine; the demo's conversion forks 2 shard and 2 merge workers)."""
+    import importlib
+
+    for name in PRELOAD:
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
+    if recipe is not None:
+        with contextlib.suppress(Any2PolicyError):  # a bad tasks.yaml is reported by each shard
+            load_task_texts(recipe)
 
 
 def _run_ray(args: list[tuple], indices: list[int], workers: int, bar):
@@ -779,7 +831,7 @@ def _write_sidecar(root: Path, staging: Path, kept: list[tuple[ShardResult, dict
                      "task": row["task"], "task_name": row["task_name"], "t0_ns": row["t0_ns"],
                      "seed": _maybe_int(ep_md.get("seed")), "success": _maybe_bool(ep_md.get("success")),
                      "split": ep_md.get("split", "train") if isinstance(ep_md, dict) else "train",
-                     "metadata": md}
+                     "scene_id": row.get("scene_id"), "metadata": md}
             for feat, a in (row.get("audio") or {}).items():
                 dst = side / "audio" / f"episode_{index:06d}.{feat.split('.')[-1]}.wav"
                 dst.parent.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,7 @@ task's assets through its ``task_index``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -400,23 +401,78 @@ def build_instruction_assets(root: Path, tasks: TasksSpec | str | Path | None, e
             t.goal_images or t.demo_videos for t in spec.tasks.values()):
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
-        meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+        from any2policy.data.writers.lerobot import episode_index_loader
+
+        with episode_index_loader():  # the episode rows without their stats: all LeRobotFrames reads
+            meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+
+    names_of: dict[int, str | None] = {}
+    for task_index, task_rows in sorted(by_task.items()):
+        names = {r.get("task_name") for r in task_rows} - {None}
+        names_of[task_index] = min(names) if names else None
+        if len(names) > 1:
+            log.warning("task_index %d has episodes of several task names %s; using %s's assets",
+                        task_index, sorted(names), names_of[task_index])
+    speech = _speak_all({(text, voice) for task_index, task_rows in by_task.items()
+                         for text, voice in _spoken(names_of[task_index], task_rows, spec)}, rate_wpm)
 
     sidecar_path = root / ASSETS_DIR.parent / "episodes.json"
     sidecar = json.loads(sidecar_path.read_text()) if sidecar_path.is_file() else {}
     index: dict[str, dict] = {}
     clean_stale_tmp(root / ASSETS_DIR.parent)
-    with atomic_dir(root / ASSETS_DIR) as tmp_dir:
+    with atomic_dir(root / ASSETS_DIR) as tmp_dir, _torch_threads(1):
         for task_index, task_rows in progress(sorted(by_task.items()), desc="instruction assets", unit="task"):
-            names = {r.get("task_name") for r in task_rows} - {None}
-            name = min(names) if names else None
-            if len(names) > 1:
-                log.warning("task_index %d has episodes of several task names %s; using %s's assets",
-                            task_index, sorted(names), name)
-            entry = _build_task(tmp_dir, task_index, name, task_rows, spec, root, meta, rate_wpm, sidecar)
+            entry = _build_task(tmp_dir, task_index, names_of[task_index], task_rows, spec, root, meta, rate_wpm,
+                                sidecar, speech)
             index[str(task_index)] = entry
     atomic_write_json(root / INDEX_FILE, index)
     return index
+
+
+def _texts_voices(name: str | None, task_rows: list[dict], spec: TasksSpec) -> tuple[list[str], list[str]]:
+    """A task's paraphrases (tasks.yaml, else its recorded text) and the voices that speak each."""
+    ts = spec.tasks.get(name) if name else None
+    texts = ts.texts if ts else [task_rows[0].get("task") or ""]
+    return texts, (ts.voices if ts and ts.voices else spec.voices)
+
+
+def _spoken(name: str | None, task_rows: list[dict], spec: TasksSpec) -> list[tuple[str, str]]:
+    texts, voices = _texts_voices(name, task_rows, spec)
+    return [(text, voice) for text in texts for voice in voices]
+
+
+def _speak_all(jobs: set[tuple[str, str]], rate_wpm: int) -> dict[tuple[str, str], np.ndarray]:
+    """``tts.speak`` of every (text, voice), a few at a time: each is an espeak-ng process (~70 ms of
+    wall on 2 cores, mostly waiting), and the demo's tasks need ~60 of them. Deterministic, so the
+    samples are those of one call after another; an error is raised as ``speak`` raises it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = sorted(jobs)
+    if len(jobs) <= 1:
+        return {job: tts.speak(job[0], voice=job[1], rate_wpm=rate_wpm) for job in jobs}
+    with ThreadPoolExecutor(max_workers=min(4, len(jobs))) as pool:
+        pcm = list(pool.map(lambda job: tts.speak(job[0], voice=job[1], rate_wpm=rate_wpm), jobs))
+    return dict(zip(jobs, pcm))
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """torch's intra-op threads set to `n` inside the block (restored after), if torch is loaded.
+
+    lerobot's video decoder copies each decoded frame with torch; on a busy 2-core machine torch's
+    default thread pool made that ~13x slower (0.76 s instead of 0.06 s for a 27-frame clip)."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def split_of(held_out: bool) -> str:
@@ -424,12 +480,12 @@ def split_of(held_out: bool) -> str:
 
 
 def _build_task(tmp_dir: Path, task_index: int, name: str | None, task_rows: list[dict], spec: TasksSpec,
-                root: Path, meta, rate_wpm: int, sidecar: dict) -> dict:
+                root: Path, meta, rate_wpm: int, sidecar: dict, speech: dict | None = None) -> dict:
     ts = spec.tasks.get(name) if name else None
     recorded = task_rows[0].get("task") or ""
-    texts = ts.texts if ts else [recorded]
-    voices = (ts.voices if ts and ts.voices else spec.voices)
+    texts, voices = _texts_voices(name, task_rows, spec)
     held = ts.held_out if ts else HeldOutSpec()
+    speech = speech or {}
     folder = tmp_dir / f"{task_index:03d}"
     rel = ASSETS_DIR / f"{task_index:03d}"
     text_splits = [split_of(k in held.texts) for k in range(len(texts))]
@@ -439,7 +495,8 @@ def _build_task(tmp_dir: Path, task_index: int, name: str | None, task_rows: lis
     for k, text in enumerate(texts):
         for voice in voices:
             fname = f"audio/{k}_{_voice_tag(voice)}.wav"
-            tts.write_wav(folder / fname, tts.speak(text, voice=voice, rate_wpm=rate_wpm))
+            pcm = speech.get((text, voice))
+            tts.write_wav(folder / fname, pcm if pcm is not None else tts.speak(text, voice=voice, rate_wpm=rate_wpm))
             entry["audio"].append({"path": str(rel / fname), "voice": voice, "text_index": k,
                                    "split": split_of(k in held.texts or voice in held.voices)})
     for r in task_rows:  # speech recorded with the episode itself (e.g. an /instruction_audio topic)

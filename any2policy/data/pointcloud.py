@@ -191,6 +191,18 @@ def _transform(xyz: np.ndarray, extrinsics: np.ndarray | None) -> np.ndarray:
     return (xyz.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
 
 
+def _inside(xyz: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``lo <= xyz <= hi`` on all three axes, per point: the same comparisons as
+    ``np.all((xyz >= lo) & (xyz <= hi), axis=1)``, combined per column in place (~4x faster: numpy's
+    ``all`` over a 3-wide axis is slow)."""
+    inside = np.greater_equal(xyz[:, 0], lo[0])
+    inside &= xyz[:, 0] <= hi[0]
+    for a in (1, 2):
+        inside &= xyz[:, a] >= lo[a]
+        inside &= xyz[:, a] <= hi[a]
+    return inside
+
+
 def process_points(xyz: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfig,
                    extrinsics: np.ndarray | None = None, *, finite: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Crop, voxel-downsample and farthest-point-sample a cloud to exactly ``cfg.num_points``.
@@ -212,7 +224,7 @@ def process_points(xyz: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfi
             xyz, rgb = xyz[ok], None if rgb is None else rgb[ok]
     xyz = _transform(xyz, extrinsics)
     if cfg.crop_min is not None:
-        inside = np.all((xyz >= np.asarray(cfg.crop_min, np.float32)) & (xyz <= np.asarray(cfg.crop_max, np.float32)), axis=1)
+        inside = _inside(xyz, np.asarray(cfg.crop_min, np.float32), np.asarray(cfg.crop_max, np.float32))
         xyz, rgb = xyz[inside], None if rgb is None else rgb[inside]
     xyz, rgb = voxel_downsample(xyz, rgb, cfg.voxel_size)
     idx = farthest_point_indices(xyz, cfg.num_points, cfg.seed, cfg.fps_bucket_height)

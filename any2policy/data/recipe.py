@@ -53,6 +53,10 @@ class EpisodeSplit:
     mode: str = "file"                 # file (one recording = one episode) | marker | gap
     marker: str | None = None          # marker: every message on this topic starts an episode
     gap_s: float = 1.0                 # gap: a silence longer than this (all topics) starts an episode
+    # Where the recording's metadata names the scene (the reset) an episode started from, as a dotted
+    # path into it (MCAP metadata record `episode`, key `scene_id`, by default). Episodes of one scene
+    # demonstrated for several goals share it; training relabels goals only among them. Absent: no scene.
+    scene_id: str = "episode.scene_id"
 
 
 @dataclass
@@ -210,14 +214,17 @@ class Recipe:
     @staticmethod
     def _episodes(v: _Validator, raw: Any) -> EpisodeSplit:
         if not isinstance(raw, dict) or "split" not in raw:
-            raise v.err("episodes", "must be {split: file} | {split: {marker: /topic}} | {split: {gap_s: 1.0}}")
+            raise v.err("episodes", "must be {split: file} | {split: {marker: /topic}} | {split: {gap_s: 1.0}}"
+                        " (+ optional scene_id: metadata.path)")
+        v.no_unknown("episodes", raw, {"split", "scene_id"})
+        scene = v.get(raw, "scene_id", str, key="episodes") or EpisodeSplit.scene_id
         split = raw["split"]
         if split == "file":
-            return EpisodeSplit("file")
+            return EpisodeSplit("file", scene_id=scene)
         if isinstance(split, dict) and "marker" in split:
-            return EpisodeSplit("marker", marker=v.get(split, "marker", str, key="episodes.split"))
+            return EpisodeSplit("marker", marker=v.get(split, "marker", str, key="episodes.split"), scene_id=scene)
         if isinstance(split, dict) and "gap_s" in split:
-            return EpisodeSplit("gap", gap_s=v.positive(split, "gap_s", key="episodes.split"))
+            return EpisodeSplit("gap", gap_s=v.positive(split, "gap_s", key="episodes.split"), scene_id=scene)
         raise v.err("episodes.split", f"{split!r}: expected file, {{marker: /topic}} or {{gap_s: seconds}}")
 
     @staticmethod

@@ -5,7 +5,7 @@ fps: 20                        # the control / camera rate of the recordings
 robot_type: sawyer
 time_base: header
 max_stamp_skew_s: 0.5
-episodes: {split: file}        # one MCAP per episode
+episodes: {split: file, scene_id: episode.scene_id}   # one MCAP per episode; the reset it started from
 timestamps: repair
 streams:
   /camera/scene/image_raw:   {feature: observation.images.scene, sync: nearest, tolerance_s: 0.025, required: true,

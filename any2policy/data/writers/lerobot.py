@@ -225,7 +225,7 @@ class LeRobotWriter:
     def save_episode(self, source) -> int:
         """lerobot's ``save_episode`` for the frames added since the last one. Returns their count."""
         dropped = dict(getattr(self._encoder, "_dropped_frames", {}) or {})
-        with hf_progress_bars_off():
+        with hf_progress_bars_off(), distinct_column_stats(), batched_image_embedding():
             self.ds.save_episode(parallel_encoding=self.cfg.parallel_encoding)
         if any(dropped.values()):
             raise DataError(f"lerobot's streaming encoder dropped frames {dropped}; rerun with a larger "
@@ -285,6 +285,70 @@ class LeRobotWriter:
             self.finalize()
 
 
+@contextlib.contextmanager
+def distinct_column_stats():
+    """Inside the block, lerobot's episode statistics of a bool ``[T, N]`` feature (the point-cloud
+    mask) are computed once per *distinct* column and copied to the columns equal to it.
+
+    lerobot computes min/max/mean/std and five histogram quantiles (5000 bins) for each of the N = 1024
+    columns in Python: ~0.25 s per episode on 2 cores, most of ``save_episode``'s own CPU. A mask has
+    few distinct columns (all True while >= N points survive; a True prefix of per-frame length
+    otherwise). Every statistic of a column depends on that column's values only, and bool sums are
+    exact in float32, so the result is identical, value for value and dtype for dtype
+    (``tests/test_convert_fastpaths.py::test_distinct_column_stats_are_lerobots``).
+    """
+    from lerobot.datasets import compute_stats
+
+    original = getattr(compute_stats, "get_feature_stats", None)
+    if original is None:  # another lerobot: its own code, unchanged
+        yield
+        return
+
+    def get_feature_stats(array, axis, keepdims, quantile_list=None):
+        if (isinstance(array, np.ndarray) and array.dtype == np.bool_ and array.ndim == 2
+                and axis in (0, (0,)) and array.shape[0] >= 2):
+            distinct, inverse = np.unique(array, axis=1, return_inverse=True)
+            if distinct.shape[1] < array.shape[1]:
+                stats = original(np.ascontiguousarray(distinct), axis, keepdims, quantile_list)
+                inverse = inverse.reshape(-1)
+                return {k: v if k == "count" else v[..., inverse] for k, v in stats.items()}
+        return original(array, axis, keepdims, quantile_list)
+
+    compute_stats.get_feature_stats = get_feature_stats
+    try:
+        yield
+    finally:
+        compute_stats.get_feature_stats = original
+
+
+@contextlib.contextmanager
+def batched_image_embedding():
+    """Inside the block, lerobot's ``save_episode`` embeds the episode's image files (depth stored as
+    images) into its Arrow table with one ``embed_table_storage`` call per batch of rows instead of one
+    per row: ``embed_table_storage`` re-derives the HF features of the whole schema on every call, the
+    larger part of ``embed_images``' cost (~3x faster). The same table -- columns, values, schema
+    metadata (with the random HF fingerprint that ``map`` writes in both cases)
+    (``tests/test_convert_fastpaths.py::test_batched_image_embedding_is_lerobots``)."""
+    from datasets.table import embed_table_storage
+    from lerobot.datasets import dataset_writer
+
+    original = getattr(dataset_writer, "embed_images", None)
+    if original is None:  # another lerobot: its own code, unchanged
+        yield
+        return
+
+    def embed_images(dataset):
+        fmt = dataset.format
+        dataset = dataset.with_format("arrow").map(embed_table_storage, batched=True)
+        return dataset.with_format(**fmt)
+
+    dataset_writer.embed_images = embed_images
+    try:
+        yield
+    finally:
+        dataset_writer.embed_images = original
+
+
 def merge_group_size(n: int) -> int:
     """Shards per first-level group when merging `n` shards (0 = one flat ``aggregate_datasets`` call).
 
@@ -329,6 +393,8 @@ def merge_datasets(roots: list[Path], repo_id: str, out_root: Path, group: int |
                 import multiprocessing as mp
                 from concurrent.futures import ProcessPoolExecutor
 
+                from lerobot.datasets import aggregate  # noqa: F401 - imported once, inherited by the forks
+
                 with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as pool:
                     list(pool.map(_aggregate, *zip(*jobs)))  # re-raises a group's error here
             else:
@@ -351,31 +417,173 @@ def _aggregate(roots: list[Path], repo_id: str, out_root: Path) -> None:
 
     import datasets as hf_datasets
 
-    features = LeRobotDatasetMetadata(repo_id, root=roots[0]).features
+    with episode_index_loader():
+        features = LeRobotDatasetMetadata(repo_id, root=roots[0]).features
     # pandas cannot concatenate the HF Array2D extension column either: keep one data file per shard
     concatenate_data = not any(len(f["shape"]) > 1 for f in features.values() if f["dtype"] not in ("video", "image"))
     hf_features = get_hf_features_from_features(features)
     original = aggregate.to_parquet_one_row_group_per_episode
+    original_images = getattr(aggregate, "to_parquet_with_hf_images", None)
 
     def typed_writer(df, path):
         if not set(hf_features).issubset(df.columns):
             return original(df, path)
-        table = hf_datasets.Dataset.from_dict(df.to_dict(orient="list"), features=hf_features) \
-            .with_format("arrow")[:]
+        table = hf_table(df, hf_features)
+        if table is None:  # a column our builder does not know: HF's own (slow) encoding
+            table = hf_datasets.Dataset.from_dict(df.to_dict(orient="list"), features=hf_features) \
+                .with_format("arrow")[:]
+        write_table_one_row_group_per_episode(table, path)
+
+    def images_writer(df, path, features=None):
+        table = hf_table(df, features, fingerprint=True) if features is not None else None
+        if table is None or "episode_index" not in table.column_names:
+            return original_images(df, path, features=features)
         write_table_one_row_group_per_episode(table, path)
 
     aggregate.to_parquet_one_row_group_per_episode = typed_writer
+    if original_images is not None:
+        aggregate.to_parquet_with_hf_images = images_writer
     # The stream copies remux with movflags=faststart, and FFmpeg's mp4 muxer announces every
     # "second pass" at info level: 180 lines on the terminal for the demo's merge.
     from any2policy.common.log import quiet_libav
 
     quiet_libav()
     try:
-        with hf_progress_bars_off():
+        with (hf_progress_bars_off(), episode_index_loader(),
+              hf_cache_in(out_root.parent / f".{out_root.name}.hf-cache")):
             aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=list(roots), aggr_root=out_root,
                                          concatenate_data=concatenate_data)
     finally:
         aggregate.to_parquet_one_row_group_per_episode = original
+        if original_images is not None:
+            aggregate.to_parquet_with_hf_images = original_images
+
+
+def hf_table(df, features, fingerprint: bool = False):
+    """The Arrow table that lerobot's merge writes for a data frame `df` of frames (the HF ``Features``
+    `features` of the dataset), built column by column from numpy, or None when a column is of a kind
+    this does not handle (the caller then uses lerobot's own path).
+
+    lerobot builds it with ``datasets.Dataset.from_dict(df.to_dict(orient="list"), features)`` (plus
+    ``embed_images`` for image features): every point of every cloud becomes a Python float first,
+    ~0.12 s per one-episode shard, twice per shard in a grouped merge. Here: the same column order,
+    types, values and schema metadata (``huggingface`` features; with `fingerprint`, the random
+    fingerprint that HF's ``map`` in ``embed_images`` adds), ~0.02 s. Image cells must already carry
+    their bytes (a finished dataset's do); their path becomes its base name, as ``embed_images`` does.
+    ``tests/test_convert_fastpaths.py::test_hf_table_is_lerobots_for_every_column_kind`` compares both builds.
+    """
+    import pyarrow as pa
+    from datasets.arrow_dataset import update_metadata_with_features
+    from datasets.features.features import Image, _ArrayXDExtensionType, numpy_to_pyarrow_listarray
+
+    names = list(df.columns)
+    if set(names) != set(features):
+        return None
+    schema = features.arrow_schema
+    arrays = []
+    try:
+        for name in names:
+            feature, ftype, values = features[name], schema.field(name).type, df[name].to_numpy()
+            if isinstance(feature, Image):
+                cells = []
+                for c in values:
+                    if not isinstance(c, dict) or c.get("bytes") is None:
+                        return None
+                    path = c.get("path")
+                    cells.append({"bytes": c["bytes"], "path": None if path is None else os.path.basename(path)})
+                arrays.append(pa.array(cells, type=ftype))
+            elif isinstance(ftype, _ArrayXDExtensionType):
+                storage = numpy_to_pyarrow_listarray(np.stack(values)).cast(ftype.storage_type)
+                arrays.append(pa.ExtensionArray.from_storage(ftype, storage))
+            elif pa.types.is_list(ftype) or pa.types.is_fixed_size_list(ftype):
+                if not pa.types.is_primitive(ftype.value_type):
+                    return None
+                stacked = np.stack(values) if values.dtype == object else values
+                if stacked.ndim != 2:
+                    return None
+                arrays.append(numpy_to_pyarrow_listarray(stacked).cast(ftype))
+            elif pa.types.is_primitive(ftype) or pa.types.is_string(ftype):
+                if values.dtype == object and not pa.types.is_string(ftype):
+                    return None
+                arrays.append(pa.array(values, type=ftype))
+            else:
+                return None
+    except (ValueError, TypeError, pa.ArrowException):
+        return None
+    table = update_metadata_with_features(pa.Table.from_arrays(arrays, names=names), features)
+    if fingerprint:
+        import json
+
+        from datasets.fingerprint import generate_random_fingerprint
+
+        meta = json.loads(table.schema.metadata[b"huggingface"])
+        meta["fingerprint"] = generate_random_fingerprint()
+        table = table.replace_schema_metadata({"huggingface": json.dumps(meta)})
+    return table
+
+
+def load_episode_index(local_dir: Path):
+    """What lerobot's ``io_utils.load_episodes`` returns -- the ``meta/episodes`` rows without their
+    ``stats/*`` columns, as an HF dataset with the same features and values -- read with pyarrow.
+
+    lerobot reads every column through ``datasets.Dataset.from_parquet`` (an Arrow cache build under
+    ``~/.cache/huggingface``) and then drops the stats: with a point-cloud mask those are ~120 nested
+    columns, and HF's feature handling of them costs ~0.25 s per one-episode shard on 2 cores, the
+    larger part of the merge's per-shard cost. Reading only the columns kept takes ~25 ms.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    import datasets as hf_datasets
+
+    paths = sorted((Path(local_dir) / "meta" / "episodes").glob("*/*.parquet"))
+    if not paths:
+        raise FileNotFoundError(f"Provided directory does not contain any parquet file: {local_dir}")
+    keep = [n for n in pq.read_schema(paths[0]).names if not n.startswith("stats/")]
+    return hf_datasets.Dataset(pa.concat_tables([pq.read_table(p, columns=keep) for p in paths]))
+
+
+@contextlib.contextmanager
+def episode_index_loader():
+    """Inside the block, lerobot's metadata loads ``meta/episodes`` through :func:`load_episode_index`
+    (same rows, features and values; lerobot's own loader if ours fails on a layout it does not know).
+    Used around the merge and the instruction assets, in one thread at a time."""
+    from lerobot.datasets import dataset_metadata
+
+    original = getattr(dataset_metadata, "load_episodes", None)
+    if original is None:  # another lerobot: its own code, unchanged
+        yield
+        return
+
+    def load(local_dir):
+        try:
+            return load_episode_index(local_dir)
+        except Exception:  # noqa: BLE001 - lerobot's reader decides (and reports) what is wrong
+            return original(local_dir)
+
+    dataset_metadata.load_episodes = load
+    try:
+        yield
+    finally:
+        dataset_metadata.load_episodes = original
+
+
+@contextlib.contextmanager
+def hf_cache_in(folder: Path):
+    """HF ``datasets``' Arrow cache (lerobot's merge reads each shard's data parquet through
+    ``Dataset.from_parquet``, which caches a copy) in `folder`, deleted on exit: not under
+    ``~/.cache/huggingface``, where every conversion used to leave one cache folder per shard."""
+    import shutil
+
+    from datasets import config as hf_config
+
+    original = hf_config.HF_DATASETS_CACHE
+    hf_config.HF_DATASETS_CACHE = Path(folder)
+    try:
+        yield
+    finally:
+        hf_config.HF_DATASETS_CACHE = original
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def drop_bool_stats(root: Path) -> list[str]:
