@@ -69,6 +69,22 @@ def make_cameras_upright(model: mujoco.MjModel, data: mujoco.MjData, names: list
     return fixed
 
 
+def aim_camera(model: mujoco.MjModel, data: mujoco.MjData, name: str, eye, target, fovy: float) -> None:
+    """Place world-fixed camera `name` at `eye` (m, world), looking at `target`, image up towards +z,
+    with vertical field of view `fovy` (degrees). MuJoCo cameras look along their -z axis, y up."""
+    eye, target = np.asarray(eye, np.float64), np.asarray(target, np.float64)
+    back = eye - target
+    back /= np.linalg.norm(back)  # the camera's +z (it looks along -z)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.stack([right, up, back], 1).ravel())  # columns: the camera's x, y, z in world
+    cid = model.camera(name).id
+    model.cam_pos[cid], model.cam_quat[cid], model.cam_fovy[cid] = eye, quat, fovy
+    mujoco.mj_forward(model, data)
+
+
 def intrinsics(model: mujoco.MjModel, cam_name: str, width: int, height: int) -> np.ndarray:
     """Pinhole K [3, 3] of a MuJoCo camera rendered at width x height.
 

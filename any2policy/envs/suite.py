@@ -30,16 +30,25 @@ from any2policy.common.mujoco_setup import setup_mujoco
 from any2policy.envs.families import build_metaworld_env
 from any2policy.envs.operators import OPERATORS, SMOOTH_OPERATORS
 from any2policy.envs.positions import PositionSampler, stable_hash
-from any2policy.envs.render import RenderConfig, RGBDRenderer, intrinsics, make_cameras_upright
+from any2policy.envs.render import RenderConfig, RGBDRenderer, aim_camera, intrinsics, make_cameras_upright
 from any2policy.envs.tasks import TASKS_YAML, TaskSpec, get_task, load_task_texts
 
 setup_mujoco()  # must run before mujoco / metaworld are imported (MUJOCO_GL, torch._dynamo order)
 import mujoco
 from metaworld.policies import ENV_POLICY_MAP
 
-# Logical camera name -> Meta-World camera. "scene": a fixed view of the whole workspace (corner3,
-# rolled upright); "gripper": the wrist view that moves with the hand (behindGripper).
+# Logical camera name -> Meta-World camera. "scene": a fixed view of the workspace (Meta-World's corner3,
+# placed by SCENE_VIEWS); "gripper": the wrist view that moves with the hand (behindGripper).
 CAMERAS: dict[str, str] = {"scene": "corner3", "gripper": "behindGripper"}
+# Where the scene camera stands (SimConfig.scene_view): eye (m), the point it looks at, vertical field of
+# view (deg). "workspace": across the table from the robot, framing where the targets, the puck, the
+# drawer, the button and the window are (a family's targets ~15 px across at 128 px, ~2 grid cells apart
+# in the encoders' 9x9 grid). "corner3": Meta-World's own corner view of the whole table (rolled upright),
+# what recordings before scene_view showed: targets ~5 px, often two in one grid cell.
+SCENE_VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float] | None] = {
+    "workspace": ((0.55, 1.35, 0.75), (0.0, 0.75, 0.08), 45.0),
+    "corner3": None,
+}
 JOINT_NAMES: tuple[str, ...] = ("right_j0", "right_j1", "right_j2", "right_j3", "right_j4", "right_j5",
                                 "right_j6", "r_close", "l_close")
 EE_POSE_NAMES: tuple[str, ...] = ("ee_x", "ee_y", "ee_z", "ee_qx", "ee_qy", "ee_qz", "ee_qw")
@@ -70,6 +79,7 @@ class SimConfig:
     # The scripted operator: "metaworld" = Meta-World's policies (reach aimed at the fingertips, see
     # AIM_FINGERTIPS); "smooth" = the same, but push by the funnel approach of envs/operators.py.
     operator: str = "metaworld"
+    scene_view: str = "workspace"  # where the scene camera stands (SCENE_VIEWS)
 
     @property
     def control_hz(self) -> float:
@@ -86,6 +96,8 @@ class SimConfig:
             raise ConfigError(f"mesh_faces must be >= 0 (0 = full meshes), got {self.mesh_faces}")
         if self.train_layouts not in ("task", "family"):
             raise ConfigError(f"train_layouts must be 'task' or 'family', got {self.train_layouts!r}")
+        if self.scene_view not in SCENE_VIEWS:
+            raise ConfigError(f"scene_view must be one of {', '.join(SCENE_VIEWS)}, got {self.scene_view!r}")
         if self.operator not in OPERATORS:
             raise ConfigError(f"operator must be one of {', '.join(OPERATORS)}, got {self.operator!r}")
         if (1_000_000_000 // self.joint_state_hz) % substep_ns:
@@ -162,6 +174,9 @@ class SuiteEnv:
         self.model, self.data = self.mw.model, self.mw.data
         mujoco.mj_forward(self.model, self.data)
         # every suite camera, rendered or not, so extrinsics never depend on which cameras a config records
+        view = SCENE_VIEWS[cfg.scene_view]
+        if view is not None:
+            aim_camera(self.model, self.data, CAMERAS["scene"], *view)
         self.upright_fixed = make_cameras_upright(self.model, self.data, list(CAMERAS.values()))
         self.renderer = (RGBDRenderer(self.model, RenderConfig(cfg.width, cfg.height, mesh_faces=cfg.mesh_faces))
                          if render and cfg.cameras else None)

@@ -31,12 +31,12 @@ pointcloud:
   # The reachable part of the table top and the air above it, in the world frame (table top at z = 0).
   crop: {min: [-0.4, 0.3, -0.01], max: [0.4, 1.0, 0.45]}
   frame: world
-  # Scene camera (Meta-World corner3, rolled upright) optical frame -> world; checked against the
+  # Scene camera (envs/suite.py SCENE_VIEWS["workspace"]) optical frame -> world; checked against the
   # simulator by tests/test_sim_env.py::test_recipe_extrinsics_match_the_scene_camera.
   extrinsics:
-    - [0.488472, 0.76075, -0.42738, 0.9]
-    - [0.869002, -0.379818, 0.317133, 0.0]
-    - [0.078933, -0.526305, -0.846624, 1.5]
+    - [-0.737154, 0.429447, -0.521708, 0.55]
+    - [0.675725, 0.468487, -0.569136, 1.35]
+    - [0.0, -0.772072, -0.635535, 0.75]
     - [0.0, 0.0, 0.0, 1.0]
   voxel_size: 0.005
 instructions: tasks.yaml
