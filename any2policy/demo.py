@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from any2policy.common.errors import Any2PolicyError, ConfigError
-from any2policy.common.io import atomic_write_json, atomic_write_text
+from any2policy.common.io import atomic_write_json
 from any2policy.common.log import get_logger
 
 log = get_logger(__name__)
@@ -33,48 +33,30 @@ REPO = Path(__file__).resolve().parents[1]
 
 @dataclass
 class DemoConfig:
-    """Sizes of the demo run; the defaults fit the 30-minute budget on 2 cores."""
+    """Sizes of the demo run; the defaults fit the 30-minute budget on 2 cores. The model is the library's
+    default recipe (`any2policy train` with no config), so the demo reports what a plain training gives."""
 
     out: str = "runs/demo"  # everything goes under here
     size: str = "small"  # simulated suite size (record-sim --size)
-    record_episodes: int = 0  # episodes per task (0 = the size's default; small: 20, i.e. 14 train episodes)
+    record_episodes: int = 0  # episodes per task (0 = the size's defaults; small: 60 per family goal, 20 stock)
     train_layouts: str = "family"  # multi-goal training scenes: shared by the family's goals (family) or per goal
     workers: int = 2  # processes for record / convert / cache / eval
-    # Measured on 2 cores: 0.26 s per step at global batch 64 over 2 torchrun processes with one torch
-    # thread each (two threads per process oversubscribe the cores: 20x slower), a 2-frame video
-    # window and 4-frame demos.
-    train_steps: int = 1500  # Any2Policy optimiser steps
-    batch_size: int = 64  # global training batch (split over the torchrun processes)
-    video_frames: int = 2  # observation video window (current + 1 past frame)
-    demo_frames: int = 4  # frames sampled from an instruction demo video
-    d_model: int = 128  # policy width: a CPU-sized model (the paper-sized default is 256 x 4 blocks)
-    n_layer: int = 2  # policy transformer blocks
-    # The paper's history-action token is off here: on the noisy teleop data (pauses, corrections)
-    # the policy with it learnt to repeat its own previous action and stalled in closed loop (measured:
-    # a constant action after 3 steps on a training seed), the copycat failure of behaviour cloning.
-    history_action: bool = False
-    # Action chunks of 8 (ACT-style targets; the agent executes the first action of each chunk). The
-    # evidence is weak either way (docs/results.md): this all-modality model scored text -> image 10/54
-    # with chunks vs 4/54 with single actions (session 4), a text + image model 12 % vs 22 % of 90
-    # (session 3). ACT's temporal ensembling of the chunks scored 5/54 (`any2policy eval --temporal-ensemble`).
-    chunk_size: int = 8
-    # One more image token that reads the flattened 9x9 grid (`policy.image_grid_token`), so where the
-    # button or handle is becomes a linear function of the input, as for the instruction-blind MLP.
-    # Measured on the demo's data (4 image pairings x 9 tasks x 6 episodes, docs/results.md, session 7):
-    # 46/216 with it vs 34/216 without, stock tasks 39/72 vs 25/72 (a second run with FiLM as well:
-    # 48/215, 40/71); the text + image model's stock tasks 24/36 vs 14/36.
-    image_grid_token: int = 16
-    # Speech instructions through an encoder fitted into the text space on the dataset's training
-    # instructions (`any2policy fit-speech`, any2policy.encoders.speech; ~2 min) instead of the seeded
-    # log-mel conv, whose tokens carry the sound of a clip but not its words.
-    speech_encoder: bool = True
+    train_steps: int = 0  # Any2Policy optimiser steps (0 = the library default)
+    speech_encoder: bool = True  # speech through an encoder fitted into the text space (`any2policy fit-speech`)
     train_procs: int = 2  # torchrun processes for training (data parallel, one per core, 1 thread each)
-    control_steps: int = 1500  # steps for each control MLP
-    episodes: int = 2  # test episodes per task x pairing for Any2Policy
-    control_episodes: int = 4  # test episodes per task for each control (on text:image)
-    pairs: str = "table1"  # pairings evaluated (the 12 of Table 1; `all` adds Table 4's combinations)
+    control_steps: int = 1500  # steps for the blind control MLP
+    # Test scenes per task. Every goal of a family is asked on the same scenes, so a family's 20 scenes give
+    # 60 episodes per pairing; fewer pairings are evaluated rather than fewer scenes (docs/evaluation.md).
+    scenes: int = 20
+    instruction_blind: bool = False  # also train and evaluate the instruction-blind Any2Policy (+ ~12 min)
     seed: int = 0  # one seed for recording, training and evaluation
-    eval_seed: int = 10_000  # first test seed (episode i uses eval_seed + i)
+    eval_seed: int = 10_000  # first test seed (scene i uses eval_seed + i)
+
+
+# What the demo evaluates (docs/evaluation.md): the headline pairing on every task with the swap control,
+# speech with the swap control on the families, goal images and demo videos on the families.
+EVALS = (("text:image", "all", True), ("audio:image", "families", True),
+         ("image_goal:image,video_demo:image", "families", False))
 
 
 @dataclass
@@ -105,19 +87,6 @@ def _cli(*args: str, procs: int = 1) -> None:
         raise Any2PolicyError(f"stage command failed (exit {rc}): any2policy {' '.join(args)}")
 
 
-def policy_config_yaml(cfg: DemoConfig) -> str:
-    """The demo's policy as a `--config` file: every observation modality (video included) and every
-    instruction modality, the paper's "any" model, at the CPU-sized width and depth of `cfg`; the rest
-    is the policy's default. benchmarks/paper_tables.py trains every one of its models from it too."""
-    return ("policy:\n"
-            "  observations: [image, video, pointcloud, state]\n"
-            "  instructions: [text, audio, image_goal, video_demo]\n"
-            f"  d_model: {cfg.d_model}\n  n_layer: {cfg.n_layer}\n  n_head: 4\n"
-            f"  video_frames: {cfg.video_frames}\n  demo_frames: {cfg.demo_frames}\n"
-            f"  history_action: {str(cfg.history_action).lower()}\n  chunk_size: {cfg.chunk_size}\n"
-            f"  image_grid_token: {cfg.image_grid_token}\n")
-
-
 def speech_dir(cfg: DemoConfig) -> Path:
     """Where the demo's `fit-speech` stage writes the speech encoder (and its encoders.yaml)."""
     return Path(cfg.out) / "speech"
@@ -135,29 +104,34 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
     recipe = REPO / "datasets" / "metaworld-any" / "recipe.yaml"
     w = str(cfg.workers)
 
-    def train() -> None:
-        yaml_path = out / "train_config.yaml"
-        atomic_write_text(yaml_path, policy_config_yaml(cfg))
-        _cli("train", "--dataset", str(ds), "--out", str(run), "--config", str(yaml_path), "--encoders", encoders, "--steps",
-             str(cfg.train_steps), "--batch-size", str(cfg.batch_size), "--preset", "sim", "--seed", str(cfg.seed),
-             "--threads", "1",
-             *(["--resume"] if (run / "config.yaml").exists() else []), procs=cfg.train_procs)
+    def train(run_dir: Path, *extra: str) -> None:
+        _cli("train", "--dataset", str(ds), "--out", str(run_dir), "--encoders", encoders, "--seed", str(cfg.seed),
+             "--threads", "1", *(["--steps", str(cfg.train_steps)] if cfg.train_steps else []), *extra,
+             *(["--resume"] if (run_dir / "config.yaml").exists() else []), procs=cfg.train_procs)
 
     def train_controls() -> None:
         from any2policy.eval.controls import ControlConfig, train_control
 
-        for kind in ("blind", "instruction-blind"):
-            if not (ctl / kind / "control.json").exists():
-                train_control(ds, ctl / kind, ControlConfig(kind=kind, steps=cfg.control_steps, seed=cfg.seed), encoders)
+        if not (ctl / "blind" / "control.json").exists():
+            train_control(ds, ctl / "blind", ControlConfig(kind="blind", steps=cfg.control_steps, seed=cfg.seed), encoders)
+        if cfg.instruction_blind:  # the same architecture and recipe, every instruction masked
+            train(ctl / "instruction-blind-any2policy", "--instructions", "")
 
     def evaluate() -> None:
-        common = ["--suite", "metaworld-any", "--dataset", str(ds), "--workers", w, "--out", str(ev),
-                  "--seed", str(cfg.eval_seed), "--no-report"]
-        for kind in ("blind", "instruction-blind"):
-            _cli("eval", "--policy", str(ctl / kind), "--pairs", "text:image", "--episodes",
-                 str(cfg.control_episodes), *common)
-        _cli("eval", "--policy", str(run), "--pairs", cfg.pairs, "--episodes", str(cfg.episodes),
-             "--label", "any2policy", *common[:-1])
+        families = ",".join(f for f in ("reach-colors", "push-colors") if f in _families(ds))
+        common = ["--dataset", str(ds), "--workers", w, "--out", str(ev), "--seed", str(cfg.eval_seed),
+                  "--episodes", str(cfg.scenes), "--no-report"]
+        policies = [(ctl / "blind", "blind", "text:image", False)]
+        if cfg.instruction_blind:
+            policies.append((ctl / "instruction-blind-any2policy", "instruction-blind-any2policy", "text:image", True))
+        for folder, label, pairs, swap in policies:
+            _cli("eval", "--policy", str(folder), "--pairs", pairs, "--label", label, *common,
+                 *(["--swap"] if swap and families else []))
+        for pairs, tasks, swap in EVALS:
+            if tasks == "families" and not families:
+                continue
+            _cli("eval", "--policy", str(run), "--pairs", pairs, "--label", "any2policy", *common,
+                 *(["--tasks", families] if tasks == "families" else []), *(["--swap"] if swap and families else []))
 
     fit_speech = [Stage("speech", "fit the speech encoder on the dataset's training instructions (espeak-ng voices)",
                         lambda: _cli("fit-speech", str(ds), "--out", str(speech)), [speech / "encoders.yaml"])] \
@@ -176,10 +150,14 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
         *fit_speech,
         Stage("cache", "encode every frame and instruction asset with the frozen encoders",
               lambda: _cli("cache", str(ds), "--encoders", encoders, "--workers", w), [ds / "cache"]),
-        Stage("train", "train Any2Policy on all modalities (behaviour cloning)", train, [run / "pretrained_model"]),
-        Stage("controls", "train the blind (state) and instruction-blind (image + state) controls",
-              train_controls, [ctl / "blind" / "control.json", ctl / "instruction-blind" / "control.json"]),
-        Stage("eval", "evaluate every instruction x observation pairing in MuJoCo (+ controls)", evaluate,
+        Stage("train", "train Any2Policy on all modalities (the library's default recipe)", lambda: train(run),
+              [run / "pretrained_model"]),
+        Stage("controls", "train the blind control (state only)"
+              + (" and the instruction-blind Any2Policy" if cfg.instruction_blind else ""), train_controls,
+              [ctl / "blind" / "control.json"]
+              + ([ctl / "instruction-blind-any2policy" / "pretrained_model"] if cfg.instruction_blind else [])),
+        Stage("eval", f"evaluate in MuJoCo on {cfg.scenes} test scenes per task, every goal asked on each "
+              "(text / speech / goal image / demo video -> image, the swap control, the controls)", evaluate,
               [ev / "episodes.jsonl"]),
     ]
 
@@ -218,48 +196,66 @@ def run_demo(cfg: DemoConfig) -> int:
     return _final_report(cfg, seconds)
 
 
-def _image_margin(records) -> str:
-    """The demo's acceptance line: pairings with image observations against each control.
+def _families(ds: Path) -> set[str]:
+    """The multi-goal families whose goals the dataset holds (task names `<base>-<goal>` of a suite family)."""
+    from any2policy.encoders.assets import dataset_tasks
+    from any2policy.envs.tasks import TASKS
 
-    The blind control (state only) is the bar the demo must clear; the instruction-blind one (scene +
-    state, no instruction) says how much of that the instruction is worth, and it has often been higher
-    (docs/results.md), so it is printed too rather than left to the table. Each control is compared on the
-    scenes (task, seed) it shares with the policy's episodes: the controls run on more seeds a task than
-    the policy (`control_episodes`), and their other seeds say nothing about the policy's."""
-    from any2policy.eval.report import CONTROLS, control_scenes, paired_with_control
+    return {TASKS[t].family for t in dataset_tasks(ds) if t in TASKS and TASKS[t].family_spec is not None}
 
-    mine = [r for r in records if r.policy == "any2policy" and "image" in r.pairing.split(":")[1].split("+")]
-    scenes = control_scenes(records)
-    if not mine or not any(ctl == "blind" for ctl, _, _ in scenes):
-        return "image-observation pairings vs blind control: not measured (a stage is missing)"
-    a = sum(r.success for r in mine) / len(mine)
-    parts = []
-    for control in CONTROLS:
-        shared = paired_with_control(mine, scenes, control)
-        if shared:
-            ours, theirs = (sum(x) / len(shared) for x in zip(*shared))
-            on = "" if len(shared) == len(mine) else f" (any2policy {100 * ours:.0f} % on them)"
-            parts.append(f"{control} control {100 * theirs:.0f} % on the scenes of {len(shared)} of them{on} -> "
-                         f"margin {100 * (ours - theirs):+.0f} points")
-    if not parts:
-        return (f"image-observation pairings: {100 * a:.0f} % of {len(mine)} episodes; no control was run on "
-                "their scenes (task, seed): no margin")
-    return f"image-observation pairings: {100 * a:.0f} % of {len(mine)} episodes vs " + "; ".join(parts)
+
+def _rate(recs) -> str:
+    from any2policy.eval.stats import success_interval
+
+    if not recs:
+        return "not run"
+    i = success_interval(recs)
+    return f"{100 * i.estimate:.0f} % [{100 * i.low:.0f}, {100 * i.high:.0f}] of {len(recs)}"
+
+
+def instruction_lines(records, policy: str = "any2policy") -> list[str]:
+    """The figures the demo is judged by (docs/evaluation.md), for `policy` and its controls: per family and
+    pairing the success rate with its bootstrap interval over scenes, how often the first target reached
+    was the named one, and the swap gap (own minus a sibling's instruction, same scenes); then the stock
+    tasks and the controls on the same scenes."""
+    from collections import Counter
+
+    from any2policy.eval.report import own, swap_gaps
+
+    recs = own(records)
+    gaps = swap_gaps(records)
+    lines = []
+    pairings = sorted({r.pairing for r in recs if r.policy == policy}, key=lambda p: (p != "text:image", p))
+    for label in [policy] + [p for p in ("instruction-blind-any2policy", "blind") if any(r.policy == p for r in recs)]:
+        for pairing in pairings if label == policy else ["text:image"]:
+            mine = [r for r in recs if r.policy == label and r.pairing == pairing]
+            for fam in sorted({r.family for r in mine if r.family}):
+                fr = [r for r in mine if r.family == fam]
+                first = Counter(r.extra.get("first_target", "none") for r in fr)
+                reached = first["named"] + first["another"]
+                gap = gaps.get((label, pairing, f"family:{fam}"))
+                swap = (f"; swap gap {100 * gap.gap.estimate:+.0f} [{100 * gap.gap.low:+.0f}, {100 * gap.gap.high:+.0f}] "
+                        f"points on {gap.pairs}") if gap is not None else ""
+                lines.append(f"  {label:<28} {pairing:<18} {fam:<14} success {_rate(fr)}; first target named "
+                             f"{first['named']}/{reached}{swap}")
+            stock = [r for r in mine if not r.family]
+            if stock:
+                lines.append(f"  {label:<28} {pairing:<18} {'stock tasks':<14} success {_rate(stock)}")
+    return lines
 
 
 def _final_report(cfg: DemoConfig, seconds: float) -> int:
     from any2policy.eval.records import read_records
-    from any2policy.eval.report import render_markdown, summary_lines, write_report
+    from any2policy.eval.report import summary_lines, write_report
 
     out = Path(cfg.out)
     ev = out / "eval"
     records = read_records([ev / "episodes.jsonl"])
     paths = write_report(records, ev, title="any2policy demo: evaluation of the small simulated suite")
-    md = render_markdown(records)
-    table1 = md.split("### Table 4")[0].split("### Table 1", 1)[-1]
-    print("\nTable 1 layout (success % [95 % Wilson CI] (margin over the controls)):\n### Table 1" + table1)
     print("\n".join(summary_lines(records)))
-    print(_image_margin(records))
+    print(f"\nInstruction following ({cfg.scenes} test scenes per task, every goal of a family asked on each; "
+          "[95 % bootstrap interval over scenes]):")
+    print("\n".join(instruction_lines(records)))
     print("\nWhere things are:")
     for label, p in [("dataset (LeRobot v3)", out / "dataset"), ("dataset card", out / "dataset" / "README.md"),
                      ("training run", out / "run"), ("model card", out / "run" / "README.md"),
@@ -278,15 +274,14 @@ def add_arguments(p) -> None:
     p.add_argument("--record-episodes", type=int, default=d.record_episodes,
                    help="episodes per task (default: the size's)")
     p.add_argument("--train-layouts", choices=("task", "family"), default=d.train_layouts,
-                   help="multi-goal training scenes per goal or shared by a family's goals (default: %(default)s)")
+                   help="multi-goal training scenes shared by a family's goals or per goal (default: %(default)s)")
     p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default: %(default)s)")
-    p.add_argument("--train-steps", type=int, default=d.train_steps, help="Any2Policy steps (default: %(default)s)")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="training batch (default: %(default)s)")
-    p.add_argument("--control-steps", type=int, default=d.control_steps, help="steps per control (default: %(default)s)")
-    p.add_argument("--episodes", type=int, default=d.episodes, help="test episodes per task x pairing (default: %(default)s)")
-    p.add_argument("--control-episodes", type=int, default=d.control_episodes,
-                   help="test episodes per task for each control (default: %(default)s)")
-    p.add_argument("--pairs", default=d.pairs, help="pairings to evaluate (default: %(default)s)")
+    p.add_argument("--train-steps", type=int, default=d.train_steps,
+                   help="Any2Policy steps (default: the library's, 0)")
+    p.add_argument("--control-steps", type=int, default=d.control_steps, help="steps of the blind control (default: %(default)s)")
+    p.add_argument("--scenes", type=int, default=d.scenes, help="test scenes per task (default: %(default)s)")
+    p.add_argument("--instruction-blind", action="store_true",
+                   help="also train and evaluate the instruction-blind Any2Policy control (about 12 more minutes)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed for recording and training (default: %(default)s)")
     p.add_argument("--no-speech-encoder", dest="speech_encoder", action="store_false",
                    help="encode speech with the seeded log-mel conv instead of fitting the speech encoder")
@@ -297,11 +292,10 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     cfg = DemoConfig(out=args.out, size=args.size, record_episodes=args.record_episodes,
                      train_layouts=args.train_layouts, workers=args.workers, train_steps=args.train_steps,
-                     batch_size=args.batch_size, control_steps=args.control_steps, episodes=args.episodes,
-                     control_episodes=args.control_episodes, pairs=args.pairs, seed=args.seed,
-                     train_procs=args.train_procs, speech_encoder=args.speech_encoder)
-    if cfg.workers < 1 or cfg.train_steps < 1 or cfg.episodes < 1 or cfg.train_procs < 1:
-        raise ConfigError("--workers, --train-steps, --episodes and --train-procs must be >= 1")
+                     control_steps=args.control_steps, scenes=args.scenes, instruction_blind=args.instruction_blind,
+                     seed=args.seed, train_procs=args.train_procs, speech_encoder=args.speech_encoder)
+    if cfg.workers < 1 or cfg.train_steps < 0 or cfg.scenes < 1 or cfg.train_procs < 1:
+        raise ConfigError("--workers, --scenes and --train-procs must be >= 1, --train-steps >= 0")
     return run_demo(cfg)
 
 

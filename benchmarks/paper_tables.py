@@ -86,8 +86,10 @@ ALIGNMENTS = tuple(r for r in ("a", "b", "c") if r != Any2PolicyConfig().alignme
 # The goal-head row: Any2Policy plus a head trained on the simulator's target position (labels a real rig
 # rarely has, so its own row), goals relabelled across each family scene, and the head's estimate fed to
 # the actions as a teacher-forced goal token (docs/results.md, session 13).
-GOAL_HEAD_FLAGS = ("--goal-weight", "10", "--goal-relabel", "0.5")
-GOAL_HEAD_POLICY = "  goal_token: true\n  goal_token_teacher: 1.0\n"
+# The privileged goal-head row: the default recipe's goal head, but labelled with the simulator's target
+# position (which no real rig records) instead of the hindsight points from the robot's own log.
+GOAL_HEAD_FLAGS = ("--goal-key", "init_positions.goal", "--goal-context", "")
+GOAL_HEAD_POLICY = ""
 BATCH = 64
 DATA_STAGES = ("record", "convert", "speech", "cache")  # the dataset every model trains on, in order
 
@@ -207,10 +209,10 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     training seed s live in ``OUT/models/seed-s/`` and log to :func:`eval_log`; the controls are trained
     once, with the recording seed, and logged with it.
     """
-    from any2policy.demo import DemoConfig, encoders_spec, policy_config_yaml
+    from any2policy.demo import DemoConfig, encoders_spec
     from any2policy.demo import build_stages as demo_stages
 
-    demo = DemoConfig(out=str(out), size=size.suite, workers=workers, train_steps=size.steps, batch_size=BATCH,
+    demo = DemoConfig(out=str(out), size=size.suite, workers=workers, train_steps=size.steps,
                       control_steps=size.control_steps, seed=seed)
     base = {s.name: s for s in demo_stages(demo)}
     stages = [base[name] for name in DATA_STAGES if name in base]
@@ -253,7 +255,8 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
         + [(s, lab) for s in seeds[1:] for lab in lerobot]
     def train(folder: Path, s: int, *extra: str, policy_extra: str = "") -> None:
         cfg = config.with_name(f"policy-{folder.name}.yaml") if policy_extra else config
-        atomic_write_text(cfg, policy_config_yaml(demo) + policy_extra)
+        # the library's default recipe (what the demo trains), plus the row's own policy fields
+        atomic_write_text(cfg, ("policy:\n" + policy_extra) if policy_extra else "{}\n")
         _train(ds, folder, size.steps, s, cfg, encoders_spec(demo), *extra, procs=demo.train_procs)
 
     for s, label in plan:

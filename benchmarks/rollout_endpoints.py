@@ -131,11 +131,13 @@ def oracle_goal(model, current_env, keys=("init_positions.goal",)) -> None:
     if model.goal_in is None:
         raise SystemExit("--oracle-goal needs a model trained with policy.goal_token")
 
-    def true_goal(memory, mask):
+    from any2policy.policy.modeling_any2policy import GoalEstimate
+
+    def true_goal(memory, mask, spatial=None, cache=None):
         row = {"init_positions": current_env().init_positions()}
         g = torch.as_tensor(np.concatenate([episode_vector(row, k) for k in keys]), dtype=memory.dtype,
                             device=memory.device)
-        return model.normalize_goal(g).expand(memory.shape[0], -1)
+        return GoalEstimate(model.normalize_goal(g).expand(memory.shape[0], -1))
 
     model._goal = true_goal
 

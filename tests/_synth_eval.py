@@ -87,7 +87,8 @@ def train_tiny_policy(out_dir, steps: int = 300, seed: int = 0):
                            instructions=("text", "audio", "image_goal", "video_demo"), feature_dims=enc.dims,
                            state_dim=16, action_dim=4, video_frames=2, demo_frames=4, d_model=32, n_head=2,
                            n_layer=1, dropout=0.0, tokenlearner_hidden=8,
-                           modality_sampling="none")  # fitted on every modality at once (seconds, not minutes)
+                           modality_sampling="none",  # fitted on every modality at once (seconds, not minutes)
+                           history_action=True, chunk_size=1, image_grid_token=0)  # the layout it was written for
     model = Any2Policy(cfg)
     acts = batch["action"]
     states = batch["obs.state"]

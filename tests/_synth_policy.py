@@ -13,7 +13,9 @@ def tiny_config(**kw) -> Any2PolicyConfig:
     base = dict(observations=("image", "video", "pointcloud", "state"),
                 instructions=("text", "audio", "image_goal", "video_demo"), feature_dims=dict(DIMS),
                 state_dim=3, action_dim=2, video_frames=2, demo_frames=3, d_model=32, n_head=2, n_layer=2,
-                dropout=0.0, tokenlearner_hidden=16)
+                dropout=0.0, tokenlearner_hidden=16,
+                # the paper's single action, history token and no grid token, which these tests were written for
+                history_action=True, chunk_size=1, image_grid_token=0)
     base.update(kw)
     return Any2PolicyConfig(**base)
 

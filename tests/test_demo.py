@@ -56,28 +56,46 @@ def test_demo_stages_pass_the_layouts_and_the_fitted_speech_encoder(tmp_path, mo
     assert cache[cache.index("--encoders") + 1] == yaml_path and train[train.index("--encoders") + 1] == yaml_path
 
 
-def test_acceptance_line_gives_the_margin_over_both_controls():
-    from any2policy.demo import _image_margin
+def test_demo_trains_the_library_default_and_evaluates_scenes_with_the_swap_control(tmp_path, monkeypatch):
+    """The demo's model is a plain `any2policy train` (no config: the library's recipe); its evaluation runs
+    `--scenes` test scenes per task, the swap control on the families, and the blind control."""
+    from any2policy import demo
+
+    calls = []
+    monkeypatch.setattr(demo, "_cli", lambda *args, **kw: calls.append(args))
+    monkeypatch.setattr(demo, "_families", lambda ds: {"reach-colors", "push-colors"})
+    stages = {s.name: s for s in build_stages(DemoConfig(out=str(tmp_path), scenes=7))}
+    stages["train"].run()
+    stages["eval"].run()
+    train, *evals = calls
+    assert train[0] == "train" and "--config" not in train and "--steps" not in train
+    assert all(e[e.index("--episodes") + 1] == "7" for e in evals)
+    by_label = {(e[e.index("--label") + 1], e[e.index("--pairs") + 1]): e for e in evals}
+    assert "--swap" in by_label[("any2policy", "text:image")] and "--tasks" not in by_label[("any2policy", "text:image")]
+    audio = by_label[("any2policy", "audio:image")]
+    assert "--swap" in audio and audio[audio.index("--tasks") + 1] == "reach-colors,push-colors"
+    assert "--swap" not in by_label[("any2policy", "image_goal:image,video_demo:image")]
+    assert ("blind", "text:image") in by_label
+
+
+def test_instruction_lines_give_success_first_target_and_swap_gap_per_family():
+    from any2policy.demo import instruction_lines
     from any2policy.eval.records import EpisodeRecord
 
-    def eps(policy, pairing, wins, n):
-        return [EpisodeRecord(policy=policy, task="drawer-open", family="", pairing=pairing, seed=i, success=i < wins,
-                              steps=5, ret=0.0) for i in range(n)]
+    def ep(policy, task, seed, ok, first, condition="own", family="reach-colors"):
+        return EpisodeRecord(policy=policy, task=task, family=family, pairing="text:image", seed=seed, success=ok,
+                             steps=5, ret=0.0, condition=condition, extra={"first_target": first} if family else {})
 
-    records = (eps("any2policy", "text:image", 5, 10) + eps("any2policy", "audio:image+video", 3, 10)
-               + eps("any2policy", "text:pointcloud", 10, 10)  # not an image observation: left out
-               + eps("blind", "text:image", 1, 10) + eps("instruction-blind", "text:image", 6, 10))
-    assert _image_margin(records) == (
-        "image-observation pairings: 40 % of 20 episodes vs blind control 10 % on the scenes of 20 of them -> margin "
-        "+30 points; instruction-blind control 60 % on the scenes of 20 of them -> margin -20 points")
-    # a control run on other seeds too is compared on the shared ones only: seeds 10-19 all succeed, and
-    # pooled they would have lifted the blind rate to 55 % and turned the margin negative
-    more = records + [EpisodeRecord("blind", "drawer-open", "", "text:image", 10 + i, True, 5, 0.0) for i in range(10)]
-    assert "blind control 10 % on the scenes of 20 of them -> margin +30 points" in _image_margin(more)
-    # the policy's episodes without a control scene are left out of the margin, and it says so
-    fewer = [r for r in records if not (r.policy == "blind" and r.seed >= 5)]
-    assert "blind control 20 % on the scenes of 10 of them (any2policy 80 % on them) -> margin +60 points" in \
-        _image_margin(fewer)
-    elsewhere = [r for r in records if r.policy == "any2policy"] + eps("blind", "text:image", 1, 30)[20:]
-    assert _image_margin(elsewhere).endswith("no control was run on their scenes (task, seed): no margin")
-    assert "not measured" in _image_margin(eps("any2policy", "text:image", 5, 10))
+    recs = []
+    for seed in range(10):
+        for goal in ("reach-yellow", "reach-blue"):
+            recs.append(ep("any2policy", goal, seed, seed < 8, "named" if seed < 8 else "another"))
+            recs.append(ep("any2policy", goal, seed, False, "named", condition="swap"))
+        recs.append(ep("any2policy", "drawer-open", seed, seed < 9, "", family=""))
+        recs.append(ep("blind", "reach-blue", seed, seed < 3, "none"))
+    lines = instruction_lines(recs)
+    fam = next(line for line in lines if "any2policy" in line and "reach-colors" in line)
+    assert "success 80 % [" in fam and "of 20" in fam and "first target named 16/20" in fam
+    assert "swap gap +80 [" in fam and "points on 20" in fam
+    assert any("stock tasks" in line and "success 90 %" in line for line in lines)
+    assert any(line.strip().startswith("blind") and "success 30 %" in line and "swap" not in line for line in lines)

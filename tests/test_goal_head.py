@@ -76,7 +76,7 @@ def test_dataset_emits_each_episodes_goal_and_refuses_an_episode_without_one(dat
     rows["1"]["metadata"]["episode"]["init_positions"] = json.dumps({"object": [0, 0, 0]})
     episodes.write_text(json.dumps(rows))
     try:  # (episodes.json is part of the dataset's fingerprint: the cache is rebuilt for the edit)
-        with pytest.raises(ConfigError, match=r"episodes\.json: episode 1: goal_key 'init_positions.goal'"):
+        with pytest.raises(ConfigError, match=r"episodes\.json: episode 1: goal 'init_positions.goal'"):
             CachedBCDataset(dataset, ensure_cache(dataset, {"name": "builtin", "backend": "builtin"}),
                             SampleConfig(**cfg, goal_key="init_positions.goal"))
     finally:
@@ -88,6 +88,7 @@ def tiny_policy(goal_dim: int, **kw):
     from any2policy.policy.modeling_any2policy import Any2Policy
 
     torch.manual_seed(0)
+    kw = {"chunk_size": 1, "goal_token": False, "goal_token_teacher": 0.0, **kw}  # single actions, no token unless asked
     return Any2Policy(Any2PolicyConfig(observations=("image", "state"), instructions=("text",),
                                        feature_dims={"image": 8, "text": 6}, state_dim=4, action_dim=3, d_model=16,
                                        n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=goal_dim,
@@ -102,9 +103,10 @@ def tiny_batch(B: int = 5) -> dict[str, torch.Tensor]:
 
 
 def test_goal_loss_trains_the_alignment_and_never_the_action_head():
+    """The memory-reading head (`goal_readout: memory`); the grid readout's gradient: the next test."""
     from any2policy.objectives.bc import bc_loss
 
-    policy = tiny_policy(goal_dim=3)
+    policy = tiny_policy(goal_dim=3, goal_readout="memory")
     policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
     batch = tiny_batch()
     loss, metrics = bc_loss(policy, batch, goal_weight=0.5)
@@ -167,7 +169,8 @@ def test_cli_trains_the_goal_head_exports_it_and_keeps_the_off_hash(dataset, tmp
     out = tmp_path / "run"
     argv = ["--dataset", str(dataset), "--out", str(out), "--config", str(tmp_path / "tiny.yaml"), "--steps", "40",
             "--batch-size", "4", "--log-every", "1", "--ckpt-every", "20", "--threads", "1",
-            "--observations", "image,state", "--instructions", "text", "--goal-weight", "0.5"]
+            "--observations", "image,state", "--instructions", "text", "--goal-weight", "0.5",
+            "--goal-key", "init_positions.goal"]
     assert run_in_process(argv) == 40
     log = rows(out)
     assert all(math.isclose(float(r["loss_total"]), float(r["loss"]) + 0.5 * float(r["goal_mse"]), rel_tol=1e-4)
@@ -175,7 +178,7 @@ def test_cli_trains_the_goal_head_exports_it_and_keeps_the_off_hash(dataset, tmp
     first, last = (np.mean([float(r["goal_mse"]) for r in part]) for part in (log[:5], log[-5:]))
     assert last < 0.5 * first  # two training episodes, two goals: the head fits them
     policy, _ = Any2Policy.from_pretrained(out / "pretrained_model")
-    assert policy.cfg.goal_dim == 3 and policy.goal_head is not None
+    assert policy.cfg.goal_dim == 3 and policy.goal_readouts is not None
     train_goals = np.stack([GOALS[0], GOALS[1]])  # the training split's episodes
     np.testing.assert_allclose(policy.goal_mean.numpy(), train_goals.mean(0), rtol=1e-5, atol=1e-6)
     assert "goal head: + 0.5" in (out / "README.md").read_text()
@@ -184,43 +187,100 @@ def test_cli_trains_the_goal_head_exports_it_and_keeps_the_off_hash(dataset, tmp
     assert run_in_process([*argv[:argv.index("--goal-weight")], "--steps", "45", "--resume"]) == 45
     assert "goal_mse" in rows(out)[-1]
     # off, the goal fields leave the config hash of runs from before the head existed
-    off = BCRunConfig(dataset="d")
-    assert config_hash(off) == config_hash(BCRunConfig(dataset="d", aux={"goal_key": "other.key"}))
+    off = BCRunConfig(dataset="d", aux={"goal_weight": 0.0, "goal_relabel": 0.0})
+    assert config_hash(off) == config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.0, "goal_relabel": 0.0,
+                                                                            "goal_key": "other.key"}))
     assert config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5})) != config_hash(off)
 
 
-def test_attention_goal_pool_starts_as_the_mean_and_learns_to_weight_the_slots():
-    """`goal_pool: attention`: a zero-initialised query weighs every memory slot equally (the mean head's
-    input), and its gradient is non-zero, so training can pick the slots that carry the goal."""
-    from any2policy.objectives.bc import bc_loss
+def test_grid_readout_reads_the_cells_the_instruction_picks():
+    """`goal_readout: grid` (the default): the goal head reads the image grid before the TokenLearner
+    through a query built from the instruction, so (a) the goal moves with the instruction on the same
+    frame, (b) its gradient reaches the image projection and the text projection, (c) a grid cell's
+    content moves the goal while the readout attends there. `memory` reads the alignment memory instead."""
+    policy = tiny_policy(goal_dim=3)
+    assert policy.goal_readouts is not None
+    with torch.no_grad():  # weights of a trained size: at the policy's init (std 0.02) every effect is ~1e-5
+        for m in policy.modules():
+            if isinstance(m, torch.nn.Linear):
+                m.weight.normal_(0.0, 0.5)
+    readout = policy.goal_readouts["image"]
 
-    torch.manual_seed(0)
-    mean_head, attn_head = tiny_policy(goal_dim=3), tiny_policy(goal_dim=3, goal_pool="attention")
-    attn_head.load_state_dict({**mean_head.state_dict(), "goal_query": attn_head.goal_query.detach()})
+    def moved(a, b):
+        return float((a - b).detach().abs().max()) > 1e-3 * float(a.detach().abs().max())
+
     batch = tiny_batch()
-    torch.testing.assert_close(attn_head.forward_with_goal(batch)[1], mean_head.forward_with_goal(batch)[1])
-    loss, _ = bc_loss(attn_head, batch, goal_weight=1.0)
-    loss.backward()
-    assert attn_head.goal_query.grad.abs().sum() > 0
-    assert "goal_query" not in mean_head.state_dict()
-    with pytest.raises(ConfigError, match="goal_pool"):
-        tiny_policy(goal_dim=3, goal_pool="max")
+    goal = policy.goal(batch)
+    assert moved(goal, policy.goal({**batch, "ins.text": batch["ins.text"] + 3.0}))
+    policy.zero_grad()
+    policy.goal(batch).pow(2).mean().backward()  # a goal term alone
+    for name, p in (("image", readout.proj.weight), ("text", policy.tokenizers["text"].proj.weight),
+                    ("query", readout.query.fc.weight)):
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    # its own projection of the frozen tokens: the policy's image projection is BC's alone
+    assert policy.tokenizers["image"].proj.weight.grad is None
+    # the same cells in other places (the grid shifted by a row): the goal moves with where the content is
+    cell = {**batch, "obs.image": batch["obs.image"].reshape(5, 9, 9, 8).roll(1, 1).reshape(5, 81, 8)}
+    assert moved(policy.goal(cell), goal)
+    memory = tiny_policy(goal_dim=3, goal_readout="memory")
+    assert memory.goal_readouts is None and memory.goal(batch).shape == (5, 3)
+    with pytest.raises(ConfigError, match="goal_readout"):
+        tiny_policy(goal_dim=3, goal_readout="max")
+    two = tiny_policy(goal_dim=6, goal_parts=2)
+    assert two.goal(batch).shape == (5, 6) and two.goal_readouts["image"].n_parts == 2
+    with pytest.raises(ConfigError, match="goal_parts"):
+        tiny_policy(goal_dim=6, goal_parts=4)
 
 
-def test_the_default_goal_pool_keeps_the_config_hash():
-    from any2policy.policy import Any2PolicyConfig
-    from any2policy.train.config import config_hash
+def test_goal_token_reads_the_offset_from_the_robot_state():
+    """`goal_state_index`: the goal token reads [goal, (goal - state[index]) / goal std], the offset a
+    controller acts on (a hindsight goal is a hand position)."""
+    policy = tiny_policy(goal_dim=3, goal_token=True, goal_state_index=(1, 2, 3)).eval()
+    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
+    batch = tiny_batch()
+    goal = torch.randn(5, 3)
+    read = policy._goal_token_input(goal, batch)
+    world = goal * 2.0 + 0.5
+    torch.testing.assert_close(read, torch.cat([goal, (world - batch["obs.state"][:, 1:4]) / 2.0], -1))
+    assert policy.goal_in.fc.in_features == 6
+    with pytest.raises(ConfigError, match="goal_state_index"):
+        tiny_policy(goal_dim=3, goal_token=True, goal_state_index=(1, 2))
+    with pytest.raises(ConfigError, match="goal_state_index"):
+        tiny_policy(goal_dim=3, goal_token=True, goal_state_index=(1, 2, 9))  # state_dim 4
 
-    base = {"policy": {k: v for k, v in vars(Any2PolicyConfig()).items()}}
-    without = {"policy": {k: v for k, v in base["policy"].items() if k != "goal_pool"}}
-    assert config_hash(base) == config_hash(without)
-    assert config_hash({"policy": {**base["policy"], "goal_pool": "attention"}}) != config_hash(without)
+
+def test_hindsight_goals_come_from_the_robots_own_state_and_gripper(dataset):
+    """`hindsight:final` is the state's named dims at the episode's last frame; `hindsight:grasp` at the
+    first frame whose gripper command passes the midpoint of its range (the last frame if it never moves)."""
+    from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
+    from any2policy.encoders.dataset import hindsight_frame
+
+    assert hindsight_frame("hindsight:final", np.zeros(7)) == 6
+    assert hindsight_frame("hindsight:grasp", np.array([0.0, 0.0, 0.1, 0.6, 0.6, 0.0])) == 3
+    assert hindsight_frame("hindsight:grasp", np.full(5, 0.6)) == 4  # never acts: where it ended
+    cache = ensure_cache(dataset, {"name": "builtin", "backend": "builtin"})
+    cfg = dict(observations=("image", "state"), instructions=("text",), split=None, goal_state=("s0", "s2"),
+               goal_gripper="a1")
+    ds = CachedBCDataset(dataset, cache, SampleConfig(**cfg, goal_key="hindsight:final",
+                                                      goal_context=("hindsight:grasp",)))
+    assert ds.goal_state_index == (0, 2) and ds.goal_parts == 2
+    for e in ds.episodes:
+        states, grip = ds.states[e], ds.actions[e][:, 1]  # the synthetic action [ep, t, ...]: a1 = t
+        t_grasp = int(np.argmax(grip > (grip.min() + grip.max()) / 2))
+        np.testing.assert_allclose(ds.goals[e], np.concatenate([states[-1, [0, 2]], states[t_grasp, [0, 2]]]))
+    alone = CachedBCDataset(dataset, cache, SampleConfig(**cfg, goal_key="hindsight:final"))  # no gripper read
+    for e in alone.episodes:
+        np.testing.assert_allclose(alone.goals[e], alone.states[e][-1, [0, 2]])
+    with pytest.raises(ConfigError, match="goal_state"):
+        CachedBCDataset(dataset, cache, SampleConfig(**{**cfg, "goal_state": ("x", "y")}, goal_key="hindsight:final"))
+    with pytest.raises(ConfigError, match="hindsight:grasp"):
+        CachedBCDataset(dataset, cache, SampleConfig(**{**cfg, "goal_gripper": "grip"}, goal_key="hindsight:grasp"))
 
 
 @pytest.fixture(scope="module")
 def family_dataset(dataset, tmp_path_factory):
     """The tiny dataset as a two-goal family: task0 -> reach-blue, task1 -> reach-green; episodes 0 and 1
-    record both targets (`init_positions.target_<name>`), episode 2 (test) only its own goal."""
+    (train) are one scene (`scene_id`) demonstrated for both goals, episode 2 (test) a scene of its own."""
     import shutil
 
     root = tmp_path_factory.mktemp("family") / "tiny"
@@ -230,11 +290,13 @@ def family_dataset(dataset, tmp_path_factory):
     tasks["0"]["name"], tasks["1"]["name"] = "reach-blue", "reach-green"
     (side / "instructions.json").write_text(json.dumps(tasks, indent=2))
     rows = json.loads((side / "episodes.json").read_text())
-    for k, (blue, green) in {"0": ([0.1, 0.8, 0.15], [0.3, 0.6, 0.15]), "1": ([-0.2, 0.6, 0.15], [0.2, 0.7, 0.15])}.items():
-        goal = blue if k == "0" else green
+    blue, green = [0.1, 0.8, 0.15], [0.2, 0.7, 0.15]
+    for k in ("0", "1"):
         rows[k]["metadata"]["episode"]["init_positions"] = json.dumps(
-            {"goal": goal, "target_blue": blue, "target_green": green, "target_red": [9, 9, 9],  # no reach-red task
-             "object": [0.0, 0.6, 0.02] if k == "0" else [0.05, 0.65, 0.02]})
+            {"goal": blue if k == "0" else green, "target_blue": blue, "target_green": green,
+             "object": [0.0, 0.6, 0.02]})
+        rows[k]["scene_id"] = "reach:train:7"
+    rows["2"]["scene_id"] = "reach:test:3"
     (side / "episodes.json").write_text(json.dumps(rows, indent=2))
     return root
 
@@ -245,8 +307,8 @@ def test_goal_relabel_asks_a_sibling_goal_of_the_same_scene(family_dataset):
     cache = ensure_cache(family_dataset, {"name": "builtin", "backend": "builtin"})
     cfg = dict(observations=("image", "state"), instructions=("text",), goal_key="init_positions.goal")
     ds = CachedBCDataset(family_dataset, cache, SampleConfig(**cfg, goal_relabel=0.5))
-    targets = {0: {"own": [0.1, 0.8, 0.15], "sibling": [0.3, 0.6, 0.15]},
-               1: {"own": [0.2, 0.7, 0.15], "sibling": [-0.2, 0.6, 0.15]}}
+    targets = {0: {"own": [0.1, 0.8, 0.15], "sibling": [0.2, 0.7, 0.15]},
+               1: {"own": [0.2, 0.7, 0.15], "sibling": [0.1, 0.8, 0.15]}}
     texts = {t: cache.ins(t, "text")[:, 0] if cache.ins(t, "text").ndim == 3 else cache.ins(t, "text") for t in (0, 1)}
     seen = collections.Counter()
     for i in range(len(ds)):
@@ -261,7 +323,7 @@ def test_goal_relabel_asks_a_sibling_goal_of_the_same_scene(family_dataset):
         own = ds.actions[ep][int(s["frame_index"])]
         np.testing.assert_array_equal(s["action"].numpy(), own)  # the action stays the frame's own
     assert seen[True] > 0 and seen[False] > 0
-    # off: never relabelled, no flag; an episode without recorded candidates: never relabelled
+    # off: never relabelled, no flag; a scene with one episode (the test split's): never relabelled
     assert "goal_relabelled" not in CachedBCDataset(family_dataset, cache, SampleConfig(**cfg))[0]
     test = CachedBCDataset(family_dataset, cache, SampleConfig(**cfg, goal_relabel=0.9, split="test"))
     assert not test.siblings and not any(bool(test[i]["goal_relabelled"]) for i in range(len(test)))
@@ -280,24 +342,23 @@ def test_relabelled_samples_train_the_goal_head_and_not_the_actions():
     batch = {**tiny_batch(), "goal_relabelled": flags}
     pred, goal = policy.forward_with_goal(batch)
     _, metrics = bc_loss(policy, batch, goal_weight=1.0)
-    bc_kept = ((pred[:, 0] - batch["action"]) ** 2).mean(-1)[~flags].mean()
-    torch.testing.assert_close(metrics["loss"], bc_kept.detach())  # BC over the unflagged samples only
+    bc_kept = ((pred[:, 0] - batch["action"]) ** 2).mean(-1)[~flags].sum() / len(flags)
+    torch.testing.assert_close(metrics["loss"], bc_kept.detach())  # BC over the unflagged samples only (batch mean)
     l1_kept = (pred[:, 0] - batch["action"]).abs().mean(-1)[~flags].mean()  # ... and its logged L1 too
     torch.testing.assert_close(metrics["l1_next_action"], l1_kept.detach())
     torch.testing.assert_close(metrics["goal_mse"], ((goal - batch["goal"]) ** 2).mean().detach())  # goal: all
-    base = BCRunConfig(dataset="d", aux={"goal_weight": 0.5})
-    assert config_hash(base) == config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_relabel": 0.0}))
+    base = BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_relabel": 0.0})
     assert config_hash(base) != config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_relabel": 0.5}))
     with pytest.raises(ConfigError, match="goal_relabel"):
-        BCRunConfig(dataset="d", aux={"goal_relabel": 0.5})  # no goal head to relabel for
+        BCRunConfig(dataset="d", aux={"goal_weight": 0.0, "goal_relabel": 0.5})  # no goal head to relabel for
 
 
 def test_goal_token_feeds_the_detached_goal_to_the_actions():
     """`goal_token`: the goal head's prediction moves the actions, but BC's gradient never reaches the
-    head or what only it reads; without a goal head it is refused."""
+    head or what only it reads; without a goal head there is no token."""
     from any2policy.objectives.bc import bc_loss
 
-    policy = tiny_policy(goal_dim=3, goal_token=True)
+    policy = tiny_policy(goal_dim=3, goal_token=True, goal_readout="memory")
     policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
     batch = tiny_batch()
     before = policy(batch)
@@ -309,15 +370,14 @@ def test_goal_token_feeds_the_detached_goal_to_the_actions():
     loss.backward()
     assert all(p.grad is None or not p.grad.any() for p in policy.goal_head.parameters())
     assert policy.goal_in.fc.weight.grad.abs().sum() > 0  # the token's own MLP learns to read it
-    with pytest.raises(ConfigError, match="goal_token"):
-        tiny_policy(goal_dim=0, goal_token=True)
+    assert tiny_policy(goal_dim=0, goal_token=True).goal_in is None  # no head, no token to read it
 
 
 def test_goal_token_teacher_feeds_the_recorded_goal_in_training_only():
     """`goal_token_teacher: 1`: in training the token reads the batch's recorded goal (normalised), so the
     head's estimate does not move the actions and the recorded goal does; in eval mode it reads the head.
     Out of [0, 1], or without the token, it is refused."""
-    policy = tiny_policy(goal_dim=3, goal_token=True, goal_token_teacher=1.0)
+    policy = tiny_policy(goal_dim=3, goal_token=True, goal_token_teacher=1.0, goal_readout="memory")
     policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
     batch = tiny_batch()
     policy.train()
@@ -349,9 +409,10 @@ def test_goal_token_teacher_feeds_the_recorded_goal_in_training_only():
             tiny_policy(goal_dim=3, **bad)
 
 
-def test_goal_context_appends_the_scenes_own_vectors_and_is_never_relabelled(family_dataset):
+def test_goal_context_appends_the_scenes_vectors_and_relabelling_takes_the_siblings_whole_goal(family_dataset):
     """`goal_context=("init_positions.object",)`: goal = [asked target, where the object started]; a
-    relabelled sample swaps the target and keeps its own scene's object. Without a goal key: refused."""
+    relabelled sample takes its sibling's whole goal vector (one scene: the same object). Relabelling
+    never leaves the scene: an episode whose scene id no other episode shares has no sibling."""
     from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
     from any2policy.train.config import AuxConfig, config_hash
 
@@ -359,19 +420,60 @@ def test_goal_context_appends_the_scenes_own_vectors_and_is_never_relabelled(fam
     ds = CachedBCDataset(family_dataset, cache, SampleConfig(
         observations=("image", "state"), instructions=("text",), goal_key="init_positions.goal",
         goal_context=("init_positions.object",), goal_relabel=0.5))
-    objects = {0: [0.0, 0.6, 0.02], 1: [0.05, 0.65, 0.02]}
-    targets = {0: ([0.1, 0.8, 0.15], [0.3, 0.6, 0.15]), 1: ([0.2, 0.7, 0.15], [-0.2, 0.6, 0.15])}
+    obj = [0.0, 0.6, 0.02]
+    targets = {0: ([0.1, 0.8, 0.15], [0.2, 0.7, 0.15]), 1: ([0.2, 0.7, 0.15], [0.1, 0.8, 0.15])}
     seen = set()
     for i in range(len(ds)):
         s = ds[i]
         ep, relabelled = int(s["episode_index"]), bool(s["goal_relabelled"])
         seen.add(relabelled)
-        np.testing.assert_allclose(s["goal"].numpy(), targets[ep][int(relabelled)] + objects[ep], rtol=1e-6)
+        np.testing.assert_allclose(s["goal"].numpy(), targets[ep][int(relabelled)] + obj, rtol=1e-6)
     assert seen == {False, True} and ds.goals[0].shape == (6,)  # the stats cover both parts
+    assert ds.siblings.keys() == {0, 1} and [t for t, _ in ds.siblings[0]] == [1]
     with pytest.raises(ConfigError, match="goal_context"):
         SampleConfig(observations=("image",), goal_context=("init_positions.object",))
     # off keeps the config hash of runs made before the option
-    on = {"aux": {**dataclasses.asdict(AuxConfig(goal_weight=1.0)), "goal_context": ["init_positions.object"]}}
-    off = {"aux": dataclasses.asdict(AuxConfig(goal_weight=1.0))}
+    on = {"aux": {**dataclasses.asdict(AuxConfig(goal_weight=1.0, goal_context=[])), "goal_context": ["init_positions.object"]}}
+    off = {"aux": dataclasses.asdict(AuxConfig(goal_weight=1.0, goal_context=[]))}
     legacy = {"aux": {k: v for k, v in off["aux"].items() if k != "goal_context"}}
     assert config_hash(off) == config_hash(legacy) != config_hash(on)
+
+
+def test_the_default_recipe_reads_no_simulator_field(family_dataset, tmp_path):
+    """The default training (hindsight goal labels from the robot's state and gripper, sibling relabelling by
+    scene_id) reads nothing a real rig does not log: with every simulator-only field (`init_positions`,
+    targets, goal) stripped from episodes.json, it trains bit-identically."""
+    import shutil
+
+    from safetensors.torch import load_file
+
+    from any2policy.train.config import AuxConfig
+
+    aux = AuxConfig()
+    assert aux.goal_weight > 0 and aux.goal_relabel > 0
+    assert all(k.startswith("hindsight:") for k in (aux.goal_key, *aux.goal_context))
+    runs = {}
+    for name in ("recorded", "stripped"):
+        root = tmp_path / name / "tiny"
+        shutil.copytree(family_dataset, root, ignore=shutil.ignore_patterns("cache"))
+        info_path = root / "meta" / "info.json"
+        info = json.loads(info_path.read_text())  # the end effector's names as the suite's recipe writes them
+        info["features"]["observation.state"]["names"] = ["x", "y", "z", "s3"]
+        info["features"]["action"]["names"] = ["a0", "gripper", "a2"]
+        info_path.write_text(json.dumps(info, indent=2))
+        if name == "stripped":
+            side = root / "meta" / "any2policy" / "episodes.json"
+            rows = json.loads(side.read_text())
+            for r in rows.values():
+                r["metadata"]["episode"].pop("init_positions", None)
+            side.write_text(json.dumps(rows, indent=2))
+            assert "init_positions" not in side.read_text() and "target_" not in side.read_text()
+        (tmp_path / "tiny.yaml").write_text(TINY)
+        out = tmp_path / name / "run"
+        argv = ["--dataset", str(root), "--out", str(out), "--config", str(tmp_path / "tiny.yaml"), "--steps", "6",
+                "--batch-size", "4", "--threads", "1", "--observations", "image,state", "--instructions", "text"]
+        assert run_in_process(argv) == 6
+        runs[name] = load_file(str(out / "pretrained_model" / "model.safetensors"))
+    assert runs["recorded"].keys() == runs["stripped"].keys() and any(k.startswith("goal_") for k in runs["recorded"])
+    for k, v in runs["recorded"].items():
+        assert torch.equal(v, runs["stripped"][k]), k

@@ -88,21 +88,18 @@ def test_models_train_from_the_demo_config_and_keep_the_state(pt, tmp_path, monk
         config = Path(args[args.index("--config") + 1])
         # every model reads the same features: the demo's encoders with the fitted speech encoder
         assert args[args.index("--encoders") + 1] == str(tmp_path / "speech" / "encoders.yaml")
-    assert "observations: [image, video, pointcloud, state]" in config.read_text()
+    assert config.read_text() == "{}\n"  # the library's default recipe, which the demo trains too
     assert specific[specific.index("--observations") + 1] == "pointcloud,state"
     assert specific[specific.index("--instructions") + 1] == "audio"
     assert no_align[no_align.index("--alignment") + 1] == "none" and "--observations" not in full
-    # the goal-head row: the same demo config plus the teacher-forced goal token, and the goal flags
-    base = Path(full[full.index("--config") + 1]).read_text()
-    goal_cfg = Path(goal[goal.index("--config") + 1]).read_text()
-    assert goal_cfg.startswith(base) and "goal_token_teacher: 1.0" in goal_cfg and "goal_token" not in base
-    assert goal[goal.index("--goal-weight") + 1] == "10" and goal[goal.index("--goal-relabel") + 1] == "0.5"
-    assert "--goal-weight" not in full
+    # the goal-head row: the default recipe, its goal labelled with the simulator's target instead
+    assert goal[goal.index("--goal-key") + 1] == "init_positions.goal" and goal[goal.index("--goal-context") + 1] == ""
+    assert "--goal-key" not in full
     from any2policy.policy import Any2PolicyConfig
     from any2policy.train.config import from_dict, load_yaml
 
-    policy = from_dict(Any2PolicyConfig, load_yaml(goal[goal.index("--config") + 1])["policy"], where="goal-head")
-    assert policy.goal_token and policy.goal_token_teacher == 1.0
+    policy = from_dict(Any2PolicyConfig, load_yaml(goal[goal.index("--config") + 1]).get("policy", {}), where="goal-head")
+    assert policy.goal_token and policy.goal_token_teacher == Any2PolicyConfig().goal_token_teacher
 
 
 

@@ -61,7 +61,7 @@ def test_goal_keys_are_the_runs_goal_key_then_its_context(tmp_path):
     assert _module().goal_keys(tmp_path) == ("init_positions.goal", "init_positions.object")
     assert _module().goal_keys(tmp_path / "pretrained_model") == ("init_positions.goal", "init_positions.object")
     (tmp_path / "config.yaml").write_text("aux:\n  goal_weight: 1.0\n")
-    assert _module().goal_keys(tmp_path) == ("init_positions.goal",)
+    assert _module().goal_keys(tmp_path) == ("hindsight:final", "hindsight:grasp")  # the defaults
 
 
 def test_oracle_goal_feeds_the_episode_goal_to_the_goal_token():
@@ -79,7 +79,7 @@ def test_oracle_goal_feeds_the_episode_goal_to_the_goal_token():
         m = Any2Policy(Any2PolicyConfig(observations=("image", "state"), instructions=("text",),
                                         feature_dims={"image": 8, "text": 6}, state_dim=4, action_dim=3, d_model=16,
                                         n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=3,
-                                        goal_token=goal_token)).eval()
+                                        goal_token=goal_token, goal_token_teacher=0.0)).eval()
         m.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
         return m
 

@@ -209,10 +209,11 @@ def test_aux_off_keeps_the_config_hash_of_runs_from_before_aux():
     from any2policy.train.bc import BCRunConfig
     from any2policy.train.config import config_hash, to_dict
 
-    cfg = BCRunConfig(dataset="d")
+    cfg = BCRunConfig(dataset="d", aux={"goal_weight": 0.0, "goal_relabel": 0.0})  # no auxiliary term at all
     before_aux = {k: v for k, v in to_dict(cfg).items() if k != "aux"}  # what such a run hashed
     assert config_hash(cfg) == config_hash(before_aux)
-    assert config_hash(BCRunConfig(dataset="d", aux={"name": "tsar"})) != config_hash(cfg)
+    assert config_hash(BCRunConfig(dataset="d", aux={"name": "tsar", "goal_weight": 0.0, "goal_relabel": 0.0})) != \
+        config_hash(cfg)
     assert config_hash(BCRunConfig(dataset="d", aux={"name": "tsar", "weight": 0.2})) != \
         config_hash(BCRunConfig(dataset="d", aux={"name": "tsar"}))
 

@@ -21,8 +21,9 @@ from any2policy.common.errors import ConfigError
 pytestmark = pytest.mark.xdist_group("train_cli")
 torch.set_num_threads(1)  # as the subprocesses (--threads 1): identical kernels, and no oversubscription
 ROOT = Path(__file__).resolve().parents[1]
+# the paper's single action and history token, which these tests were written for (the defaults chunk)
 TINY = "policy: {d_model: 32, n_head: 2, n_layer: 1, tokenlearner_hidden: 16, dropout: 0.0, video_frames: 2,\n" \
-       "         modality_sampling: none}\n"
+       "         modality_sampling: none, chunk_size: 1, history_action: true}\n"
 STEPS = 300
 
 
@@ -68,7 +69,7 @@ def test_a_policy_without_the_robot_state_trains(dataset, tmp_path):
     state input (its state buffers keep the configured size, 7 here, not the dataset's)."""
     from any2policy.policy import Any2Policy
 
-    (tmp_path / "tiny.yaml").write_text(TINY.replace("modality_sampling: none}", "modality_sampling: none, state_dim: 7}"))
+    (tmp_path / "tiny.yaml").write_text(TINY.replace("history_action: true}", "history_action: true, state_dim: 7}"))
     out = tmp_path / "run"
     assert run_in_process(train_args(dataset, out, tmp_path / "tiny.yaml", "--observations", "image",
                                      "--steps", "3")) == 3
@@ -80,7 +81,7 @@ def test_grid_token_and_film_options_train_and_reach_the_model_card(dataset, tmp
     from any2policy.policy import Any2Policy
 
     (tmp_path / "tiny.yaml").write_text(
-        TINY.replace("modality_sampling: none}", "modality_sampling: none, image_grid_token: 2, film_observations: true}"))
+        TINY.replace("history_action: true}", "history_action: true, image_grid_token: 2, film_observations: true}"))
     out = tmp_path / "run"
     assert run_in_process(train_args(dataset, out, tmp_path / "tiny.yaml", "--steps", "3")) == 3
     model, _ = Any2Policy.from_pretrained(out / "pretrained_model")

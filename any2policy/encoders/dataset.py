@@ -16,14 +16,22 @@ goal [G]                                   (goal_key set) the episode's goal vec
 goal_relabelled bool                       (goal_relabel > 0) True: instruction and goal are a sibling goal's
 ```
 
-Goal relabelling (`goal_relabel` p > 0, with `goal_key`): where a scene holds several goals and only
-the instruction says which (the suite's multi-goal families record every candidate's position as
-`<parent of goal_key>.target_<name>`, e.g. `init_positions.target_green` beside `init_positions.goal`),
-a sample is, with probability p, asked for another candidate instead: its instruction assets are drawn
-from the sibling task (the task named like its own with the last `-<name>` part replaced, e.g.
-reach-green for reach-blue) and `goal` is that candidate's position. The frame and the demonstrated
-action stay its own, so the sample is flagged `goal_relabelled` and the action loss leaves it out.
-The scene then cannot tell the goal label; only the instruction can.
+Goal labels (`goal_key`, then each of `goal_context`, concatenated) come from the robot's own log or
+from recorded metadata:
+
+* `hindsight:final` - the end effector where the demonstration ends (`goal_state`, e.g. the state's
+  x, y, z, at the episode's last frame): where the operator took the hand for this instruction;
+* `hindsight:grasp` - the end effector where the gripper first acts (the first frame whose gripper
+  command passes the midpoint of its range; the last frame when it never moves): where the object was;
+* any other string - a dotted path into the episode's recorded metadata (e.g. `init_positions.goal`,
+  the simulated suite's target position, which no real rig records).
+
+Goal relabelling (`goal_relabel` p > 0): episodes with the same `scene_id` (episodes.json) started from
+one reset, demonstrated for different goals. A sample of such an episode is, with probability p, asked
+for a sibling episode's goal instead: its instruction assets are drawn from the sibling's task and
+`goal` is the sibling's goal vector. The frame and the demonstrated action stay its own, so the sample
+is flagged `goal_relabelled` and the action loss leaves it out. The scene cannot tell the label; only
+the instruction can. Relabelling never crosses scenes.
 
 Instruction assets are drawn per sample from the task's assets of `instruction_split` (train:
 paraphrases / voices / goals / demos seen in training; test: the held-out ones), with a generator
@@ -68,17 +76,18 @@ class SampleConfig:
     # and instruction_split "test" always uses the assets alone.
     episode_instructions: bool = False
     skip_failed: bool = False  # leave out episodes flagged `success: false` in episodes.json (failed demos)
-    # An episode-level target emitted as `goal` [G] (the auxiliary goal head's label), read from the
-    # episode's recorded metadata by a dotted path, e.g. "init_positions.goal" (the asked target's xyz
-    # in the simulated suite); None = no goal key.
+    # An episode-level target emitted as `goal` [G] (the auxiliary goal head's label): `hindsight:final`,
+    # `hindsight:grasp` (from the robot's own state and gripper command) or a dotted path into the episode's
+    # recorded metadata (module docstring); None = no goal.
     goal_key: str | None = None
-    # Probability that a multi-goal sample is asked for a sibling goal (instruction + `goal` label
-    # swapped, `goal_relabelled` True; module docstring). 0 = off.
+    # Probability that a sample is asked for the goal of a sibling episode of its scene (instruction +
+    # `goal` label swapped, `goal_relabelled` True; module docstring). 0 = off.
     goal_relabel: float = 0.0
-    # Further episode vectors appended to `goal` (dotted paths like goal_key), never relabelled: facts of
-    # the scene itself, e.g. "init_positions.object" (where the puck started), so the goal head (and a
-    # goal token) also says where the object to move is.
+    # Further goal parts appended to `goal` (the same kinds as goal_key), e.g. "hindsight:grasp" (where
+    # the gripper acted: the puck), so the goal head (and a goal token) also says where the object is.
     goal_context: tuple[str, ...] = ()
+    goal_state: tuple[str, ...] = ("x", "y", "z")  # observation.state names a hindsight label reads
+    goal_gripper: str = "gripper"  # the action name whose command says when the gripper acts
 
     def __post_init__(self):
         self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
@@ -87,7 +96,7 @@ class SampleConfig:
             raise ConfigError(f"unknown modality {bad[0]!r} (observations: {OBSERVATIONS}, instructions: {MODALITIES})")
         if self.video_frames < 1 or self.demo_frames < 1 or self.chunk_size < 1 or self.video_stride < 1:
             raise ConfigError("video_frames, video_stride, demo_frames and chunk_size must be >= 1")
-        self.goal_context = tuple(self.goal_context)
+        self.goal_context, self.goal_state = tuple(self.goal_context), tuple(self.goal_state)
         if self.goal_context and not self.goal_key:
             raise ConfigError(f"goal_context {list(self.goal_context)} needs a goal_key")
         if not 0.0 <= self.goal_relabel < 1.0 or (self.goal_relabel and not self.goal_key):
@@ -158,6 +167,22 @@ def episode_vector(row: dict, key: str) -> np.ndarray:
     return vec
 
 
+HINDSIGHT = ("hindsight:final", "hindsight:grasp")  # goal labels read from the robot's own log
+
+
+def hindsight_frame(kind: str, gripper: np.ndarray) -> int:
+    """The frame a hindsight label is read at: the last (`hindsight:final`), or the first frame whose
+    gripper command `[T]` passes the midpoint of its range (`hindsight:grasp`; the last frame when the
+    gripper never acts, e.g. a reach demo, so its grasp point is where it ended)."""
+    last = len(gripper) - 1
+    if kind == "hindsight:final":
+        return last
+    lo, hi = float(np.min(gripper)), float(np.max(gripper))
+    if hi - lo < 0.1:
+        return last
+    return int(np.argmax(gripper > (lo + hi) / 2))
+
+
 def subsample_demo(tokens: np.ndarray, t_d: int) -> tuple[np.ndarray, np.ndarray]:
     """A demo's per-frame tokens `[L, 81, D]` -> `[t_d, 81, D]` uniformly over time + mask `[t_d]`.
 
@@ -213,7 +238,9 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.states = {e: per_ep[e]["observation.state"].astype(np.float32) for e in eps} if have["state"] else {}
         self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
         rows = episode_rows(self.root) if self.cfg.goal_key else {}
-        self.goals = self._goals(eps, rows) if self.cfg.goal_key else {}  # goal_key's vector + goal_context's
+        self.goal_keys = (self.cfg.goal_key, *self.cfg.goal_context) if self.cfg.goal_key else ()
+        self.goal_state_index = self._state_index(meta) if any(k in HINDSIGHT for k in self.goal_keys) else ()
+        self.goals = self._goals(eps, rows, meta) if self.cfg.goal_key else {}  # goal_key's vector + goal_context's
         self.siblings = self._siblings(eps, rows) if self.cfg.goal_relabel > 0 else {}
         self.frames = np.array([(e, t) for e in eps for t in range(self.lengths[e])], np.int64).reshape(-1, 2)
         # every task of the dataset, not only this split's: a relabelled sample may ask for a sibling task
@@ -223,49 +250,67 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self._pool = self._episode_pool(failed) if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
         self.epoch = 0
 
-    def _goals(self, eps: list[int], rows: dict[int, dict]) -> dict[int, np.ndarray]:
-        """episode -> its `goal_key` vector followed by its `goal_context` vectors, from its episodes.json
-        row (every episode must have them)."""
-        keys = [("goal_key", self.cfg.goal_key)] + [("goal_context", k) for k in self.cfg.goal_context]
-        goals = {}
+    def _state_index(self, meta) -> tuple[int, ...]:
+        """Indices of `goal_state` in observation.state (what a hindsight label reads)."""
+        names = list((meta.features.get("observation.state") or {}).get("names") or [])
+        missing = [n for n in self.cfg.goal_state if n not in names]
+        if missing or not self.states:
+            raise ConfigError(f"{self.root}/meta/info.json: hindsight goal labels read observation.state "
+                              f"{list(self.cfg.goal_state)}, but {'it lacks ' + ', '.join(missing) if missing else 'there is no state'}"
+                              f" (names: {names}); set goal_state to the end-effector position's names")
+        return tuple(names.index(n) for n in self.cfg.goal_state)
+
+    def _goals(self, eps: list[int], rows: dict[int, dict], meta) -> dict[int, np.ndarray]:
+        """episode -> its `goal_key` vector followed by its `goal_context` vectors: hindsight points from its
+        state and gripper command, or vectors from its episodes.json row (every episode must have them)."""
         where = self.root / "meta" / "any2policy" / "episodes.json"
+        grip = None
+        if "hindsight:grasp" in self.goal_keys:
+            names = list((meta.features.get("action") or {}).get("names") or [])
+            if self.cfg.goal_gripper not in names:
+                raise ConfigError(f"{self.root}/meta/info.json: hindsight:grasp reads the action "
+                                  f"{self.cfg.goal_gripper!r}, not among its names {names}")
+            grip = names.index(self.cfg.goal_gripper)
+        goals = {}
         for e in eps:
             parts = []
-            for what, key in keys:
+            for key in self.goal_keys:
+                if key in HINDSIGHT:
+                    acts = self.actions[e]
+                    t = hindsight_frame(key, acts[:, grip] if grip is not None else np.zeros(len(acts)))
+                    parts.append(self.states[e][t, list(self.goal_state_index)])
+                    continue
                 try:
                     parts.append(episode_vector(rows.get(e, {}), key))
                 except (KeyError, ValueError, TypeError) as err:
-                    raise ConfigError(f"{where}: episode {e}: {what} {key!r}: {err}") from None
-            goals[e] = np.concatenate(parts)
+                    raise ConfigError(f"{where}: episode {e}: goal {key!r}: {err}") from None
+            goals[e] = np.concatenate(parts).astype(np.float32)
         if len({g.shape for g in goals.values()}) > 1:
-            raise ConfigError(f"{where}: goal keys {', '.join(k for _, k in keys)} have different lengths "
-                              "across episodes")
+            raise ConfigError(f"{where}: goal keys {', '.join(self.goal_keys)} have different lengths across episodes")
         return goals
 
-    def _siblings(self, eps: list[int], rows: dict[int, dict]) -> dict[int, list[tuple[int, np.ndarray]]]:
-        """episode -> [(sibling task, the goal vector asking for it)] for relabelling: every recorded
-        `target_<name>` candidate beside the goal key whose task `<family>-<name>` is in the dataset, in
-        place of the goal key's part of the episode's own goal (its `goal_context` part is the scene's)."""
-        from any2policy.encoders.assets import dataset_tasks
+    @property
+    def goal_parts(self) -> int:
+        """Parts of the goal vector (goal_key + goal_context), when they have one size each (else 1)."""
+        if not self.goals:
+            return 0
+        n, dim = len(self.goal_keys), len(next(iter(self.goals.values())))
+        return n if dim % n == 0 else 1
 
-        parent = self.cfg.goal_key.rpartition(".")[0]
-        index = dataset_tasks(self.root)
-        names = {t: n for n, t in index.items()}
-        out = {}
+    def _siblings(self, eps: list[int], rows: dict[int, dict]) -> dict[int, list[tuple[int, np.ndarray]]]:
+        """episode -> [(sibling's task, sibling's goal vector)] for relabelling: the episodes of this split
+        with the same `scene_id` (episodes.json) and another task. Episodes without a scene id have none."""
+        by_scene: dict[str, list[int]] = {}
         for e in eps:
-            own = names.get(self.task_of[e], "")
-            node = episode_node(rows.get(e, {}), parent) if parent else None
-            if not isinstance(node, dict) or "-" not in own:
-                continue
-            family = own.rsplit("-", 1)[0]
-            tasks = {k: index.get(f"{family}-{k.removeprefix('target_')}") for k in sorted(node) if k.startswith("target_")}
-            alts = []
-            for k, t in tasks.items():
-                if t is not None and t != self.task_of[e]:
-                    target = np.asarray(node[k], np.float32).ravel()
-                    alts.append((t, np.concatenate([target, self.goals[e][target.size:]])))
-            if alts:
-                out[e] = alts
+            scene = rows.get(e, {}).get("scene_id") or episode_node(rows.get(e, {}), "scene_id")
+            if scene:
+                by_scene.setdefault(str(scene), []).append(e)
+        out = {}
+        for members in by_scene.values():
+            for e in members:
+                alts = [(self.task_of[o], self.goals[o]) for o in members if self.task_of[o] != self.task_of[e]]
+                if alts:
+                    out[e] = alts
         return out
 
     def _episode_pool(self, failed: set[int]) -> dict[int, list[int]]:

@@ -36,6 +36,9 @@ def add_arguments(p) -> None:
     p.add_argument("--mesh-faces", type=int, default=d.mesh_faces,
                    help="triangles per mesh the renderer draws; match the recording (0 = full meshes, as recorded "
                    "before simplified meshes existed; default: %(default)s)")
+    p.add_argument("--scene-view", choices=("workspace", "corner3"), default=d.scene_view,  # envs/suite.py SCENE_VIEWS
+                   help="where the scene camera stands; match the recording (corner3 for datasets recorded before "
+                   "the workspace view; default: %(default)s)")
     p.add_argument("--operator", choices=OPERATORS, default=d.operator,
                    help="scripted operator behind `--policy expert` (as `record-sim --operator`; default: %(default)s)")
     p.add_argument("--swap", action="store_true",
@@ -57,7 +60,7 @@ def run(args) -> int:
                      workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
                      dataset=args.dataset, label=args.label, device=args.device,
                      temporal_ensemble=args.temporal_ensemble, mesh_faces=args.mesh_faces, operator=args.operator,
-                     swap=args.swap, train_seed=args.train_seed)
+                     scene_view=args.scene_view, swap=args.swap, train_seed=args.train_seed)
     mine = evaluate(cfg)
     for line in summary_lines(mine):
         print(line)

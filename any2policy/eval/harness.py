@@ -26,7 +26,7 @@ from typing import Any
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_json
 from any2policy.common.log import get_logger, progress
-from any2policy.eval.pairings import Pairing
+from any2policy.eval.pairings import INSTRUCTIONS, Pairing
 from any2policy.eval.records import EpisodeRecord, append_record, done_keys, read_records
 
 log = get_logger(__name__)
@@ -54,6 +54,7 @@ class EvalConfig:
     # triangles per mesh the renderer draws (SimConfig.mesh_faces); match the recording: 0 for datasets
     # recorded before simplified meshes existed
     mesh_faces: int = 800
+    scene_view: str = "workspace"  # where the scene camera stands (SimConfig.scene_view); match the recording
     # the scripted operator behind `--policy expert` and env.expert_action (SimConfig.operator); a
     # learned policy's observations do not depend on it
     operator: str = "metaworld"
@@ -68,7 +69,7 @@ class EvalConfig:
 # folder with another value would keep the earlier episodes as done and mix the two. The policy itself
 # is not among them: one label may cover several runs on different pairings (paper_tables'
 # modality-specific models).
-OUTCOME_SETTINGS = ("max_steps", "mesh_faces", "operator", "temporal_ensemble", "dataset")
+OUTCOME_SETTINGS = ("max_steps", "mesh_faces", "scene_view", "operator", "temporal_ensemble", "dataset")
 
 
 def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = False) -> None:
@@ -97,7 +98,9 @@ def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = Fals
 def check_pairings(cfg: EvalConfig) -> None:
     """Refuse pairings the policy was not trained to take: an Any2Policy run silently leaves out the
     modalities it lacks (a text -> image model's "audio -> point cloud" cell would be "no instruction,
-    image" under another name), and LeRobot's policies read the task text and the cameras only."""
+    image" under another name), and LeRobot's policies read the task text and the cameras only. An
+    Any2Policy run trained with no instruction at all (the instruction-blind control) takes any
+    instruction side: it ignores it by construction, which is what it is there to measure."""
     from any2policy.eval.loading import policy_kind, run_folder
 
     kind = policy_kind(cfg.policy)
@@ -109,8 +112,10 @@ def check_pairings(cfg: EvalConfig) -> None:
         if config is None:
             return  # the loader names the missing checkpoint
         pol = json.loads(config.read_text()).get("policy", {})
-        trained = (set(pol.get("instructions") or ()), set(pol.get("observations") or ()))
-        what = f"trained on {', '.join(sorted(trained[0]))} -> {', '.join(sorted(trained[1]))}"
+        blind = not pol.get("instructions")
+        trained = (set(INSTRUCTIONS) if blind else set(pol["instructions"]), set(pol.get("observations") or ()))
+        what = f"trained on {', '.join(sorted(trained[0])) if not blind else 'no instruction'} -> " \
+               f"{', '.join(sorted(trained[1]))}"
     else:  # expert, random and the controls ignore what they are not built to read, by design
         return
     pairings = {name: Pairing.parse(name) for name in cfg.pairings}

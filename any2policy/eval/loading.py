@@ -265,7 +265,8 @@ def build_context(cfg) -> dict[str, Any]:
     from any2policy.eval.rollout import ObservationBuilder
 
     dataset = resolve_dataset(cfg)
-    sim = SimConfig(mesh_faces=cfg.mesh_faces, operator=cfg.operator, **dataset_resolution(dataset),
+    sim = SimConfig(mesh_faces=cfg.mesh_faces, scene_view=cfg.scene_view, operator=cfg.operator,
+                    **dataset_resolution(dataset),
                     **({"max_steps": cfg.max_steps} if cfg.max_steps else {}))
     max_steps = sim.max_steps
 

@@ -1,6 +1,6 @@
 """Behaviour cloning: MSE between predicted and demonstrated actions, per-dimension normalised.
 
-    L_BC = mean_{b, h, j} [ (pi(o_b, s_b)_{h,j} - (a_{b,h,j} - mu_j) / sigma_j)^2 ]   over real (unpadded) h
+    L_BC = mean_b mean_{h, j} [ (pi(o_b, s_b)_{h,j} - (a_{b,h,j} - mu_j) / sigma_j)^2 ]   over real (unpadded) h
 
 mu, sigma are the dataset's action statistics (meta/stats.json), stored in the policy as buffers, so
 every action dimension weighs the same whatever its units (metres, radians, gripper 0..1).
@@ -30,7 +30,7 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor], goal_weight: 
     """`batch["action"]` `[B, A]` or `[B, H, A]` (+ `action_is_pad [B, H]`, `goal [B, G]`) -> (loss, metrics).
 
     `metrics["loss"]` is always the BC term, so runs with and without the goal head compare directly."""
-    pred, goal = policy.forward_with_goal(batch)  # [B, H, A], [B, G] or None; normalised
+    pred, estimate = policy.forward_with_goal(batch, with_estimate=True)  # [B, H, A], GoalEstimate or None
     target = batch["action"]
     if target.dim() == 2:
         target = target[:, None]
@@ -43,16 +43,26 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor], goal_weight: 
     real = real.reshape(err.shape)
     if "goal_relabelled" in batch:  # their action answers another instruction
         real = real & ~batch["goal_relabelled"].bool().reshape(-1, 1)
-    loss = (err * real).sum() / real.sum().clamp_min(1)
+    # Each sample's mean over its real steps, averaged over the batch (a relabelled sample adds 0): the
+    # same normaliser in every data-parallel process, so torchrun's averaged gradient is the one-process one
+    # (a mean over all real steps weighs a process's padded chunks differently).
+    per_sample = (err * real).sum(1) / real.sum(1).clamp_min(1)  # [B]
+    loss = (per_sample * real.any(1)).sum() / err.shape[0]
     with torch.no_grad():
         # L1 of the action executed next, normalised units, over the samples the loss counts (not relabelled ones)
         w = real[:, 0].to(pred.dtype)
         first = ((pred[:, 0] - target[:, 0]).abs().mean(-1) * w).sum() / w.sum().clamp_min(1)
     metrics = {"loss": loss.detach(), "l1_next_action": first}
     if goal_weight > 0:
-        if goal is None or "goal" not in batch:
+        if estimate is None or "goal" not in batch:
             raise ValueError("aux.goal_weight > 0 needs a policy with a goal head and `goal` labels in the batch")
-        per_sample = (goal - policy.normalize_goal(batch["goal"])).pow(2).mean(-1)  # [B]
+        label = policy.normalize_goal(batch["goal"])
+        if estimate.per_modality is not None:  # each observation modality's readout on its own estimate
+            w = estimate.present.to(label.dtype)  # [B, M]
+            err = (estimate.per_modality - label[:, None]).pow(2).mean(-1)  # [B, M]
+            per_sample = (err * w).sum(1) / w.sum(1).clamp_min(1.0)  # [B]
+        else:
+            per_sample = (estimate.goal - label).pow(2).mean(-1)  # [B]
         if goal_frames > 0:
             keep = (batch["frame_index"] < goal_frames).to(per_sample.dtype)
             goal_loss = (per_sample * keep).sum() / keep.sum().clamp_min(1)

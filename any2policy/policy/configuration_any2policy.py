@@ -1,10 +1,12 @@
-"""`Any2PolicyConfig`: every architectural choice of the Any2Policy policy, paper defaults first.
+"""`Any2PolicyConfig`: every architectural choice of the Any2Policy policy.
 
 The paper (Any2Policy, Sec. 3.1-3.2) fixes the token budgets (TokenLearner: image -> 8, video -> 8,
 point cloud -> 16, 8+8+16 = 32 fused observation tokens; ours add a separator per modality and a null
 token, 36 slots, and by default 8 per video frame instead of 8 per clip: docs/policy.md), one fusion block,
 16 learnable alignment queries, and an L-block policy transformer with a history-action token. What
-it leaves open (docs/policy.md, "Choices") is a field here with the reading we chose as the default.
+it leaves open (docs/policy.md, "Choices") is a field here. The defaults are the recipe that works best
+as measured on the simulated suite (a CPU-sized model with action chunks and the instruction-conditioned
+goal readout); the paper's own layout is the bundled preset `any2policy/presets/paper.yaml`.
 """
 
 from __future__ import annotations
@@ -26,18 +28,19 @@ class Any2PolicyConfig:
     """Architecture of one Any2Policy model. Shapes: B batch, t video frames, d = `d_model`."""
 
     # -- inputs -----------------------------------------------------------------------------------
-    observations: tuple[str, ...] = ("image", "pointcloud", "state")  # observation modalities the policy reads
+    observations: tuple[str, ...] = ("image", "video", "pointcloud", "state")  # observation modalities it reads
+    #                       (training keeps those the dataset has)
     instructions: tuple[str, ...] = ("text", "audio", "image_goal", "video_demo")  # instruction modalities it reads
     feature_dims: dict[str, int] = field(default_factory=lambda: {"image": 128, "pointcloud": 128, "text": 256,
                                                                   "audio": 256})  # frozen-encoder token widths
     state_dim: int = 4  # robot state (proprioception) size S
     action_dim: int = 4  # action size A
-    video_frames: int = 4  # t: observation video window (current frame and t-1 past frames)
-    demo_frames: int = 8  # t_d: frames of an instruction demo video
+    video_frames: int = 2  # t: observation video window (current frame and t-1 past frames)
+    demo_frames: int = 4  # t_d: frames of an instruction demo video
     # -- model size -------------------------------------------------------------------------------
-    d_model: int = 256  # width of every token after the learnable projections
-    n_head: int = 8  # attention heads everywhere
-    n_layer: int = 4  # L: policy transformer blocks
+    d_model: int = 128  # width of every token after the learnable projections (paper: 256)
+    n_head: int = 4  # attention heads everywhere
+    n_layer: int = 2  # L: policy transformer blocks
     mlp_ratio: int = 4  # FFN hidden = mlp_ratio * d_model
     dropout: float = 0.1  # attention / FFN / embedding dropout
     # -- TokenLearner v1.1 (RT-1) -----------------------------------------------------------------
@@ -53,8 +56,11 @@ class Any2PolicyConfig:
     #                       | none: Table 2 ablation, concatenation + MLP alignment
     n_queries: int = 16  # learnable alignment queries (paper: 16)
     # -- policy -----------------------------------------------------------------------------------
-    history_action: bool = True  # one history-action token from the previous action (VIMA)
-    chunk_size: int = 1  # H future actions predicted per step (1 = the paper's single action)
+    # One history-action token from the previous action (VIMA; the paper's). Off by default: on the noisy
+    # teleop data (pauses, corrections) a policy with it learnt to repeat its own previous action and
+    # stalled in closed loop, the copycat failure of behaviour cloning (docs/policy.md).
+    history_action: bool = False
+    chunk_size: int = 8  # H future actions predicted per step (ACT-style targets; 1 = the paper's single action)
     # The robot state also enters the policy transformer directly, as one more rollout token beside the
     # history action (as ACT feeds its decoder the proprioception). Without it the state reaches the action
     # head only through the fusion block and the alignment queries' attention.
@@ -68,20 +74,23 @@ class Any2PolicyConfig:
     # is a training signal only: actions never read it. Where the scene alone cannot tell the goal, its
     # loss can only fall by tying what was asked to where that is in the observation. 0 = no head.
     goal_dim: int = 0
-    # How the goal head reads the memory: "mean" of its slots, or "attention" (one learned query over the
-    # slots; zero-initialised, so it starts as the mean). docs/results.md, session 11: a readout finds the
-    # named reach target in some memory slots on new scenes while the mean-reading head stays at chance;
-    # the attention head stayed at chance too (reach 32 %), so the default stays the mean.
-    goal_pool: str = "mean"
+    # What the goal head reads: "grid" = the instruction-conditioned readout of each observation's grid
+    # before the TokenLearner (`GoalReadout`: one query per goal part, built from the instruction, picks
+    # the cells), or "memory" = the mean of the alignment memory.
+    goal_readout: str = "grid"
+    goal_parts: int = 1  # located parts in the goal vector (goal_dim / goal_parts values each), one query each
+    # For each goal value, the robot-state index it is measured in (a hindsight goal is the hand's position:
+    # ee x, y, z), so the goal token also reads goal - state, the offset a controller acts on. () = none.
+    goal_state_index: tuple[int, ...] = ()
     # The goal head's prediction (detached: BC never moves it) joins the rollout sequence as one more
     # token, so the action head can read where the asked target is from the head trained to find it
     # (with `aux.goal_relabel`, by reading the instruction). Needs the goal head (goal_dim > 0).
-    goal_token: bool = False
+    goal_token: bool = True
     # Teacher forcing of that token: in training, each sample's token reads its recorded goal (the
     # batch's `goal`, normalised) instead of the head's prediction with this probability. A token fed
     # only the head's early, noisy guesses teaches the action head to ignore it; inference always reads
     # the prediction.
-    goal_token_teacher: float = 0.0
+    goal_token_teacher: float = 0.5
     # -- input scaling ----------------------------------------------------------------------------
     # Standardise every frozen-encoder token with training-set statistics before its projection (stored
     # with the weights, like the state's): image tokens per grid position and channel, the others per
@@ -93,7 +102,7 @@ class Any2PolicyConfig:
     # 81 positions ("channel": a static background position keeps its small variation small instead of
     # being scaled up to unit variance; where things are in the image stays a contrast between positions).
     image_feature_norm: str = "position"
-    image_grid_token: int = 0  # image / goal image: + 1 token reading the flattened grid, k channels per position; 0 = off
+    image_grid_token: int = 16  # image / goal image: + 1 token reading the flattened grid, k channels per position; 0 = off
     # Observation tokens FiLM-modulated by the pooled instruction after their projection, before
     # TokenLearner (RT-1 conditions its EfficientNet on the instruction the same way): which grid
     # positions TokenLearner keeps can then depend on what was asked (the blue cube, not the green one).
@@ -145,8 +154,15 @@ class Any2PolicyConfig:
         if not 0.0 <= float(self.goal_token_teacher) <= 1.0 or (self.goal_token_teacher and not self.goal_token):
             raise ConfigError(f"policy.goal_token_teacher must be in [0, 1] and needs goal_token "
                               f"(got {self.goal_token_teacher}, goal_token {self.goal_token})")
-        if self.goal_pool not in ("mean", "attention"):
-            raise ConfigError(f"policy.goal_pool must be mean or attention (got {self.goal_pool!r})")
+        if self.goal_readout not in ("grid", "memory"):
+            raise ConfigError(f"policy.goal_readout must be grid or memory (got {self.goal_readout!r})")
+        self.goal_state_index = tuple(int(i) for i in self.goal_state_index)
+        if self.goal_dim and (int(self.goal_parts) < 1 or self.goal_dim % int(self.goal_parts)):
+            raise ConfigError(f"policy.goal_parts {self.goal_parts} must divide goal_dim {self.goal_dim}")
+        if self.goal_state_index and (len(self.goal_state_index) != self.goal_dim
+                                      or not all(0 <= i < self.state_dim for i in self.goal_state_index)):
+            raise ConfigError(f"policy.goal_state_index {list(self.goal_state_index)} must give one state index "
+                              f"(< state_dim {self.state_dim}) per goal value (goal_dim {self.goal_dim})")
         for k in ("state_dim", "action_dim", "video_frames", "demo_frames", "n_layer", "chunk_size",
                   "image_tokens", "video_tokens", "pointcloud_tokens", "n_queries"):
             if int(getattr(self, k)) < 1:

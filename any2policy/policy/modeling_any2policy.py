@@ -31,10 +31,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from any2policy.common.errors import ConfigError
 from any2policy.policy.configuration_any2policy import ENCODER_OF, Any2PolicyConfig
 
 MASK_KEY = {"video": "obs.video_mask", "pointcloud": "obs.pointcloud_mask", "video_demo": "ins.video_demo_mask"}
+GRIDS = ("image", "video", "pointcloud")  # observation modalities whose tokens are places (the goal readout's)
 
 
 def batch_key(m: str) -> str:
@@ -367,6 +367,19 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * w).sum(1) / w.sum(1).clamp_min(1.0)
 
 
+def modality_mean(x: torch.Tensor, mask: torch.Tensor, sizes: list[int]) -> torch.Tensor:
+    """`[B, 1 + sum(sizes), d]` slots (a null token, then each present modality's tokens) -> `[B, d]`: the
+    mean over the null token and each modality's own mean, every modality present in a sample weighing
+    the same. A plain token mean lets a demo video's 32 tokens drown a text's one."""
+    means, present = [x[:, 0]], [mask[:, 0]]
+    start = 1
+    for n in sizes:
+        means.append(masked_mean(x[:, start:start + n], mask[:, start:start + n]))
+        present.append(mask[:, start:start + n].any(1))
+        start += n
+    return masked_mean(torch.stack(means, 1), torch.stack(present, 1))
+
+
 class EmbodiedAlignment(nn.Module):
     """16 learnable queries align the observation with the instruction (paper Eq. 1).
 
@@ -396,8 +409,9 @@ class EmbodiedAlignment(nn.Module):
             self.ln = nn.LayerNorm(2 * d)
             self.mlp = MLP(2 * d, cfg.mlp_ratio * d, d, cfg.dropout)
 
-    def prepare(self, ins: torch.Tensor, ins_mask: torch.Tensor) -> InstructionCache:
-        cache = InstructionCache(ins, ins_mask, masked_mean(ins, ins_mask))
+    def prepare(self, ins: torch.Tensor, ins_mask: torch.Tensor, pooled: torch.Tensor | None = None) -> InstructionCache:
+        """`pooled [B, d]`: the instruction as one vector (default: the mean of its real tokens)."""
+        cache = InstructionCache(ins, ins_mask, masked_mean(ins, ins_mask) if pooled is None else pooled)
         if self.mode == "a":
             q = self.queries.expand(ins.shape[0], -1, -1)
             cache.queries = self.ins_stage(q, ins, ins_mask)
@@ -419,6 +433,75 @@ class EmbodiedAlignment(nn.Module):
             aligned = obs + self.mlp(self.ln(torch.cat([obs, s], -1)))
             return torch.cat([aligned, cache.tokens], 1), torch.cat([obs_mask, cache.mask], 1)
         return h, torch.ones(B, h.shape[1], dtype=torch.bool, device=h.device)
+
+
+class GoalReadout(nn.Module):
+    """Where the instruction's goal is in one observation modality: an instruction-conditioned readout.
+
+    For each of P goal parts (e.g. where the hand ends, where it grasps) one query is built from the
+    pooled instruction and attends over the modality's frozen tokens: the 81 grid cells of an image (or of
+    a video's current frame) or the 256 point-cloud groups. The keys read what a cell shows and nothing of
+    where it is: the tokens are standardised per channel (the same statistics at every cell) and projected
+    by the readout's own layer, so "the blue cube" is matched by content wherever it stands. Where it is
+    enters the value: an embedding of the cell's row and column (a fixed camera maps a cell to the
+    workspace); a point-cloud group's token embeds its centre already. An MLP maps the P readouts to the
+    normalised goal vector. Measured on the goal loss alone (image + text, 42 training scenes a family,
+    every goal asked on held-out scenes): position-keyed cells fitted the training scenes and found the
+    named reach target on 55-59 % of new ones; content keys 78 %.
+
+    The TokenLearner's 8 tokens are weighted sums that do not depend on the instruction, so after them
+    "which of three targets" is no longer a position to pick; here the instruction picks the tokens.
+    Each observation modality has a readout of its own, trained on its own estimate: in one shared
+    softmax over image, video and point-cloud tokens the readout learnt several times slower.
+
+    `forward(tokens [B, N, D] standardised per channel, mask [B, N] or None, pooled [B, d]) -> goal [B, G]`.
+    """
+
+    def __init__(self, cfg: Any2PolicyConfig, in_dim: int, grid: bool):
+        super().__init__()
+        d, P = cfg.d_model, cfg.goal_parts
+        self.n_parts, self.n_head = P, cfg.n_head
+        self.proj = nn.Linear(in_dim, d)  # its own projection of the frozen tokens
+        self.query = MLP(d, d, P * d)  # the pooled instruction -> one query per part
+        self.part = nn.Parameter(torch.randn(1, P, d) * 0.02)  # what a part looks for whatever was asked
+        self.ln = nn.LayerNorm(d)
+        self.key, self.value = nn.Linear(d, d), nn.Linear(d, d)
+        self.where = nn.Linear(2, d) if grid else None  # a grid cell's row and column, added to its value
+        side = torch.linspace(-1.0, 1.0, 9)
+        self.register_buffer("grid_xy", torch.stack(torch.meshgrid(side, side, indexing="ij"), -1).reshape(81, 2),
+                             persistent=False)  # [81, 2]: row, column of each cell in [-1, 1]
+        self.head = MLP(P * d, d, cfg.goal_dim)
+        # PyTorch's default init here, not the policy's std 0.02: the attention logits are a product of two
+        # learnt maps (query x key), and from near zero the readout sat at uniform attention for hundreds of steps
+        for lin in (self.proj, self.key, self.value, self.query.fc, self.query.proj):
+            lin.default_init = True
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor | None, pooled: torch.Tensor) -> torch.Tensor:
+        B, N, _ = tokens.shape
+        d = pooled.shape[-1]
+        h, P = self.n_head, self.n_parts
+        x = self.ln(self.proj(tokens))
+        v = self.value(x)
+        if self.where is not None:
+            v = v + self.where(self.grid_xy)
+        q = (self.query(pooled).view(B, P, d) + self.part).view(B, P, h, d // h).transpose(1, 2)  # [B, h, P, d/h]
+        k, v = (t.view(B, N, h, d // h).transpose(1, 2) for t in (self.key(x), v))  # [B, h, N, d/h]
+        attn_mask = None
+        if mask is not None:  # a cloud with no point at all attends everywhere (its estimate is not used)
+            real = mask.bool() | ~mask.bool().any(1, keepdim=True)
+            attn_mask = real[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # [B, h, P, d/h]
+        return self.head(out.transpose(1, 2).reshape(B, P * d))
+
+
+@dataclass
+class GoalEstimate:
+    """The goal head's output: `goal [B, G]` (normalised) and, with the grid readout, each observation
+    modality's own estimate `per_modality [B, M, G]` with `present [B, M]` (the goal is their mean)."""
+
+    goal: torch.Tensor
+    per_modality: torch.Tensor | None = None
+    present: torch.Tensor | None = None
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -452,10 +535,11 @@ class Any2Policy(nn.Module):
         # (and a learned token where a sample has no state); neither exists without the option, so a
         # checkpoint saved before it loads with exactly its own parameters
         self.no_state = nn.Parameter(torch.zeros(1, 1, d)) if self.state_in is not None else None
-        # the goal token of the rollout (`goal_token`): an MLP over the goal head's detached prediction
-        if cfg.goal_token and not cfg.goal_dim:
-            raise ConfigError("policy.goal_token needs the goal head (train --goal-weight > 0: goal_dim from the data)")
-        self.goal_in = MLP(cfg.goal_dim, d, d) if cfg.goal_token else None
+        # the goal token of the rollout (`goal_token`): an MLP over the goal head's detached prediction and,
+        # with `goal_state_index`, its offset from the robot's own state (goal - hand: what a controller needs)
+        # (only with a goal head: `goal_dim` > 0, which training sets from the data when aux.goal_weight > 0)
+        self.goal_in = MLP(cfg.goal_dim * (2 if cfg.goal_state_index else 1), d, d) \
+            if cfg.goal_token and cfg.goal_dim else None
         self.action_queries = nn.Parameter(torch.zeros(1, cfg.chunk_size, d))
         # rollout tokens before the action queries: history action, state (state_token), goal (goal_token)
         self.n_context = 1 + int(self.state_in is not None) + int(self.goal_in is not None)
@@ -465,9 +549,12 @@ class Any2Policy(nn.Module):
         self.rollout_gate = nn.Parameter(torch.zeros(cfg.n_layer))
         self.ln_f = nn.LayerNorm(d)
         self.head = MLP(d, d, cfg.action_dim)
-        # training-only auxiliary head: pooled aligned memory -> normalised goal vector (goal_dim)
-        self.goal_head = MLP(d, d, cfg.goal_dim) if cfg.goal_dim else None
-        self.goal_query = nn.Parameter(torch.zeros(1, d, 1)) if cfg.goal_dim and cfg.goal_pool == "attention" else None
+        # the goal head: an instruction-conditioned readout of each observation modality's grid (`goal_readout:
+        # grid`), or an MLP over the mean aligned memory (`memory`) -> normalised goal vector (goal_dim)
+        grid = bool(cfg.goal_dim) and cfg.goal_readout == "grid"
+        self.goal_readouts = nn.ModuleDict({m: GoalReadout(cfg, int(cfg.feature_dims[ENCODER_OF[m]]), grid=m != "pointcloud")
+                                            for m in cfg.observations if m in GRIDS}) if grid else None
+        self.goal_head = MLP(d, d, cfg.goal_dim) if cfg.goal_dim and not grid else None
         for name, n in (("action", cfg.action_dim), ("state", cfg.state_dim), ("goal", cfg.goal_dim)):
             if not n:  # no goal head: no goal buffers (older checkpoints load unchanged)
                 continue
@@ -479,13 +566,17 @@ class Any2Policy(nn.Module):
             shape = (81, int(cfg.feature_dims[enc])) if enc == "image" else (int(cfg.feature_dims[enc]),)
             self.register_buffer(f"feat_{enc}_mean", torch.zeros(shape))
             self.register_buffer(f"feat_{enc}_std", torch.ones(shape))
+        # per-channel statistics of the encoders the goal readouts read (pooled over grid positions)
+        for enc in sorted({ENCODER_OF[m] for m in (self.goal_readouts or {})}):
+            self.register_buffer(f"chan_{enc}_mean", torch.zeros(int(cfg.feature_dims[enc])))
+            self.register_buffer(f"chan_{enc}_std", torch.ones(int(cfg.feature_dims[enc])))
         self.apply(self._init_weights)
         for p in (self.obs_slots.pos_emb, self.ins_slots.pos_emb, self.action_queries, self.rollout_pos):
             nn.init.normal_(p, std=0.02)
 
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
-        if isinstance(m, nn.Linear) and not getattr(m, "zero_init", False):
+        if isinstance(m, nn.Linear) and not getattr(m, "zero_init", False) and not getattr(m, "default_init", False):
             nn.init.normal_(m.weight, std=0.02)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
@@ -498,7 +589,7 @@ class Any2Policy(nn.Module):
         configured size whatever the dataset's state is."""
         if "state" not in self.cfg.observations:
             state_mean = state_std = None
-        if self.goal_head is None:
+        if not self.cfg.goal_dim:
             goal_mean = goal_std = None
         for name, mean, std in (("action", action_mean, action_std), ("state", state_mean, state_std),
                                 ("goal", goal_mean, goal_std)):
@@ -520,6 +611,14 @@ class Any2Policy(nn.Module):
             return (x - getattr(self, f"feat_{enc}_mean")) / getattr(self, f"feat_{enc}_std")
         return x
 
+    def _channel_standardised(self, m: str, x: torch.Tensor) -> torch.Tensor:
+        """Frozen tokens `[B, N, D]` standardised with their encoder's per-channel statistics (the goal
+        readout's input: one scale at every grid cell, unlike `normalize_input`'s per-position one)."""
+        enc = ENCODER_OF[m]
+        if not self.cfg.normalize_features:
+            return x
+        return (x - getattr(self, f"chan_{enc}_mean")) / getattr(self, f"chan_{enc}_std")
+
     def feature_encoders(self) -> list[str]:
         """The frozen encoders whose tokens this policy reads (image serves video, goal and demo too)."""
         return sorted({ENCODER_OF[m] for m in self.cfg.observations + self.cfg.instructions if m in ENCODER_OF})
@@ -535,6 +634,11 @@ class Any2Policy(nn.Module):
             buf_mean, buf_std = getattr(self, f"feat_{enc}_mean"), getattr(self, f"feat_{enc}_std")
             std = torch.as_tensor(std, dtype=torch.float32).reshape(buf_std.shape)
             mean = torch.as_tensor(mean, dtype=torch.float32).reshape(buf_mean.shape)
+            if hasattr(self, f"chan_{enc}_mean"):  # pooled over the 81 positions (equal counts per position)
+                pooled = mean.mean(0) if mean.dim() == 2 else mean
+                var = (std.square() + (mean - pooled).square()).mean(0) if mean.dim() == 2 else std.square()
+                getattr(self, f"chan_{enc}_mean").copy_(pooled)
+                getattr(self, f"chan_{enc}_std").copy_(var.sqrt() + 0.1 * var.sqrt().mean())
             if enc == "image" and self.cfg.image_feature_norm == "channel":
                 # pooled over positions: the variance of all 81 x F tokens (equal counts per position)
                 pooled = mean.mean(0)
@@ -596,9 +700,11 @@ class Any2Policy(nn.Module):
             present["state"] = present["state"] & (torch.rand(B, device=device) >= self.cfg.modality_dropout["state"])
         return present
 
-    def _tokens(self, batch, modalities, B, device,
-                cond: torch.Tensor | None = None) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-        parts = {}
+    def _tokens(self, batch, modalities, B, device, cond: torch.Tensor | None = None):
+        """`(parts, spatial)`: `parts[m] = (tokens [B, n, d], valid [B, n], present [B])` of each modality in the
+        batch; `spatial[m] = (frozen tokens [B, N, D], mask [B, N] or None, present [B])` of the observation
+        modalities with a grid (`GRIDS`: the goal readout's input; a video's current frame)."""
+        parts, spatial = {}, {}
         for m, present in self.presence(batch, modalities, B, device).items():
             if not bool(present.any()):
                 continue  # no sample of the batch has it: leave it out, as if it were not in the batch
@@ -611,12 +717,16 @@ class Any2Policy(nn.Module):
             if idx is not None:
                 x, mask = x[idx], None if mask is None else mask[idx]
                 c = None if cond is None else cond[idx]
+            if m in GRIDS:  # the goal readout's input: the frozen tokens themselves (a video's current frame)
+                raw = batch[batch_key(m)]
+                spatial[m] = (raw[:, -1] if m == "video" else raw, batch.get(MASK_KEY[m]) if m == "pointcloud" else None,
+                              present)
             tok, valid = self.tokenizers[m](self.normalize_input(m, x), mask, c)
             if idx is not None:  # back to the whole batch: zero tokens, invalid, for the samples without it
                 tok = tok.new_zeros(B, *tok.shape[1:]).index_copy(0, idx, tok)
                 valid = valid.new_zeros(B, valid.shape[1]).index_copy(0, idx, valid)
             parts[m] = (tok, valid, present)
-        return parts
+        return parts, spatial
 
     @staticmethod
     def _batch_size(batch: Mapping[str, torch.Tensor]) -> tuple[int, torch.device]:
@@ -629,25 +739,29 @@ class Any2Policy(nn.Module):
     def encode_instruction(self, batch: Mapping[str, torch.Tensor]) -> InstructionCache:
         """Instruction tokens -> the cache the alignment reuses at every control step."""
         B, device = self._batch_size(batch)
-        x, mask = self.ins_slots(self._tokens(batch, self.cfg.instructions, B, device), B, device)
-        return self.alignment.prepare(self.emb_drop(x), mask)
+        parts = self._tokens(batch, self.cfg.instructions, B, device)[0]
+        x, mask = self.ins_slots(parts, B, device)
+        x = self.emb_drop(x)
+        return self.alignment.prepare(x, mask, modality_mean(x, mask, [parts[m][0].shape[1] for m in
+                                                                        self.cfg.instructions if m in parts]))
 
     def encode_observation(self, batch: Mapping[str, torch.Tensor],
                            instruction: InstructionCache | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Observation tokens -> fused `[B, No, d]` + mask `[B, No]` (one transformer block). With
         `film_observations` the tokens are conditioned on `instruction` (encoded from `batch` if None)."""
-        obs, mask, _ = self._encode_observation(batch, instruction)
+        obs, mask, _, _ = self._encode_observation(batch, instruction)
         return obs, mask
 
     def _encode_observation(self, batch, instruction: InstructionCache | None = None):
-        """`encode_observation` + the per-modality tokens it fused (the rollout's state token reads them)."""
+        """`encode_observation` + the per-modality tokens it fused (the rollout's state token reads them) and
+        the spatial tokens (the goal readout's): `(fused, mask, parts, spatial)`."""
         B, device = self._batch_size(batch)
         cond = None
         if self.cfg.film_observations:
             cond = (instruction or self.encode_instruction(batch)).expand(B).pooled  # [B, d]
-        parts = self._tokens(batch, self.cfg.observations, B, device, cond)
+        parts, spatial = self._tokens(batch, self.cfg.observations, B, device, cond)
         x, mask = self.obs_slots(parts, B, device)
-        return self.ln_obs(self.fusion(self.emb_drop(x), mask)), mask, parts
+        return self.ln_obs(self.fusion(self.emb_drop(x), mask)), mask, parts, spatial
 
     def _state_token(self, parts, B: int) -> torch.Tensor:
         """`[B, 1, d]`: MLP of the state's observation token, or a learned token where the state is absent."""
@@ -659,11 +773,12 @@ class Any2Policy(nn.Module):
     def forward(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:
         return self.forward_with_goal(batch, instruction)[0]
 
-    def forward_with_goal(self, batch: Mapping[str, torch.Tensor],
-                          instruction: InstructionCache | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """`(actions [B, H, A], goal [B, G] or None)`, both normalised; goal from the `goal_dim` head."""
+    def forward_with_goal(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None,
+                          with_estimate: bool = False) -> tuple[torch.Tensor, Any]:
+        """`(actions [B, H, A], goal [B, G] or None)`, both normalised; goal from the `goal_dim` head
+        (`with_estimate`: the whole `GoalEstimate` instead, each modality's estimate included)."""
         B, device = self._batch_size(batch)
-        memory, memory_mask, parts = self._memory(batch, instruction)
+        memory, memory_mask, parts, spatial, cache = self._memory(batch, instruction)
         # the rollout sequence: one history-action token, the state token (`state_token`), the goal token
         # (`goal_token`), H action queries
         first = self.no_prev_action.expand(B, 1, -1)
@@ -674,50 +789,71 @@ class Any2Policy(nn.Module):
         context = [first]
         if self.state_in is not None:
             context.append(self._state_token(parts, B))
-        goal = self._goal(memory, memory_mask)
+        estimate = self._goal(memory, memory_mask, spatial, cache)
+        goal = None if estimate is None else estimate.goal
         if self.goal_in is not None:
             context.append(self.goal_in(self._goal_token_input(goal, batch))[:, None])  # [B, 1, d]
         x0 = torch.cat([*context, self.action_queries.expand(B, -1, -1)], 1) + self.rollout_pos  # [B, C+H, d]
         x = x0
         for gate, block in zip(self.rollout_gate, self.blocks):
             x = block(x, memory, memory_mask) + gate * x0
-        return self.head(self.ln_f(x[:, self.n_context:])), goal  # [B, H, A], [B, G]
+        actions = self.head(self.ln_f(x[:, self.n_context:]))  # [B, H, A]
+        return (actions, estimate) if with_estimate else (actions, goal)
 
     def _goal_token_input(self, goal: torch.Tensor, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """`[B, G]` the goal token reads: the head's detached prediction, or in training (`goal_token_teacher`
-        of the samples) the recorded goal."""
+        """What the goal token reads: the head's detached prediction `[B, G]`, or in training
+        (`goal_token_teacher` of the samples) the recorded goal; with `goal_state_index` followed by its
+        offset from the robot state `[B, G]` ((goal - state[index]) / goal std, e.g. target minus hand)."""
         goal = goal.detach()
         p = self.cfg.goal_token_teacher
-        if not (self.training and p > 0 and "goal" in batch):
+        if self.training and p > 0 and "goal" in batch:
+            label = self.normalize_goal(batch["goal"].to(goal))
+            pick = torch.rand(goal.shape[0], 1, device=goal.device) < p  # [B, 1]
+            goal = torch.where(pick, label, goal)
+        index = self.cfg.goal_state_index
+        if not index:
             return goal
-        label = self.normalize_goal(batch["goal"].to(goal))
-        pick = torch.rand(goal.shape[0], 1, device=goal.device) < p  # [B, 1]
-        return torch.where(pick, label, goal)
+        if "obs.state" in batch:
+            here = batch["obs.state"].to(goal)[:, list(index)]  # [B, G] in the goal's units
+            offset = (goal * self.goal_std + self.goal_mean - here) / self.goal_std
+        else:
+            offset = torch.zeros_like(goal)
+        return torch.cat([goal, offset], -1)
 
     def _memory(self, batch, instruction: InstructionCache | None = None):
-        """`(memory [B, M, d], memory_mask [B, M], per-modality observation tokens)`: the observation
-        fused and aligned with the instruction (encoded from `batch` unless given)."""
+        """`(memory [B, M, d], memory_mask [B, M], per-modality observation tokens, spatial tokens, the
+        instruction cache)`: the observation fused and aligned with the instruction (encoded from `batch`
+        unless given)."""
         B, _ = self._batch_size(batch)
         if instruction is None and self.cfg.film_observations:  # the observation tokens read it first
             instruction = self.encode_instruction(batch)
-        obs, obs_mask, parts = self._encode_observation(batch, instruction)
+        obs, obs_mask, parts, spatial = self._encode_observation(batch, instruction)
         cache = (instruction or self.encode_instruction(batch)).expand(B)
-        return (*self.alignment(obs, obs_mask, cache), parts)
+        return (*self.alignment(obs, obs_mask, cache), parts, spatial, cache)
 
     def goal(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor | None:
         """The goal head's normalised prediction `[B, G]` (None without a head), without the actions' cost."""
-        return self._goal(*self._memory(batch, instruction)[:2])
+        memory, mask, _, spatial, cache = self._memory(batch, instruction)
+        estimate = self._goal(memory, mask, spatial, cache)
+        return None if estimate is None else estimate.goal
 
-    def _goal(self, memory: torch.Tensor, mask: torch.Tensor) -> torch.Tensor | None:
-        return self.goal_head(self._goal_pool(memory, mask)) if self.goal_head is not None else None
-
-    def _goal_pool(self, memory: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """`memory [B, M, d]` -> `[B, d]`: the slots' mean, or one learned query's attention over them."""
-        if self.goal_query is None:
-            return masked_mean(memory, mask)
-        score = (memory @ self.goal_query).squeeze(-1) * memory.shape[-1] ** -0.5  # [B, M]
-        weights = score.masked_fill(~mask.bool(), float("-inf")).softmax(-1)
-        return (weights[..., None] * memory).sum(1)
+    def _goal(self, memory: torch.Tensor, mask: torch.Tensor, spatial, cache: InstructionCache) -> GoalEstimate | None:
+        """The goal head's normalised estimate: the mean of each present observation modality's grid
+        readout (`goal_readout: grid`), or from the mean aligned memory (`memory`); None without a head."""
+        if self.goal_readouts is not None:
+            mods = [m for m in self.goal_readouts if m in spatial]
+            if not mods:  # no spatial modality in the batch at all: nothing to read (the state alone)
+                B = memory.shape[0]
+                return GoalEstimate(memory.new_zeros(B, self.cfg.goal_dim))
+            per = torch.stack([self.goal_readouts[m](self._channel_standardised(m, spatial[m][0]), spatial[m][1],
+                                                     cache.pooled) for m in mods], 1)
+            present = torch.stack([spatial[m][2].bool() for m in mods], 1)  # [B, M]
+            w = present.to(per.dtype)[..., None]
+            goal = (per * w).sum(1) / w.sum(1).clamp_min(1.0)  # [B, G]
+            return GoalEstimate(goal, per, present)
+        if self.goal_head is None:
+            return None
+        return GoalEstimate(self.goal_head(masked_mean(memory, mask)))
 
     @torch.no_grad()
     def predict_action(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:

@@ -88,6 +88,17 @@ def load_stats(root: Path, dataset) -> dict[str, np.ndarray]:
     return out
 
 
+def hindsight_available(root: Path, aux: AuxConfig) -> bool:
+    """Whether the dataset can give `aux`'s hindsight goal labels: its observation.state names every
+    `aux.goal_state` (metadata goal keys are checked per episode when the dataset is built)."""
+    if not any(k.startswith("hindsight:") for k in (aux.goal_key, *aux.goal_context)):
+        return True
+    feat = json.loads((root / "meta" / "info.json").read_text()).get("features", {}).get("observation.state") or {}
+    names = feat.get("names") or []
+    names = names.get("motors", []) if isinstance(names, dict) else names
+    return all(n in names for n in aux.goal_state)
+
+
 def sample_feature_stats(dataset, policy_cfg: Any2PolicyConfig, n: int = 512, seed: int = 0):
     """Frozen-token statistics (`feature_stats`) over n training samples drawn with a fixed seed, so
     every torchrun process computes the same ones."""
@@ -175,6 +186,16 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
         cache = ensure_cache(root, cfg.encoders)
 
     p = cfg.policy
+    if cfg.aux.goal_weight > 0 and not hindsight_available(root, cfg.aux):
+        # The default recipe's goal labels are read from the end effector's position in the robot state: a
+        # dataset without it trains without them (without the goal head if its main label is one).
+        parts = [k for k in cfg.aux.goal_context if not k.startswith("hindsight:")]
+        head = not cfg.aux.goal_key.startswith("hindsight:")
+        log.warning("%s: observation.state has no %s (the end effector's position hindsight goal labels read; set "
+                    "aux.goal_state to its names): training %s", root, ", ".join(cfg.aux.goal_state),
+                    "without the hindsight goal parts" if head else "without the goal head")
+        cfg.aux = dataclasses.replace(cfg.aux, goal_context=parts) if head else \
+            dataclasses.replace(cfg.aux, goal_weight=0.0, goal_relabel=0.0, goal_context=parts)
     sample = SampleConfig(camera=cfg.data.camera, observations=p.observations, instructions=p.instructions,
                           video_frames=p.video_frames, video_stride=cfg.data.video_stride, demo_frames=p.demo_frames,
                           chunk_size=p.chunk_size, split=cfg.data.split, instruction_split=cfg.data.instruction_split,
@@ -182,7 +203,8 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
                           skip_failed=cfg.data.skip_failed, seed=cfg.train.seed,
                           goal_key=cfg.aux.goal_key if cfg.aux.goal_weight > 0 else None,
                           goal_relabel=cfg.aux.goal_relabel,
-                          goal_context=tuple(cfg.aux.goal_context) if cfg.aux.goal_weight > 0 else ())
+                          goal_context=tuple(cfg.aux.goal_context) if cfg.aux.goal_weight > 0 else (),
+                          goal_state=tuple(cfg.aux.goal_state), goal_gripper=cfg.aux.goal_gripper)
     dataset = CachedBCDataset(root, cache, sample)
     # Modality-specific training (Table 1) and datasets lacking a modality: train on what is there.
     observations = tuple(m for m in p.observations if m in dataset.observations)
@@ -203,7 +225,13 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
         p, observations=observations, instructions=instructions, feature_dims=dict(cache.dims),
         action_dim=int(first["action"].shape[-1]),
         state_dim=int(first["obs.state"].shape[-1]) if "obs.state" in first else p.state_dim,
-        goal_dim=int(first["goal"].shape[-1]) if "goal" in first else 0)
+        goal_dim=int(first["goal"].shape[-1]) if "goal" in first else 0,
+        goal_parts=max(1, dataset.goal_parts),
+        # a goal made only of hindsight points is measured in the state's own coordinates: the goal token
+        # can then read goal - hand
+        goal_state_index=(dataset.goal_state_index * len(dataset.goal_keys)
+                          if dataset.goal_keys and "obs.state" in first
+                          and all(k.startswith("hindsight:") for k in dataset.goal_keys) else ()))
 
     seed_everything(cfg.train.seed)
     model = Any2Policy(p)

@@ -23,7 +23,8 @@ def _csv(text: str) -> tuple[str, ...]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", help="converted LeRobot v3 dataset root")
     p.add_argument("--out", required=True, help="run directory (config, logs, checkpoints, pretrained_model/)")
-    p.add_argument("--config", help="YAML with any of: dataset, encoders, data, policy, train, aux")
+    p.add_argument("--config", help="YAML with any of: dataset, encoders, data, policy, train, aux; or the name of "
+                   "a bundled preset (any2policy/presets: paper); default: the library's measured recipe")
     p.add_argument("--steps", type=int, help="total optimiser steps")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
     p.add_argument("--batch-size", type=int, help="global batch size (split over torchrun processes)")
@@ -44,16 +45,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "state-action-reward prediction on K+1-frame windows of the training episodes)")
     p.add_argument("--aux-weight", type=float, help="λ in L_BC + λ·L_aux (default 0.1)")
     p.add_argument("--aux-seq-len", type=int, help="TSAR's K: steps per window (default 16)")
-    p.add_argument("--goal-weight", type=float, help="λ_g of the auxiliary goal head: predict each episode's "
-                   "--goal-key vector (default: the asked target's xyz) from the aligned memory (0 = off)")
-    p.add_argument("--goal-key", help="dotted path into episodes.json metadata (default init_positions.goal)")
+    p.add_argument("--goal-weight", type=float, help="λ_g of the goal head: predict each episode's goal (where the "
+                   "demo's hand ended, where its gripper acted) from the observation and instruction (default 10; 0 = off)")
+    p.add_argument("--goal-key", help="the goal label: hindsight:final | hindsight:grasp (from the robot's state) or "
+                   "a dotted path into episodes.json metadata, e.g. init_positions.goal (default hindsight:final)")
     p.add_argument("--goal-frames", type=int, help="the goal term only on each episode's first K frames "
                    "(default 0 = every frame)")
     p.add_argument("--goal-context", type=lambda v: [k for k in v.split(",") if k],
-                   help="comma-separated episode vectors appended to the goal label, never relabelled "
-                        "(e.g. init_positions.object: where the object started)")
-    p.add_argument("--goal-relabel", type=float, help="probability that a multi-goal sample is asked for a "
-                   "sibling goal of its scene (instruction and goal label swapped, no action loss; default 0)")
+                   help="comma-separated goal parts appended to the goal label, of the same kinds as --goal-key "
+                        "(default hindsight:grasp)")
+    p.add_argument("--goal-relabel", type=float, help="probability that a sample is asked for the goal of a sibling "
+                   "episode of its scene (same scene_id; instruction and goal label swapped, no action loss; default 0.5)")
 
 
 def build_config(args: argparse.Namespace):
@@ -67,7 +69,9 @@ def build_config(args: argparse.Namespace):
     if args.resume and saved.is_file():
         data = load_yaml(saved)
     if args.config:
-        user = load_yaml(args.config)
+        from any2policy.presets import resolve_config
+
+        user = load_yaml(resolve_config(args.config))
         for k, v in user.items():  # one level deep: a YAML may set only some policy/train fields
             data[k] = {**data.get(k, {}), **v} if isinstance(v, dict) and isinstance(data.get(k), dict) else v
     cfg = from_dict(BCRunConfig, data, where=str(args.config or saved))

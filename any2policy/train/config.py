@@ -72,7 +72,7 @@ class OptimConfig:
 class TrainConfig:
     """The loop itself: how long, how big, how often to log and checkpoint."""
 
-    steps: int = 10_000  # total optimiser steps (a resumed run continues up to this)
+    steps: int = 1500  # total optimiser steps (a resumed run continues up to this)
     batch_size: int = 64  # GLOBAL batch per step, split evenly over data-parallel processes
     seed: int = 0  # seeds python, numpy, torch and the data order
     log_every: int = 10  # steps between CSV/TensorBoard rows
@@ -84,7 +84,8 @@ class TrainConfig:
     #                   measured 57 ms vs 3.4 s per tiny-model step with 2 threads on an oversubscribed 2-core box)
     device: str = "auto"  # auto (cuda if available) | cpu | cuda | cuda:N
     progress: bool = True  # tqdm bar with loss and samples/s
-    optim: OptimConfig = field(default_factory=OptimConfig)  # optimiser + schedule
+    # optimiser + schedule: the `sim` preset (Adam 1e-3, cosine), what every measured model here used
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig.preset("sim"))
 
     def __post_init__(self) -> None:
         if isinstance(self.optim, dict):
@@ -112,20 +113,23 @@ class AuxConfig:
     batch_size: int = 8  # global sequences of K+1 frames per step, split over processes like train.batch_size
     tsar: TSARConfig = field(default_factory=TSARConfig)  # K (seq_len), masking, EMA τ, heads; its batch_size
     #                                                       and lr are the RL loop's (here: batch_size above, optim)
-    # Goal prediction beside either: λ_g of a head that predicts each episode's `goal_key` vector from the
-    # aligned memory (policy.goal_dim, objectives/bc.py). It uses labels a real rig rarely has (the
-    # simulator's target position), so it is off by default and reported as its own row.
-    goal_weight: float = 0.0
-    goal_key: str = "init_positions.goal"  # dotted path into episodes.json metadata (SampleConfig.goal_key)
+    # Goal prediction beside either: λ_g of a head that predicts each episode's goal vector (`goal_key`, then
+    # `goal_context`) from the observation and the instruction (policy.goal_dim, objectives/bc.py). The
+    # labels: `hindsight:final` / `hindsight:grasp` (where the demo's hand ended / where its gripper acted,
+    # from the robot's own state) or a dotted path into episodes.json metadata (SampleConfig.goal_key).
+    goal_weight: float = 10.0
+    goal_key: str = "hindsight:final"
+    goal_state: list[str] = field(default_factory=lambda: ["x", "y", "z"])  # state names hindsight labels read
+    goal_gripper: str = "gripper"  # action name whose command marks hindsight:grasp
     # The goal term only on an episode's first K frames (0 = every frame). Later frames give the goal
     # away through the arm's own motion, so only the opening frames make the head read the instruction.
     goal_frames: int = 0
     # Probability that a multi-goal sample is asked for a sibling goal of the same scene: its instruction
     # and goal label swapped, its action left out of BC (SampleConfig.goal_relabel). The goal term can
     # then fall only by reading the instruction: docs/results.md, session 12.
-    goal_relabel: float = 0.0
-    # Episode vectors appended to the goal label (SampleConfig.goal_context), e.g. ["init_positions.object"].
-    goal_context: list[str] = field(default_factory=list)
+    goal_relabel: float = 0.5
+    # Goal parts appended to the goal label (SampleConfig.goal_context): where the gripper acted (the puck).
+    goal_context: list[str] = field(default_factory=lambda: ["hindsight:grasp"])
 
     def __post_init__(self) -> None:
         if isinstance(self.tsar, dict):
@@ -241,14 +245,18 @@ def config_hash(config: Any) -> str:
     # existed, so their checkpoints still resume. No goal head: no goal fields; `aux` wholly off (none,
     # no goal head): no `aux` at all.
     if isinstance(d, dict) and isinstance(d.get("policy"), dict):
-        off = {"goal_dim": lambda v: not v, "goal_pool": lambda v: v == "mean", "goal_token": lambda v: not v,
+        off = {"goal_dim": lambda v: not v, "goal_token": lambda v: not v,
                "goal_token_teacher": lambda v: not v}  # field -> "is it off?"
-        d["policy"] = {k: v for k, v in d["policy"].items() if not (k in off and off[k](v))}
+        no_goal = not d["policy"].get("goal_dim")  # no head: none of the goal head's fields
+        d["policy"] = {k: v for k, v in d["policy"].items()
+                       if not ((k in off and off[k](v)) or (no_goal and k in ("goal_readout", "goal_parts",
+                                                                               "goal_state_index", "goal_pool")))}
     if isinstance(d, dict) and isinstance(d.get("aux"), dict):
         aux = d["aux"]
         optional = ("goal_frames", "goal_relabel", "goal_context")  # goal options added after the goal head
         if not aux.get("goal_weight"):
-            aux = d["aux"] = {k: v for k, v in aux.items() if k not in ("goal_weight", "goal_key", *optional)}
+            aux = d["aux"] = {k: v for k, v in aux.items()
+                              if k not in ("goal_weight", "goal_key", "goal_state", "goal_gripper", *optional)}
         else:
             aux = d["aux"] = {k: v for k, v in aux.items() if not (k in optional and not v)}
         if aux.get("name") == "none" and "goal_weight" not in aux:

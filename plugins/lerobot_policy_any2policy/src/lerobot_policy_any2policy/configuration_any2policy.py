@@ -27,6 +27,8 @@ class Any2PolicyConfig(PreTrainedConfig):
     n_queries: int = 16  # alignment queries (paper: 16)
     image_tokens: int = 8  # TokenLearner outputs per image (paper: 8)
     chunk_size: int = 1  # H predicted actions per step (1 = the paper)
+    history_action: bool = True  # the paper's history-action token (the previous action)
+    image_grid_token: int = 0  # + 1 image token reading the flattened 9x9 grid, k channels a cell (0 = off)
     n_action_steps: int = 1  # actions of each chunk executed before predicting again
     modality_dropout: float = 0.0  # per-sample drop probability of image / text in training
     # Frozen tokens are standardised per encoder, as `any2policy train` does from its cache: here from
