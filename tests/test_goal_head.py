@@ -373,6 +373,54 @@ def test_goal_token_feeds_the_detached_goal_to_the_actions():
     assert tiny_policy(goal_dim=0, goal_token=True).goal_in is None  # no head, no token to read it
 
 
+def test_goal_controller_maps_state_and_goal_straight_to_the_actions():
+    """`goal_controller`: an MLP on [normalised state, what the goal token reads] adds to the chunk; it
+    learns from BC and its input moves with the goal, never the goal head through it."""
+    from any2policy.objectives.bc import bc_loss
+
+    policy = tiny_policy(goal_dim=3, goal_token=True, goal_readout="memory", goal_state_index=(1, 2, 3))
+    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
+    assert policy.controller.fc.in_features == 4 + 6  # state + goal and goal - hand
+    batch = tiny_batch()
+    before = policy(batch)
+    with torch.no_grad():  # the controller's output is part of the action
+        policy.controller.proj.bias += 1.0
+    torch.testing.assert_close(policy(batch), before + 1.0)
+    loss, _ = bc_loss(policy, batch)
+    policy.zero_grad()
+    loss.backward()
+    assert policy.controller.fc.weight.grad.abs().sum() > 0
+    assert all(p.grad is None or not p.grad.any() for p in policy.goal_head.parameters())
+    assert tiny_policy(goal_dim=3, goal_token=True, goal_controller=False).controller is None
+    assert tiny_policy(goal_dim=0, goal_token=True).controller is None  # nothing to read without a goal head
+
+
+def test_goal_filter_mean_feeds_the_running_mean_of_the_episodes_estimates():
+    """`goal_filter: mean`: at step k the goal token reads the mean of the k estimates so far; `reset`
+    starts a new episode; an unknown filter is refused by name."""
+    from any2policy.policy.control import RunningMean
+
+    f = RunningMean()
+    a, b, c = torch.tensor([[1.0, 0.0]]), torch.tensor([[3.0, 2.0]]), torch.tensor([[5.0, -2.0]])
+    torch.testing.assert_close(f(a), a)
+    torch.testing.assert_close(f(b), torch.tensor([[2.0, 1.0]]))
+    torch.testing.assert_close(f(c), torch.tensor([[3.0, 0.0]]))
+    f.reset()
+    torch.testing.assert_close(f(c), c)
+    policy = tiny_policy(goal_dim=3, goal_token=True, goal_readout="memory").eval()
+    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
+    batch = tiny_batch()
+    seen = []
+    fixed = torch.zeros(5, 3)
+    out = policy.predict_action(batch, goal_filter=lambda g: seen.append(g) or fixed)
+    assert len(seen) == 1 and seen[0].shape == (5, 3)  # the filter sees the head's estimate ...
+    with torch.no_grad():
+        policy.goal_head.proj.bias += 1.0  # ... and what the token reads is the filter's, not the estimate
+    torch.testing.assert_close(policy.predict_action(batch, goal_filter=lambda g: fixed), out)
+    with pytest.raises(ConfigError, match="goal_filter"):
+        tiny_policy(goal_dim=3, goal_filter="median")
+
+
 def test_goal_token_teacher_feeds_the_recorded_goal_in_training_only():
     """`goal_token_teacher: 1`: in training the token reads the batch's recorded goal (normalised), so the
     head's estimate does not move the actions and the recorded goal does; in eval mode it reads the head.

@@ -163,7 +163,7 @@ def test_exported_policy_acts_through_the_control_api(reference):
     assert agent.encoder._frames and len(agent.encoder._frames) == 2
     seen = []
     predict = agent.policy.predict_action
-    agent.policy.predict_action = lambda b, instruction=None: seen.append(set(b)) or predict(b, instruction)
+    agent.policy.predict_action = lambda b, instruction=None, **kw: seen.append(set(b)) or predict(b, instruction, **kw)
     agent.use_observations(("video", "state"))  # one pairing's view: the image only feeds the video window
     assert np.isfinite(agent.act(obs)).all()
     assert {"obs.video", "obs.video_mask", "obs.state"} <= seen[-1]
@@ -180,7 +180,7 @@ def test_agent_executes_the_temporal_ensemble_of_its_chunks(reference):
     agent = load_agent(reference)
     assert agent.ensemble is None  # the run's config asks for none
     chunks = iter([torch.tensor([[[0.0, 0.0, 0.0], [4.0, 4.0, 4.0]]]), torch.tensor([[[2.0, 2.0, 2.0], [9.0, 9.0, 9.0]]])])
-    agent.policy.predict_action = lambda b, instruction=None: next(chunks)  # a chunked policy, H = 2
+    agent.policy.predict_action = lambda b, instruction=None, **kw: next(chunks)  # a chunked policy, H = 2
     agent.ensemble = TemporalEnsemble(0.0)
     agent.reset({"text": "open the drawer"})
     obs = {"image": np.zeros((32, 32, 3), np.uint8), "state": np.zeros(4, np.float32)}

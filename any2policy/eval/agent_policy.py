@@ -19,11 +19,11 @@ from any2policy.policy.modeling_any2policy import MASK_KEY
 
 class Any2PolicyPolicy:
     def __init__(self, run: str | Path, name: str | None = None, device: str = "cpu",
-                 temporal_ensemble: float | None = None):
+                 temporal_ensemble: float | None = None, goal_filter: str | None = None):
         from any2policy.policy.control import load_agent
 
         self.name = name or Path(run).name
-        self.agent = load_agent(run, device=device, temporal_ensemble=temporal_ensemble)
+        self.agent = load_agent(run, device=device, temporal_ensemble=temporal_ensemble, goal_filter=goal_filter)
         self.trained_observations = tuple(self.agent.policy.cfg.observations)
         self.trained_instructions = tuple(self.agent.policy.cfg.instructions)
         self._all_keys = frozenset(self.agent._obs_keys)

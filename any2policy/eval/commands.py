@@ -7,6 +7,7 @@ from pathlib import Path
 from any2policy.envs.operators import OPERATORS
 from any2policy.eval.harness import EvalConfig, evaluate
 from any2policy.eval.pairings import parse_pairings
+from any2policy.policy.configuration_any2policy import GOAL_FILTERS
 
 
 def add_arguments(p) -> None:
@@ -33,6 +34,9 @@ def add_arguments(p) -> None:
     p.add_argument("--temporal-ensemble", type=float, default=None, metavar="COEFF",
                    help="Any2Policy runs with action chunks: execute ACT's temporal ensemble of the chunks "
                    "(weights exp(-COEFF * i), oldest first; default: the run's policy.temporal_ensemble_coeff)")
+    p.add_argument("--goal-filter", choices=GOAL_FILTERS, default=None,
+                   help="Any2Policy runs with a goal token: each step's goal estimate (step) or the running mean of "
+                   "the episode's (mean); default: the run's policy.goal_filter")
     p.add_argument("--mesh-faces", type=int, default=d.mesh_faces,
                    help="triangles per mesh the renderer draws; match the recording (0 = full meshes, as recorded "
                    "before simplified meshes existed; default: %(default)s)")
@@ -59,7 +63,7 @@ def run(args) -> int:
                      pairings=[p.name for p in parse_pairings(args.pairs)], episodes=args.episodes, seed=args.seed,
                      workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
                      dataset=args.dataset, label=args.label, device=args.device,
-                     temporal_ensemble=args.temporal_ensemble, mesh_faces=args.mesh_faces, operator=args.operator,
+                     temporal_ensemble=args.temporal_ensemble, goal_filter=args.goal_filter, mesh_faces=args.mesh_faces, operator=args.operator,
                      scene_view=args.scene_view, swap=args.swap, train_seed=args.train_seed)
     mine = evaluate(cfg)
     for line in summary_lines(mine):

@@ -51,6 +51,7 @@ class EvalConfig:
     label: str = ""  # policy label in the log/report ("" = derived from the policy)
     device: str = "cpu"  # torch device for learned policies
     temporal_ensemble: float | None = None  # Any2Policy runs: ACT temporal-ensembling coeff (None = the run's config)
+    goal_filter: str | None = None  # Any2Policy runs: what the goal token reads over an episode (None = the run's)
     # triangles per mesh the renderer draws (SimConfig.mesh_faces); match the recording: 0 for datasets
     # recorded before simplified meshes existed
     mesh_faces: int = 800
@@ -69,7 +70,8 @@ class EvalConfig:
 # folder with another value would keep the earlier episodes as done and mix the two. The policy itself
 # is not among them: one label may cover several runs on different pairings (paper_tables'
 # modality-specific models).
-OUTCOME_SETTINGS = ("max_steps", "mesh_faces", "scene_view", "operator", "temporal_ensemble", "dataset")
+OUTCOME_SETTINGS = ("max_steps", "mesh_faces", "scene_view", "operator", "temporal_ensemble", "goal_filter",
+                    "dataset")
 
 
 def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = False) -> None:

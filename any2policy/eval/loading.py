@@ -227,7 +227,7 @@ def load_policy(cfg) -> Any:
     from any2policy.eval.agent_policy import Any2PolicyPolicy
 
     return Any2PolicyPolicy(cfg.policy, name=cfg.label or None, device=cfg.device,
-                            temporal_ensemble=cfg.temporal_ensemble)
+                            temporal_ensemble=cfg.temporal_ensemble, goal_filter=cfg.goal_filter)
 
 
 def dataset_recipe(dataset: Path | None):

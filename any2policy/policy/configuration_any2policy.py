@@ -21,6 +21,7 @@ INSTRUCTIONS = ("text", "audio", "image_goal", "video_demo")
 ENCODER_OF = {"image": "image", "video": "image", "pointcloud": "pointcloud", "text": "text", "audio": "audio",
               "image_goal": "image", "video_demo": "image"}
 ALIGNMENTS = ("a", "b", "c", "none")
+GOAL_FILTERS = ("step", "mean")  # goal_filter: what the goal token reads over an episode at inference
 
 
 @dataclass
@@ -82,6 +83,11 @@ class Any2PolicyConfig:
     # For each goal value, the robot-state index it is measured in (a hindsight goal is the hand's position:
     # ee x, y, z), so the goal token also reads goal - state, the offset a controller acts on. () = none.
     goal_state_index: tuple[int, ...] = ()
+    # Beside the transformer, an MLP from the robot state and what the goal token reads (goal, goal - hand)
+    # straight to the action chunk, the two summed. Given the goal a demonstration of the same push scene
+    # ends at, a policy with the goal token alone went straight to the pad, past the puck (0/12), while an
+    # MLP on the same inputs and nothing else pushed the puck in 17 of 24 new scenes.
+    goal_controller: bool = True
     # The goal head's prediction (detached: BC never moves it) joins the rollout sequence as one more
     # token, so the action head can read where the asked target is from the head trained to find it
     # (with `aux.goal_relabel`, by reading the instruction). Needs the goal head (goal_dim > 0).
@@ -91,6 +97,10 @@ class Any2PolicyConfig:
     # only the head's early, noisy guesses teaches the action head to ignore it; inference always reads
     # the prediction.
     goal_token_teacher: float = 0.5
+    # At inference, what the goal token reads over an episode: "step" = each step's own estimate, "mean" =
+    # the running mean of the episode's estimates so far. The goal it was trained on (hindsight:final) is
+    # one point per episode, so every step's estimate is a noisy reading of the same value.
+    goal_filter: str = "step"
     # -- input scaling ----------------------------------------------------------------------------
     # Standardise every frozen-encoder token with training-set statistics before its projection (stored
     # with the weights, like the state's): image tokens per grid position and channel, the others per
@@ -147,6 +157,8 @@ class Any2PolicyConfig:
         for k, p in self.modality_dropout.items():
             if k not in OBSERVATIONS + INSTRUCTIONS or not 0.0 <= float(p) < 1.0:
                 raise ConfigError(f"policy.modality_dropout.{k}: must be a modality with 0 <= p < 1 (got {p})")
+        if self.goal_filter not in GOAL_FILTERS:
+            raise ConfigError(f"policy.goal_filter must be one of {GOAL_FILTERS} (got {self.goal_filter!r})")
         if self.temporal_ensemble_coeff is not None and float(self.temporal_ensemble_coeff) < 0:
             raise ConfigError(f"policy.temporal_ensemble_coeff must be >= 0 or null (got {self.temporal_ensemble_coeff})")
         if int(self.goal_dim) < 0:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from any2policy.common.errors import ConfigError
+from any2policy.policy.configuration_any2policy import GOAL_FILTERS
 from any2policy.policy.modeling_any2policy import MASK_KEY, Any2Policy, InstructionCache
 
 RAW_FOR = {"image": "image", "video": "image", "pointcloud": "pointcloud", "state": "state"}
@@ -50,6 +51,25 @@ class TemporalEnsemble:
         return (w[:, None] * preds).sum(0) / w.sum()
 
 
+class RunningMean:
+    """The running mean of the goal estimates `[B, G]` of one episode (`goal_filter: mean`).
+
+    The goal the head is trained on is one value per episode (where the demonstration ended), so each
+    step's estimate is a noisy reading of the same point; their mean over the steps so far has less noise.
+    """
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self._sum, self._n = None, 0
+
+    def __call__(self, goal: torch.Tensor) -> torch.Tensor:
+        self._sum = goal.clone() if self._sum is None else self._sum + goal
+        self._n += 1
+        return self._sum / self._n
+
+
 class Any2PolicyAgent:
     """`reset(instruction)` / `act(observation)` around a trained :class:`Any2Policy` and its encoders.
 
@@ -57,13 +77,14 @@ class Any2PolicyAgent:
     "video_demo": uint8 [T, H, W, 3]}` (any subset; modalities the policy was not trained on are ignored).
     observation: `{"image": uint8 [H, W, 3], "pointcloud": float32 [N, 6], "pointcloud_mask": bool [N],
     "state": float32 [S]}` (any subset the policy reads).
+    With `goal_filter: mean` the goal token reads the running mean of the episode's goal estimates.
     With action chunking (H > 1) the first action of each predicted chunk is executed (receding horizon),
     or, with `temporal_ensemble` (default: the policy config's `temporal_ensemble_coeff`), the
     :class:`TemporalEnsemble` of every chunk's prediction for this step.
     """
 
     def __init__(self, policy: Any2Policy, encoders, sample_cfg=None, device: str | torch.device = "cpu",
-                 temporal_ensemble: float | None = None):
+                 temporal_ensemble: float | None = None, goal_filter: str | None = None):
         from any2policy.encoders import OnlineEncoder, SampleConfig
 
         cfg = policy.cfg
@@ -77,6 +98,9 @@ class Any2PolicyAgent:
         self._prev_action: torch.Tensor | None = None
         coeff = cfg.temporal_ensemble_coeff if temporal_ensemble is None else temporal_ensemble
         self.ensemble = TemporalEnsemble(coeff) if coeff is not None and cfg.chunk_size > 1 else None
+        if goal_filter is not None and goal_filter not in GOAL_FILTERS:
+            raise ConfigError(f"goal_filter must be one of {GOAL_FILTERS} (got {goal_filter!r})")
+        self.goal_filter = RunningMean() if (goal_filter or cfg.goal_filter) == "mean" else None
 
     def use_observations(self, modalities: tuple[str, ...] | None = None) -> None:
         """Feed only these observation modalities to the policy from now on (None: all it was trained on).
@@ -97,8 +121,9 @@ class Any2PolicyAgent:
         used = set(self.policy.cfg.instructions)
         raw = {k: v for k, v in (instruction or {}).items() if k in used and v is not None}
         self.encoder.reset()
-        if self.ensemble is not None:
-            self.ensemble.reset()
+        for filt in (self.ensemble, self.goal_filter):
+            if filt is not None:
+                filt.reset()
         self._instruction = self.policy.encode_instruction(
             {**self._to_device(self.encoder.encode_instruction(raw)),
              "prev_action": torch.zeros(1, self.policy.cfg.action_dim, device=self.device)})
@@ -115,7 +140,7 @@ class Any2PolicyAgent:
         A = self.policy.cfg.action_dim
         batch["prev_action"] = self._prev_action if self._prev_action is not None else torch.zeros(1, A, device=self.device)
         batch["prev_action_valid"] = torch.tensor([self._prev_action is not None], device=self.device)
-        chunk = self.policy.predict_action(batch, instruction=self._instruction)  # [1, H, A]
+        chunk = self.policy.predict_action(batch, instruction=self._instruction, goal_filter=self.goal_filter)  # [1, H, A]
         if self.ensemble is None:
             action = chunk[:, 0]  # [1, A]
         else:
@@ -125,10 +150,12 @@ class Any2PolicyAgent:
         return action[0].float().cpu().numpy()
 
 
-def load_agent(pretrained: str | Path, device: str = "cpu", temporal_ensemble: float | None = None) -> Any2PolicyAgent:
+def load_agent(pretrained: str | Path, device: str = "cpu", temporal_ensemble: float | None = None,
+               goal_filter: str | None = None) -> Any2PolicyAgent:
     """An agent from `RUN/pretrained_model` (or RUN): the policy plus the encoders its cache was built with.
 
-    `temporal_ensemble` overrides the policy config's `temporal_ensemble_coeff` (None: keep it).
+    `temporal_ensemble` overrides the policy config's `temporal_ensemble_coeff`, `goal_filter` its
+    `goal_filter` (None: keep them).
     """
     from any2policy.encoders import EncoderConfig, SampleConfig, create_encoders
     from any2policy.train.config import from_dict
@@ -146,4 +173,5 @@ def load_agent(pretrained: str | Path, device: str = "cpu", temporal_ensemble: f
         raise ConfigError(f"{path}: the encoders built here (digest {encoders.digest()}) differ from those the policy "
                           f"was trained on ({meta['encoder_digest']}); the policy would see different tokens")
     sample = from_dict(SampleConfig, meta["sample"], where=f"{path}/config.json:sample") if "sample" in meta else None
-    return Any2PolicyAgent(policy, encoders, sample, device=device, temporal_ensemble=temporal_ensemble)
+    return Any2PolicyAgent(policy, encoders, sample, device=device, temporal_ensemble=temporal_ensemble,
+                           goal_filter=goal_filter)

@@ -538,8 +538,12 @@ class Any2Policy(nn.Module):
         # the goal token of the rollout (`goal_token`): an MLP over the goal head's detached prediction and,
         # with `goal_state_index`, its offset from the robot's own state (goal - hand: what a controller needs)
         # (only with a goal head: `goal_dim` > 0, which training sets from the data when aux.goal_weight > 0)
-        self.goal_in = MLP(cfg.goal_dim * (2 if cfg.goal_state_index else 1), d, d) \
-            if cfg.goal_token and cfg.goal_dim else None
+        goal_in_dim = cfg.goal_dim * (2 if cfg.goal_state_index else 1)
+        self.goal_in = MLP(goal_in_dim, d, d) if cfg.goal_token and cfg.goal_dim else None
+        # the goal controller (`goal_controller`): an MLP from the state and what the goal token reads straight
+        # to the action chunk, added to the transformer's
+        self.controller = MLP(cfg.state_dim + goal_in_dim, d, cfg.chunk_size * cfg.action_dim) \
+            if self.goal_in is not None and cfg.goal_controller and "state" in cfg.observations else None
         self.action_queries = nn.Parameter(torch.zeros(1, cfg.chunk_size, d))
         # rollout tokens before the action queries: history action, state (state_token), goal (goal_token)
         self.n_context = 1 + int(self.state_in is not None) + int(self.goal_in is not None)
@@ -774,9 +778,11 @@ class Any2Policy(nn.Module):
         return self.forward_with_goal(batch, instruction)[0]
 
     def forward_with_goal(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None,
-                          with_estimate: bool = False) -> tuple[torch.Tensor, Any]:
+                          with_estimate: bool = False, goal_filter=None) -> tuple[torch.Tensor, Any]:
         """`(actions [B, H, A], goal [B, G] or None)`, both normalised; goal from the `goal_dim` head
-        (`with_estimate`: the whole `GoalEstimate` instead, each modality's estimate included)."""
+        (`with_estimate`: the whole `GoalEstimate` instead, each modality's estimate included).
+        `goal_filter`: a callable `[B, G] -> [B, G]` applied to the head's estimate before the goal token and
+        controller read it (the control loop's running mean over an episode, `goal_filter: mean`)."""
         B, device = self._batch_size(batch)
         memory, memory_mask, parts, spatial, cache = self._memory(batch, instruction)
         # the rollout sequence: one history-action token, the state token (`state_token`), the goal token
@@ -791,13 +797,19 @@ class Any2Policy(nn.Module):
             context.append(self._state_token(parts, B))
         estimate = self._goal(memory, memory_mask, spatial, cache)
         goal = None if estimate is None else estimate.goal
-        if self.goal_in is not None:
-            context.append(self.goal_in(self._goal_token_input(goal, batch))[:, None])  # [B, 1, d]
+        read = goal if goal_filter is None or goal is None else goal_filter(goal)
+        goal_input = self._goal_token_input(read, batch) if self.goal_in is not None else None
+        if goal_input is not None:
+            context.append(self.goal_in(goal_input)[:, None])  # [B, 1, d]
         x0 = torch.cat([*context, self.action_queries.expand(B, -1, -1)], 1) + self.rollout_pos  # [B, C+H, d]
         x = x0
         for gate, block in zip(self.rollout_gate, self.blocks):
             x = block(x, memory, memory_mask) + gate * x0
         actions = self.head(self.ln_f(x[:, self.n_context:]))  # [B, H, A]
+        if self.controller is not None:
+            state = self.normalize_input("state", batch["obs.state"]) if "obs.state" in batch else \
+                goal_input.new_zeros(B, self.cfg.state_dim)
+            actions = actions + self.controller(torch.cat([state, goal_input], -1)).view_as(actions)
         return (actions, estimate) if with_estimate else (actions, goal)
 
     def _goal_token_input(self, goal: torch.Tensor, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -856,8 +868,10 @@ class Any2Policy(nn.Module):
         return GoalEstimate(self.goal_head(masked_mean(memory, mask)))
 
     @torch.no_grad()
-    def predict_action(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None) -> torch.Tensor:
-        return self.unnormalize_action(self(batch, instruction))
+    def predict_action(self, batch: Mapping[str, torch.Tensor], instruction: InstructionCache | None = None,
+                       goal_filter=None) -> torch.Tensor:
+        """Actions `[B, H, A]` in the dataset's units (`goal_filter`: see `forward_with_goal`)."""
+        return self.unnormalize_action(self.forward_with_goal(batch, instruction, goal_filter=goal_filter)[0])
 
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
