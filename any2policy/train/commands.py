@@ -2,7 +2,7 @@
 
     any2policy train --dataset DIR --out RUN [--config YAML] [--steps N] [--resume] [--batch-size B]
                      [--preset paper|sim] [--observations image,pointcloud] [--instructions text,audio,...]
-                     [--aux tsar [--aux-weight λ] [--aux-seq-len K]]
+                     [--aux tsar [--aux-weight λ] [--aux-seq-len K]] [--optim adgd] [--sharpness-every N]
 
 Config precedence: defaults < `RUN/config.yaml` (with --resume) < `--config YAML` < flags. `--steps` is
 the total; `--resume` continues the run in RUN up to it.
@@ -30,7 +30,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, help="global batch size (split over torchrun processes)")
     p.add_argument("--preset", choices=("paper", "sim"), help="optimiser preset: paper (AdamW 3e-5, linear) | "
                    "sim (Adam 1e-3, cosine)")
-    p.add_argument("--lr", type=float, help="peak learning rate (after the preset)")
+    p.add_argument("--lr", type=float, help="peak learning rate (after the preset; adgd: the cap on its step)")
+    p.add_argument("--optim", choices=("adamw", "adam", "adgd", "sgd"), help="optimiser (after the preset): adgd = "
+                   "adaptive GD from the local Lipschitz constant of the gradient (docs/training.md)")
+    p.add_argument("--sharpness-every", type=int, help="log the top Hessian eigenvalue of the loss and step x "
+                   "sharpness every N steps (a multiple of --log-every; 0 = off)")
     p.add_argument("--observations", type=_csv, help="observation modalities, e.g. image,pointcloud,state")
     p.add_argument("--instructions", type=_csv, help="instruction modalities, e.g. text,audio (empty: none)")
     p.add_argument("--alignment", choices=("a", "b", "c", "none"), help="embodied-alignment reading")
@@ -90,10 +94,13 @@ def build_config(args: argparse.Namespace):
     t = cfg.train
     if args.preset:
         t.optim = OptimConfig.preset(args.preset)
+    if args.optim is not None:
+        t.optim.name = args.optim
     if args.lr is not None:
         t.optim.lr = args.lr
     for flag, name in (("steps", "steps"), ("batch_size", "batch_size"), ("seed", "seed"), ("device", "device"),
-                       ("log_every", "log_every"), ("ckpt_every", "ckpt_every"), ("workers", "num_workers"), ("threads", "threads")):
+                       ("log_every", "log_every"), ("ckpt_every", "ckpt_every"), ("workers", "num_workers"), ("threads", "threads"),
+                       ("sharpness_every", "sharpness_every")):
         if getattr(args, flag) is not None:
             setattr(t, name, getattr(args, flag))
     policy = to_dict(cfg.policy)

@@ -25,16 +25,18 @@ from any2policy.objectives.tsar import TSARConfig
 
 # Fields that only change *how often we look*, not what is computed; a resumed run may change them.
 # `steps` is here too: `--steps` is the total, and extending a finished run is a normal request.
+# The sharpness probe only reads the weights (its RNG draws are forked off, train/sharpness.py).
 NON_HASHED_FIELDS = frozenset({"steps", "log_every", "ckpt_every", "keep_last", "num_workers", "threads", "device",
-                               "progress"})
+                               "progress", "sharpness_every", "sharpness_iters"})
+OPTIMIZERS = ("adamw", "adam", "adgd", "sgd")
 
 
 @dataclass
 class OptimConfig:
     """Optimiser + learning-rate schedule. Defaults: the paper's real-robot recipe (Any2Policy Sec. 4)."""
 
-    name: str = "adamw"  # adamw | adam
-    lr: float = 3e-5  # peak learning rate, reached at the end of warm-up
+    name: str = "adamw"  # adamw | adam | adgd (adaptive GD, train/adgd.py) | sgd (plain GD, no momentum)
+    lr: float = 3e-5  # peak learning rate, reached at the end of warm-up (adgd: the cap on its adaptive step)
     weight_decay: float = 1e-6  # decoupled (AdamW) or L2 (Adam) decay on >= 2-D weights only
     betas: tuple[float, float] = (0.9, 0.999)  # Adam moment coefficients
     eps: float = 1e-8  # Adam denominator epsilon
@@ -42,11 +44,20 @@ class OptimConfig:
     warmup_frac: float = 0.02  # fraction of total steps spent ramping linearly from 0 to lr
     final_lr_frac: float = 0.0  # lr at the last step, as a fraction of the peak
     grad_clip: float = 1.0  # max global grad L2 norm per optimiser (0 = off)
+    # adgd only (left out of the config hash otherwise, docs/training.md):
+    adgd_lr0: float = 1e-4  # its first step, before any curvature estimate (then capped by lr as always)
+    adgd_floor: float = 0.0  # its step never falls below adgd_floor * lr (0 = the published rule; minibatch safeguard)
+    # Δg from this step's batch at both iterates (one more forward + backward a step): minibatch noise in the
+    # published consecutive difference shrinks the step geometrically (train/adgd.py). Off for full batches.
+    adgd_same_batch: bool = True
 
     def __post_init__(self) -> None:
         self.betas = tuple(float(b) for b in self.betas)  # YAML gives a list
-        if self.name not in ("adamw", "adam"):
-            raise ConfigError(f"optim.name: {self.name!r} is not one of adamw, adam")
+        if self.name not in OPTIMIZERS:
+            raise ConfigError(f"optim.name: {self.name!r} is not one of {', '.join(OPTIMIZERS)}")
+        if not (self.adgd_lr0 > 0 and 0.0 <= self.adgd_floor <= 1.0):
+            raise ConfigError(f"optim: adgd_lr0 > 0 and 0 <= adgd_floor <= 1 (got adgd_lr0={self.adgd_lr0}, "
+                              f"adgd_floor={self.adgd_floor})")
         if self.schedule not in ("linear", "cosine", "constant"):
             raise ConfigError(f"optim.schedule: {self.schedule!r} is not one of linear, cosine, constant")
         if not (self.lr > 0 and 0 <= self.warmup_frac < 1 and 0 <= self.final_lr_frac <= 1 and self.grad_clip >= 0):
@@ -84,15 +95,24 @@ class TrainConfig:
     #                   measured 57 ms vs 3.4 s per tiny-model step with 2 threads on an oversubscribed 2-core box)
     device: str = "auto"  # auto (cuda if available) | cpu | cuda | cuda:N
     progress: bool = True  # tqdm bar with loss and samples/s
+    # Sharpness probe (train/sharpness.py): every N steps, the top Hessian eigenvalue of the training loss on
+    # the fixed step-0 batch, logged as `sharpness`, `step_size` and `lr_x_sharpness`. 0 = off; a multiple
+    # of log_every. Costs up to 2 * sharpness_iters Hessian-vector products (~3 backward passes each) per probe.
+    sharpness_every: int = 0
+    sharpness_iters: int = 20  # power-iteration products per probe (stops earlier at 1e-3 relative change)
     # optimiser + schedule: the `sim` preset (Adam 1e-3, cosine), what every measured model here used
     optim: OptimConfig = field(default_factory=lambda: OptimConfig.preset("sim"))
 
     def __post_init__(self) -> None:
         if isinstance(self.optim, dict):
             self.optim = from_dict(OptimConfig, self.optim, where="train.optim")
-        for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_last"):
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_last", "sharpness_iters"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"train.{name} must be >= 1 (got {getattr(self, name)})")
+        if self.sharpness_every < 0 or (self.sharpness_every and self.sharpness_every % self.log_every):
+            # a probe's values ride on the metric row of its step: off a row they would never be logged
+            raise ConfigError(f"train.sharpness_every must be 0 (off) or a multiple of train.log_every "
+                              f"{self.log_every} (got {self.sharpness_every})")
 
 
 AUX_OBJECTIVES = ("none", "tsar")
@@ -126,7 +146,7 @@ class AuxConfig:
     goal_frames: int = 0
     # Probability that a multi-goal sample is asked for a sibling goal of the same scene: its instruction
     # and goal label swapped, its action left out of BC (SampleConfig.goal_relabel). The goal term can
-    # then fall only by reading the instruction: docs/results.md, session 12.
+    # then fall only by reading the instruction: docs/results.md, 2026-12-18 (83c7e40).
     goal_relabel: float = 0.5
     # Goal parts appended to the goal label (SampleConfig.goal_context): where the gripper acted (the puck).
     goal_context: list[str] = field(default_factory=lambda: ["hindsight:grasp"])
@@ -241,6 +261,12 @@ def config_hash(config: Any) -> str:
         return d
 
     d = to_dict(config)
+    # The adgd fields change nothing for the other optimisers: left out, adam/adamw runs keep the hash
+    # they had before adgd existed.
+    for holder in (d, d.get("train") if isinstance(d, dict) else None):
+        optim = holder.get("optim") if isinstance(holder, dict) else None
+        if isinstance(optim, dict) and optim.get("name") != "adgd":
+            holder["optim"] = {k: v for k, v in optim.items() if not k.startswith("adgd_")}
     # What is off changes nothing: leaving it out keeps the hash of runs started before the option
     # existed, so their checkpoints still resume. No goal head: no goal fields; `aux` wholly off (none,
     # no goal head): no `aux` at all.

@@ -8,6 +8,7 @@ from collections.abc import Iterable
 import torch
 from torch import nn
 
+from any2policy.train.adgd import AdGD
 from any2policy.train.config import OptimConfig
 
 
@@ -22,8 +23,13 @@ def param_groups(modules: nn.Module | Iterable[nn.Parameter], weight_decay: floa
 
 
 def build_optimizer(modules: nn.Module | Iterable[nn.Parameter], cfg: OptimConfig) -> torch.optim.Optimizer:
-    """AdamW (decoupled decay) or Adam (L2 decay, the paper's simulation recipe)."""
+    """AdamW (decoupled decay), Adam (L2 decay, the paper's simulation recipe), AdGD (adaptive GD whose
+    step is capped by the scheduled lr, L2 decay; train/adgd.py) or SGD (plain GD, L2 decay)."""
     groups = param_groups(modules, cfg.weight_decay)
+    if cfg.name == "adgd":
+        return AdGD(groups, lr=cfg.lr, lr0=cfg.adgd_lr0, floor=cfg.adgd_floor, same_batch=cfg.adgd_same_batch)
+    if cfg.name == "sgd":
+        return torch.optim.SGD(groups, lr=cfg.lr, momentum=0.0, foreach=False)
     cls = torch.optim.AdamW if cfg.name == "adamw" else torch.optim.Adam
     # foreach=False: the same kernels on every machine, so resumed runs reproduce bit for bit.
     return cls(groups, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, foreach=False)

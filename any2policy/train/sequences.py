@@ -112,6 +112,10 @@ class WithSequences:
     def __init__(self, data: DataSource, sampler: SequenceSampler, key: str = "tsar"):
         self.data, self.sampler, self.key = data, sampler, key
 
+    def probe_batch(self) -> dict[str, Any]:
+        """The wrapped source's fixed probe batch with step 0's windows (the trainer's sharpness probe)."""
+        return {**self.data.probe_batch(), self.key: self.sampler.sample(0)}
+
     def batches(self, start_step: int) -> Iterator[dict[str, Any]]:
         for step, batch in enumerate(self.data.batches(start_step), start_step):
             yield {**batch, self.key: self.sampler.sample(step)}

@@ -20,6 +20,7 @@ global batch. Only rank 0 writes files.
 
 from __future__ import annotations
 
+import math
 import os
 import random
 import warnings
@@ -36,10 +37,12 @@ from torch import nn
 from any2policy.common.errors import Any2PolicyError, ConfigError
 from any2policy.common.io import card_template
 from any2policy.common.log import get_logger
+from any2policy.train.adgd import AdGD
 from any2policy.train.checkpoint import CheckpointDir, TrainState, load_checkpoint, save_checkpoint
 from any2policy.train.config import TrainConfig, config_differences, config_hash, load_yaml, save_yaml
 from any2policy.train.logger import RunLogger, render_card
 from any2policy.train.optim import build_optimizer, build_scheduler
+from any2policy.train.sharpness import hvp_fn, probe_mode, step_size, top_eigenvalue
 
 log = get_logger(__name__)
 
@@ -146,6 +149,14 @@ class OfflineData:
             out.append(glob[self.dist.rank * local:(self.dist.rank + 1) * local].tolist())
         return out
 
+    def probe_batch(self) -> Any:
+        """This process's part of step 0's global batch: the fixed batch the sharpness probe reads
+        (the same in a resumed run; built without touching the epoch iterator or any global RNG)."""
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(0)
+        items = [self.dataset[i] for i in self._epoch_batches(0, 0)[0]]
+        return (self.collate_fn or torch.utils.data.default_collate)(items)
+
     def batches(self, start_step: int) -> Iterator[Any]:
         epoch, first = divmod(start_step, self.steps_per_epoch)
         while True:
@@ -172,6 +183,8 @@ class StepContext:
         self.trainer, self.step = trainer, step
         self.nonfinite = False  # set when any loss/gradient of this step was NaN/inf (the update was skipped)
         self.grad_norms: dict[str, float] = {}
+        self.measure_step = False  # sharpness-probe steps: record each optimiser's scalar step (step_size)
+        self.step_sizes: dict[str, float] = {}
 
     @property
     def device(self) -> torch.device:
@@ -210,8 +223,27 @@ class StepContext:
             opt.zero_grad(set_to_none=False)
             self.nonfinite = True
             return False
+        before = [p.detach().clone() for p in params] if self.measure_step else None
         opt.step()
+        if before is not None:
+            self.step_sizes[name] = step_size(opt, before, [p.detach() for p in params], [p.grad for p in params])
         return True
+
+
+class ProbeContext(StepContext):
+    """The context of the sharpness probe's dry run of the update: ``optimize`` records the first loss
+    (and its optimiser's name) and returns False, as for a skipped step, so an update that gates its side
+    effects on that return value (EMA targets after a step, as ``bc_update`` does) changes nothing."""
+
+    def __init__(self, trainer: Trainer, step: int):
+        super().__init__(trainer, step)
+        self.loss: torch.Tensor | None = None
+        self.name: str | None = None
+
+    def optimize(self, loss: torch.Tensor, name: str = "main", *, retain_graph: bool = False) -> bool:
+        if self.loss is None:
+            self.loss, self.name = loss, name
+        return False
 
 
 UpdateFn = Callable[[Any, StepContext], Mapping[str, Any]]
@@ -269,6 +301,11 @@ class Trainer:
         self.config_hash = config_hash(self.run_config)
         self.card = dict(card or {})
         self.callbacks = list(callbacks or [])
+        if cfg.sharpness_every and not hasattr(data, "probe_batch"):
+            raise ConfigError(f"train.sharpness_every needs a data source with a fixed probe batch (`probe_batch()`, "
+                              f"as OfflineData has); {type(data).__name__} has none: set it to 0")
+        self._probe_batch: Any = None
+        self._same_batch = any(isinstance(o, AdGD) and o.same_batch for o in self.optimizers.values())
         self.ckpt = CheckpointDir(self.run_dir, cfg.keep_last)
         self.state = TrainState()
         if resume and (latest := self.ckpt.latest()) is not None:
@@ -319,9 +356,90 @@ class Trainer:
         dist.all_reduce(t)
         return {k: float(v) / self.dist.world for k, v in zip(keys, t.tolist())}
 
+    def _reference_gradients(self, batch: Any, step: int) -> None:
+        """Same-batch gradient differences for AdGD (`optim.adgd_same_batch`, train/adgd.py): the gradient of
+        this step's loss at the previous iterate x_{k−1}, with the RNG draws the step itself is about to make
+        (same dropout masks), averaged over processes and clipped like the step's, left in the optimiser's
+        state as `ref_grad`. A dry run of the update (:class:`ProbeContext`): one more forward + backward."""
+        opts = {k: o for k, o in self.optimizers.items() if isinstance(o, AdGD) and o.same_batch}
+        ps = {k: [p for g in o.param_groups for p in g["params"] if p.requires_grad and "prev_param" in o.state[p]]
+              for k, o in opts.items()}
+        if not any(ps.values()):
+            return
+        now = {k: [p.detach().clone() for p in v] for k, v in ps.items()}
+        py, np_state = random.getstate(), np.random.get_state()
+        try:
+            with torch.random.fork_rng(devices=[self.device.index or 0] if self.device.type == "cuda" else []):
+                with torch.no_grad():
+                    for k, v in ps.items():
+                        for p in v:
+                            p.copy_(opts[k].state[p]["prev_param"])
+                ctx = ProbeContext(self, step)
+                self.update(batch, ctx)
+                if ctx.loss is None or ctx.name not in ps or not ps[ctx.name] or not torch.isfinite(ctx.loss):
+                    return
+                params = ps[ctx.name]
+                grads = torch.autograd.grad(ctx.loss, params, allow_unused=True)
+                grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads)]
+                if self.dist.world > 1:
+                    flat = torch.cat([g.reshape(-1) for g in grads])
+                    dist.all_reduce(flat)
+                    grads = [c.view_as(p) for c, p in zip(torch.split(flat / self.dist.world,
+                                                                      [p.numel() for p in params]), params)]
+                clip = self.grad_clip.get(ctx.name, self.cfg.optim.grad_clip)
+                if clip > 0:  # the step's gradient is clipped: difference the same map
+                    scale = min(1.0, clip / (float(torch.linalg.vector_norm(torch.stack(
+                        [torch.linalg.vector_norm(g) for g in grads]))) + 1e-6))
+                    grads = [g * scale for g in grads]
+                for p, g in zip(params, grads):
+                    opts[ctx.name].state[p]["ref_grad"] = g.detach()
+        finally:
+            with torch.no_grad():
+                for k, v in ps.items():
+                    for p, x in zip(v, now[k]):
+                        p.copy_(x)
+            random.setstate(py)
+            np.random.set_state(np_state)
+
+    def _fetch_probe_batch(self) -> Any:
+        """The data source's fixed probe batch, on the device, read with every global RNG put back after."""
+        py, np_state = random.getstate(), np.random.get_state()
+        with torch.random.fork_rng(devices=[self.device.index or 0] if self.device.type == "cuda" else []):
+            batch = to_device(self.data.probe_batch(), self.device)
+        random.setstate(py)
+        np.random.set_state(np_state)
+        return batch
+
+    def probe_sharpness(self, step: int) -> tuple[str | None, dict[str, float]]:
+        """S(θ) at the current weights: the top Hessian eigenvalue of the loss the update passes to its first
+        ``ctx.optimize`` (a dry run on the fixed probe batch, :class:`ProbeContext`), w.r.t. that optimiser's
+        parameters. Returns (optimiser name, {sharpness, sharpness_hvps}); (None, {}) if nothing was optimised."""
+        if self._probe_batch is None:
+            self._probe_batch = self._fetch_probe_batch()
+
+        def mean_over_processes(v: list[torch.Tensor]) -> list[torch.Tensor]:
+            flat = torch.cat([x.reshape(-1) for x in v])
+            dist.all_reduce(flat)
+            parts = torch.split(flat / self.dist.world, [x.numel() for x in v])
+            return [c.view_as(x) for c, x in zip(parts, v)]
+
+        with probe_mode(list(self.modules.values())), torch.enable_grad():
+            ctx = ProbeContext(self, step)
+            self.update(self._probe_batch, ctx)
+            if ctx.loss is None:
+                return None, {}
+            params = [p for g in self.optimizers[ctx.name].param_groups for p in g["params"] if p.requires_grad]
+            hvp = hvp_fn(ctx.loss, params, mean_over_processes if self.dist.world > 1 else None)
+            value, used = top_eigenvalue(hvp, params, self.cfg.sharpness_iters,
+                                         generator=torch.Generator().manual_seed(self.cfg.seed + step))
+        return ctx.name, {"sharpness": value, "sharpness_hvps": float(used)}
+
     def fit(self) -> TrainState:
         """Run from the current step up to `cfg.steps`; returns the final state."""
         cfg, st = self.cfg, self.state
+        if cfg.sharpness_every and self._probe_batch is None:
+            # before the epoch iterator starts: reading it may set the dataset's epoch (OfflineData.probe_batch)
+            self._probe_batch = self._fetch_probe_batch()
         batches = self.data.batches(st.step)
         try:
             while st.step < cfg.steps:
@@ -329,7 +447,20 @@ class Trainer:
                     m.train()
                 batch = to_device(next(batches), self.device)
                 ctx = StepContext(self, st.step)
+                probe, probed = None, {}
+                if cfg.sharpness_every and (st.step + 1) % cfg.sharpness_every == 0:  # S at the weights this step starts from
+                    probe, probed = self.probe_sharpness(st.step)
+                    ctx.measure_step = probe is not None
+                if self._same_batch:
+                    self._reference_gradients(batch, st.step)
                 metrics = {k: float(v) for k, v in self.update(batch, ctx).items()}
+                if probe is not None:
+                    eta = ctx.step_sizes.get(probe, math.nan)  # nan: the step was skipped (non-finite)
+                    metrics.update(probed, step_size=eta, lr_x_sharpness=eta * probed["sharpness"])
+                for k, o in self.optimizers.items():  # AdGD's adaptive step on every row (`lr` is only its cap)
+                    if isinstance(o, AdGD):
+                        metrics.setdefault("step_size" if len(self.optimizers) == 1 else f"step_size/{k}",
+                                           o.last_step_size)
                 metrics.update({f"grad_norm/{k}" if len(ctx.grad_norms) > 1 else "grad_norm": v
                                 for k, v in ctx.grad_norms.items()})
                 if ctx.nonfinite:
@@ -378,7 +509,8 @@ class Trainer:
         metrics = "\n".join(f"| {k} | {float(v):.6g} |" for k, v in last.items()
                             if k != "step" and v not in (None, "")) or "| n/a | |"
         fields = {"steps": self.state.step, "batch_size": self.cfg.batch_size, "processes": self.dist.world,
-                  "optimizer": f"{self.cfg.optim.name}, lr {self.cfg.optim.lr:g}, wd {self.cfg.optim.weight_decay:g}, "
+                  "optimizer": f"{self.cfg.optim.name}, {'step cap' if self.cfg.optim.name == 'adgd' else 'lr'} "
+                               f"{self.cfg.optim.lr:g}, wd {self.cfg.optim.weight_decay:g}, "
                                f"{self.cfg.optim.schedule} decay, {self.cfg.optim.warmup_frac:.0%} warm-up, "
                                f"grad clip {self.cfg.optim.grad_clip:g}",
                   "nonfinite_steps": self.state.nonfinite_steps, "config_hash": self.config_hash,
