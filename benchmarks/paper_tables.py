@@ -2,7 +2,7 @@
 no-alignment ablation (Table 2), the alignment readings, LeRobot ACT on the same dataset, modality
 combinations (Table 4), and the controls that say what a success rate is worth.
 
-    .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, 69 min on 2 cores (session 6)
+    .venv/bin/python benchmarks/paper_tables.py --size tiny  --out runs/paper_tables_tiny    # smoke, 69 min on 2 cores (3e466a8)
     .venv/bin/python benchmarks/paper_tables.py --size small --out runs/paper_tables_small   # hours on 2 cores
     .venv/bin/python benchmarks/paper_tables.py --size paper --out runs/paper_tables         # days on 2 cores (3 seeds)
     .venv/bin/python benchmarks/paper_tables.py --size small --report-only   # the tables of a run in progress
@@ -15,7 +15,7 @@ OUT/stages): rerun the same command after an interruption. The result is OUT/pap
 plots), with the wall time of every run and a plain statement of where the numbers agree with the
 paper's three claims and where they do not.
 
-A run on this CPU outlives its machine (a `small` run is ~40 core-hours; a session's folders do not
+A run on this CPU outlives its machine (a `small` run is ~40 core-hours; a machine's folders do not
 survive it). `--record DIR` keeps the run's results - stage markers, per-episode logs, tables and a
 fingerprint of the dataset - in DIR, a folder the repository commits (docs/records/). A later run with the
 same `--record` on a fresh machine records and converts the dataset again, refuses to go on when its
@@ -58,14 +58,15 @@ class Size:
     control_steps: int  # steps of each control MLP
     act_steps: int  # lerobot-train steps for ACT (same sample budget as ours at its batch size)
     # Training seeds per model. One seed is not a measurement here: the demo's recipe scored 43, 82 and
-    # 58 of 216 at training seeds 0, 1, 2 (docs/results.md, session 11), more than any A/B it decided.
+    # 58 of 216 at training seeds 0, 1, 2 (docs/results.md, 2026-12-17, a0b1354), more than any A/B it
+    # decided.
     train_seeds: int = 3
     # Further `lerobot-train` flags per LeRobot policy type (they win over the defaults below).
     lerobot_flags: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
 # LeRobot's models at a size two CPU cores train in the run's 3000 steps (~2-3 s a step, docs/results.md
-# session 15). Library defaults are 52 M (ACT: ~40 s a step here, ~20 h a seed) and 260 M parameters
+# 2026-12-18, a347bc2). Library defaults are 52 M (ACT: ~40 s a step here, ~20 h a seed) and 260 M parameters
 # (Diffusion). ACT's chunk of 100 actions is also 3x longer than an episode of this suite (~30 steps at
 # 20 fps); 8 is the chunk our policy predicts. The `paper` size keeps LeRobot's defaults (a GPU's job).
 CPU_LEROBOT = {
@@ -80,12 +81,12 @@ SIZES = {
     "paper": Size("paper", steps=20000, episodes=10, control_steps=5000, act_steps=20000),
 }
 # The readings of the paper's alignment sentence (docs/policy.md) trained as models of their own: all but
-# the policy's default, which IS the any2policy model (same config, same seed: session 15 trained
+# the policy's default, which IS the any2policy model (same config, same seed: a347bc2 trained
 # alignment-a beside it and got the same 40 of 180 successes, episode for episode).
 ALIGNMENTS = tuple(r for r in ("a", "b", "c") if r != Any2PolicyConfig().alignment)
 # The goal-head row: Any2Policy plus a head trained on the simulator's target position (labels a real rig
 # rarely has, so its own row), goals relabelled across each family scene, and the head's estimate fed to
-# the actions as a teacher-forced goal token (docs/results.md, session 13).
+# the actions as a teacher-forced goal token (docs/results.md, 2026-12-18, ccd1cf1).
 # The privileged goal-head row: the default recipe's goal head, but labelled with the simulator's target
 # position (which no real rig records) instead of the hindsight points from the robot's own log.
 GOAL_HEAD_FLAGS = ("--goal-key", "init_positions.goal", "--goal-context", "")
@@ -321,7 +322,7 @@ HEARTBEAT_S = 30.0  # how often a running stage's seconds so far are saved (a ki
 
 
 class _StageClock:
-    """Wall seconds of one stage over every invocation: the run spans sessions, and a stage killed part-way
+    """Wall seconds of one stage over every invocation: the run spans restarts, and a stage killed part-way
     (a 3-hour training, an evaluation that resumes per episode) used to report only its last piece.
 
     While the stage runs, its seconds so far (earlier invocations + this one) are saved to

@@ -6,7 +6,7 @@ Draws `--train` training-split and `--test` test-split layouts of each family fr
 sampler (`any2policy/envs/positions.py`, no rendering) and prints, for every target of every test
 layout, the xy distance to the nearest target of any training layout: median and minimum. `--train 42`
 is the `small` suite (14 training episodes x 3 goal tasks a family). The same figures for the rule used
-until session 17 (one hash over the whole reset vector) are printed beside them; that rule is rebuilt
+until d4d7180 (one hash over the whole reset vector) are printed beside them; that rule is rebuilt
 here from `cell_split`, since the sampler no longer uses it. Figures: docs/sim_suite.md ("Positions and
 splits").
 """
@@ -30,7 +30,7 @@ from any2policy.envs.tasks import family_tasks
 
 
 def whole_vector_draw(low: np.ndarray, high: np.ndarray, split: str, seed: int) -> np.ndarray:
-    """The pre-session-17 rule: a reset vector is kept when the cell of the whole vector is the split's."""
+    """The rule before d4d7180: a reset vector is kept when the cell of the whole vector is the split's."""
     rng, cell_m = np.random.default_rng([SPLITS.index(split), seed]), cell_size(low, high)
     for _ in range(100_000):
         vec = rng.uniform(low, high)
@@ -39,7 +39,7 @@ def whole_vector_draw(low: np.ndarray, high: np.ndarray, split: str, seed: int) 
     raise RuntimeError(f"no {split} cell found in the reset space")
 
 
-RULES = ("per part (now)", "whole vector (until session 17)")
+RULES = ("per part (now)", "whole vector (until d4d7180)")
 
 
 def draw(rule: str, low: np.ndarray, high: np.ndarray, family: str, split: str, seed: int) -> np.ndarray:

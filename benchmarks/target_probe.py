@@ -9,7 +9,7 @@ from the flattened tokens to every target's (x, y, z). Errors are mean absolute 
 layouts, with each training-set size of `--train`, next to the error of predicting the mean.
 `--scale` multiplies the targets' sizes and `--height` sets the targets' height, one value or a LOW:HIGH
 range (both relative to the suite's definition), so a scene change can be measured before anything is
-recorded. The suite before session 4 is `--scale 0.625 --height 0.08:0.3`. Figures and the
+recorded. The suite before 2316dc3 (2026-12-16) is `--scale 0.625 --height 0.08:0.3`. Figures and the
 decision they led to: docs/sim_suite.md ("Air targets").
 """
 

@@ -42,7 +42,7 @@ class DataConfig:
     instruction_split: str = "train"  # instruction assets drawn: train (seen) | test (held out)
     # Goal images / demo videos also from the training episodes of the same task, not only the task's
     # k designated assets (SampleConfig.episode_instructions; held-out assets' episodes never used).
-    # Off: on the demo's data it did not help (docs/results.md, session 3).
+    # Off: on the demo's data it did not help (docs/results.md, 2026-12-16, 13aa59c).
     episode_instructions: bool = False
     # Failed demos (episodes.json `success: false`, e.g. the operator knocked the puck away) teach the
     # wrong motion; they are left out, as robomimic's filter keys do. Episodes without the flag are kept.
