@@ -338,3 +338,131 @@ def write_folder(path: Path, n: int = 4, video: bool = True) -> dict:
     (path / "instruction.txt").write_text("pick up the red cube\n")
     (path / "meta.yaml").write_text(yaml.safe_dump({"metadata": {"task": "pick", "seed": 3}}))
     return {"times": times}
+
+
+# -- messages of types the normaliser has no mapping for (numeric fields -> state) -----------------------
+TURTLE_POSE_MSG = "float32 x\nfloat32 y\nfloat32 theta\n\nfloat32 linear_velocity\nfloat32 angular_velocity\n"
+TURTLE_NAMES = ["x", "y", "theta", "linear_velocity", "angular_velocity"]
+
+
+def turtle_pose(t_s: float) -> np.ndarray:
+    """The turtle's pose at `t_s` seconds after the start: linear in time, so interpolation is exact."""
+    return np.array([5.5 + 0.5 * t_s, 5.5 - 0.25 * t_s, 0.1 * t_s, 0.5, 0.1])
+
+
+def write_turtlesim_bag(path: Path, seconds: float = 2.0, pose_hz: float = 62.5, cmd_hz: float = 10.0,
+                        compression: str | None = None, chunk_bytes: int = 1 << 20) -> dict:
+    """A ROS 1 bag as `rosbag record` of turtlesim teleop writes it: ``turtlesim/Pose`` (a custom type,
+    no header) on /turtle1/pose, ``geometry_msgs/Twist`` on /turtle1/cmd_vel, a rosgraph_msgs/Log on /rosout."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts.register(get_types_from_msg(TURTLE_POSE_MSG, "turtlesim/msg/Pose"))
+    T = ts.types
+    w = Writer(path)
+    w.chunk_threshold = chunk_bytes
+    if compression:
+        w.set_compression({"bz2": Writer.CompressionFormat.BZ2, "lz4": Writer.CompressionFormat.LZ4}[compression])
+    w.open()
+    c_pose = w.add_connection("/turtle1/pose", "turtlesim/msg/Pose", typestore=ts)
+    c_cmd = w.add_connection("/turtle1/cmd_vel", "geometry_msgs/msg/Twist", typestore=ts)
+    c_log = w.add_connection("/rosout", "rosgraph_msgs/msg/Log", typestore=ts)
+    Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
+    log = T["rosgraph_msgs/msg/Log"](header=Header(seq=0, stamp=Time(sec=T0 // 10**9, nanosec=0), frame_id=""),
+                                     level=2, name="/teleop_turtle", msg="Reading from keyboard", file="teleop.cpp",
+                                     function="main", line=42, topics=["/turtle1/cmd_vel"])
+    w.write(c_log, T0, ts.serialize_ros1(log, "rosgraph_msgs/msg/Log"))
+    events = [(T0 + round(i * 1e9 / pose_hz), "pose") for i in range(round(seconds * pose_hz))]
+    events += [(T0 + round(i * 1e9 / cmd_hz) + 1_000_000, "cmd") for i in range(round(seconds * cmd_hz))]
+    V3 = T["geometry_msgs/msg/Vector3"]
+    for t, kind in sorted(events):
+        if kind == "pose":
+            p = turtle_pose((t - T0) / 1e9).astype(np.float32)
+            msg = T["turtlesim/msg/Pose"](x=p[0], y=p[1], theta=p[2], linear_velocity=p[3], angular_velocity=p[4])
+            w.write(c_pose, t, ts.serialize_ros1(msg, "turtlesim/msg/Pose"))
+        else:
+            tw = T["geometry_msgs/msg/Twist"](linear=V3(x=0.5, y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=0.1))
+            w.write(c_cmd, t, ts.serialize_ros1(tw, "geometry_msgs/msg/Twist"))
+    w.close()
+    return {"pose_times": [t for t, k in sorted(events) if k == "pose"]}
+
+
+ARM_STATE_MSG = """std_msgs/Header header
+geometry_msgs/Point tip
+float64[3] joint_temps
+bool gripper_closed
+string mode
+uint8[] blob
+int32 error_code
+float64[36] tip_covariance
+"""
+ARM_NAMES = ["tip.x", "tip.y", "tip.z", "joint_temps.0", "joint_temps.1", "joint_temps.2", "gripper_closed",
+             "error_code"]
+
+
+def arm_state(i: int) -> np.ndarray:
+    """The values of ARM_NAMES in the i-th custom ArmState message."""
+    return np.array([0.1 * i, 0.2, -0.05 * i, 30.0 + i, 31.0, 32.0, float(i % 2), 0.0])
+
+
+def write_custom_ros2_mcap(path: Path, n: int = 30, hz: float = 30.0, stamp_offset_ns: int = 2_000_000) -> dict:
+    """A ROS 2 MCAP with a custom ``my_robot_msgs/msg/ArmState`` (header, nested Point, a fixed array, a
+    bool, a string, a byte blob, an int, a covariance) on /arm/state, and a Twist on /cmd_vel."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)  # its own store: the shared one must not learn this type
+    ts.register(get_types_from_msg(ARM_STATE_MSG, "my_robot_msgs/msg/ArmState"))
+    times = [T0 + round(i * 1e9 / hz) for i in range(n)]
+    with Ros2McapWriter(path) as w:
+        w.typestore = ts
+        Point = ts.types["geometry_msgs/msg/Point"]
+        for i, t in enumerate(times):
+            v = arm_state(i)
+            msg = ts.types["my_robot_msgs/msg/ArmState"](
+                header=w.header(t, "base", header_stamp_ns=t - stamp_offset_ns), tip=Point(x=v[0], y=v[1], z=v[2]),
+                joint_temps=v[3:6].copy(), gripper_closed=bool(v[6]), mode="teleop",
+                blob=np.arange(100, dtype=np.uint8), error_code=0, tip_covariance=np.eye(6).reshape(-1))
+            w.write("/arm/state", t, msg)
+            w.twist("/cmd_vel", t + 1_000_000, [0.1 * i, 0, 0], [0, 0, 0])
+    return {"times": times, "stamps": [t - stamp_offset_ns for t in times]}
+
+
+def write_numeric_protobuf_mcap(path: Path, n: int = 20, hz: float = 10.0) -> list[tuple[float, float, float]]:
+    """foxglove.LocationFix (protobuf; no mapping of its own) on /gps. Returns (lat, lon, alt) per message."""
+    from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+    from google.protobuf.timestamp_pb2 import Timestamp
+    from mcap_protobuf.writer import Writer
+
+    out = []
+    with open(path, "wb") as f, Writer(f) as w:
+        for i in range(n):
+            t = T0 + round(i * 1e9 / hz)
+            fix = (48.1 + 1e-4 * i, 11.5 - 2e-4 * i, 520.0 + i)
+            out.append(fix)
+            w.write_message("/gps", LocationFix(timestamp=Timestamp(seconds=t // 10**9, nanos=t % 10**9), frame_id="gps",
+                                                latitude=fix[0], longitude=fix[1], altitude=fix[2],
+                                                position_covariance=[1.0] * 9, position_covariance_type=2),
+                            log_time=t, publish_time=t)
+    return out
+
+
+def write_numeric_json_mcap(path: Path, n: int = 20, hz: float = 10.0) -> list[dict]:
+    """A JSON channel of an unknown schema ``my.Battery`` (nested object, list, bool, string) on /battery."""
+    from mcap.writer import Writer
+
+    msgs = []
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        sid = w.register_schema("my.Battery", "jsonschema", b'{"type": "object"}')
+        cid = w.register_channel("/battery", "json", sid)
+        for i in range(n):
+            t = T0 + round(i * 1e9 / hz)
+            m = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "voltage": 12.0 - 0.01 * i,
+                 "cells": [3.0, 3.01, 3.02, 2.99 - 0.001 * i], "ok": True, "label": "main",
+                 "pack": {"temperature": 25.0 + 0.1 * i, "current": -1.5}}
+            msgs.append(m)
+            w.add_message(cid, log_time=t, data=json.dumps(m).encode(), publish_time=t)
+        w.finish()
+    return msgs

@@ -136,7 +136,9 @@ def test_cli_prints_one_line_no_traceback(tmp_path, good, capsys):
                "--on-error", "fail"])
     cap = capsys.readouterr()
     assert rc == 2 and "Traceback" not in cap.err + cap.out
-    assert "skipped: " in cap.out and "bad.mcap: /joint_states @" in cap.out
+    # the run stopped at it: "failed", never "skipped"
+    assert "failed (--on-error fail): " in cap.out and "bad.mcap: /joint_states @" in cap.out
+    assert "skipped" not in cap.out + cap.err
 
 
 def test_not_a_recording(tmp_path):

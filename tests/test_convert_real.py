@@ -42,6 +42,11 @@ def test_ouster_mcap_point_cloud_and_images(real_data, tmp_path):
     assert s.exit_code == 0 and s.episodes == 1, s.text()
     assert any("state only" in w or "no `action`" in w for r in s.results for w in r.warnings)
     ds = LeRobotDataset("local/ouster_os1_64", root=tmp_path / "ouster")
+    # sensor_msgs/Imu has no mapping of its own: its numeric fields are the state, named by field path
+    names = ds.meta.features["observation.state"]["names"]
+    assert names[:4] == ["orientation.x", "orientation.y", "orientation.z", "orientation.w"] and len(names) == 10
+    acc = ds[0]["observation.state"].numpy()[7:10]
+    assert 8.5 < float(np.linalg.norm(acc)) < 11  # gravity: an IMU's reading, not garbage
     x = ds[0]
     assert tuple(x["observation.images.img_node_range"].shape) == (3, 64, 2048)
     pts, mask = x["observation.pointcloud"].numpy(), x["observation.pointcloud_mask"].numpy()

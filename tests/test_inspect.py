@@ -65,6 +65,6 @@ def test_inspect_salvaged_ros1_bag(tmp_path):
     cut = tmp_path / "cut.bag"
     cut.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
     text = inspect_text(cut)
-    assert "ROS 1 bag" in text and "damaged   cannot open bag" in text
+    assert "ROS 1 bag" in text and "damaged   at byte " in text and "rosbags cannot open it" in text
     (js,) = _row(text, "/joint_states")
     assert 0 < int(js[3]) < 200

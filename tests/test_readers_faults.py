@@ -215,7 +215,9 @@ def test_truncated_ros1_bag_salvages_prefix(tmp_path, compression):
     cut = tmp_path / "cut.bag"
     cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.5)])
     rec = open_recording(cut)
-    assert rec.damaged and "cannot open bag" in rec.damaged
+    # where (the record the cut ends inside) and why, then what rosbags said
+    assert rec.damaged.startswith("damaged at byte ") and "the file ends inside a " in rec.damaged
+    assert "rosbags cannot open it" in rec.damaged
     s = {x.name: x for x in rec.streams()}
     n = s["/joint_states"].count
     assert 0 < n < 400 and s["/joint_states"].type_name == "sensor_msgs/msg/JointState"

@@ -8,6 +8,13 @@ timestamp, so a user can find the offending message in Foxglove or `ros2 bag inf
 from __future__ import annotations
 
 
+def one_line(text: str, limit: int = 400) -> str:
+    """A library's message as one line of at most `limit` characters (some span lines: a message
+    definition rosbags could not parse)."""
+    flat = " ".join(str(text).split())
+    return flat if len(flat) <= limit else flat[: limit - 3] + "..."
+
+
 class Any2PolicyError(Exception):
     """Base class: an error caused by the user's input or configuration, printed as one line."""
 
@@ -61,7 +68,22 @@ class DataError(Any2PolicyError):
 
 
 class TruncatedRecording(DataError):
-    """The recording ends early (missing footer, cut chunk). Readers raise it after salvaging the prefix."""
+    """The recording is damaged (cut short, bytes changed): readers raise it after the readable messages.
+
+    The message says where (``damaged at byte N``), why, and the last intact message's time; ``t_ns``
+    is that time and ``offset`` the damaged byte (None when unknown). Printed as ``file: message``: the
+    time is in the message, not in front of it (it is where the good part ends, not where a message
+    was bad).
+    """
+
+    def __init__(self, message: str, *, file: str | None = None, topic: str | None = None,
+                 t_ns: int | None = None, offset: int | None = None):
+        self.offset = offset
+        super().__init__(message, file=file, topic=topic, t_ns=t_ns)
+
+    def __str__(self) -> str:
+        where = [str(x) for x in (self.file, self.topic) if x]
+        return ": ".join([*where, self.message])
 
 
 class MissingCheckpoint(ConfigError):

@@ -12,7 +12,18 @@ The user edits the result; the rules are the ones a person would apply first:
   without one, ``action: {from: observation.state, shift: 1}`` (next state as the target, as for
   position-controlled arms);
 * String -> ``instruction.text`` (hold), audio -> ``instruction.audio``;
+* any other type whose first message has numeric fields (``turtlesim/Pose``, ``sensor_msgs/Imu``, a
+  custom ROS / protobuf / JSON message) -> ``observation.state`` (``action`` when the topic is named
+  like a command), entries named by field path (``readers/normalize.py: numeric_fields``); logging,
+  diagnostics and parameter topics are left out;
 * ``fps`` = the slowest camera's rate, rounded (30 without cameras).
+
+Before any of it the recording's bytes are checked (``rec.check()``, :mod:`.readers.integrity`): a
+damaged file gets a warning naming the byte offset and the reason (stderr and the YAML), and when the
+readable part holds no observation the error is that damage, not an empty recipe. A topic left out
+because its first message cannot be decoded (a malformed Image, a cut JPEG) is warned about with the
+decoder's own error (file, topic, time, sizes: the one an explicit recipe gives), and when that leaves
+no observation, that error is raised.
 
 ``<name>`` comes from the topic: generic parts (``camera``, ``image_raw``, ``compressed``, ...) are
 dropped, e.g. ``/camera/scene/image_raw`` -> ``scene``, ``/img_node/range_image`` -> ``img_node_range``.
@@ -20,14 +31,15 @@ dropped, e.g. ``/camera/scene/image_raw`` -> ``scene``, ``/img_node/range_image`
 
 from __future__ import annotations
 
+import logging
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 
-from any2policy.common.errors import DataError
-from any2policy.data.messages import DepthMsg, ImageMsg
+from any2policy.common.errors import DataError, TruncatedRecording
+from any2policy.data.messages import DepthMsg, ImageMsg, UnknownMsg, VectorMsg
 from any2policy.data.readers.base import Recording, StreamInfo, open_recording
 from any2policy.data.readers.normalize import canonical_type
 
@@ -42,6 +54,14 @@ COMMAND_TYPES = {"geometry_msgs/Twist", "geometry_msgs/TwistStamped", "std_msgs/
 TEXT_TYPES = {"std_msgs/String"}
 AUDIO_TYPES = {"audio_common_msgs/AudioData", "audio_common_msgs/AudioDataStamped", "foxglove.RawAudio"}
 COMMAND_WORDS = re.compile(r"(^|[/_])(cmd|command|commands|action|actions)($|[/_])")
+# What is never a robot's state, whatever its fields: logging, diagnostics, parameters, clocks, bonds.
+INFRA_TYPES = re.compile(r"^(rosgraph_msgs/|rcl_interfaces/|diagnostic_msgs/|lifecycle_msgs/|bond/|"
+                         r"actionlib_msgs/|action_msgs/|std_msgs/(Header|Empty)$|type_description_interfaces/)")
+INFRA_TOPICS = re.compile(r"(^|/)(rosout(_agg)?|parameter_events|diagnostics(_agg|_toplevel_state)?|clock|"
+                          r"bond|events/.*|_action/status)$")
+POSITION_TYPES = {"sensor_msgs/JointState", "foxglove.JointStates", "geometry_msgs/Pose", "geometry_msgs/PoseStamped",
+                  "foxglove.PoseInFrame"}
+log = logging.getLogger(__name__)
 # Topic parts that name no camera, dropped tier by tier until something is left.
 TRANSPORT_PARTS = {"image", "image_raw", "image_rect", "image_rect_raw", "image_color", "image_rect_color",
                    "compressed", "compresseddepth", "raw", "video", "h264", "theora"}
@@ -58,6 +78,7 @@ class _Plan:
     comments: dict[str, str] = field(default_factory=dict)   # topic -> why it maps as it does
     unmapped: list[str] = field(default_factory=list)        # "topic (type): reason"
     notes: list[str] = field(default_factory=list)           # recipe-level remarks
+    warnings: list[str] = field(default_factory=list)        # what a user must know (also logged)
 
 
 def feature_name(topic: str) -> str:
@@ -100,37 +121,72 @@ def _pair_info(topic: str, infos: list[str]) -> str | None:
     return infos[0] if len(infos) == 1 else None
 
 
-def _peek(rec: Recording, topic: str) -> tuple[int | None, object]:
-    """(log time, message) of the first message of `topic`; (None, None) if it cannot be read."""
+def _peek(rec: Recording, topic: str) -> tuple[int | None, object, DataError | None]:
+    """(log time, message, None) of the first message of `topic`; (None, None, why) if it cannot be
+    read: the decoder's DataError (file, topic, time, what is wrong) or the damage before it."""
     try:
         for _, t, msg in rec.messages([topic]):
-            return t, msg
-    except DataError:  # a damaged or undecodable stream: classify by type alone
-        pass
-    return None, None
+            return t, msg, None
+    except DataError as e:
+        return None, None, e
+    return None, None, DataError("no message could be read", file=str(rec.path), topic=topic)
+
+
+def _is_infra(topic: str, type_name: str) -> bool:
+    return bool(INFRA_TYPES.search(type_name) or INFRA_TOPICS.search(topic))
+
+
+_KNOWN = IMAGE_TYPES | INFO_TYPES | CLOUD_TYPES | STATE_TYPES | COMMAND_TYPES | TEXT_TYPES | AUDIO_TYPES
 
 
 def _plan(path: Path) -> _Plan:
     with open_recording(path) as rec:
-        streams = rec.streams()
+        damage = rec.check()  # before anything is read: a damaged file says so, not "no topic"
+        try:
+            streams = rec.streams()
+        except TruncatedRecording as e:
+            raise (damage.error("; nothing before it is readable") if damage is not None else e) from None
         by_topic: dict[str, StreamInfo] = {}
         for s in streams:  # several channels of one topic: keep the one with the most messages
             if s.name not in by_topic or s.count > by_topic[s.name].count:
                 by_topic[s.name] = s
         types = {t: canonical_type(s.type_name) for t, s in by_topic.items()}
         infos = sorted(t for t, ty in types.items() if ty in INFO_TYPES)
+        # types without a mapping (neither ours nor the normaliser's): their numeric fields may be state
+        generic = {t for t, ty in types.items() if ty not in _KNOWN and not _is_infra(t, ty)
+                   and by_topic[t].extra.get("decodable", True) and not by_topic[t].extra.get("known_type")}
         peeked = {t: _peek(rec, t) for t, ty in types.items()
-                  if ty in IMAGE_TYPES | CLOUD_TYPES | STATE_TYPES | COMMAND_TYPES and by_topic[t].count > 0}
-    first = {t: m for t, (_, m) in peeked.items()}
+                  if (ty in IMAGE_TYPES | CLOUD_TYPES | STATE_TYPES | COMMAND_TYPES or t in generic)
+                  and by_topic[t].count > 0}
+        # the reader's own account after reading (it adds what it salvaged from a cut chunk)
+        damage_text = (getattr(rec, "damaged", None) or damage.text()) if damage is not None else None
+    first = {t: m for t, (_, m, _) in peeked.items()}
+    failed = {t: e for t, (_, _, e) in peeked.items() if e is not None}
     # Header stamps far from log times (a replayed bag, a sensor on its own clock) make `time_base:
     # header` fail the skew check: use log times then.
-    skews = {t: (m.stamp_ns - lt) / 1e9 for t, (lt, m) in peeked.items()
+    skews = {t: (m.stamp_ns - lt) / 1e9 for t, (lt, m, _) in peeked.items()
              if lt is not None and getattr(m, "stamp_ns", None) is not None}
 
     stem = re.sub(r"[^A-Za-z0-9_-]+", "-", path.stem if path.is_file() else path.name).strip("-") or "dataset"
     plan = _Plan({"name": stem, "fps": DEFAULT_FPS, "time_base": "header", "max_stamp_skew_s": 0.5,
                   "episodes": {"split": "file"}, "timestamps": "repair", "streams": {}})
     streams_out: dict = plan.recipe["streams"]
+    if damage is not None:
+        plan.warnings.append(f"{path}: {damage_text}; the recipe is made from what is readable before the damage")
+    left_out: list[DataError] = []  # observations dropped because their first message cannot be read
+
+    def undecodable(topic: str, s: StreamInfo) -> None:
+        e = failed.get(topic)
+        if isinstance(e, TruncatedRecording):
+            plan.unmapped.append(f"{topic} ({s.type_name}): no message before the damage")
+            left_out.append(e)
+            return
+        why = str(e) if e is not None else f"{path}: {topic}: the first message could not be decoded"
+        plan.unmapped.append(f"{topic} ({s.type_name}): left out, its first message cannot be decoded: {why}")
+        plan.warnings.append(f"auto recipe leaves {topic} ({s.type_name}) out: {why}")
+        if e is not None:
+            left_out.append(e)
+
     worst = max(skews.items(), key=lambda kv: abs(kv[1]), default=None)
     if worst is not None and abs(worst[1]) > plan.recipe["max_stamp_skew_s"]:
         plan.recipe["time_base"] = "log"
@@ -156,11 +212,17 @@ def _plan(path: Path) -> _Plan:
         if s.count == 0:
             plan.unmapped.append(f"{topic} ({s.type_name}): no messages")
             continue
+        if topic in failed and (ty in IMAGE_TYPES | CLOUD_TYPES | STATE_TYPES | COMMAND_TYPES):
+            if ty == "foxglove.CompressedVideo" and not isinstance(failed[topic], TruncatedRecording):
+                pass  # a video stream may open on packets before its first keyframe: mapped by type
+            else:
+                undecodable(topic, s)
+                continue
         if ty in IMAGE_TYPES:
             msg = first.get(topic)
             is_depth = isinstance(msg, DepthMsg)
             if msg is None and ty != "foxglove.CompressedVideo":
-                plan.unmapped.append(f"{topic} ({s.type_name}): the first message could not be decoded")
+                undecodable(topic, s)
                 continue
             name = unique(depth_feature_name(topic) if is_depth else feature_name(topic))
             feat = f"observation.images.{name}"
@@ -211,8 +273,34 @@ def _plan(path: Path) -> _Plan:
             audio_done = True
         elif ty in INFO_TYPES:
             continue  # paired with its camera above
+        elif topic in generic:
+            msg = first.get(topic)
+            if topic in failed:
+                e = failed[topic]
+                plan.unmapped.append(f"{topic} ({s.type_name}): " + ("no message before the damage"
+                                     if isinstance(e, TruncatedRecording) else f"cannot be decoded: {e}"))
+                if not isinstance(e, TruncatedRecording):
+                    plan.warnings.append(f"auto recipe leaves {topic} ({s.type_name}) out: {e}")
+            elif isinstance(msg, VectorMsg) and msg.kind == "numeric":
+                names = ", ".join(msg.names[:8]) + (f", ... ({len(msg.names)} in all)" if len(msg.names) > 8 else "")
+                rate = f" @ {s.rate_hz:.1f} Hz" if s.rate_hz else ""
+                if COMMAND_WORDS.search(topic):
+                    age = round(max(0.2, 2.0 / s.rate_hz), 3) if s.rate_hz else 0.2
+                    streams_out[topic] = {"feature": "action", "sync": "hold", "max_age_s": age}
+                    plan.comments[topic] = f"numeric fields of {s.type_name}{rate}, as a command: {names}"
+                    has_command = True
+                else:
+                    streams_out[topic] = {"feature": "observation.state", "sync": "interpolate"}
+                    plan.comments[topic] = f"numeric fields of {s.type_name}{rate}: {names}"
+            else:
+                why = msg.reason if isinstance(msg, UnknownMsg) and msg.reason else "no feature for this type"
+                plan.unmapped.append(f"{topic} ({s.type_name}): {why}")
+        elif _is_infra(topic, ty):
+            plan.unmapped.append(f"{topic} ({s.type_name}): logging / diagnostics / parameters, not robot state")
         else:
-            plan.unmapped.append(f"{topic} ({s.type_name}): no feature for this type")
+            why = "its messages cannot be decoded (no decoder for this encoding)" \
+                if not s.extra.get("decodable", True) else "no feature for this type"
+            plan.unmapped.append(f"{topic} ({s.type_name}): {why}")
 
     if cam_rates:
         plan.recipe["fps"] = max(1, round(min(cam_rates)))
@@ -233,18 +321,53 @@ def _plan(path: Path) -> _Plan:
         plan.recipe["pointcloud"] = pc
         plan.notes.append(f"point clouds unprojected from {feat} with its CameraInfo")
     has_state = any(v["feature"] == "observation.state" for v in streams_out.values())
-    if not has_command and has_state:
+    # the next state is a position target only for positions (joints, poses), not for an IMU's readings
+    positions = any(v["feature"] == "observation.state" and types[t] in POSITION_TYPES for t, v in streams_out.items())
+    if not has_command and positions:
         plan.recipe["action"] = {"from": "observation.state", "shift": 1}
         plan.notes.append("no command topic: action = the next frame's state (position control); "
                           "replace with your command topic if you have one")
+    elif not has_command and has_state:
+        plan.notes.append("no command topic, and the state holds no joint or pose position to take the next one "
+                          "of as the action: this recipe has no action")
     elif not has_command:
         plan.notes.append("no command topic and no state: this recipe has no action")
+    observes = any(v["feature"].startswith("observation.") for v in streams_out.values()) or "pointcloud" in plan.recipe
+    if not observes and (damage is not None or left_out):
+        raise _no_observation(path, damage, left_out, plan)
+    if not any(v["feature"] != "instruction.audio" for v in streams_out.values()):
+        # say which topics there are and why none maps (else: "streams: no per-frame stream")
+        raise DataError("the auto recipe maps no topic to a per-frame feature ("
+                        + ("; ".join(plan.unmapped) or "the recording has no topic") + ")", file=str(path))
+    for w in plan.warnings:
+        log.warning("%s", w)
     return plan
+
+
+def _no_observation(path: Path, damage, left_out: list[DataError], plan: _Plan) -> DataError:
+    """Why an auto recipe has no observation: the damage, else the decoder's error of the first topic
+    left out (the error an explicit recipe gives), naming the others."""
+    others = [u for u in plan.unmapped if "left out" in u or "before the damage" in u]
+    if damage is not None:
+        return damage.error("; the readable part holds no observation topic for a recipe"
+                            + (f" ({'; '.join(others)})" if others else ""))
+    e = left_out[0]
+    rest = [str(x) for x in left_out[1:]]
+    err = DataError(f"{e.message}; the auto recipe leaves {e.topic} out, and no other observation topic is left"
+                    + (f" (also left out: {' | '.join(rest)})" if rest else ""), file=e.file or str(path),
+                    topic=e.topic, t_ns=e.t_ns)
+    return err
 
 
 def auto_recipe(path: Path) -> dict:
     """The recipe as a dict, ready for :meth:`any2policy.data.recipe.Recipe.from_dict`."""
     return _plan(Path(path)).recipe
+
+
+def auto_recipe_with_warnings(path: Path) -> tuple[dict, list[str]]:
+    """The recipe and what the user must know about it (damage, topics left out), one line each."""
+    plan = _plan(Path(path))
+    return plan.recipe, list(plan.warnings)
 
 
 def auto_recipe_yaml(path: Path) -> str:
@@ -264,6 +387,7 @@ def auto_recipe_yaml(path: Path) -> str:
     out = [f"# Auto-generated recipe for {path} (`any2policy recipe`): edit, then",
            f"#   any2policy convert {path} --out DIR --recipe THIS_FILE",
            "# Format: docs/contracts.md section 2."]
+    out += [f"# WARNING: {w}" for w in plan.warnings]
     out += [f"# {n}" for n in plan.notes]
     out.append(line(f"name: {flow(r['name'])}", "dataset name (repo_id local/<name>)"))
     out.append(line(f"fps: {r['fps']}", "output grid (Hz)"))

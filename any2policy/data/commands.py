@@ -14,12 +14,14 @@ from pathlib import Path
 def _add_inspect(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", type=Path,
                    help="a recording (.mcap, .bag, a ROS 2 bag folder or a plain folder) or a LeRobot dataset folder")
+    p.add_argument("--no-check", action="store_true",
+                   help="read only the index: skip the check of every record, CRC and index entry (large files)")
 
 
 def _run_inspect(args: argparse.Namespace) -> int:
     from any2policy.data.inspect import inspect_text
 
-    print(inspect_text(args.path))
+    print(inspect_text(args.path, check=not args.no_check))
     return 0
 
 

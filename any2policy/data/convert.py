@@ -89,6 +89,7 @@ class ConvertSummary:
     frames: int = 0
     seconds: float = 0.0
     fail: bool = False                  # --on-error fail and something failed
+    warnings: list[str] = field(default_factory=list)  # run-level: the auto recipe's, the dataset's
 
     @property
     def skipped(self) -> list[ShardResult]:
@@ -107,11 +108,14 @@ class ConvertSummary:
         reused = sum(r.reused for r in ok)
         if reused:
             lines.append(f"  reused {reused} finished shard(s) (--resume)")
+        for w in self.warnings:
+            lines.append(f"  warning: {w}")
         for r in self.results:
             for w in r.warnings:
                 lines.append(f"  warning: {w}")
         for r in self.skipped:
-            lines.append(f"  skipped: {r.error}")
+            # under --on-error fail the run stopped at this recording: it was not skipped
+            lines.append(f"  {'failed (--on-error fail)' if self.fail else 'skipped'}: {r.error}")
         if self.episodes == 0 and self.results and not self.fail:
             lines.append("  no episode was written")
         return "\n".join(lines)
@@ -547,6 +551,10 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
             pipe.close()
         result.warnings.extend(aligner.warnings)
         if messages.error is not None:
+            if writer is None:  # nothing before the damage made a frame: the damage is the reason
+                raise messages.error.__class__(
+                    f"{messages.error.message}; nothing before the damage makes a frame", file=str(path),
+                    t_ns=messages.error.t_ns, offset=messages.error.offset)
             result.warnings.append(f"{messages.error} -- salvaged the readable prefix "
                                    "(use --on-error fail to reject damaged recordings)")
         if writer is None:
@@ -689,18 +697,19 @@ def convert(opts: ConvertOptions) -> ConvertSummary:
     for i, res in _run_shards([recordings[i] for i in todo], todo, recipe, staging, opts):
         results[i] = res
         if res.error:
-            log.warning("skipped: %s", res.error)
             if opts.on_error == "fail":
+                log.error("failed (--on-error fail): %s", res.error)
                 fail = True
                 break
+            log.warning("skipped: %s", res.error)
     ordered = [results[i] for i in sorted(results)]
-    summary = ConvertSummary(out=out, results=ordered, fail=fail)
+    summary = ConvertSummary(out=out, results=ordered, fail=fail, warnings=list(recipe.warnings))
     if fail:
         summary.seconds = time.time() - t_start
         return summary
     good = [r for r in ordered if r.shard]
     if good:
-        good = merge_shards(staging, good, recipe, out, opts)
+        good = merge_shards(staging, good, recipe, out, opts, warnings=summary.warnings)
         summary.episodes = sum(r.episodes for r in good)
         summary.frames = sum(r.frames for r in good)
         shutil.rmtree(staging, ignore_errors=True)
@@ -786,12 +795,14 @@ def _run_ray(args: list[tuple], indices: list[int], workers: int, bar):
 
 
 def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: Path,
-                 opts: ConvertOptions) -> list[ShardResult]:
+                 opts: ConvertOptions, warnings: list[str] | None = None) -> list[ShardResult]:
     """Aggregate shards (in order) into OUT; writes the sidecar, MCAPs, instruction assets, card.
 
     Shards whose features differ from the first shard's are skipped (or fail the run) with one line.
-    Returns the shards that made it into the dataset.
+    Returns the shards that made it into the dataset; what keeps it from being trainable (no action,
+    episodes of <= 1 frame, dimensions that never change: :mod:`.health`) goes into `warnings`.
     """
+    from any2policy.data.health import check_training_ready
     from any2policy.data.writers.lerobot import merge_datasets
 
     metas = [json.loads((staging / r.shard / "shard.json").read_text()) for r in shards]
@@ -811,6 +822,11 @@ def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: 
         root = tmp / "ds"
         merge_datasets([staging / r.shard / "ds" for r, _ in kept], recipe.repo_id, root, workers=opts.workers)
         _write_sidecar(root, staging, kept, opts)
+        health = check_training_ready(root)
+    for w in health:
+        log.warning("%s: %s", out, w)
+    if warnings is not None:
+        warnings.extend(health)
     if opts.write_assets:  # inside the merged dataset: published together, or not at all
         _write_assets(staging / "merged" / "ds", recipe)
     _publish(staging / "merged" / "ds", out)

@@ -14,6 +14,11 @@ and every feature, with a warning on videos whose decoded frames may depend on l
 Counts, rates and spans come from the file's index when it has one (MCAP summary + message indexes,
 ROS 1 bag index) and from a scan otherwise; nothing is decoded. A topic recorded on two channels
 (e.g. ``/rosout`` from two publishers in an MCAP) is listed once per channel.
+
+An intact-looking index says nothing about the data it points to, so the file's bytes are checked
+too (``check=False`` / ``--no-check`` skips it): every record, chunk CRCs, the data section's and
+summary's CRCs, indexes against records (:mod:`.readers.integrity`). A damaged file gets a
+``damaged   at byte N of S: reason; ...`` line.
 """
 
 from __future__ import annotations
@@ -86,13 +91,16 @@ def dataset_text(root: Path) -> str:
     return "\n".join(lines)
 
 
-def inspect_text(path: Path) -> str:
+def inspect_text(path: Path, check: bool = True) -> str:
     """The table `any2policy inspect` prints: every stream with type, encoding, count, rate and span,
-    then the recording's metadata records and its total span (for a LeRobot dataset: `dataset_text`)."""
+    then the recording's metadata records and its total span (for a LeRobot dataset: `dataset_text`).
+    `check`: also check the file's bytes (module docstring)."""
     path = Path(path)
     if (path / "meta" / "info.json").is_file():
         return dataset_text(path)
     with open_recording(path) as rec:
+        found = rec.check() if check else None
+        read_damage = getattr(rec, "damaged", None)  # met while opening: the index is not used
         streams = rec.streams()
         metadata = rec.metadata()
         kind = _KIND.get(type(rec).__name__, type(rec).__name__)
@@ -112,7 +120,10 @@ def inspect_text(path: Path) -> str:
     else:
         lines.append(f"span      -  ({total} messages, {len(streams)} streams)")
     if damaged:
-        lines.append(f"damaged   {damaged}: counts are those of the readable part")
+        where = "the readable part" if read_damage or found is None or not found.data_intact else "the data section"
+        note = (f"counts are those of {where}" if read_damage or (found is not None and found.data_intact)
+                else "counts come from the file's index, which may list messages that cannot be read")
+        lines.append(f"damaged   {damaged.removeprefix('damaged ')}: {note}")
     if metadata:
         for name, values in metadata.items():
             keys = ", ".join(f"{k}={v}" for k, v in values.items()) if isinstance(values, dict) else str(values)

@@ -80,7 +80,7 @@ class VectorMsg:
 
     values: np.ndarray  # [D] float64
     names: list[str] = field(default_factory=list)
-    kind: str = "vector"  # "vector" | "twist" | "pose" | "joint_command" | ...
+    kind: str = "vector"  # "vector" | "twist" | "pose" | "numeric" (fields of an unmapped type) | ...
     frame_id: str = ""
     stamp_ns: int | None = None
 
@@ -126,10 +126,12 @@ class AudioInfoMsg:
 
 @dataclass
 class UnknownMsg:
-    """A message the normaliser has no mapping for; carried so `inspect` can list it."""
+    """A message the normaliser has no mapping for; carried so `inspect` can list it. ``reason``: why
+    it is not a numeric vector either (e.g. "no numeric fields"), when it was decoded to find out."""
 
     type_name: str
     stamp_ns: int | None = None
+    reason: str = ""
 
 
 Message = (ImageMsg | DepthMsg | CameraInfoMsg | PointCloudMsg | JointStateMsg | VectorMsg | TransformMsg

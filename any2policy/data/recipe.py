@@ -39,6 +39,8 @@ class StreamSpec:
     required: bool = True              # a recording without this topic is an error (else: warning + default)
     field: str = "position"            # JointState: position | velocity | effort
     joints: list[str] | None = None    # JointState: pick joints by name, in this order (None = as recorded)
+    fields: list[str] | None = None    # vectors (Twist, Pose, any numeric message): pick entries by name or
+    #                                    field path prefix (`pose.position` = its x, y, z), in this order
     camera_info: str | None = None     # depth/image: the CameraInfo topic with its intrinsics
 
     @property
@@ -102,6 +104,7 @@ class Recipe:
     video_codec: str = "libsvtav1"     # RGB codec handed to lerobot (libsvtav1 | h264 | hevc)
     video_causal: bool = True          # encode so no decoded frame depends on a later one (writers/lerobot.py)
     source: str = "<recipe>"           # where it was read from
+    warnings: list[str] = field(default_factory=list)  # an auto recipe's: damage, topics it left out
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -117,10 +120,14 @@ class Recipe:
 
     @classmethod
     def from_auto(cls, recording: str | Path) -> Recipe:
-        """The readers' auto recipe for `recording` (topics classified by type)."""
-        from any2policy.data.autorecipe import auto_recipe
+        """The readers' auto recipe for `recording` (topics classified by type); `warnings` says what it
+        left out and why (damage, undecodable topics)."""
+        from any2policy.data.autorecipe import auto_recipe_with_warnings
 
-        return cls.from_dict(auto_recipe(Path(recording)), source=f"auto recipe of {recording}")
+        data, warnings = auto_recipe_with_warnings(Path(recording))
+        recipe = cls.from_dict(data, source=f"auto recipe of {recording}")
+        recipe.warnings = warnings
+        return recipe
 
     @classmethod
     def from_dict(cls, data: Any, *, source: str = "<recipe>", base_dir: Path | None = None) -> Recipe:
@@ -174,7 +181,7 @@ class Recipe:
         if not isinstance(spec, dict):
             raise v.err(key, "must be a mapping like {feature: observation.state, sync: interpolate}")
         v.no_unknown(key, spec, {"feature", "sync", "tolerance_s", "max_age_s", "required", "field",
-                                 "joints", "camera_info"})
+                                 "joints", "fields", "camera_info"})
         feature = v.get(spec, "feature", str, required=True, key=key)
         if not (feature.startswith("observation.") or feature in ("action", *TEXT_FEATURES, *AUDIO_FEATURES)):
             raise v.err(f"{key}.feature", f"{feature!r} is not observation.*, action, "
@@ -186,6 +193,12 @@ class Recipe:
         joints = spec.get("joints")
         if joints is not None and not (isinstance(joints, list) and all(isinstance(j, str) for j in joints)):
             raise v.err(f"{key}.joints", "must be a list of joint names")
+        fields = spec.get("fields")
+        if fields is not None and not (isinstance(fields, list) and fields and all(isinstance(f, str) for f in fields)):
+            raise v.err(f"{key}.fields", "must be a non-empty list of field names / paths (e.g. [x, y, theta])")
+        if fields is not None and (feature.startswith("observation.images.") or "pointcloud" in feature
+                                   or feature in (*TEXT_FEATURES, *AUDIO_FEATURES)):
+            raise v.err(f"{key}.fields", f"picks entries of a vector; {feature} is no vector feature")
         sync = v.choice(spec, "sync", SYNC_POLICIES, default_sync, key=key)
         # only a vector can be blended: an image would come out as float64, a text never, and two point
         # clouds of different sizes not at all
@@ -201,6 +214,7 @@ class Recipe:
             required=bool(v.get(spec, "required", bool, key=key, default=feature not in TEXT_FEATURES)),
             field=v.choice(spec, "field", ("position", "velocity", "effort"), "position", key=key),
             joints=joints,
+            fields=fields,
             camera_info=v.get(spec, "camera_info", str, key=key),
         )
 
@@ -330,6 +344,7 @@ class Recipe:
         """Hash of everything that changes the output: shards made with another recipe are not reused."""
         d = asdict(self)
         d.pop("source")
+        d.pop("warnings")
         d["instructions"] = str(d["instructions"]) if d["instructions"] else None
         # the task card's content, not only its path: shards bake its first paraphrase in as the task text
         card = Path(self.instructions) if self.instructions else None

@@ -130,6 +130,9 @@ def to_value(spec: StreamSpec, msg, file: str, t_ns: int) -> _Value:
         values = np.asarray(msg.values, dtype=np.float64)
         names = list(msg.names) or [f"{spec.topic.strip('/').replace('/', '_')}_{i}" for i in range(len(values))]
         q = slice(3, 7) if msg.kind == "pose" and len(values) == 7 else None
+        if spec.fields is not None:
+            values, names = _pick_fields(spec, values, names, where)
+            q = slice(3, 7) if q is not None and names == list(msg.names) else None
     elif isinstance(msg, TransformMsg):
         values = np.concatenate([np.asarray(msg.translation, float), np.asarray(msg.rotation_xyzw, float)])
         names = [f"{msg.child}.{c}" for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
@@ -142,9 +145,21 @@ def to_value(spec: StreamSpec, msg, file: str, t_ns: int) -> _Value:
     return _Value(values, [n.replace("/", "_") for n in names], q)
 
 
+def _pick_fields(spec: StreamSpec, values: np.ndarray, names: list[str], where: dict):
+    """The recipe's ``fields:``: entries by name, or every entry under a field path (``pose.position``)."""
+    idx: list[int] = []
+    for f in spec.fields:
+        hits = [i for i, n in enumerate(names) if n == f or n.startswith(f + ".")]
+        if not hits:
+            shown = ", ".join(names[:24]) + (" ..." if len(names) > 24 else "")
+            raise DataError(f"field {f!r} is not in the message (its fields: {shown})", **where)
+        idx += hits
+    return values[idx], [names[i] for i in idx]
+
+
 def _describe(msg) -> str:
     if isinstance(msg, UnknownMsg):
-        return f"an undecoded {msg.type_name} message"
+        return f"an undecoded {msg.type_name} message" + (f" ({msg.reason})" if msg.reason else "")
     return type(msg).__name__
 
 

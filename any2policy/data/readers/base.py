@@ -7,8 +7,10 @@
         ...                  # msg is one of any2policy.data.messages.*, lazily decoded, in log-time order
 
 ``messages`` never loads the whole recording. A damaged file yields every readable message and then
-raises :class:`~any2policy.common.errors.TruncatedRecording` naming the file and the last good time,
-so the caller can salvage the prefix (default) or fail (``--on-error fail``).
+raises :class:`~any2policy.common.errors.TruncatedRecording` naming the file, where it is damaged (byte
+offset), why, and the last good time, so the caller can salvage the prefix (default) or fail
+(``--on-error fail``). ``rec.check()`` runs the integrity pass of :mod:`.integrity` (every record,
+CRCs, indexes; nothing decoded) and returns its :class:`~.integrity.Damage` or None.
 """
 
 from __future__ import annotations
@@ -57,6 +59,23 @@ class Recording(ABC):
         """Why the recording is read without its index (cut file, corrupt index), or None when intact.
         ``messages()`` of a damaged recording ends with :class:`TruncatedRecording`."""
         return None
+
+    def check(self):
+        """The first damage an integrity pass over the file's bytes finds (:mod:`.integrity`), or None
+        (also for formats without such a pass)."""
+
+    def with_damage(self, error):
+        """A decode error (`error`, a DataError) that may come from damaged bytes: add what the integrity
+        pass finds, if anything, so it reads as damage rather than as a bad message."""
+        from any2policy.common.errors import TruncatedRecording
+
+        if isinstance(error, TruncatedRecording):
+            return error
+        damage = self.check()
+        if damage is not None:
+            error.message += f" (the file is {damage.text()})"
+            error.args = (str(error),)
+        return error
 
     @abstractmethod
     def messages(self, streams: Iterable[str] | None = None) -> Iterator[tuple[str, int, Message]]:

@@ -1,13 +1,18 @@
 """MCAP files of any profile: ``ros2msg``/CDR, ``ros1msg``/ros1, protobuf (Foxglove schemas) and JSON.
 
 An intact file is read through its summary and chunk indexes (``mcap.reader.make_reader``): ``streams()``
-costs a footer read plus the message indexes, and ``messages()`` decompresses one chunk at a time in
-log-time order (the library's index-driven merge). A file without a usable footer/summary (recording
-killed, copy cut short) is read linearly with ``StreamReader``, through a bounded reorder buffer
+costs a footer read, a check of the summary's CRC, plus the message indexes, and ``messages()``
+decompresses one chunk at a time in log-time order (the library's index-driven merge), checking each
+chunk's CRC. A file without a usable footer/summary (recording killed, copy cut short, a summary that
+fails its CRC) is read linearly with ``StreamReader``, through a bounded reorder buffer
 (:mod:`.ordering`), yielding every message before the damage and then raising
-:class:`TruncatedRecording` with the last good log time. A chunk cut by the end of the file is
-decoded as a stream (zstd/lz4 frames) and its complete records are kept, so a one-chunk recording cut
-short still yields what was written before the cut's last compressed block.
+:class:`TruncatedRecording`. A chunk cut by the end of the file is decoded as a stream (zstd/lz4
+frames) and its complete records are kept, so a one-chunk recording cut short still yields what was
+written before the cut's last compressed block.
+
+Damage is described by :func:`.integrity.check_mcap` (a pass over every record: offsets, CRCs,
+indexes), run once when the reader first meets it (or when asked: :meth:`McapRecording.check`), so
+every message reads ``damaged at byte N of S: reason; ... the last intact message at T on TOPIC``.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import struct
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,8 +34,9 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from any2policy.common.errors import DataError, TruncatedRecording
+from any2policy.common.errors import DataError, TruncatedRecording, one_line
 from any2policy.data.readers.base import Recording, StreamInfo
+from any2policy.data.readers.integrity import Damage, check_mcap
 from any2policy.data.readers.normalize import Normalizer, audio_info_companions, normalized
 from any2policy.data.readers.ordering import ReorderBuffer, ReorderConfig
 
@@ -62,6 +69,38 @@ class _Channel:
     decode: Callable[[bytes], Any] | None
 
 
+def _exc_text(e: BaseException | None) -> str:
+    """An exception as a reason that is never empty (the library raises some without a message)."""
+    if e is None:
+        return "unknown damage"
+    if isinstance(e, (EOFError, struct.error)) or type(e).__name__ == "EndOfFile":
+        return f"the file ends mid-record ({type(e).__name__}{': ' + str(e) if str(e) else ''})"
+    return f"{type(e).__name__}: {one_line(e)}" if str(e) else f"{type(e).__name__} (no message)"
+
+
+def _summary_crc_ok(path: Path) -> bool:
+    """The footer's summary CRC matches the summary section (True when the writer stored none)."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        size = f.tell()
+        if size < 8 + 29 + 8:
+            return False
+        f.seek(size - 8 - 29)
+        footer = f.read(29)
+        opcode, length, start, _offset_start, crc = struct.unpack("<BQQQI", footer)
+        if opcode != int(Opcode.FOOTER) or length != 20:
+            return False
+        if not crc:
+            return True
+        summary = b""
+        if start:
+            if start > size - 8 - 29:
+                return False
+            f.seek(start)
+            summary = f.read(size - 8 - 29 - start)
+        return zlib.crc32(footer[:25], zlib.crc32(summary)) == crc
+
+
 def _message_index_times(blob: bytes) -> Iterator[tuple[int, np.ndarray]]:
     """Parse the MessageIndex records after a chunk: opcode u8, length u64, channel u16, then a u32-prefixed
     array of (log_time u64, offset u64). Yields (channel id, [n] log times)."""
@@ -75,6 +114,16 @@ def _message_index_times(blob: bytes) -> Iterator[tuple[int, np.ndarray]]:
             if len(pairs):
                 yield channel_id, pairs[:, 0]
         pos = body + length
+
+
+def _cut_by_eof(f, start: int, size: int) -> bool:
+    """The record at byte `start` runs past the end of the file (a cut, not changed bytes)."""
+    f.seek(start)
+    head = f.read(9)
+    if len(head) < 9:
+        return True
+    _, length = struct.unpack("<BQ", head)
+    return start + 9 + length > size
 
 
 def _cut_chunk_records(f, start: int, first: bool) -> tuple[list, str] | None:
@@ -133,7 +182,9 @@ class McapRecording(Recording):
         super().__init__(path)
         self.reorder = reorder or ReorderConfig()
         self._summary = None
-        self._damaged: str | None = None  # why the summary could not be used
+        self._damaged: str | None = None  # why the file is damaged (None while no damage was met)
+        self._damage: Damage | None = None   # where (the integrity check's finding)
+        self._checked = False
         self._streams: list[StreamInfo] | None = None
         self._metadata: dict | None = None
         self._factories = None
@@ -146,9 +197,11 @@ class McapRecording(Recording):
                 reader = make_reader(f)
                 self._header = reader.get_header()
                 self._summary = reader.get_summary()
+            if self._summary is not None and not _summary_crc_ok(self.path):
+                raise McapError("the summary does not match the footer's CRC")
         except _READ_ERRORS as e:
             # No footer (cut file) or a broken summary: fall back to a linear read.
-            self._damaged = f"{type(e).__name__}: {e}"
+            self._mark_damaged(e)
             self._summary = None
             try:
                 with open(self.path, "rb") as f:
@@ -160,8 +213,30 @@ class McapRecording(Recording):
 
     @property
     def damaged(self) -> str | None:
-        """Why the file's index could not be used (None for an intact file)."""
+        """Why and where the file is damaged, as far as reading it has shown (None: no damage met)."""
         return self._damaged
+
+    def check(self) -> Damage | None:
+        """The integrity pass over every record (:func:`.integrity.check_mcap`), once; it also marks the
+        file damaged for :meth:`messages`."""
+        if not self._checked:
+            self._checked = True
+            self._damage = check_mcap(self.path)
+            if self._damage is not None and self._damaged is None:
+                self._damaged = self._damage.text()
+        return self._damage
+
+    def _mark_damaged(self, e: BaseException | None, note: str = "") -> None:
+        """Reading met damage (`e`): describe it by the integrity pass (once), else by the exception."""
+        if self._damaged is not None and not note:
+            return
+        damage = self.check()
+        text = damage.text() if damage is not None else f"damaged: {_exc_text(e)}"
+        self._damaged = text + (f"; {note}" if note else "")
+
+    def _truncated(self, suffix: str = "", t_ns: int | None = None) -> TruncatedRecording:
+        return TruncatedRecording(f"{self._damaged}{suffix}", file=str(self.path), t_ns=t_ns,
+                                  offset=self._damage.offset if self._damage is not None else None)
 
     @property
     def profile(self) -> str:
@@ -196,8 +271,14 @@ class McapRecording(Recording):
 
     # -- streams ---------------------------------------------------------------------------------
     def streams(self) -> list[StreamInfo]:
+        if self._streams is None and self._indexed:
+            try:
+                self._streams = self._streams_from_summary()
+            except _READ_ERRORS as e:  # a summary that parsed but points at nonsense: read linearly
+                self._mark_damaged(e)
+                self._summary, self._indexed = None, False
         if self._streams is None:
-            self._streams = self._streams_from_summary() if self._indexed else self._streams_by_scan()
+            self._streams = self._streams_by_scan()
         return self._streams
 
     def _stream_info(self, schema, channel, count, start, end) -> StreamInfo:
@@ -231,6 +312,9 @@ class McapRecording(Recording):
                 blob = f.read(ci.message_index_length)
                 for channel_id, times in _message_index_times(blob):
                     lo, hi, n = int(times.min()), int(times.max()), len(times)
+                    if lo < ci.message_start_time or hi > ci.message_end_time or channel_id not in self._summary.channels:
+                        raise McapError(f"the message index after the chunk at byte {ci.chunk_start_offset} "
+                                        "disagrees with its chunk index")
                     old = spans.get(channel_id)
                     spans[channel_id] = (lo, hi, n) if old is None else (min(old[0], lo), max(old[1], hi), old[2] + n)
         return spans
@@ -248,18 +332,24 @@ class McapRecording(Recording):
                 st[1] = b.log_time if st[1] is None else min(st[1], b.log_time)
                 st[2] = b.log_time if st[2] is None else max(st[2], b.log_time)
         if not chans and self._damaged:
-            # Say "truncated" here: an empty topic list would surface later as "required topic missing".
-            raise TruncatedRecording(f"recording is damaged ({self._damaged}); no channel is readable before "
-                                     "the damage", file=str(self.path))
+            # Say "damaged" here: an empty topic list would surface later as "required topic missing".
+            raise self._truncated("; no channel is readable before the damage")
         return [self._stream_info(schema, ch, *stats.get(cid, [0, None, None])) for cid, (schema, ch) in sorted(chans.items())]
 
     def metadata(self) -> dict:
         if self._metadata is None:
             self._metadata = {}
             if self._summary is not None:
-                with open(self.path, "rb") as f:
-                    for m in make_reader(f).iter_metadata():
-                        self._metadata[m.name] = dict(m.metadata)
+                try:
+                    with open(self.path, "rb") as f:
+                        for m in make_reader(f).iter_metadata():
+                            self._metadata[m.name] = dict(m.metadata)
+                except _READ_ERRORS as e:  # a metadata index pointing at nonsense
+                    self._mark_damaged(e)
+                    self._metadata = {}
+                    for kind, a, _ in self._records():
+                        if kind == "metadata":
+                            self._metadata[a.name] = dict(a.metadata)
             else:
                 for kind, a, _ in self._records():
                     if kind == "metadata":
@@ -272,6 +362,7 @@ class McapRecording(Recording):
         | ("chunk_end", None, None) from a linear read; stops quietly at the first damaged record."""
         schemas: dict[int, Schema] = {}
         n_chunks = 0
+        size = self.path.stat().st_size
         with open(self.path, "rb") as f:
             records = StreamReader(f, skip_magic=False, emit_chunks=True).records
             while True:
@@ -279,18 +370,20 @@ class McapRecording(Recording):
                 start = max(f.tell(), len(MCAP_MAGIC))
                 try:
                     rec = next(records)
-                    inner = breakup_chunk(rec) if isinstance(rec, Chunk) else [rec]
+                    inner = breakup_chunk(rec, validate_crc=True) if isinstance(rec, Chunk) else [rec]
                 except StopIteration:
                     return
                 except _READ_ERRORS as e:
-                    why = f"{type(e).__name__}: {e}" if str(e) else f"{type(e).__name__}: the file ends mid-record"
-                    salvaged = _cut_chunk_records(f, start, first=n_chunks == 0)
+                    # Only a chunk the end of the file cuts is decoded as a stream: one whose bytes changed
+                    # (a CRC or decompression error inside the file) gives nothing.
+                    salvaged = _cut_chunk_records(f, start, first=n_chunks == 0) if _cut_by_eof(f, start, size) else None
                     if salvaged is not None:
                         inner, note = salvaged
-                        why = f"{why}; {note}"
                         for r in inner:
                             yield from self._record(r, schemas)
-                    self._damaged = self._damaged if self._damaged and salvaged is None else why
+                        self._mark_damaged(e, note)
+                    else:
+                        self._mark_damaged(e)
                     return
                 for r in inner:
                     yield from self._record(r, schemas)
@@ -363,24 +456,26 @@ class McapRecording(Recording):
                 yield ch.topic, ch.type_name or ch.encoding, message.log_time, decode
 
         last_t: int | None = None
-        for topic, t, msg in normalized(str(self.path), items(), companions):
-            last_t = t
-            yield topic, t, msg
+        try:
+            for topic, t, msg in normalized(str(self.path), items(), companions, generic=requested):
+                last_t = t
+                yield topic, t, msg
+        except DataError as e:
+            raise self.with_damage(e) from None
         if self._damaged:
-            raise TruncatedRecording(f"recording is damaged ({self._damaged}); every message up to the last "
-                                     "good one was read", file=str(self.path), t_ns=last_t)
+            raise self._truncated(t_ns=last_t)
 
     def _raw_indexed(self, topics: list[str] | None) -> Iterator[tuple[Any, Any, Message]]:
-        """The library's index-driven merge; a chunk that fails to read (corrupt bytes, cut file with an
-        intact-looking summary) ends the pass and marks the file damaged."""
+        """The library's index-driven merge; a chunk that fails to read or its CRC (changed bytes, a cut
+        file with an intact-looking summary) ends the pass and marks the file damaged."""
         with open(self.path, "rb") as f:
-            it = make_reader(f).iter_messages(topics=topics, log_time_order=True)
+            it = make_reader(f, validate_crcs=True).iter_messages(topics=topics, log_time_order=True)
             while True:
                 try:
                     item = next(it)
                 except StopIteration:
                     return
                 except _READ_ERRORS as e:
-                    self._damaged = self._damaged or f"{type(e).__name__}: {e}"
+                    self._mark_damaged(e)
                     return
                 yield item

@@ -10,6 +10,11 @@ and ``k``/``d``; protobuf ``seconds/nanos``; Foxglove JSON ``sec/nsec``.
 
 The normaliser is stateful on purpose: ``AudioData`` takes its sample rate from the last
 ``AudioInfo`` of the same namespace, and ``CompressedVideo`` keeps one decoder per stream.
+
+A type the table below does not map (``turtlesim/Pose``, ``sensor_msgs/Imu``, a custom protobuf or
+JSON schema) is decoded only on a topic the caller asked for by name (``generic``), and then becomes
+a :class:`VectorMsg` of kind ``numeric`` holding its numeric fields (:func:`numeric_fields`), named by
+their field paths (``pose.position.x``, ``joints.0``); its header stamp is the message's stamp.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from any2policy.common.errors import DataError
+from any2policy.common.errors import DataError, one_line
 from any2policy.data.messages import (
     AudioInfoMsg,
     AudioMsg,
@@ -78,27 +83,33 @@ def audio_info_companions(requested: set[str] | None, streams: list[tuple[str, s
 
 
 def normalized(file: str, items: Iterable[tuple[str, str, int, Callable[[], Any] | None]],
-               companions: set[str] = frozenset()) -> Iterator[tuple[str, int, Message]]:
+               companions: set[str] = frozenset(),
+               generic: set[str] | None = None) -> Iterator[tuple[str, int, Message]]:
     """The loop every reader shares: raw ``(topic, type, log time, decode)`` items -> ``(topic, t, message)``.
 
     ``decode()`` returns the decoded object (called only for types the normaliser maps, so unknown
     types such as ``ouster_ros/PacketMsg`` cost nothing); ``decode=None`` means no decoder exists for
-    the encoding. Both become :class:`UnknownMsg`. `companions` are read but not yielded (AudioInfo).
+    the encoding. Both become :class:`UnknownMsg`, except on the `generic` topics (those the caller
+    asked for by name): an unknown type is decoded there and its numeric fields become a
+    ``VectorMsg(kind="numeric")``. `companions` are read but not yielded (AudioInfo).
     """
     norm = Normalizer(file)
     last_t = None
     for topic, type_name, t, decode in items:
-        if decode is None or not norm.knows(type_name):
+        known = decode is not None and norm.knows(type_name)
+        if decode is None or not (known or (generic is not None and topic in generic)):
             if topic not in companions:
                 last_t = t
-                yield topic, t, UnknownMsg(type_name=type_name)
+                yield topic, t, UnknownMsg(type_name=type_name,
+                                           reason="" if decode is not None else "no decoder for its encoding")
             continue
         try:
             obj = decode()
         except Exception as e:  # noqa: BLE001  (each decoder has its own error classes)
-            raise DataError(f"cannot decode {type_name}: {type(e).__name__}: {e}", file=file, topic=topic,
-                            t_ns=t) from None
-        for msg in norm.convert(topic, type_name, obj, t):
+            why = f"{type(e).__name__}: {one_line(e)}" if str(e) else f"{type(e).__name__} (no message)"
+            raise DataError(f"cannot decode {type_name}: {why}", file=file, topic=topic, t_ns=t) from None
+        converted = norm.convert(topic, type_name, obj, t) if known else [norm.numeric(topic, type_name, obj, t)]
+        for msg in converted:
             if topic not in companions:
                 last_t = t
                 yield topic, t, msg
@@ -160,6 +171,104 @@ def as_namespace(obj: Any) -> Any:
     if isinstance(obj, list):
         return [as_namespace(v) for v in obj]
     return obj
+
+
+# -- any message: its numeric fields ------------------------------------------------------------------
+NUMERIC_MAX_ARRAY = 64     # longer arrays are data (a blob, a scan, a buffer), not state entries
+NUMERIC_MAX_VALUES = 256   # a state vector longer than this is no state
+_TIME_FIELDS = ({"sec", "nanosec"}, {"secs", "nsecs"}, {"seconds", "nanos"}, {"sec", "nsec"})
+
+
+def _children(obj: Any) -> list[tuple[str, Any]] | None:
+    """Named fields of a decoded struct in declaration order (rosbags dataclasses, mcap_ros1/ros2 slot
+    objects, protobuf messages, JSON dicts / namespaces); None for something that is no struct."""
+    if isinstance(obj, dict):
+        return list(obj.items())
+    descriptor = getattr(obj, "DESCRIPTOR", None)
+    if descriptor is not None and hasattr(descriptor, "fields"):  # protobuf: every field, set or not
+        return [(f.name, getattr(obj, f.name)) for f in descriptor.fields]
+    fields = getattr(obj, "__dataclass_fields__", None)
+    if fields is not None:
+        return [(n, getattr(obj, n)) for n in fields if not n.startswith("_")]
+    slots = [n for cls in type(obj).__mro__ for n in getattr(cls, "__slots__", ())]
+    if slots:
+        return [(n, getattr(obj, n)) for n in slots if not n.startswith("_") and hasattr(obj, n)]
+    if isinstance(obj, SimpleNamespace):
+        return list(vars(obj).items())
+    return None
+
+
+def numeric_fields(obj: Any) -> tuple[list[str], list[float], int | None, list[str]]:
+    """(names, values, stamp ns, skipped) of any decoded message's numeric fields, flattened in field order.
+
+    Nested structs give dotted paths (``pose.position.x``), arrays of up to :data:`NUMERIC_MAX_ARRAY`
+    entries one name per entry (``position.0``). Left out, and listed in `skipped`: the ``header``
+    (its stamp is returned), other time fields (``sec``/``nanosec`` pairs: a clock, not a state),
+    strings, byte arrays (``uint8[]``: images, buffers), longer arrays, and fields named
+    ``*covariance`` (constant calibration in every ROS message that has one). Booleans count as 0/1.
+    """
+    names: list[str] = []
+    values: list[float] = []
+    skipped: list[str] = []
+    stamp: int | None = None
+
+    def walk(v: Any, path: str, depth: int) -> None:
+        if isinstance(v, (bool, int, float, np.bool_, np.integer, np.floating)):
+            names.append(path)
+            values.append(float(v))
+            return
+        if isinstance(v, (str, bytes, bytearray, memoryview)) or depth > 8:
+            skipped.append(path)
+            return
+        if isinstance(v, np.ndarray):
+            if v.dtype.kind not in "biuf" or v.dtype == np.uint8 or v.size > NUMERIC_MAX_ARRAY:
+                skipped.append(path)
+                return
+            for i, x in enumerate(v.ravel()):
+                names.append(f"{path}.{i}")
+                values.append(float(x))
+            return
+        children = _children(v)
+        if children is None:
+            try:
+                items = list(v)  # list, tuple, protobuf repeated field
+            except TypeError:
+                skipped.append(path)
+                return
+            if len(items) > NUMERIC_MAX_ARRAY:
+                skipped.append(path)
+                return
+            for i, x in enumerate(items):
+                walk(x, f"{path}.{i}", depth + 1)
+            return
+        if {n for n, _ in children} in _TIME_FIELDS:
+            skipped.append(path)
+            return
+        for name, x in children:
+            if name.lower().endswith("covariance"):
+                skipped.append(f"{path}.{name}" if path else name)
+                continue
+            walk(x, f"{path}.{name}" if path else name, depth + 1)
+
+    top = _children(obj)
+    if top is None:  # a bare value (JSON number or list)
+        walk(obj, "value", 0)
+        return names, values, None, skipped
+    for name, v in top:
+        if name == "header" and _children(v) is not None:
+            stamp = stamp_ns(_get(v, "stamp"))
+            skipped.append(name)
+            continue
+        kids = _children(v)
+        if name in ("stamp", "timestamp") and kids is not None and {n for n, _ in kids} in _TIME_FIELDS:
+            stamp = stamp if stamp is not None else stamp_ns(v)
+            skipped.append(name)
+            continue
+        if name.lower().endswith("covariance"):
+            skipped.append(name)
+            continue
+        walk(v, name, 1)
+    return names, values, stamp, skipped
 
 
 # -- images ------------------------------------------------------------------------------------------
@@ -403,6 +512,27 @@ class Normalizer:
             raise
         except (ValueError, TypeError, KeyError, AttributeError, IndexError) as e:
             raise DataError(f"malformed {type_name}: {e}", **where) from None
+
+    def numeric(self, topic: str, type_name: str, obj: Any, log_time_ns: int) -> Message:
+        """A message of a type without a mapping: its numeric fields as ``VectorMsg(kind="numeric")``
+        (:func:`numeric_fields`), or an :class:`UnknownMsg` saying why when it has none."""
+        try:
+            names, values, stamp, skipped = numeric_fields(obj)
+        except (ValueError, TypeError, AttributeError, OverflowError) as e:
+            raise DataError(f"cannot read the fields of {type_name}: {type(e).__name__}: {e}", file=self.file,
+                            topic=topic, t_ns=log_time_ns) from None
+        if not values:
+            why = "no numeric fields" + (f" (left out: {', '.join(skipped[:8])})" if skipped else "")
+            return UnknownMsg(type_name=type_name, reason=why)
+        if len(values) > NUMERIC_MAX_VALUES:
+            return UnknownMsg(type_name=type_name, reason=f"{len(values)} numeric fields, more than a state vector "
+                                                          f"takes ({NUMERIC_MAX_VALUES})")
+        frame = ""
+        header = _get(obj, "header")
+        if header is not None:
+            frame = str(_get(header, "frame_id", default="") or "")
+        return VectorMsg(values=np.asarray(values, np.float64), names=names, kind="numeric", frame_id=frame,
+                         stamp_ns=stamp)
 
     def flush(self, not_before: int | None = None) -> list[tuple[str, int, Message]]:
         """(topic, log time, frame) for frames still inside the video decoders at the end of a pass.

@@ -7,7 +7,8 @@ stream. Spans come from the ROS 1 index; for ROS 2 bags, whose metadata has only
 ``streams()`` scans the raw message times once (no deserialisation).
 
 A ROS 1 bag rosbags cannot open (no index: a killed recorder or a cut copy) is read linearly by
-:mod:`.rosbag1_salvage` instead; ``damaged`` says why, and ``messages()`` ends with
+:mod:`.rosbag1_salvage` instead; ``damaged`` says why and where (:func:`.integrity.check_bag`: the
+byte offset, the reason, the last intact message), and ``messages()`` ends with
 :class:`TruncatedRecording` after the readable prefix. A corrupt chunk in an indexed bag ends the
 read the same way.
 """
@@ -19,8 +20,9 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from any2policy.common.errors import DataError, TruncatedRecording
+from any2policy.common.errors import DataError, TruncatedRecording, one_line
 from any2policy.data.readers.base import Recording, StreamInfo
+from any2policy.data.readers.integrity import Damage, check_bag, check_recording
 from any2policy.data.readers.normalize import Normalizer, audio_info_companions, normalized
 from any2policy.data.readers.ordering import ReorderBuffer
 from any2policy.data.readers.rosbag1_salvage import BagDamage, Ros1Types, iter_bag
@@ -37,17 +39,32 @@ class RosbagRecording(Recording):
         self._streams: list[StreamInfo] | None = None
         self.is_ros1 = self.path.is_file()
         self._salvage: str | None = None  # why rosbags could not open the bag (ROS 1: read it linearly)
+        self._damage: Damage | None = None
+        self._checked = False
+        self._damaged: str | None = None  # damage met while reading with the index
         try:
             self._reader = self._open()
         except DataError as e:
             if not self.is_ros1:
                 raise
-            self._reader, self._salvage = None, e.message
-            log.warning("%s: %s; reading the bag linearly without its index", self.path, e.message)
+            damage = self.check()
+            lib = e.message.removeprefix("cannot open bag: ")
+            self._reader = None
+            self._salvage = (f"{damage.text()} (rosbags cannot open it: {lib})" if damage is not None
+                             else f"cannot open bag ({lib})")
+            log.warning("%s: %s; reading the bag linearly without its index", self.path, self._salvage)
 
     @property
     def damaged(self) -> str | None:
-        return self._salvage
+        return self._salvage or self._damaged
+
+    def check(self) -> Damage | None:
+        """The integrity pass over every record (:mod:`.integrity`), once: ROS 1 bags, and ROS 2 bag
+        folders on mcap storage (sqlite3 storage is not checked)."""
+        if not self._checked:
+            self._checked = True
+            self._damage = check_bag(self.path) if self.is_ros1 else check_recording(self.path)
+        return self._damage
 
     def _open(self):
         reader = self._any_reader([self.path])
@@ -71,7 +88,8 @@ class RosbagRecording(Recording):
         try:
             reader.open()
         except Exception as e:  # noqa: BLE001  (rosbags raises several unrelated classes for a damaged bag)
-            raise DataError(f"cannot open bag: {type(e).__name__}: {e}", file=str(self.path)) from None
+            why = f"{type(e).__name__}: {one_line(e)}" if str(e) else f"{type(e).__name__} (no message)"
+            raise DataError(f"cannot open bag: {why}", file=str(self.path)) from None
         return reader
 
     def _relative_files(self) -> list[str]:
@@ -193,12 +211,21 @@ class RosbagRecording(Recording):
         else:
             items, damage = self._indexed_items(conns)
         last_t = None
-        for topic, t, msg in normalized(str(self.path), items, companions):
-            last_t = t
-            yield topic, t, msg
+        try:
+            for topic, t, msg in normalized(str(self.path), items, companions, generic=requested):
+                last_t = t
+                yield topic, t, msg
+        except DataError as e:
+            raise self.with_damage(e) from None
         if damage:
-            raise TruncatedRecording(f"bag is damaged ({damage[0]}); every message up to the last good one was read",
-                                     file=str(self.path), t_ns=last_t)
+            if self._salvage is None:  # rosbags failed mid-read: say where, by the integrity pass
+                found = self.check()
+                self._damaged = found.text() if found is not None else f"damaged: {damage[0]}"
+                why = self._damaged + ("" if found is None else f" (rosbags: {damage[0]})")
+            else:
+                why = damage[0]
+            raise TruncatedRecording(why, file=str(self.path), t_ns=last_t,
+                                     offset=self._damage.offset if self._damage is not None else None)
 
     def _indexed_items(self, conns):
         """rosbags' index-ordered messages; an error mid-file (corrupt chunk) ends them, noted in `damage`."""
@@ -212,7 +239,7 @@ class RosbagRecording(Recording):
                 except StopIteration:
                     return
                 except Exception as e:  # noqa: BLE001  (rosbags/bz2/lz4/sqlite errors on a damaged chunk or page)
-                    damage.append(f"{type(e).__name__}: {e}")
+                    damage.append(f"{type(e).__name__}: {one_line(e)}" if str(e) else f"{type(e).__name__} (no message)")
                     return
                 yield conn.topic, conn.msgtype, t, (lambda raw=raw, ty=conn.msgtype: self._reader.deserialize(raw, ty))
 
@@ -220,7 +247,7 @@ class RosbagRecording(Recording):
 
     def _salvage_items(self, wanted: set[str] | None):
         """Messages of an unindexed/cut ROS 1 bag, read linearly through the bounded reorder buffer."""
-        damage = [self._salvage]
+        damage = [self._salvage]  # the integrity pass's description; BagDamage only adds nothing new
         types = Ros1Types()
 
         def items():
@@ -233,7 +260,7 @@ class RosbagRecording(Recording):
                         for t_out, item in buf.ready():
                             yield self._salvaged(types, t_out, *item)
             except BagDamage as e:
-                damage.append(str(e))
+                log.debug("%s: linear read ends: %s", self.path, e)
             for t_out, item in buf.drain():
                 yield self._salvaged(types, t_out, *item)
 
