@@ -312,45 +312,14 @@ def test_plain_dataset_then_the_converters_sidecar(tmp_path, enc):
     assert int(press["task_index"]) == 1 and not press["ins.image_goal_present"] and (press["ins.image_goal"] == 0).all()
 
 
-def test_episode_goals_and_demos_come_from_training_episodes_never_held_out_ones(synth, built, tmp_path):
-    """episode_instructions: goal images / demo videos are also drawn from the split's successful episodes
-    of the task (last scene frame / subsampled scene video), and never from a held-out asset's episode."""
-    from any2policy.encoders.dataset import subsample_demo
-
-    ds = CachedBCDataset(synth, built, SampleConfig(episode_instructions=True, demo_frames=3))
-    assert ds._pool == {0: [0], 1: [1]}  # train episodes; episode 2 is a test episode
-    assets = built.ins(0, "image_goal")[[i["offset"] for i in built.items(0, "image_goal") if i["split"] == "train"]]
-    last = built.obs(CAM, 0)[-1]
-    demo, _ = subsample_demo(built.obs(CAM, 0), 3)
-    from_pool = 0
-    for epoch in range(6):
-        ds.set_epoch(epoch)
-        for i in range(len(ds)):
-            s = ds[i]
-            if int(s["task_index"]) != 0:
-                continue
-            g = s["ins.image_goal"].numpy()
-            assert any(np.array_equal(g, a) for a in assets) or np.array_equal(g, last)
-            from_pool += int(np.array_equal(g, last) and not any(np.array_equal(g, a) for a in assets))
-            v = s["ins.video_demo"].numpy()
-            if np.array_equal(v, demo):
-                assert s["ins.video_demo_mask"].all()
-    assert from_pool > 0  # the pool is drawn from (the asset of episode 0 is a decoded PNG, not the same tokens)
-    # instruction_split "test" (evaluation-style) never uses the pool
-    assert CachedBCDataset(synth, built, SampleConfig(episode_instructions=True, instruction_split="test"))._pool == {}
-
-    # a held-out goal taken from training episode 0, and a failed episode 1: neither is ever drawn
+def test_skip_failed_leaves_the_failed_episodes_out(synth, tmp_path):
     root = _copy(synth, tmp_path / "ds")
     side = root / "meta" / "any2policy"
-    ins = json.loads((side / "instructions.json").read_text())
-    ins["0"]["goal_images"][0]["split"] = "test"
-    (side / "instructions.json").write_text(json.dumps(ins))
     eps = json.loads((side / "episodes.json").read_text())
     eps["1"]["success"] = False
     (side / "episodes.json").write_text(json.dumps(eps))
     cache = ensure_cache(root, "builtin")
-    assert CachedBCDataset(root, cache, SampleConfig(episode_instructions=True))._pool == {}
-    # skip_failed leaves the failed episode out of the samples too; without it every train episode stays
+    # skip_failed leaves the failed episode out of the samples; without it every train episode stays
     assert CachedBCDataset(root, cache, SampleConfig(skip_failed=True)).episodes == [0]
     assert CachedBCDataset(root, cache, SampleConfig()).episodes == [0, 1]
 

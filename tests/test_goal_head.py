@@ -130,31 +130,6 @@ def test_goal_loss_trains_the_alignment_and_never_the_action_head():
         bc_loss(plain, batch, goal_weight=0.5)
 
 
-def test_goal_frames_keeps_the_goal_term_to_the_opening_frames():
-    from any2policy.objectives.bc import bc_loss
-    from any2policy.train.bc import BCRunConfig
-    from any2policy.train.config import config_hash
-
-    policy = tiny_policy(goal_dim=3)
-    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
-    batch = {**tiny_batch(), "frame_index": torch.tensor([0, 1, 2, 7, 30])}
-    _, goal = policy.forward_with_goal(batch)
-    per_sample = ((goal - batch["goal"]) ** 2).mean(-1).detach()
-    _, metrics = bc_loss(policy, batch, goal_weight=1.0, goal_frames=3)
-    torch.testing.assert_close(metrics["goal_mse"], per_sample[:3].mean())  # frames 0, 1, 2 only
-    _, every = bc_loss(policy, batch, goal_weight=1.0, goal_frames=0)
-    torch.testing.assert_close(every["goal_mse"], per_sample.mean())
-    late = {**batch, "frame_index": torch.full((5,), 50)}
-    loss, none = bc_loss(policy, late, goal_weight=1.0, goal_frames=3)  # no opening frame in the batch
-    assert float(none["goal_mse"]) == 0.0 and torch.isclose(loss, none["loss"])
-    # 0 (the default) leaves the hash of goal-head runs made before the option existed
-    with_head = BCRunConfig(dataset="d", aux={"goal_weight": 0.5})
-    assert config_hash(with_head) == config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_frames": 0}))
-    assert config_hash(with_head) != config_hash(BCRunConfig(dataset="d", aux={"goal_weight": 0.5, "goal_frames": 5}))
-    with pytest.raises(ConfigError, match="goal_frames"):
-        BCRunConfig(dataset="d", aux={"goal_frames": -1})
-
-
 def rows(run: Path) -> list[dict[str, str]]:
     with open(run / "metrics.csv") as f:
         return list(csv.DictReader(f))

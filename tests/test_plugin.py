@@ -88,3 +88,24 @@ def test_token_statistics_on_resume_and_from_older_checkpoints(trained):
     resumed._gather_feature_stats(tokens)
     assert int(resumed.feature_stats_seen) == 4  # started over: these 4 samples alone
     torch.testing.assert_close(resumed.model.feat_image_mean, tokens["obs.image"].mean(0))
+
+
+def test_modality_sampling_reaches_the_core_config(trained):
+    """`--policy.modality_sampling` is passed to the core config (saved with the checkpoint), which validates it."""
+    import copy
+
+    from lerobot_policy_any2policy.modeling_any2policy import Any2PolicyPolicy
+
+    from any2policy.common.errors import ConfigError
+
+    _, out, _ = trained
+    ckpt = out / "checkpoints" / "000003" / "pretrained_model"
+    assert '"modality_sampling": "subset"' in (ckpt / "config.json").read_text()
+    policy = Any2PolicyPolicy.from_pretrained(ckpt)
+    assert policy.model.cfg.modality_sampling == "subset"
+    config = copy.deepcopy(policy.config)
+    config.modality_sampling = "none"
+    assert Any2PolicyPolicy(config).model.cfg.modality_sampling == "none"
+    config.modality_sampling = "dropout"
+    with pytest.raises(ConfigError, match="policy.modality_sampling"):
+        Any2PolicyPolicy(config)

@@ -109,22 +109,6 @@ def test_instruction_and_history_change_the_output(models):
     assert not torch.allclose(model(batch)[0], model(valid)[0], atol=1e-6)  # "no previous action" token at t = 0
 
 
-def test_modality_dropout_keeps_one_instruction_and_one_observation():
-    torch.manual_seed(0)
-    cfg = tiny_config(modality_sampling="independent", modality_dropout={m: 0.9 for m in MODALITY_KEYS if m != "state"})
-    model = Any2Policy(cfg).train()
-    torch.set_grad_enabled(True)
-    batch = synth_batch(64)
-    obs = model.presence(batch, cfg.observations, 64, torch.device("cpu"))
-    ins = model.presence(batch, cfg.instructions, 64, torch.device("cpu"))
-    assert torch.stack([obs[m] for m in ("image", "video", "pointcloud")], 1).any(1).all()
-    assert torch.stack(list(ins.values()), 1).any(1).all()
-    kept = torch.stack(list(ins.values()), 1).float().mean()
-    assert kept < 0.5  # dropout really drops
-    model.eval()
-    assert all(v.all() for v in model.presence(batch, cfg.instructions, 64, torch.device("cpu")).values())
-
-
 def test_subset_sampling_trains_every_single_modality_and_pairing():
     """Default `modality_sampling: subset`: k ~ U{1..n} modalities per group, so single modalities (what a
     per-pairing evaluation feeds) are common, never an empty group, and state is always kept."""
@@ -179,11 +163,13 @@ def test_bad_configs_are_clear_errors():
         tiny_config(instructions=("smell",))
     with pytest.raises(ConfigError, match="divisible"):
         tiny_config(d_model=30, n_head=4)
+    with pytest.raises(ConfigError, match="policy.modality_sampling"):
+        tiny_config(modality_sampling="dropout")
 
 
 @pytest.mark.parametrize("kw", [dict(video_tokens_per="clip"), dict(use_tokenlearner=False),
                                 dict(history_action=False), dict(alignment="none", chunk_size=3),
-                                dict(state_token=False), dict(image_grid_token=3), dict(film_observations=True)])
+                                dict(state_token=False), dict(image_grid_token=3)])
 def test_variants_run_and_keep_masking_invariance(kw):
     torch.manual_seed(0)
     cfg = tiny_config(**kw)
@@ -323,31 +309,6 @@ def test_feature_statistics_standardise_the_frozen_tokens(tmp_path):
     torch.testing.assert_close(old(batch), base)
 
 
-def test_channel_statistics_pool_the_grid_positions():
-    """image_feature_norm: channel standardises every position by the channel's spread over all 81."""
-    from any2policy.policy.modeling_any2policy import feature_stats
-
-    cfg = tiny_config(image_feature_norm="channel")
-    batch = synth_batch(64, cfg)
-    scene = torch.randn(81, 12) * 3.0  # static background per position, small per-frame change
-    batch["obs.image"] = scene + 0.05 * torch.randn(64, 81, 12)
-    stats = feature_stats(batch, ("image",))
-    model = Any2Policy(cfg)
-    model.set_feature_stats(stats)
-    mean, std = model.feat_image_mean, model.feat_image_std
-    assert torch.equal(mean, mean[:1].expand_as(mean)) and torch.equal(std, std[:1].expand_as(std))
-    tokens = batch["obs.image"].reshape(-1, 12)
-    torch.testing.assert_close(mean[0], tokens.mean(0), atol=1e-4, rtol=0)
-    # pooled std = the spread of all 81 x 64 tokens (n-1 per position vs n overall: within 1 %), plus the floor
-    pooled = tokens.std(0)
-    torch.testing.assert_close(std[0], pooled + 0.1 * pooled.mean(), rtol=0.01, atol=0)
-    # the background contrast between positions survives: per-position means still differ after scaling
-    z = (batch["obs.image"] - mean) / std
-    assert float(z.mean(0).std()) > 0.5 and float(z.std(0).mean()) < 0.1
-    with pytest.raises(ConfigError, match="image_feature_norm"):
-        tiny_config(image_feature_norm="pixel")
-
-
 def test_the_grid_token_reads_where_a_feature_is():
     """image_grid_token: one extra image token, a linear function of the flattened grid, so moving a
     feature from one position to another changes it (TokenLearner alone is a weighted sum over positions)."""
@@ -368,28 +329,9 @@ def test_the_grid_token_reads_where_a_feature_is():
 
 
 
-def test_film_conditions_the_observation_tokens_on_the_instruction():
-    """film_observations: every visual observation token is modulated by the pooled instruction before
-    TokenLearner. Zero-initialised it is the unconditioned model; trained, the observation tokens (not
-    only the alignment) change with the instruction, and the cached instruction gives the same result."""
-    torch.manual_seed(0)
-    cfg = tiny_config(film_observations=True)
-    fresh = Any2Policy(cfg).eval()
-    plain = Any2Policy(tiny_config()).eval()
-    plain.load_state_dict({k: v for k, v in fresh.state_dict().items() if ".film." not in k})
-    batch = synth_batch(2, cfg)
-    torch.testing.assert_close(fresh(batch), plain(batch))
-    assert {m for m, t in fresh.tokenizers.items() if t.film is not None} == {"image", "video", "pointcloud"}
-    # alignment (c)'s FiLM starts at zero too (the policy's weight init used to overwrite it)
+def test_alignment_c_film_starts_at_zero():
+    """Alignment (c)'s FiLM of the values starts at zero (the policy's weight init used to overwrite it)."""
     assert Any2Policy(tiny_config(alignment="c")).alignment.film.weight.abs().max() == 0
-
-    model = randomised(Any2Policy(cfg))
-    other = dict(batch, **{"ins.text": batch["ins.text"].flip(0)})
-    obs, _ = model.encode_observation(batch)
-    assert not torch.allclose(obs, model.encode_observation(other)[0], atol=1e-5)
-    cache = model.encode_instruction(batch)
-    torch.testing.assert_close(model.encode_observation(batch, cache)[0], obs)
-    torch.testing.assert_close(model(batch, cache), model(batch))
 
 
 def test_feature_moments_gathered_batch_by_batch_equal_one_pass():

@@ -77,17 +77,17 @@ def test_a_policy_without_the_robot_state_trains(dataset, tmp_path):
     assert model.cfg.observations == ("image",) and model.state_in is None
 
 
-def test_grid_token_and_film_options_train_and_reach_the_model_card(dataset, tmp_path):
+def test_grid_token_option_trains_and_reaches_the_model_card(dataset, tmp_path):
     from any2policy.policy import Any2Policy
 
     (tmp_path / "tiny.yaml").write_text(
-        TINY.replace("history_action: true}", "history_action: true, image_grid_token: 2, film_observations: true}"))
+        TINY.replace("history_action: true}", "history_action: true, image_grid_token: 2}"))
     out = tmp_path / "run"
     assert run_in_process(train_args(dataset, out, tmp_path / "tiny.yaml", "--steps", "3")) == 3
     model, _ = Any2Policy.from_pretrained(out / "pretrained_model")
-    assert model.tokenizers["image"].grid is not None and model.tokenizers["image"].film is not None
+    assert model.tokenizers["image"].grid is not None
     card = (out / "README.md").read_text()
-    assert "1 grid token per image (2 channels per position)" in card and "FiLM-conditioned" in card
+    assert "1 grid token per image (2 channels per position)" in card
 
 
 def test_tiny_dataset_is_overfitted(reference):

@@ -69,12 +69,6 @@ class SampleConfig:
     split: str | None = "train"  # episodes of this split (meta/any2policy/episodes.json); None = all
     instruction_split: str = "train"  # which instruction assets to draw: train | test (held out)
     seed: int = 0  # instruction draw seed
-    # Goal images / demo videos drawn from the split's episodes of the same task (hindsight: the last
-    # scene frame / the scene video of a successful episode, its own included) besides the task's k assets. With
-    # k = 5 designated assets a task has 4 training goal images: the policy learnt those 4 pictures,
-    # not what a goal looks like. Episodes that are the source of a held-out asset are never drawn,
-    # and instruction_split "test" always uses the assets alone.
-    episode_instructions: bool = False
     skip_failed: bool = False  # leave out episodes flagged `success: false` in episodes.json (failed demos)
     # An episode-level target emitted as `goal` [G] (the auxiliary goal head's label): `hindsight:final`,
     # `hindsight:grasp` (from the robot's own state and gripper command) or a dotted path into the episode's
@@ -223,8 +217,8 @@ class CachedBCDataset(torch.utils.data.Dataset):
         eps = [int(r["episode_index"]) for r in meta.episodes]
         if self.cfg.split is not None:
             eps = [e for e in eps if splits.get(e, "train") == self.cfg.split]
-        failed = failed_episodes(self.root) if self.cfg.skip_failed or self.cfg.episode_instructions else set()
         if self.cfg.skip_failed:
+            failed = failed_episodes(self.root)
             eps = [e for e in eps if e not in failed]
         if not eps:
             raise ConfigError(f"{self.root}: no episodes in split {self.cfg.split!r}"
@@ -247,7 +241,6 @@ class CachedBCDataset(torch.utils.data.Dataset):
         # that has no episode here, and must still get its instruction
         tasks = set(self.task_of.values()) | {int(t) for t in self.cache.manifest.get("tasks", {})}
         self._choices = {(t, m): self._split_items(t, m) for t in tasks for m in self.instructions}
-        self._pool = self._episode_pool(failed) if self.cfg.episode_instructions and self.cfg.instruction_split == "train" else {}
         self.epoch = 0
 
     def _state_index(self, meta) -> tuple[int, ...]:
@@ -312,23 +305,6 @@ class CachedBCDataset(torch.utils.data.Dataset):
                 if alts:
                     out[e] = alts
         return out
-
-    def _episode_pool(self, failed: set[int]) -> dict[int, list[int]]:
-        """task -> successful episodes of this split whose scene frames may serve as goal / demo.
-
-        Excluded: every episode a held-out (non-train) goal image or demo video was taken from, so the
-        evaluation's assets stay unseen, and failed demos (their last frame is not the goal).
-        """
-        if self.camera is None or not any(m in self.instructions for m in ("image_goal", "video_demo")):
-            return {}
-        held = {int(i["episode_index"]) for t in set(self.task_of.values()) for m in ("image_goal", "video_demo")
-                if m in self.instructions for i in self.cache.items(t, m)
-                if i.get("split") != "train" and "episode_index" in i}
-        pool: dict[int, list[int]] = {}
-        for e in self.episodes:
-            if e not in held and e not in failed:
-                pool.setdefault(self.task_of[e], []).append(e)
-        return pool
 
     def _split_items(self, task: int, modality: str) -> list[dict]:
         items = self.cache.items(task, modality)
@@ -403,15 +379,7 @@ class CachedBCDataset(torch.utils.data.Dataset):
     def _instruction(self, task: int, m: str, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         items = self._choices.get((task, m), [])
         key = f"ins.{m}"
-        pool = self._pool.get(task, []) if m in ("image_goal", "video_demo") else []
-        k = int(rng.integers(len(items) + len(pool))) if items or pool else -1
-        if k >= len(items):  # an episode of the pool: its last scene frame, or its whole scene video
-            frames = self.cache.obs(self.camera, pool[k - len(items)])
-            if m == "image_goal":
-                return {key: torch.from_numpy(frames[-1]), f"{key}_present": torch.tensor(True)}
-            tok, mask = subsample_demo(frames, self.cfg.demo_frames)
-            return {key: torch.from_numpy(tok), "ins.video_demo_mask": torch.from_numpy(mask),
-                    f"{key}_present": torch.tensor(True)}
+        k = int(rng.integers(len(items))) if items else -1
         d = self.cache.dims["text" if m == "text" else "audio" if m == "audio" else "image"]
         if not items:  # this task lacks the modality: fixed-shape zeros, flagged absent
             shape = {"text": (1, d), "audio": (1, d), "image_goal": (81, d), "video_demo": (self.cfg.demo_frames, 81, d)}[m]

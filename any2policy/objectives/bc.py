@@ -9,10 +9,8 @@ With a goal head (`policy.goal_dim`, train `aux.goal_weight` λ_g) and a `goal` 
 
     L = L_BC + λ_g · mean_{b, j} [ (g(o_b, ins_b)_j - (goal_{b,j} - mu^g_j) / sigma^g_j)^2 ]
 
-`goal_frames` K > 0 keeps the goal term to samples with frame_index < K (the mean over those; a batch
-without any adds nothing). Samples flagged `goal_relabelled` (asked for a sibling goal; SampleConfig
-`goal_relabel`) count in the goal term only: their demonstrated action went to the goal they were not
-asked for.
+Samples flagged `goal_relabelled` (asked for a sibling goal; SampleConfig `goal_relabel`) count in the
+goal term only: their demonstrated action went to the goal they were not asked for.
 """
 
 from __future__ import annotations
@@ -25,8 +23,8 @@ from any2policy.objectives.tsar import TSARObjective
 from any2policy.policy.modeling_any2policy import Any2Policy
 
 
-def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor], goal_weight: float = 0.0,
-            goal_frames: int = 0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor],
+            goal_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """`batch["action"]` `[B, A]` or `[B, H, A]` (+ `action_is_pad [B, H]`, `goal [B, G]`) -> (loss, metrics).
 
     `metrics["loss"]` is always the BC term, so runs with and without the goal head compare directly."""
@@ -63,18 +61,14 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor], goal_weight: 
             per_sample = (err * w).sum(1) / w.sum(1).clamp_min(1.0)  # [B]
         else:
             per_sample = (estimate.goal - label).pow(2).mean(-1)  # [B]
-        if goal_frames > 0:
-            keep = (batch["frame_index"] < goal_frames).to(per_sample.dtype)
-            goal_loss = (per_sample * keep).sum() / keep.sum().clamp_min(1)
-        else:
-            goal_loss = per_sample.mean()
+        goal_loss = per_sample.mean()
         loss = loss + goal_weight * goal_loss
         metrics.update(goal_mse=goal_loss.detach(), loss_total=loss.detach())
     return loss, metrics
 
 
 def bc_update(policy: Any2Policy, tsar: TSARObjective | None = None, tsar_weight: float = 0.0, key: str = "tsar",
-              goal_weight: float = 0.0, goal_frames: int = 0):
+              goal_weight: float = 0.0):
     """The trainer's update function for BC: one loss, one optimiser (+ the goal head's term, `bc_loss`).
 
     With ``tsar``, ``batch[key]`` holds K+1-frame windows (``train.sequences``) and the step minimises
@@ -83,7 +77,7 @@ def bc_update(policy: Any2Policy, tsar: TSARObjective | None = None, tsar_weight
     """
 
     def update(batch, ctx):
-        loss, metrics = bc_loss(policy, batch, goal_weight, goal_frames)
+        loss, metrics = bc_loss(policy, batch, goal_weight)
         if tsar is None:
             ctx.optimize(loss)
             return metrics

@@ -108,28 +108,12 @@ class Any2PolicyConfig:
     # (the static scene), while the normalised state varies ~1: without this the trained policy's output
     # did not change at all when the image was swapped for another frame's (docs/policy.md).
     normalize_features: bool = True
-    # Image-token statistics per grid position and channel ("position"), or per channel pooled over the
-    # 81 positions ("channel": a static background position keeps its small variation small instead of
-    # being scaled up to unit variance; where things are in the image stays a contrast between positions).
-    image_feature_norm: str = "position"
     image_grid_token: int = 16  # image / goal image: + 1 token reading the flattened grid, k channels per position; 0 = off
-    # Observation tokens FiLM-modulated by the pooled instruction after their projection, before
-    # TokenLearner (RT-1 conditions its EfficientNet on the instruction the same way): which grid
-    # positions TokenLearner keeps can then depend on what was asked (the blue cube, not the green one).
-    # Zero-initialised, so it starts as the unconditioned model. Image, video and point cloud.
-    film_observations: bool = False
     # -- training ---------------------------------------------------------------------------------
     modality_sampling: str = "subset"  # which modalities a training sample keeps, per group (instructions,
     #                       observations; state always): subset: k ~ U{1..n} of its n modalities, a random
     #                       k of them, so every single modality and every pairing is trained on (the
-    #                       per-pairing evaluation feeds exactly one of each) | independent: drop each with
-    #                       `modality_dropout` | none: keep all
-    modality_dropout: dict[str, float] = field(default_factory=lambda: {
-        "image": 0.2, "video": 0.2, "pointcloud": 0.2, "state": 0.0,
-        "text": 0.3, "audio": 0.3, "image_goal": 0.3, "video_demo": 0.3})  # per-sample drop probability
-    #                       in training (modality_sampling: independent; the state's entry also applies
-    #                       under subset, default 0); at least one instruction and one non-state
-    #                       observation stay
+    #                       per-pairing evaluation feeds exactly one of each) | none: keep all
 
     def __post_init__(self) -> None:
         self.observations, self.instructions = tuple(self.observations), tuple(self.instructions)
@@ -142,10 +126,8 @@ class Any2PolicyConfig:
             raise ConfigError("policy.observations: needs at least one of image, video, pointcloud")
         if self.alignment not in ALIGNMENTS:
             raise ConfigError(f"policy.alignment: {self.alignment!r} is not one of {', '.join(ALIGNMENTS)}")
-        if self.image_feature_norm not in ("position", "channel"):
-            raise ConfigError(f"policy.image_feature_norm: {self.image_feature_norm!r} is not position or channel")
-        if self.modality_sampling not in ("subset", "independent", "none"):
-            raise ConfigError(f"policy.modality_sampling: {self.modality_sampling!r} is not subset, independent or none")
+        if self.modality_sampling not in ("subset", "none"):
+            raise ConfigError(f"policy.modality_sampling: {self.modality_sampling!r} is not subset or none")
         if self.video_tokens_per not in ("frame", "clip"):
             raise ConfigError(f"policy.video_tokens_per: {self.video_tokens_per!r} is not frame or clip")
         if self.d_model % self.n_head:
@@ -154,9 +136,6 @@ class Any2PolicyConfig:
             enc = ENCODER_OF.get(m)
             if enc is not None and int(self.feature_dims.get(enc, 0)) < 1:
                 raise ConfigError(f"policy.feature_dims: no token width for encoder {enc!r} (needed by {m})")
-        for k, p in self.modality_dropout.items():
-            if k not in OBSERVATIONS + INSTRUCTIONS or not 0.0 <= float(p) < 1.0:
-                raise ConfigError(f"policy.modality_dropout.{k}: must be a modality with 0 <= p < 1 (got {p})")
         if self.goal_filter not in GOAL_FILTERS:
             raise ConfigError(f"policy.goal_filter must be one of {GOAL_FILTERS} (got {self.goal_filter!r})")
         if self.temporal_ensemble_coeff is not None and float(self.temporal_ensemble_coeff) < 0:

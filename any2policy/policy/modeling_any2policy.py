@@ -253,13 +253,8 @@ class ModalityTokens(nn.Module):
         self.grid = nn.Sequential(nn.Linear(in_dim, k), nn.Flatten(-2), nn.Linear(81 * k, d)) \
             if k and modality in ("image", "image_goal") else None
         self.n_tokens += int(self.grid is not None)
-        # FiLM by the pooled instruction (`film_observations`): [B, d] -> gamma, beta [B, d] each
-        self.film = zero_linear(d, 2 * d) if cfg.film_observations and modality in ("image", "video", "pointcloud") \
-            else None
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None,
-                cond: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """`cond [B, d]`: the pooled instruction, read only with `film_observations`."""
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         B = x.shape[0]
         if self.modality == "state":
             t = self.proj(x)[:, None]  # [B, 1, d]
@@ -267,9 +262,6 @@ class ModalityTokens(nn.Module):
         t = self.proj(x)
         if self.space_emb is not None:
             t = t + self.space_emb  # [.., 81, d]: broadcast over batch (and frames)
-        if self.film is not None and cond is not None:
-            gamma, beta = self.film(cond).view(B, *([1] * (t.dim() - 2)), 2, -1).unbind(-2)  # [B, (1,) 1, d]
-            t = t * (1 + gamma) + beta
         if not self.frames:  # image / point cloud / text / audio: [B, N, d]
             if self.learner is not None:
                 t = self.learner(t, mask)  # [B, S, d]
@@ -643,11 +635,6 @@ class Any2Policy(nn.Module):
                 var = (std.square() + (mean - pooled).square()).mean(0) if mean.dim() == 2 else std.square()
                 getattr(self, f"chan_{enc}_mean").copy_(pooled)
                 getattr(self, f"chan_{enc}_std").copy_(var.sqrt() + 0.1 * var.sqrt().mean())
-            if enc == "image" and self.cfg.image_feature_norm == "channel":
-                # pooled over positions: the variance of all 81 x F tokens (equal counts per position)
-                pooled = mean.mean(0)
-                std = (std.square() + (mean - pooled).square()).mean(0).sqrt().expand_as(std)
-                mean = pooled.expand_as(mean)
             buf_mean.copy_(mean)
             if float(std.mean()) < 1e-6:
                 # tokens that never changed in training (one task text in a single-task dataset): centred,
@@ -668,10 +655,11 @@ class Any2Policy(nn.Module):
     # -- which modalities each sample has -------------------------------------------------------------
     def presence(self, batch: Mapping[str, torch.Tensor], modalities: tuple[str, ...], B: int,
                  device: torch.device) -> dict[str, torch.Tensor]:
-        """`{m: [B] bool}` for the modalities in the batch; modality dropout applies in training.
+        """`{m: [B] bool}` for the modalities in the batch; in training `modality_sampling: subset` keeps a
+        random subset of each group (instructions; non-state observations) per sample.
 
-        At least one instruction and one non-state observation modality survive dropout per sample
-        (when the sample had one to begin with): train as you infer, never on an empty instruction.
+        At least one modality of the group survives per sample (when the sample had one to begin with):
+        train as you infer, never on an empty instruction. The state is always kept.
         """
         present = {}
         for m in modalities:
@@ -683,28 +671,18 @@ class Any2Policy(nn.Module):
             if f"{batch_key(m)}_present" in batch:  # e.g. ins.audio_present: the task has no speech
                 p = p & batch[f"{batch_key(m)}_present"].bool().to(device).reshape(B)
             present[m] = p
-        mode = self.cfg.modality_sampling
         droppable = [m for m in present if m != "state"]
-        if self.training and mode != "none" and droppable:
+        if self.training and self.cfg.modality_sampling == "subset" and droppable:
             P = torch.stack([present[m] for m in droppable], 1)  # [B, M]
-            if mode == "subset":
-                # k ~ U{1..n} per sample, then the k modalities with the smallest random keys among those present
-                r = torch.rand(P.shape, device=device).masked_fill(~P, 2.0)
-                rank = r.argsort(1).argsort(1)  # [B, M]: 0 = smallest key
-                k = (torch.rand(B, device=device) * P.sum(1)).floor().long() + 1
-                K = P & (rank < k[:, None])
-            else:  # independent
-                prob = torch.tensor([float(self.cfg.modality_dropout.get(m, 0.0)) for m in droppable], device=device)
-                K = P & (torch.rand(P.shape, device=device) >= prob)
-                lost = P.any(1) & ~K.any(1)  # every modality dropped: put back one of those it had
-                pick = (torch.rand(P.shape, device=device) * P).argmax(1)
-                K = K | (lost[:, None] & F.one_hot(pick, len(droppable)).bool())
+            # k ~ U{1..n} per sample, then the k modalities with the smallest random keys among those present
+            r = torch.rand(P.shape, device=device).masked_fill(~P, 2.0)
+            rank = r.argsort(1).argsort(1)  # [B, M]: 0 = smallest key
+            k = (torch.rand(B, device=device) * P.sum(1)).floor().long() + 1
+            K = P & (rank < k[:, None])
             present.update({m: K[:, i] for i, m in enumerate(droppable)})
-        if self.training and mode != "none" and "state" in present and self.cfg.modality_dropout.get("state", 0.0) > 0:
-            present["state"] = present["state"] & (torch.rand(B, device=device) >= self.cfg.modality_dropout["state"])
         return present
 
-    def _tokens(self, batch, modalities, B, device, cond: torch.Tensor | None = None):
+    def _tokens(self, batch, modalities, B, device):
         """`(parts, spatial)`: `parts[m] = (tokens [B, n, d], valid [B, n], present [B])` of each modality in the
         batch; `spatial[m] = (frozen tokens [B, N, D], mask [B, N] or None, present [B])` of the observation
         modalities with a grid (`GRIDS`: the goal readout's input; a video's current frame)."""
@@ -717,15 +695,13 @@ class Any2Policy(nn.Module):
             # masked out anyway. Subset sampling keeps ~2/3 of the samples per modality, so this saves
             # about a third of the projection + TokenLearner work, which dominates a training step.
             idx = None if bool(present.all()) else present.nonzero().squeeze(1)
-            c = cond
             if idx is not None:
                 x, mask = x[idx], None if mask is None else mask[idx]
-                c = None if cond is None else cond[idx]
             if m in GRIDS:  # the goal readout's input: the frozen tokens themselves (a video's current frame)
                 raw = batch[batch_key(m)]
                 spatial[m] = (raw[:, -1] if m == "video" else raw, batch.get(MASK_KEY[m]) if m == "pointcloud" else None,
                               present)
-            tok, valid = self.tokenizers[m](self.normalize_input(m, x), mask, c)
+            tok, valid = self.tokenizers[m](self.normalize_input(m, x), mask)
             if idx is not None:  # back to the whole batch: zero tokens, invalid, for the samples without it
                 tok = tok.new_zeros(B, *tok.shape[1:]).index_copy(0, idx, tok)
                 valid = valid.new_zeros(B, valid.shape[1]).index_copy(0, idx, valid)
@@ -749,21 +725,16 @@ class Any2Policy(nn.Module):
         return self.alignment.prepare(x, mask, modality_mean(x, mask, [parts[m][0].shape[1] for m in
                                                                         self.cfg.instructions if m in parts]))
 
-    def encode_observation(self, batch: Mapping[str, torch.Tensor],
-                           instruction: InstructionCache | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Observation tokens -> fused `[B, No, d]` + mask `[B, No]` (one transformer block). With
-        `film_observations` the tokens are conditioned on `instruction` (encoded from `batch` if None)."""
-        obs, mask, _, _ = self._encode_observation(batch, instruction)
+    def encode_observation(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observation tokens -> fused `[B, No, d]` + mask `[B, No]` (one transformer block)."""
+        obs, mask, _, _ = self._encode_observation(batch)
         return obs, mask
 
-    def _encode_observation(self, batch, instruction: InstructionCache | None = None):
+    def _encode_observation(self, batch):
         """`encode_observation` + the per-modality tokens it fused (the rollout's state token reads them) and
         the spatial tokens (the goal readout's): `(fused, mask, parts, spatial)`."""
         B, device = self._batch_size(batch)
-        cond = None
-        if self.cfg.film_observations:
-            cond = (instruction or self.encode_instruction(batch)).expand(B).pooled  # [B, d]
-        parts, spatial = self._tokens(batch, self.cfg.observations, B, device, cond)
+        parts, spatial = self._tokens(batch, self.cfg.observations, B, device)
         x, mask = self.obs_slots(parts, B, device)
         return self.ln_obs(self.fusion(self.emb_drop(x), mask)), mask, parts, spatial
 
@@ -837,9 +808,7 @@ class Any2Policy(nn.Module):
         instruction cache)`: the observation fused and aligned with the instruction (encoded from `batch`
         unless given)."""
         B, _ = self._batch_size(batch)
-        if instruction is None and self.cfg.film_observations:  # the observation tokens read it first
-            instruction = self.encode_instruction(batch)
-        obs, obs_mask, parts, spatial = self._encode_observation(batch, instruction)
+        obs, obs_mask, parts, spatial = self._encode_observation(batch)
         cache = (instruction or self.encode_instruction(batch)).expand(B)
         return (*self.alignment(obs, obs_mask, cache), parts, spatial, cache)
 

@@ -40,10 +40,6 @@ class DataConfig:
     video_stride: int = 1  # dataset frames between consecutive video-window frames
     split: str = "train"  # episodes of this split (meta/any2policy/episodes.json)
     instruction_split: str = "train"  # instruction assets drawn: train (seen) | test (held out)
-    # Goal images / demo videos also from the training episodes of the same task, not only the task's
-    # k designated assets (SampleConfig.episode_instructions; held-out assets' episodes never used).
-    # Off: on the demo's data it did not help (docs/results.md, 2026-12-16, 13aa59c).
-    episode_instructions: bool = False
     # Failed demos (episodes.json `success: false`, e.g. the operator knocked the puck away) teach the
     # wrong motion; they are left out, as robomimic's filter keys do. Episodes without the flag are kept.
     skip_failed: bool = True
@@ -121,8 +117,7 @@ class ExportPretrained:
 
 def _aux_line(aux: AuxConfig) -> str:
     goal = (f"; goal head: + {aux.goal_weight:g} · MSE of the episode's `{aux.goal_key}`{''.join(f" + `{k}`" for k in aux.goal_context)} (normalised) predicted from "
-            f"the pooled aligned memory{f' on the first {aux.goal_frames} frames of each episode' if aux.goal_frames else ''} "
-            f"(training only; `goal_mse` in metrics.csv)" if aux.goal_weight > 0 else "")
+            "the pooled aligned memory (training only; `goal_mse` in metrics.csv)" if aux.goal_weight > 0 else "")
     if aux.name == "none":
         return "- Auxiliary objective: none (behaviour cloning only)" + goal
     t = aux.tsar
@@ -150,8 +145,7 @@ def _card(cfg: BCRunConfig, model: Any2Policy, cache, n_samples: int) -> dict[st
             (f"- TokenLearner v1.1: image -> {p.image_tokens}, video -> {p.video_tokens} per "
              f"{p.video_tokens_per}, point cloud -> {p.pointcloud_tokens}; fused observation sequence of "
              f"{model.fusion_tokens()} slots, one transformer block"
-             + (f"; + 1 grid token per image ({p.image_grid_token} channels per position)" if p.image_grid_token else "")
-             + ("; observation tokens FiLM-conditioned on the pooled instruction" if p.film_observations else "")),
+             + (f"; + 1 grid token per image ({p.image_grid_token} channels per position)" if p.image_grid_token else "")),
             f"- Embodied alignment: {p.n_queries} learnable queries, reading {align}",
             (f"- History-action token: {'on' if p.history_action else 'off'}; action chunk H = {p.chunk_size}; "
              f"BC MSE on per-dimension normalised actions (stats from meta/stats.json, stored with the weights)"),
@@ -199,7 +193,6 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
     sample = SampleConfig(camera=cfg.data.camera, observations=p.observations, instructions=p.instructions,
                           video_frames=p.video_frames, video_stride=cfg.data.video_stride, demo_frames=p.demo_frames,
                           chunk_size=p.chunk_size, split=cfg.data.split, instruction_split=cfg.data.instruction_split,
-                          episode_instructions=cfg.data.episode_instructions,
                           skip_failed=cfg.data.skip_failed, seed=cfg.train.seed,
                           goal_key=cfg.aux.goal_key if cfg.aux.goal_weight > 0 else None,
                           goal_relabel=cfg.aux.goal_relabel,
@@ -252,7 +245,7 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
              "sample": dataclasses.asdict(sample), "dataset": str(root)}
     log.info("training on %d samples (%s -> %s), %d parameters", len(dataset), ",".join(instructions) or "-",
              ",".join(observations), model.num_params())
-    update = bc_update(model, tsar, cfg.aux.weight, goal_weight=cfg.aux.goal_weight, goal_frames=cfg.aux.goal_frames)
+    update = bc_update(model, tsar, cfg.aux.weight, goal_weight=cfg.aux.goal_weight)
     trainer = Trainer(run_dir, cfg.train, modules=modules, update=update, data=data,
                       optimizers=optimizers,
                       run_config=cfg, card=_card(cfg, model, cache, len(dataset)),

@@ -53,8 +53,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "demo's hand ended, where its gripper acted) from the observation and instruction (default 10; 0 = off)")
     p.add_argument("--goal-key", help="the goal label: hindsight:final | hindsight:grasp (from the robot's state) or "
                    "a dotted path into episodes.json metadata, e.g. init_positions.goal (default hindsight:final)")
-    p.add_argument("--goal-frames", type=int, help="the goal term only on each episode's first K frames "
-                   "(default 0 = every frame)")
     p.add_argument("--goal-context", type=lambda v: [k for k in v.split(",") if k],
                    help="comma-separated goal parts appended to the goal label, of the same kinds as --goal-key "
                         "(default hindsight:grasp)")
@@ -116,7 +114,7 @@ def build_config(args: argparse.Namespace):
     cfg.train = from_dict(type(t), to_dict(t), where="train")  # re-validate after the flags
     aux = to_dict(cfg.aux)
     for flag, name in (("aux", "name"), ("aux_weight", "weight"), ("goal_weight", "goal_weight"), ("goal_key", "goal_key"),
-                       ("goal_frames", "goal_frames"), ("goal_relabel", "goal_relabel"), ("goal_context", "goal_context")):
+                       ("goal_relabel", "goal_relabel"), ("goal_context", "goal_context")):
         if getattr(args, flag) is not None:
             aux[name] = getattr(args, flag)
     if args.aux_seq_len is not None:

@@ -141,9 +141,6 @@ class AuxConfig:
     goal_key: str = "hindsight:final"
     goal_state: list[str] = field(default_factory=lambda: ["x", "y", "z"])  # state names hindsight labels read
     goal_gripper: str = "gripper"  # action name whose command marks hindsight:grasp
-    # The goal term only on an episode's first K frames (0 = every frame). Later frames give the goal
-    # away through the arm's own motion, so only the opening frames make the head read the instruction.
-    goal_frames: int = 0
     # Probability that a multi-goal sample is asked for a sibling goal of the same scene: its instruction
     # and goal label swapped, its action left out of BC (SampleConfig.goal_relabel). The goal term can
     # then fall only by reading the instruction: docs/results.md, 2026-12-18 (83c7e40).
@@ -158,8 +155,6 @@ class AuxConfig:
             raise ConfigError(f"aux.name: {self.name!r} is not one of {', '.join(AUX_OBJECTIVES)}")
         if not self.goal_weight >= 0:
             raise ConfigError(f"aux.goal_weight must be >= 0 (got {self.goal_weight})")
-        if self.goal_frames < 0:
-            raise ConfigError(f"aux.goal_frames must be >= 0 (0 = every frame; got {self.goal_frames})")
         if not 0.0 <= self.goal_relabel < 1.0 or (self.goal_relabel and not self.goal_weight):
             raise ConfigError(f"aux.goal_relabel must be in [0, 1) and needs aux.goal_weight > 0 "
                               f"(got {self.goal_relabel}, goal_weight {self.goal_weight})")
@@ -276,10 +271,10 @@ def config_hash(config: Any) -> str:
         no_goal = not d["policy"].get("goal_dim")  # no head: none of the goal head's fields
         d["policy"] = {k: v for k, v in d["policy"].items()
                        if not ((k in off and off[k](v)) or (no_goal and k in ("goal_readout", "goal_parts",
-                                                                               "goal_state_index", "goal_pool")))}
+                                                                               "goal_state_index")))}
     if isinstance(d, dict) and isinstance(d.get("aux"), dict):
         aux = d["aux"]
-        optional = ("goal_frames", "goal_relabel", "goal_context")  # goal options added after the goal head
+        optional = ("goal_relabel", "goal_context")  # goal options added after the goal head
         if not aux.get("goal_weight"):
             aux = d["aux"] = {k: v for k, v in aux.items()
                               if k not in ("goal_weight", "goal_key", "goal_state", "goal_gripper", *optional)}

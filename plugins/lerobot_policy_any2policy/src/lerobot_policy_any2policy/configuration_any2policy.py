@@ -30,7 +30,8 @@ class Any2PolicyConfig(PreTrainedConfig):
     history_action: bool = True  # the paper's history-action token (the previous action)
     image_grid_token: int = 0  # + 1 image token reading the flattened 9x9 grid, k channels a cell (0 = off)
     n_action_steps: int = 1  # actions of each chunk executed before predicting again
-    modality_dropout: float = 0.0  # per-sample drop probability of image / text in training
+    # which modalities a training sample keeps (any2policy's `policy.modality_sampling`): subset | none
+    modality_sampling: str = "subset"
     # Frozen tokens are standardised per encoder, as `any2policy train` does from its cache: here from
     # the first `stats_samples` training samples (a running estimate until then, fixed after; saved).
     stats_samples: int = 512

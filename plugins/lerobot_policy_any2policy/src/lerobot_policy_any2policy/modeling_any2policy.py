@@ -51,8 +51,7 @@ class Any2PolicyPolicy(PreTrainedPolicy):
             d_model=config.d_model, n_head=config.n_head, n_layer=config.n_layer, dropout=config.dropout,
             alignment=config.alignment, n_queries=config.n_queries, image_tokens=config.image_tokens,
             chunk_size=config.chunk_size, history_action=config.history_action,
-            image_grid_token=config.image_grid_token,
-            modality_dropout={"image": config.modality_dropout, "text": config.modality_dropout})
+            image_grid_token=config.image_grid_token, modality_sampling=config.modality_sampling)
         self.model = Any2Policy(core)
         # training samples whose tokens set the standardisation so far (saved: a finished estimate is
         # not redone on resume; one cut short by a resume is gathered again from the start)
