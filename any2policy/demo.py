@@ -49,7 +49,12 @@ class DemoConfig:
     # 60 episodes per pairing; fewer pairings are evaluated rather than fewer scenes (docs/evaluation.md).
     scenes: int = 20
     instruction_blind: bool = False  # also train and evaluate the instruction-blind Any2Policy (+ ~12 min)
-    seed: int = 0  # one seed for recording, training and evaluation
+    seed: int = 0  # seed for recording and the first training seed
+    # Training seeds seed, seed+1, ...: the model and its controls are trained at each (one seed is not a
+    # measurement here: docs/results.md) and the figures pool them (bootstrap over seeds, then scenes).
+    # Seeds after the first are evaluated on the headline pairing only (text -> image with the swap control).
+    train_seeds: int = 1
+    evals: str = "all"  # what the first seed is evaluated on: "all" (EVALS) or "headline" (text -> image only)
     eval_seed: int = 10_000  # first test seed (scene i uses eval_seed + i)
 
 
@@ -57,6 +62,7 @@ class DemoConfig:
 # speech with the swap control on the families, goal images and demo videos on the families.
 EVALS = (("text:image", "all", True), ("audio:image", "families", True),
          ("image_goal:image,video_demo:image", "families", False))
+HEADLINE = EVALS[:1]
 
 
 @dataclass
@@ -97,27 +103,36 @@ def encoders_spec(cfg: DemoConfig) -> str:
     return str(speech_dir(cfg) / "encoders.yaml") if cfg.speech_encoder else "builtin"
 
 
+def seed_folder(cfg: DemoConfig, seed: int) -> Path:
+    """Where the models trained at `seed` live: the demo's folder for the first seed, seeds/<seed>/ after."""
+    return Path(cfg.out) if seed == cfg.seed else Path(cfg.out) / "seeds" / str(seed)
+
+
 def build_stages(cfg: DemoConfig) -> list[Stage]:
     out = Path(cfg.out)
-    rec, ds, run, ev, ctl = out / "recordings", out / "dataset", out / "run", out / "eval", out / "controls"
+    rec, ds, ev = out / "recordings", out / "dataset", out / "eval"
     speech, encoders = speech_dir(cfg), encoders_spec(cfg)
     recipe = REPO / "datasets" / "metaworld-any" / "recipe.yaml"
     w = str(cfg.workers)
 
-    def train(run_dir: Path, *extra: str) -> None:
-        _cli("train", "--dataset", str(ds), "--out", str(run_dir), "--encoders", encoders, "--seed", str(cfg.seed),
+    def train(run_dir: Path, seed: int, *extra: str) -> None:
+        _cli("train", "--dataset", str(ds), "--out", str(run_dir), "--encoders", encoders, "--seed", str(seed),
              "--threads", "1", *(["--steps", str(cfg.train_steps)] if cfg.train_steps else []), *extra,
              *(["--resume"] if (run_dir / "config.yaml").exists() else []), procs=cfg.train_procs)
 
-    def train_controls() -> None:
+    def train_controls(seed: int) -> None:
         from any2policy.eval.controls import ControlConfig, train_control
 
+        ctl = seed_folder(cfg, seed) / "controls"
         if not (ctl / "blind" / "control.json").exists():
-            train_control(ds, ctl / "blind", ControlConfig(kind="blind", steps=cfg.control_steps, seed=cfg.seed), encoders)
+            train_control(ds, ctl / "blind", ControlConfig(kind="blind", steps=cfg.control_steps, seed=seed), encoders)
         if cfg.instruction_blind:  # the same architecture and recipe, every instruction masked
-            train(ctl / "instruction-blind-any2policy", "--instructions", "")
+            train(ctl / "instruction-blind-any2policy", seed, "--instructions", "")
 
-    def evaluate() -> None:
+    def evaluate(seed: int) -> None:
+        # Every seed logs into the one episodes.jsonl; its records carry the training seed (read from the
+        # run's config.yaml / control.json), which is the bootstrap's upper level.
+        run, ctl = seed_folder(cfg, seed) / "run", seed_folder(cfg, seed) / "controls"
         families = ",".join(f for f in ("reach-colors", "push-colors") if f in _families(ds))
         common = ["--dataset", str(ds), "--workers", w, "--out", str(ev), "--seed", str(cfg.eval_seed),
                   "--episodes", str(cfg.scenes), "--no-report"]
@@ -127,11 +142,29 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
         for folder, label, pairs, swap in policies:
             _cli("eval", "--policy", str(folder), "--pairs", pairs, "--label", label, *common,
                  *(["--swap"] if swap and families else []))
-        for pairs, tasks, swap in EVALS:
+        for pairs, tasks, swap in EVALS if seed == cfg.seed and cfg.evals == "all" else HEADLINE:
             if tasks == "families" and not families:
                 continue
             _cli("eval", "--policy", str(run), "--pairs", pairs, "--label", "any2policy", *common,
                  *(["--tasks", families] if tasks == "families" else []), *(["--swap"] if swap and families else []))
+
+    def per_seed(seed: int) -> list[Stage]:
+        """Train the model and its controls at `seed`, then evaluate them (stage names get `@seed` after the
+        first seed, so a finished seed is skipped on resume)."""
+        tag, folder = ("" if seed == cfg.seed else f"@{seed}"), seed_folder(cfg, seed)
+        run, ctl = folder / "run", folder / "controls"
+        return [
+            Stage(f"train{tag}", f"train Any2Policy on all modalities (the library's default recipe), seed {seed}",
+                  lambda: train(run, seed), [run / "pretrained_model"]),
+            Stage(f"controls{tag}", "train the blind control (state only)"
+                  + (" and the instruction-blind Any2Policy" if cfg.instruction_blind else "") + f", seed {seed}",
+                  lambda: train_controls(seed), [ctl / "blind" / "control.json"]
+                  + ([ctl / "instruction-blind-any2policy" / "pretrained_model"] if cfg.instruction_blind else [])),
+            Stage(f"eval{tag}", f"evaluate seed {seed} in MuJoCo on {cfg.scenes} test scenes per task, every goal "
+                  "asked on each (" + ("text / speech / goal image / demo video -> image"
+                                       if seed == cfg.seed and cfg.evals == "all" else "text -> image")
+                  + ", the swap control, the controls)", lambda: evaluate(seed), [ev / "episodes.jsonl"]),
+        ]
 
     fit_speech = [Stage("speech", "fit the speech encoder on the dataset's training instructions (espeak-ng voices)",
                         lambda: _cli("fit-speech", str(ds), "--out", str(speech)), [speech / "encoders.yaml"])] \
@@ -150,15 +183,7 @@ def build_stages(cfg: DemoConfig) -> list[Stage]:
         *fit_speech,
         Stage("cache", "encode every frame and instruction asset with the frozen encoders",
               lambda: _cli("cache", str(ds), "--encoders", encoders, "--workers", w), [ds / "cache"]),
-        Stage("train", "train Any2Policy on all modalities (the library's default recipe)", lambda: train(run),
-              [run / "pretrained_model"]),
-        Stage("controls", "train the blind control (state only)"
-              + (" and the instruction-blind Any2Policy" if cfg.instruction_blind else ""), train_controls,
-              [ctl / "blind" / "control.json"]
-              + ([ctl / "instruction-blind-any2policy" / "pretrained_model"] if cfg.instruction_blind else [])),
-        Stage("eval", f"evaluate in MuJoCo on {cfg.scenes} test scenes per task, every goal asked on each "
-              "(text / speech / goal image / demo video -> image, the swap control, the controls)", evaluate,
-              [ev / "episodes.jsonl"]),
+        *[st for k in range(cfg.train_seeds) for st in per_seed(cfg.seed + k)],
     ]
 
 
@@ -241,6 +266,26 @@ def instruction_lines(records, policy: str = "any2policy") -> list[str]:
             stock = [r for r in mine if not r.family]
             if stock:
                 lines.append(f"  {label:<28} {pairing:<18} {'stock tasks':<14} success {_rate(stock)}")
+    return lines + paired_lines(recs, policy)
+
+
+def paired_lines(records, policy: str = "any2policy", pairing: str = "text:image") -> list[str]:
+    """`policy` minus each control on the same (training seed, task, test seed) episodes, per family and on
+    the stock tasks: the A/B a reviewer reads, with its bootstrap interval (seeds, then scenes)."""
+    from any2policy.eval.stats import paired_difference
+
+    mine = [r for r in records if r.policy == policy and r.pairing == pairing and r.condition == "own"]
+    lines = []
+    for control in ("instruction-blind-any2policy", "blind"):
+        theirs = [r for r in records if r.policy == control and r.condition == "own"]
+        if not theirs:
+            continue
+        for scope in sorted({r.family for r in mine if r.family}) + ["stock tasks"]:
+            a = [r for r in mine if (r.family or "stock tasks") == scope]
+            d = paired_difference(a, theirs)
+            if d is not None:
+                lines.append(f"  {policy} minus {control:<28} {pairing:<10} {scope:<14} {100 * d.estimate:+.0f} "
+                             f"[{100 * d.low:+.0f}, {100 * d.high:+.0f}] points on {d.n} paired episodes")
     return lines
 
 
@@ -253,8 +298,10 @@ def _final_report(cfg: DemoConfig, seconds: float) -> int:
     records = read_records([ev / "episodes.jsonl"])
     paths = write_report(records, ev, title="any2policy demo: evaluation of the small simulated suite")
     print("\n".join(summary_lines(records)))
+    seeds = sorted({r.train_seed for r in records})
     print(f"\nInstruction following ({cfg.scenes} test scenes per task, every goal of a family asked on each; "
-          "[95 % bootstrap interval over scenes]):")
+          f"training seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}; [95 % bootstrap interval over "
+          + ("training seeds, then scenes]):" if len(seeds) > 1 else "scenes]):"))
     print("\n".join(instruction_lines(records)))
     print("\nWhere things are:")
     for label, p in [("dataset (LeRobot v3)", out / "dataset"), ("dataset card", out / "dataset" / "README.md"),
@@ -282,7 +329,16 @@ def add_arguments(p) -> None:
     p.add_argument("--scenes", type=int, default=d.scenes, help="test scenes per task (default: %(default)s)")
     p.add_argument("--instruction-blind", action="store_true",
                    help="also train and evaluate the instruction-blind Any2Policy control (about 12 more minutes)")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed for recording and training (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed,
+                   help="seed for recording and the first training seed (default: %(default)s)")
+    p.add_argument("--train-seeds", type=int, default=d.train_seeds,
+                   help="train the model and its controls at this many seeds (seed, seed+1, ...) and pool them; "
+                        "seeds after the first are evaluated on text -> image only (default: %(default)s)")
+    p.add_argument("--eval-seed", type=int, default=d.eval_seed,
+                   help="first test seed, scene i uses it + i (default: %(default)s; docs/evaluation.md says which "
+                        "seeds were looked at while developing)")
+    p.add_argument("--evals", choices=("all", "headline"), default=d.evals,
+                   help="the first seed's pairings: all the demo's or text -> image only (default: %(default)s)")
     p.add_argument("--no-speech-encoder", dest="speech_encoder", action="store_false",
                    help="encode speech with the seeded log-mel conv instead of fitting the speech encoder")
     p.add_argument("--train-procs", type=int, default=d.train_procs,
@@ -293,9 +349,10 @@ def run(args) -> int:
     cfg = DemoConfig(out=args.out, size=args.size, record_episodes=args.record_episodes,
                      train_layouts=args.train_layouts, workers=args.workers, train_steps=args.train_steps,
                      control_steps=args.control_steps, scenes=args.scenes, instruction_blind=args.instruction_blind,
-                     seed=args.seed, train_procs=args.train_procs, speech_encoder=args.speech_encoder)
-    if cfg.workers < 1 or cfg.train_steps < 0 or cfg.scenes < 1 or cfg.train_procs < 1:
-        raise ConfigError("--workers, --scenes and --train-procs must be >= 1, --train-steps >= 0")
+                     seed=args.seed, train_procs=args.train_procs, speech_encoder=args.speech_encoder,
+                     train_seeds=args.train_seeds, evals=args.evals, eval_seed=args.eval_seed)
+    if min(cfg.workers, cfg.scenes, cfg.train_procs, cfg.train_seeds) < 1 or cfg.train_steps < 0:
+        raise ConfigError("--workers, --scenes, --train-procs and --train-seeds must be >= 1, --train-steps >= 0")
     return run_demo(cfg)
 
 

@@ -99,3 +99,44 @@ def test_instruction_lines_give_success_first_target_and_swap_gap_per_family():
     assert "swap gap +80 [" in fam and "points on 20" in fam
     assert any("stock tasks" in line and "success 90 %" in line for line in lines)
     assert any(line.strip().startswith("blind") and "success 30 %" in line and "swap" not in line for line in lines)
+
+
+def test_demo_trains_every_model_at_each_training_seed_and_evaluates_later_seeds_on_the_headline(tmp_path, monkeypatch):
+    """`--train-seeds 2`: the model, the blind MLP and the instruction-blind Any2Policy at seeds 0 and 1, the
+    second seed's in seeds/1/, evaluated on text -> image with the swap control only; one log for all."""
+    from any2policy import demo
+    from any2policy.eval import controls
+
+    calls, control_seeds = [], []
+    monkeypatch.setattr(demo, "_cli", lambda *args, **kw: calls.append(args))
+    monkeypatch.setattr(demo, "_families", lambda ds: {"reach-colors"})
+    monkeypatch.setattr(controls, "train_control", lambda ds, out, cfg, enc: control_seeds.append((out, cfg.seed)))
+    cfg = DemoConfig(out=str(tmp_path), train_seeds=2, instruction_blind=True)
+    stages = {s.name: s for s in build_stages(cfg)}
+    assert [n for n in stages if n.startswith(("train", "controls", "eval"))] == \
+        ["train", "controls", "eval", "train@1", "controls@1", "eval@1"]
+    for name in ("train@1", "controls@1", "eval@1"):
+        stages[name].run()
+    train, iblind, *evals = calls
+    assert train[train.index("--seed") + 1] == "1" and train[train.index("--out") + 1] == str(tmp_path / "seeds/1/run")
+    assert iblind[iblind.index("--seed") + 1] == "1" and iblind[iblind.index("--instructions") + 1] == ""
+    assert control_seeds == [(tmp_path / "seeds/1/controls/blind", 1)]
+    assert {e[e.index("--out") + 1] for e in evals} == {str(tmp_path / "eval")}
+    mine = [e for e in evals if e[e.index("--label") + 1] == "any2policy"]
+    assert [e[e.index("--pairs") + 1] for e in mine] == ["text:image"] and "--swap" in mine[0]
+    assert {e[e.index("--label") + 1] for e in evals} == {"any2policy", "blind", "instruction-blind-any2policy"}
+
+
+def test_paired_lines_subtract_the_control_on_the_same_seed_and_scene():
+    from any2policy.demo import paired_lines
+    from any2policy.eval.records import EpisodeRecord
+
+    def ep(policy, seed, ok, train_seed):
+        return EpisodeRecord(policy=policy, task="reach-blue", family="reach-colors", pairing="text:image", seed=seed,
+                             success=ok, steps=5, ret=0.0, train_seed=train_seed)
+
+    recs = [ep("any2policy", s, s < 6, t) for t in (0, 1) for s in range(10)]
+    recs += [ep("instruction-blind-any2policy", s, s < 2, t) for t in (0, 1) for s in range(10)]
+    recs += [ep("instruction-blind-any2policy", 99, True, 0)]  # a scene the policy was not run on: left out
+    (line,) = paired_lines(recs)
+    assert "minus instruction-blind-any2policy" in line and "+40 [" in line and "on 20 paired episodes" in line
