@@ -171,7 +171,7 @@ def stage_convert(rec: Path, out: Path, depth_codec: str, pointcloud_hz: float) 
 def align_to_spill(rec: Path, spill: Path, depth_codec: str, pointcloud_hz: float = 10):
     """The aligned episode (frames spilled to disk), produced outside the timed stages."""
     from any2policy.data.convert import pointcloud_hook
-    from any2policy.data.readers.base import open_recording
+    from any2policy.data.readers import open_recording
     from any2policy.data.sync import Aligner
 
     shutil.rmtree(spill, ignore_errors=True)

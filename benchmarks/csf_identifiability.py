@@ -36,7 +36,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     setup_mujoco()
-    from any2policy.eval import identifiability as ident
+    from any2policy.rl import identifiability as ident
     from any2policy.rl.collector import sample_skills
     from any2policy.rl.envs import EnvConfig, make_env
     from any2policy.rl.skills import SkillAgent, SkillAgentConfig, SkillsConfig, train_skills

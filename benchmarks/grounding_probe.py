@@ -122,9 +122,9 @@ class PolicyPath(nn.Module):
 
     def __init__(self, overrides: dict, train: dict, norm: dict):
         super().__init__()
+        from any2policy.common.config import from_dict
         from any2policy.policy.configuration_any2policy import Any2PolicyConfig
         from any2policy.policy.modeling_any2policy import Any2Policy, feature_stats
-        from any2policy.train.config import from_dict
 
         fields = {**DEMO_POLICY, "feature_dims": {"image": int(train["image"].shape[-1]),
                                                   "text": int(train["text"].shape[-1])}, **overrides}

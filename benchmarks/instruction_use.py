@@ -36,11 +36,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch
 
+from any2policy.common.config import from_dict
 from any2policy.encoders import CachedBCDataset, SampleConfig, ensure_cache
 from any2policy.envs.tasks import get_task
 from any2policy.eval.loading import dataset_tasks
 from any2policy.policy.modeling_any2policy import Any2Policy
-from any2policy.train.config import from_dict
 
 # what the policy reads of a collated batch: every observation it was trained on, the text instruction,
 # the action targets (other instruction modalities are not sampled: they would tell the goal themselves)

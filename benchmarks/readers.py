@@ -60,7 +60,7 @@ def synthesise(path: Path, seconds: float) -> dict:
 
 
 def read_all(path: Path) -> dict:
-    from any2policy.data.readers.base import open_recording
+    from any2policy.data.readers import open_recording
 
     start, cpu0 = time.perf_counter(), time.process_time()
     n = raw = 0

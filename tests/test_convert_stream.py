@@ -55,7 +55,7 @@ def write_late_instruction_mcap(path: Path, seconds: float = 1.6, text_at_s: flo
 
 def aligned(path: Path, recipe: Recipe):
     """The aligner's episode of `path`, computed on its own (frames in memory)."""
-    from any2policy.data.readers.base import open_recording
+    from any2policy.data.readers import open_recording
     from any2policy.data.sync import Aligner
 
     with open_recording(path) as rec:

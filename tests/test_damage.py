@@ -14,7 +14,7 @@ from _synth_recordings import write_ros1_bag
 
 from any2policy.common.errors import ConfigError, DataError, TruncatedRecording
 from any2policy.data.inspect import inspect_text
-from any2policy.data.readers.base import open_recording
+from any2policy.data.readers import open_recording
 from any2policy.data.readers.integrity import check_bag, check_mcap, check_recording
 from any2policy.data.recipe import Recipe
 

@@ -9,7 +9,7 @@ import torch
 
 from any2policy.common.errors import ConfigError, MissingCheckpoint
 from any2policy.encoders import EncoderConfig, create_encoders
-from any2policy.encoders.builtin import mel_filterbank
+from any2policy.encoders.mel import mel_filterbank
 from any2policy.encoders.pointcloud_groups import farthest_point_sample, group_points
 
 pytestmark = pytest.mark.xdist_group("encoders")

@@ -26,7 +26,7 @@ def recording(tmp_path_factory):
 
 
 def _first(path, topic):
-    from any2policy.data.readers.base import open_recording
+    from any2policy.data.readers import open_recording
 
     with open_recording(path) as rec:
         for _stream, _t, msg in rec.messages([topic]):

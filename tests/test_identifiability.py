@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from any2policy.eval import identifiability as ident
+from any2policy.rl import identifiability as ident
 
 
 def test_linear_probe_recovers_a_linear_map_on_held_out_data():

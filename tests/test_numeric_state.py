@@ -24,7 +24,7 @@ from _synth_recordings import (
 from any2policy.common.errors import ConfigError, DataError
 from any2policy.data.autorecipe import auto_recipe, auto_recipe_yaml
 from any2policy.data.messages import UnknownMsg, VectorMsg
-from any2policy.data.readers.base import open_recording
+from any2policy.data.readers import open_recording
 from any2policy.data.readers.normalize import numeric_fields
 from any2policy.data.recipe import Recipe
 from any2policy.data.sync import align_recording

@@ -7,7 +7,7 @@ import pytest
 from _synth_recordings import JOINTS, T0, Rosbag2Writer, write_ros1_bag
 
 from any2policy.common.errors import DataError, TruncatedRecording
-from any2policy.data.readers.base import open_recording
+from any2policy.data.readers import open_recording
 from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 
 N = 300

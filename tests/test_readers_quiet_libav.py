@@ -10,7 +10,7 @@ import pytest
 from _synth_recordings import JOINTS, T0
 
 from any2policy.data.instructions import write_mp4
-from any2policy.data.readers.base import open_recording
+from any2policy.data.readers import open_recording
 from any2policy.data.writers.mcap_episode import McapEpisodeConfig, _H264Stream
 from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from any2policy.data.messages import ImageMsg, JointStateMsg, PointCloudMsg, TextMsg, TransformMsg, UnknownMsg
-from any2policy.data.readers.base import open_recording
+from any2policy.data.readers import open_recording
 from any2policy.data.readers.registry import discover_recordings
 
 pytestmark = pytest.mark.xdist_group("real_recordings")

@@ -34,7 +34,7 @@ from any2policy.data.messages import (
     UnknownMsg,
     VectorMsg,
 )
-from any2policy.data.readers.base import open_recording
+from any2policy.data.readers import open_recording
 from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 
 

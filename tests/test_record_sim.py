@@ -20,7 +20,7 @@ from any2policy.data.messages import (
     TextMsg,
     VectorMsg,
 )
-from any2policy.data.readers.base import open_recording
+from any2policy.data.readers import open_recording
 from any2policy.envs.record import (
     DEFAULT_TASKS,
     EpisodeRecorder,

@@ -40,7 +40,8 @@ import yaml
 
 from any2policy.common.errors import DataError, TruncatedRecording
 from any2policy.data.messages import DepthMsg, ImageMsg, UnknownMsg, VectorMsg
-from any2policy.data.readers.base import Recording, StreamInfo, open_recording
+from any2policy.data.readers import open_recording
+from any2policy.data.readers.base import Recording, StreamInfo
 from any2policy.data.readers.normalize import canonical_type
 
 IMAGE_TYPES = {"sensor_msgs/Image", "sensor_msgs/CompressedImage", "foxglove.RawImage", "foxglove.CompressedImage",

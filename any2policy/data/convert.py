@@ -492,7 +492,7 @@ class _AlignThread:
 
 def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_error: str,
                        write_mcap: bool, result: ShardResult) -> ShardResult:
-    from any2policy.data.readers.base import open_recording
+    from any2policy.data.readers import open_recording
     from any2policy.data.sync import Aligner
     from any2policy.data.writers.lerobot import LeRobotWriter, LeRobotWriterConfig, frame_features
 

@@ -28,7 +28,8 @@ from collections import Counter
 from datetime import UTC, datetime
 from pathlib import Path
 
-from any2policy.data.readers.base import StreamInfo, open_recording
+from any2policy.data.readers import open_recording
+from any2policy.data.readers.base import StreamInfo
 from any2policy.data.writers.lerobot import video_leak
 
 _KIND = {"McapRecording": "MCAP", "RosbagRecording": "bag", "FolderRecording": "episode folder"}

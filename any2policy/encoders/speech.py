@@ -43,7 +43,7 @@ from torch import nn
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_path, atomic_write_json
 from any2policy.encoders.base import AudioEncoder, as_float_waves, module_device
-from any2policy.encoders.builtin import mel_filterbank, normalised_log_mel
+from any2policy.encoders.mel import mel_filterbank, normalised_log_mel
 
 WEIGHTS, META = "model.safetensors", "speech_encoder.json"
 

@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from any2policy.rl.nets import soft_update
+from any2policy.common.nn import soft_update
 
 # One frame tensor `[B, T, *O]`, or several (one per observation modality) that the state encoder reads together.
 Observation = torch.Tensor | Mapping[str, torch.Tensor]

@@ -157,8 +157,8 @@ def load_agent(pretrained: str | Path, device: str = "cpu", temporal_ensemble: f
     `temporal_ensemble` overrides the policy config's `temporal_ensemble_coeff`, `goal_filter` its
     `goal_filter` (None: keep them).
     """
+    from any2policy.common.config import from_dict
     from any2policy.encoders import EncoderConfig, SampleConfig, create_encoders
-    from any2policy.train.config import from_dict
 
     path = Path(pretrained)
     if (path / "pretrained_model").is_dir():

@@ -866,8 +866,8 @@ class Any2Policy(nn.Module):
         """(model in eval mode, the config.json dict) from a `save_pretrained` folder; never unpickles."""
         from safetensors.torch import load_file
 
+        from any2policy.common.config import from_dict
         from any2policy.common.errors import MissingCheckpoint
-        from any2policy.train.config import from_dict
 
         directory = Path(directory)
         if not (directory / "config.json").is_file() or not (directory / "model.safetensors").is_file():

@@ -22,7 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from any2policy.rl.nets import PixelEncoder, RandomShiftsAug, mlp, orthogonal_init, soft_update
+from any2policy.common.nn import soft_update
+from any2policy.rl.nets import PixelEncoder, RandomShiftsAug, mlp, orthogonal_init
 
 
 @dataclass

@@ -37,13 +37,6 @@ def orthogonal_init(m: nn.Module) -> None:
             m.bias.data.fill_(0.0)
 
 
-@torch.no_grad()
-def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """Polyak averaging ``θ̄ ← (1 − τ) θ̄ + τ θ``."""
-    for tp, sp in zip(target.parameters(), source.parameters()):
-        tp.data.lerp_(sp.data, tau)
-
-
 class TanhGaussianActor(nn.Module):
     """SAC policy ``a = tanh(μ + σ ε)`` with the log-density corrected for the squashing.
 

@@ -24,8 +24,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from any2policy.common.nn import soft_update
 from any2policy.objectives.tsar import ActionEncoder, TSARConfig, TSARObjective
-from any2policy.rl.nets import TanhGaussianActor, TwinQ, mlp, soft_update
+from any2policy.rl.nets import TanhGaussianActor, TwinQ, mlp
 
 
 @dataclass

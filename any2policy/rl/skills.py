@@ -12,7 +12,7 @@ One update (:meth:`SkillAgent.update`), in CSF's order φ -> ψ -> π -> α (los
 Data: the collector draws one skill per episode (episodes of 200 steps) and updates once per 32
 transitions — CSF's 8 trajectories × 200 steps per 50 gradient steps. During training and at the
 end, 48 fixed evaluation skills are rolled out deterministically and scored with
-``any2policy.eval.identifiability`` (R², coverage, CDR², oracle return); the final numbers and plots
+``any2policy.rl.identifiability`` (R², coverage, CDR², oracle return); the final numbers and plots
 land in the run directory (``identifiability.json``, ``phi_trajectories.png``,
 ``identifiability_curves.png``).
 """
@@ -32,11 +32,12 @@ from torch import nn
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_json
 from any2policy.common.log import get_logger
-from any2policy.eval import identifiability as ident
+from any2policy.common.nn import soft_update
 from any2policy.objectives import csf
+from any2policy.rl import identifiability as ident
 from any2policy.rl.collector import CollectorConfig, OnlineCollector, sample_skills
 from any2policy.rl.envs import Env, EnvConfig, make_env
-from any2policy.rl.nets import TanhGaussianActor, TwinQ, mlp, soft_update
+from any2policy.rl.nets import TanhGaussianActor, TwinQ, mlp
 from any2policy.rl.online import check_not_finished
 from any2policy.rl.replay import ReplayBuffer, ReplayConfig
 from any2policy.train.config import OptimConfig, TrainConfig

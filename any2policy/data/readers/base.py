@@ -1,6 +1,6 @@
 """The reader interface every recording format implements.
 
-    rec = open_recording("run_01.mcap")
+    rec = open_recording("run_01.mcap")   # any2policy.data.readers.open_recording (registry.py picks the reader)
     rec.streams()            # [StreamInfo], from the file's summary/index when it has one (no scan)
     rec.metadata()           # {"episode": {...}} e.g. MCAP metadata records; {} if none
     for stream, log_time_ns, msg in rec.messages(streams={"/camera/image_raw"}):
@@ -89,10 +89,3 @@ class Recording(ABC):
 
     def __exit__(self, *exc):
         self.close()
-
-
-def open_recording(path: str | Path) -> Recording:
-    """Pick the reader by what `path` is. Raises DataError for something that is no recording."""
-    from any2policy.data.readers.registry import open_recording as _open
-
-    return _open(Path(path))

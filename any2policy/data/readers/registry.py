@@ -41,7 +41,7 @@ def kind_of(path: Path) -> str | None:
     return None
 
 
-def open_recording(path: Path) -> Recording:
+def open_recording(path: str | Path) -> Recording:
     """Open `path` with the matching reader; a :class:`DataError` for anything that is no recording."""
     path = Path(path)
     if not path.exists():
