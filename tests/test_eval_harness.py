@@ -185,6 +185,35 @@ def test_pairings_a_policy_was_not_trained_for_are_refused(tmp_path):
     check_pairings(dataclasses.replace(ok, policy="expert", pairings=["audio:pointcloud"]))  # the expert takes any
 
 
+def test_a_pairing_group_means_the_pairings_the_policy_takes_and_names_the_rest(tmp_path, caplog):
+    """`--pairs all` on a text+audio -> image+video model: the 19 pairings less those needing a goal image, a
+    demo video or a point cloud, with a warning naming them; a pairing named outright is still refused."""
+    import json
+
+    from any2policy.eval.harness import pairings_for
+    from any2policy.eval.pairings import parse_pairings
+
+    run = tmp_path / "run" / "pretrained_model"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"type": "any2policy", "policy": {
+        "instructions": ["text", "audio"], "observations": ["image", "video", "state"]}}))
+    every = [p.name for p in parse_pairings("all")]
+    with caplog.at_level("WARNING"):
+        got = pairings_for(str(run.parent), "all")
+    want = [n for n in every if not any(m in n for m in ("image_goal", "video_demo", "pointcloud"))]
+    assert got == want and {"text:image", "audio:video", "text+audio:image", "text:image+video"} <= set(got)
+    skipped = [n for n in every if n not in want]
+    assert skipped and all(n in caplog.text for n in skipped) and "trained on audio, text -> image, state, video" in caplog.text
+    assert pairings_for(str(run.parent), "text:pointcloud") == ["text:pointcloud"]  # named: check_pairings refuses it
+    assert pairings_for("expert", "all") == every  # the expert takes any
+    blind = tmp_path / "blind" / "pretrained_model"
+    blind.mkdir(parents=True)
+    (blind / "config.json").write_text(json.dumps({"type": "any2policy", "policy": {"instructions": [],
+                                                                                   "observations": ["pointcloud"]}}))
+    with pytest.raises(ConfigError, match="takes none of these pairings"):
+        pairings_for(str(blind.parent), "table4")  # every combination of Table 4 needs the image
+
+
 def test_rollouts_render_at_the_dataset_resolution(tmp_path):
     """A suite recorded with --resolution 224 was evaluated at the default 128 px."""
     import json

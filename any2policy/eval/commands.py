@@ -5,8 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from any2policy.envs.operators import OPERATORS
-from any2policy.eval.harness import EvalConfig, evaluate
-from any2policy.eval.pairings import parse_pairings
+from any2policy.eval.harness import EvalConfig, evaluate, pairings_for
 from any2policy.policy.configuration_any2policy import GOAL_FILTERS
 
 
@@ -22,7 +21,8 @@ def add_arguments(p) -> None:
     p.add_argument("--size", default=d.size, help="suite size for the task list when no dataset names it")
     p.add_argument("--pairs", default="text:image",
                    help="all | table1 | table4 | comma-separated INSTRUCTIONS:OBSERVATIONS, e.g. "
-                        "text:image,audio:pointcloud,text+audio:image+video (default: %(default)s)")
+                        "text:image,audio:pointcloud,text+audio:image+video; a group means the pairings of it the "
+                        "policy was trained to take, naming those it skips (default: %(default)s)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="test episodes per task x pairing (default: %(default)s)")
     p.add_argument("--workers", type=int, default=d.workers, help="worker processes (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="episode i uses test seed SEED + i (default: %(default)s)")
@@ -60,7 +60,7 @@ def run(args) -> int:
 
     cfg = EvalConfig(policy=args.policy, out=args.out, suite=args.suite,
                      tasks=[t.strip() for t in args.tasks.split(",") if t.strip()], size=args.size,
-                     pairings=[p.name for p in parse_pairings(args.pairs)], episodes=args.episodes, seed=args.seed,
+                     pairings=pairings_for(args.policy, args.pairs), episodes=args.episodes, seed=args.seed,
                      workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
                      dataset=args.dataset, label=args.label, device=args.device,
                      temporal_ensemble=args.temporal_ensemble, goal_filter=args.goal_filter, mesh_faces=args.mesh_faces, operator=args.operator,

@@ -26,7 +26,7 @@ from typing import Any
 from any2policy.common.errors import ConfigError
 from any2policy.common.io import atomic_write_json
 from any2policy.common.log import get_logger, progress
-from any2policy.eval.pairings import INSTRUCTIONS, Pairing
+from any2policy.eval.pairings import INSTRUCTIONS, PAIRING_GROUPS, Pairing, parse_pairings
 from any2policy.eval.records import EpisodeRecord, append_record, done_keys, read_records
 
 log = get_logger(__name__)
@@ -97,35 +97,62 @@ def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = Fals
                           f"({'; '.join(changed)}); they would be mixed with these: use another --out or --label")
 
 
-def check_pairings(cfg: EvalConfig) -> None:
-    """Refuse pairings the policy was not trained to take: an Any2Policy run silently leaves out the
-    modalities it lacks (a text -> image model's "audio -> point cloud" cell would be "no instruction,
-    image" under another name), and LeRobot's policies read the task text and the cameras only. An
-    Any2Policy run trained with no instruction at all (the instruction-blind control) takes any
-    instruction side: it ignores it by construction, which is what it is there to measure."""
+def untakeable_pairings(policy: str, pairings: list[str]) -> tuple[list[str], str]:
+    """(the pairings of `pairings` the policy was not trained to take, what it was trained on).
+
+    An Any2Policy run silently leaves out the modalities it lacks (a text -> image model's "audio -> point
+    cloud" cell would be "no instruction, image" under another name), and LeRobot's policies read the task
+    text and the cameras only. An Any2Policy run trained with no instruction at all (the instruction-blind
+    control) takes any instruction side: it ignores it by construction, which is what it is there to
+    measure. The expert, random and the controls take any pairing (they ignore what they do not read)."""
     from any2policy.eval.loading import policy_kind, run_folder
 
-    kind = policy_kind(cfg.policy)
+    kind = policy_kind(policy)
     if kind == "lerobot":
         trained, what = ({"text"}, {"image"}), "LeRobot policies take the task text and the cameras"
     elif kind == "any2policy":
-        run = run_folder(cfg.policy)
+        run = run_folder(policy)
         config = next((p / "config.json" for p in (run, run / "pretrained_model") if (p / "config.json").is_file()), None)
         if config is None:
-            return  # the loader names the missing checkpoint
+            return [], ""  # the loader names the missing checkpoint
         pol = json.loads(config.read_text()).get("policy", {})
         blind = not pol.get("instructions")
         trained = (set(INSTRUCTIONS) if blind else set(pol["instructions"]), set(pol.get("observations") or ()))
         what = f"trained on {', '.join(sorted(trained[0])) if not blind else 'no instruction'} -> " \
                f"{', '.join(sorted(trained[1]))}"
-    else:  # expert, random and the controls ignore what they are not built to read, by design
-        return
-    pairings = {name: Pairing.parse(name) for name in cfg.pairings}
-    bad = [name for name, p in pairings.items()
-           if not (set(p.instructions) <= trained[0] and set(p.observations) <= trained[1])]
+    else:
+        return [], ""
+    bad = [name for name in pairings
+           if not (set((p := Pairing.parse(name)).instructions) <= trained[0] and set(p.observations) <= trained[1])]
+    return bad, what
+
+
+def check_pairings(cfg: EvalConfig) -> None:
+    """Refuse pairings the policy was not trained to take (:func:`untakeable_pairings`), naming them."""
+    bad, what = untakeable_pairings(cfg.policy, cfg.pairings)
     if bad:
         raise ConfigError(f"--policy {cfg.policy}: cannot take pairing(s) {', '.join(bad)} ({what}); "
                           "choose --pairs among the modalities it has")
+
+
+def pairings_for(policy: str, spec: str) -> list[str]:
+    """`--pairs SPEC` for `policy`: a group (`all`, `table1`, `table4`) means the group's pairings the policy
+    takes, and the ones it skips are named in a warning; a pairing named outright stays, so that
+    :func:`check_pairings` refuses it if the policy cannot take it."""
+    named = [p.name for p in parse_pairings(spec)]
+    groups = [part.strip() for part in spec.split(",") if part.strip() in PAIRING_GROUPS]
+    if not groups:
+        return named
+    explicit = {p.name for part in spec.split(",") if part.strip() and part.strip() not in PAIRING_GROUPS
+                for p in parse_pairings(part)}
+    bad, what = untakeable_pairings(policy, [n for n in named if n not in explicit])
+    if bad:
+        log.warning("--pairs %s: skipping %d pairing(s) %s cannot take (%s): %s", ",".join(groups), len(bad), policy,
+                    what, ", ".join(bad))
+    keep = [n for n in named if n not in bad]
+    if not keep:
+        raise ConfigError(f"--pairs {spec}: --policy {policy} takes none of these pairings ({what})")
+    return keep
 
 
 @dataclass(frozen=True)

@@ -74,12 +74,15 @@ def table4_pairings() -> list[Pairing]:
     return [Pairing.parse(p) for p in TABLE4]
 
 
+PAIRING_GROUPS = ("all", "table1", "table4")  # names `--pairs` takes for a set of pairings
+
+
 def parse_pairings(spec: str) -> list[Pairing]:
     """`all` | `table1` | `table4` | comma-separated names (duplicates removed, order kept)."""
     out: list[Pairing] = []
     for part in (p.strip() for p in spec.split(",") if p.strip()):
-        group = {"all": table1_pairings() + table4_pairings(), "table1": table1_pairings(),
-                 "table4": table4_pairings()}.get(part)
+        group = dict(zip(PAIRING_GROUPS, (table1_pairings() + table4_pairings(), table1_pairings(),
+                                          table4_pairings()))).get(part)
         for p in group if group is not None else [Pairing.parse(part)]:
             if p not in out:
                 out.append(p)
