@@ -77,6 +77,21 @@ def test_a_policy_without_the_robot_state_trains(dataset, tmp_path):
     assert model.cfg.observations == ("image",) and model.state_in is None
 
 
+def test_a_dataset_smaller_than_the_batch_trains_as_one_batch(dataset, tmp_path, caplog):
+    """--batch-size above the dataset's sample count: a warning, and every step is the whole dataset (the
+    run's config.yaml says so), where the trainer used to refuse."""
+    import yaml
+
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    out = tmp_path / "run"
+    with caplog.at_level("WARNING"):
+        assert run_in_process(train_args(dataset, out, tmp_path / "tiny.yaml", "--steps", "2",
+                                         "--batch-size", "100000")) == 2
+    batch = yaml.safe_load((out / "config.yaml").read_text())["train"]["batch_size"]
+    assert 0 < batch < 100000 and f"training on all of them as one batch of {batch}" in caplog.text
+    assert f"has {batch} training samples, fewer than train.batch_size 100000" in caplog.text
+
+
 def test_grid_token_option_trains_and_reaches_the_model_card(dataset, tmp_path):
     from any2policy.policy import Any2Policy
 

@@ -162,6 +162,15 @@ def test_offline_data_rejects_tiny_dataset():
         OfflineData(Toy(4), 8)
 
 
+def test_a_batch_larger_than_the_dataset_becomes_the_whole_dataset():
+    from any2policy.train.trainer import batch_for
+
+    assert batch_for(100, 64) == 64 and batch_for(5, 64) == 5 and batch_for(5, 64, world=2) == 4
+    assert len(list(OfflineData(Toy(5), batch_for(5, 8)).batches(0).__next__()["x"])) == 5
+    with pytest.raises(ConfigError, match="1 training samples, fewer than the 2 processes"):
+        batch_for(1, 64, world=2)
+
+
 def test_model_card_skips_metrics_a_step_did_not_log(tmp_path):
     """RL runs log evaluation returns only every few steps: blank CSV cells must not break the card."""
     t = run(tmp_path / "r", cfg(steps=4))

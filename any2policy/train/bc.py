@@ -27,7 +27,15 @@ from any2policy.train.auxiliary import build_tsar, unique_parameters
 from any2policy.train.config import AuxConfig, TrainConfig, from_dict
 from any2policy.train.optim import build_optimizer
 from any2policy.train.sequences import SequenceSampler, WithSequences
-from any2policy.train.trainer import Dist, OfflineData, Trainer, TrainState, init_distributed, seed_everything
+from any2policy.train.trainer import (
+    Dist,
+    OfflineData,
+    Trainer,
+    TrainState,
+    batch_for,
+    init_distributed,
+    seed_everything,
+)
 
 log = get_logger(__name__)
 
@@ -231,6 +239,9 @@ def train_bc(cfg: BCRunConfig, run_dir: str | Path, *, resume: bool = False, dis
     model.set_stats(**{k: torch.from_numpy(v) for k, v in load_stats(root, dataset).items()})
     if p.normalize_features:
         model.set_feature_stats(sample_feature_stats(dataset, p, seed=cfg.train.seed))
+    batch = batch_for(len(dataset), cfg.train.batch_size, d.world, where=str(root))
+    if batch != cfg.train.batch_size:  # the run's config.yaml records the batch it trained with
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch_size=batch))
     data = OfflineData(dataset, cfg.train.batch_size, seed=cfg.train.seed, dist_=d, num_workers=cfg.train.num_workers)
     modules, optimizers, tsar = {"policy": model}, None, None
     if cfg.aux.name == "tsar":

@@ -120,6 +120,22 @@ class DataSource(Protocol):
     def batches(self, start_step: int) -> Iterator[Any]: ...
 
 
+def batch_for(n_samples: int, batch_size: int, world: int = 1, *, where: str = "the dataset") -> int:
+    """The global batch to train with: `batch_size`, or, for a dataset smaller than that, the whole dataset
+    as one batch (rounded down to a multiple of the `world` processes), with a warning naming both.
+
+    LeRobot trains such a dataset on a smaller batch (its loader's last partial batch); refusing made a
+    one-episode conversion untrainable without a rerun."""
+    if n_samples >= batch_size:
+        return batch_size
+    whole = n_samples - n_samples % world
+    if whole < 1:
+        raise ConfigError(f"{where} has {n_samples} training samples, fewer than the {world} processes")
+    log.warning("%s has %d training samples, fewer than train.batch_size %d: training on all of them as one "
+                "batch of %d", where, n_samples, batch_size, whole)
+    return whole
+
+
 class OfflineData:
     """A map-style dataset read in seeded epochs: epoch e is the permutation of torch.Generator(seed + e).
 
