@@ -351,9 +351,10 @@ def turtle_pose(t_s: float) -> np.ndarray:
 
 
 def write_turtlesim_bag(path: Path, seconds: float = 2.0, pose_hz: float = 62.5, cmd_hz: float = 10.0,
-                        compression: str | None = None, chunk_bytes: int = 1 << 20) -> dict:
+                        compression: str | None = None, chunk_bytes: int = 1 << 20, turtles: int = 1) -> dict:
     """A ROS 1 bag as `rosbag record` of turtlesim teleop writes it: ``turtlesim/Pose`` (a custom type,
-    no header) on /turtle1/pose, ``geometry_msgs/Twist`` on /turtle1/cmd_vel, a rosgraph_msgs/Log on /rosout."""
+    no header) on /turtle1/pose, ``geometry_msgs/Twist`` on /turtle1/cmd_vel, a rosgraph_msgs/Log on /rosout
+    (and /turtle2/..., ... for `turtles` > 1: turtle k's pose is turtle 1's + k - 1, its command k times)."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -365,8 +366,8 @@ def write_turtlesim_bag(path: Path, seconds: float = 2.0, pose_hz: float = 62.5,
     if compression:
         w.set_compression({"bz2": Writer.CompressionFormat.BZ2, "lz4": Writer.CompressionFormat.LZ4}[compression])
     w.open()
-    c_pose = w.add_connection("/turtle1/pose", "turtlesim/msg/Pose", typestore=ts)
-    c_cmd = w.add_connection("/turtle1/cmd_vel", "geometry_msgs/msg/Twist", typestore=ts)
+    c_pose = [w.add_connection(f"/turtle{k}/pose", "turtlesim/msg/Pose", typestore=ts) for k in range(1, turtles + 1)]
+    c_cmd = [w.add_connection(f"/turtle{k}/cmd_vel", "geometry_msgs/msg/Twist", typestore=ts) for k in range(1, turtles + 1)]
     c_log = w.add_connection("/rosout", "rosgraph_msgs/msg/Log", typestore=ts)
     Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
     log = T["rosgraph_msgs/msg/Log"](header=Header(seq=0, stamp=Time(sec=T0 // 10**9, nanosec=0), frame_id=""),
@@ -377,13 +378,15 @@ def write_turtlesim_bag(path: Path, seconds: float = 2.0, pose_hz: float = 62.5,
     events += [(T0 + round(i * 1e9 / cmd_hz) + 1_000_000, "cmd") for i in range(round(seconds * cmd_hz))]
     V3 = T["geometry_msgs/msg/Vector3"]
     for t, kind in sorted(events):
-        if kind == "pose":
-            p = turtle_pose((t - T0) / 1e9).astype(np.float32)
-            msg = T["turtlesim/msg/Pose"](x=p[0], y=p[1], theta=p[2], linear_velocity=p[3], angular_velocity=p[4])
-            w.write(c_pose, t, ts.serialize_ros1(msg, "turtlesim/msg/Pose"))
-        else:
-            tw = T["geometry_msgs/msg/Twist"](linear=V3(x=0.5, y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=0.1))
-            w.write(c_cmd, t, ts.serialize_ros1(tw, "geometry_msgs/msg/Twist"))
+        for k in range(turtles):
+            if kind == "pose":
+                p = (turtle_pose((t - T0) / 1e9) + k).astype(np.float32)
+                msg = T["turtlesim/msg/Pose"](x=p[0], y=p[1], theta=p[2], linear_velocity=p[3], angular_velocity=p[4])
+                w.write(c_pose[k], t, ts.serialize_ros1(msg, "turtlesim/msg/Pose"))
+            else:
+                tw = T["geometry_msgs/msg/Twist"](linear=V3(x=0.5 * (k + 1), y=0.0, z=0.0),
+                                                  angular=V3(x=0.0, y=0.0, z=0.1 * (k + 1)))
+                w.write(c_cmd[k], t, ts.serialize_ros1(tw, "geometry_msgs/msg/Twist"))
     w.close()
     return {"pose_times": [t for t, k in sorted(events) if k == "pose"]}
 

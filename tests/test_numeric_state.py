@@ -178,3 +178,27 @@ def test_real_ouster_imu_becomes_state(real_data):
     assert np.linalg.norm(acc, axis=1).mean() == pytest.approx(9.8, abs=1.0)
     text = auto_recipe_yaml(path)
     assert "#   /os1_node/lidar_packets (ouster_ros/PacketMsg): no numeric fields (left out: buf)" in text
+
+
+def test_two_turtles_give_names_that_tell_them_apart(tmp_path):
+    """Two turtles' Twist topics feed one action vector: its 12 names are prefixed by their topics where
+    they clash (they were vx..wz twice), and so are the two poses' in the state."""
+    from any2policy.data.convert import ConvertOptions, convert
+    from any2policy.data.sync import unique_names
+
+    bag = tmp_path / "turtles.bag"
+    write_turtlesim_bag(bag, seconds=1.0, turtles=2)
+    s = convert(ConvertOptions(inputs=[bag], out=tmp_path / "ds", write_mcap=False, write_assets=False))
+    assert s.exit_code == 0 and s.episodes == 1, s.text()
+    feats = json.loads((tmp_path / "ds/meta/info.json").read_text())["features"]
+    twist = ["vx", "vy", "vz", "wx", "wy", "wz"]
+    assert feats["action"]["names"] == [f"turtle{k}_cmd_vel.{n}" for k in (1, 2) for n in twist]
+    assert feats["observation.state"]["names"] == [f"turtle{k}_pose.{n}" for k in (1, 2) for n in TURTLE_NAMES]
+    import pandas as pd
+
+    df = pd.concat(pd.read_parquet(p) for p in sorted((tmp_path / "ds/data").rglob("*.parquet")))
+    action = np.stack(df["action"].to_numpy())
+    np.testing.assert_allclose(action[0], [0.5, 0, 0, 0, 0, 0.1, 1.0, 0, 0, 0, 0, 0.2], atol=1e-6)  # turtle 2 = 2x
+    # unclashing names stay as they are; a name repeated inside one topic is numbered
+    assert unique_names([("/a", ["x", "y"]), ("/b", ["z"])]) == ["x", "y", "z"]
+    assert unique_names([("/arm", ["j", "j", "k"])]) == ["arm.j_0", "arm.j_1", "k"]

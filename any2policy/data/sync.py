@@ -145,6 +145,22 @@ def to_value(spec: StreamSpec, msg, file: str, t_ns: int) -> _Value:
     return _Value(values, [n.replace("/", "_") for n in names], q)
 
 
+def unique_names(parts: list[tuple[str, list[str]]]) -> list[str]:
+    """The names of a vector concatenated from several topics, each unique: a name more than one topic gives
+    is prefixed by its topic (`/turtle1/cmd_vel` + `vx` -> `turtle1_cmd_vel.vx`), and one still repeated
+    (a topic twice, or a message naming two fields alike) gets `_0`, `_1`, ... in order."""
+    flat = [n for _, names in parts for n in names]
+    clash = {n for n in flat if flat.count(n) > 1}
+    out = [f"{topic.strip('/').replace('/', '_')}.{n}" if n in clash else n for topic, names in parts for n in names]
+    repeated = {n for n in out if out.count(n) > 1}
+    seen: dict[str, int] = {}
+    for i, n in enumerate(out):
+        if n in repeated:
+            seen[n] = seen.get(n, -1) + 1
+            out[i] = f"{n}_{seen[n]}"
+    return out
+
+
 def _pick_fields(spec: StreamSpec, values: np.ndarray, names: list[str], where: dict):
     """The recipe's ``fields:``: entries by name, or every entry under a field path (``pose.position``)."""
     idx: list[int] = []
@@ -337,6 +353,7 @@ class _EpisodeAligner:
     def _fill(self, t: int) -> None:
         self.grid_points += 1
         values: dict[str, list[_Value]] = {}
+        topics: dict[str, list[str]] = {}  # feature -> the topic of each of its values, in recipe order
         picks: list[tuple[_Stream, str, float]] = []
         for s in self.grid_streams:
             got = self._sample(s, t)
@@ -345,6 +362,7 @@ class _EpisodeAligner:
                 return
             value, how, dt_s = got
             values.setdefault(s.spec.feature, []).append(value)
+            topics.setdefault(s.spec.feature, []).append(s.spec.topic)
             picks.append((s, how, dt_s))
         for s, how, dt_s in picks:
             s.n[how] += 1
@@ -356,10 +374,10 @@ class _EpisodeAligner:
             elif len(vs) == 1:
                 frame[feat] = vs[0].data
                 if vs[0].names:
-                    self.names.setdefault(feat, vs[0].names)
+                    self.names.setdefault(feat, unique_names([(topics[feat][0], vs[0].names)]))
             else:  # several topics feed one vector feature: concatenate in recipe order
                 frame[feat] = np.concatenate([np.asarray(v.data, np.float64) for v in vs])
-                self.names.setdefault(feat, [n for v in vs for n in v.names])
+                self.names.setdefault(feat, unique_names(list(zip(topics[feat], (v.names for v in vs)))))
         for feat in self.missing_text:
             frame[feat] = ""
         if self.hook is not None:
