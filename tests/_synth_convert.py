@@ -52,7 +52,8 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
     start (default: the whole recording); small `chunk_size` makes a truncated copy salvageable.
     `points_hz` > 0 adds a PointCloud2 topic (/points: a coloured 400-point box at 0.6-0.9 m, in the
     header frame `points_frame`). `faults` injects problems: {"nan_joint_at": k, "points_frame_at": (k, frame),
-    "resize_at": k, "reencode_at": k, "dup_joint_at": k, "info_of_another_size": True}."""
+    "resize_at": k, "reencode_at": k, "dup_joint_at": k, "info_of_another_size": True,
+    "cmd_silence_s": (a, b) (no command in that span, relative to the start)}."""
     from any2policy.data.writers.ros2_mcap import Ros2McapWriter
 
     faults = faults or {}
@@ -68,8 +69,10 @@ def write_rig_mcap(path: Path, *, seconds: float = 1.0, cam_hz: float = 30, join
     for k, t in enumerate(ticks(joint_hz, T0_S, T0_S + seconds)):
         events.append((t, 3, "joint", k))
     c0, c1 = cmd_window_s or (0.0, seconds)
+    silent = faults.get("cmd_silence_s", (0.0, 0.0))
     for k, t in enumerate(ticks(cmd_hz, T0_S + c0, T0_S + c1)):
-        events.append((t + 1_000_000, 4, "cmd", k))  # commands 1 ms after the camera tick
+        if not silent[0] <= t / S - T0_S < silent[1]:
+            events.append((t + 1_000_000, 4, "cmd", k))  # commands 1 ms after the camera tick
     if points_hz:
         for k, t in enumerate(ticks(points_hz, T0_S, T0_S + seconds)):
             events.append((t, 5, "points", k))

@@ -101,3 +101,40 @@ def test_fault_after_frames_were_streamed_is_one_line_and_leaves_no_thread(tmp_p
     (skipped,) = s.skipped
     assert "bad.mcap: /joint_states @ 1.800000000 s: NaN/inf value in observation.state (j1)" in skipped.error
     assert not [t.name for t in threading.enumerate() if t.name.startswith("any2policy-")]  # reader, aligner
+
+
+def test_a_stale_command_mid_episode_splits_it_and_keeps_time_true(tmp_path):
+    """Commands silent 0.8-1.4 s into a 2 s recording (hold max_age 0.2 s): the frames without a command
+    are dropped as before, but the episode is now written as two, each on its own true start time, with a
+    warning naming the topic and the span, where it used to be one episode with 0.4 s hidden in it."""
+    import json
+
+    from _synth_convert import rig_recipe, write_rig_mcap
+
+    from any2policy.data.convert import ConvertOptions, convert
+    from any2policy.data.recipe import Recipe
+
+    rec = write_rig_mcap(tmp_path / "gap.mcap", seconds=2.0, faults={"cmd_silence_s": (0.8, 1.4)})
+    s = convert(ConvertOptions(inputs=[rec], out=tmp_path / "ds", recipe=Recipe.from_dict(rig_recipe()),
+                               write_mcap=True, write_assets=False))
+    assert s.exit_code == 0 and s.episodes == 2, s.text()
+    # the last command before the silence (0.767 s) holds the grid point at 0.9 s (max_age 0.2 s); the next
+    # (1.4 s) starts the second part: grid points 1.0-1.3 s have no command
+    warning = next(w for r in s.results for w in r.warnings if "split into two episodes" in w)
+    assert "gap.mcap: episode 0: no frame from 0.900 s to 1.400 s" in warning and "4 grid frame(s)" in warning
+    assert "stale hold on /cmd" in warning
+    meta = json.loads((tmp_path / "ds/meta/any2policy/episodes.json").read_text())
+    first, second = meta["0"], meta["1"]
+    assert first["frames"] == 10 and second["frames"] == 6  # 0.0-0.9 s and 1.4-1.9 s at 10 fps
+    assert second["t0_ns"] - first["t0_ns"] == 1_400_000_000  # the second starts at its own time
+    assert second["part"]["frames"] == [10, 16] and second["part"]["gaps"][0]["topics"] == ["/cmd"]
+    import pandas as pd
+
+    df = pd.concat(pd.read_parquet(p) for p in sorted((tmp_path / "ds/data").rglob("*.parquet")))
+    for i, ep in df.groupby("episode_index"):
+        np.testing.assert_allclose(ep["timestamp"].to_numpy(), np.arange(len(ep)) / 10, atol=1e-6)
+        # each frame's state is the joints' at that frame's true time (header time base: t0_ns is absolute)
+        t = meta[str(i)]["t0_ns"] / 1e9 + np.arange(len(ep)) / 10
+        want = np.sin(np.arange(3)[None] + t[:, None])
+        np.testing.assert_allclose(np.stack(ep["observation.state"].to_numpy()), want, atol=2e-3)
+    assert len(list((tmp_path / "ds").rglob("*.mcap"))) == 2  # one episode MCAP per part

@@ -43,6 +43,13 @@ def test_hold_max_age_drops_stale_frames():
     assert ep.num_frames == 4
     assert ep.diagnostics["topics"]["/cmd"]["dropped"] == 6
     assert ep.diagnostics["dropped_frames"] == 6
+    # the gap is named, and the episode's parts are the stretches around it with their own true start
+    assert ep.grid_index == [0, 1, 2, 9] and ep.gaps == [
+        {"before_frame": 3, "from_s": 0.2, "to_s": 0.9, "missing_frames": 6, "topics": ["/cmd"]}]
+    assert ep.parts() == [(0, 3), (3, 4)]
+    tail = ep.part(3, 4)
+    assert tail.t0_ns == ep.t0_ns + round(0.9 * S) and tail.num_frames == 1 and tail.grid_index == [0]
+    assert tail.frames["action"][0, 0] == 2.0 and tail.diagnostics["part"]["frames"] == [3, 4]
 
 
 def test_interpolation_is_linear_and_never_extrapolates():

@@ -493,7 +493,7 @@ class _AlignThread:
 def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_error: str,
                        write_mcap: bool, result: ShardResult) -> ShardResult:
     from any2policy.data.readers import open_recording
-    from any2policy.data.sync import Aligner
+    from any2policy.data.sync import Aligner, gap_starts
     from any2policy.data.writers.lerobot import LeRobotWriter, LeRobotWriterConfig, frame_features
 
     tasks = load_task_texts(recipe)
@@ -513,12 +513,24 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
         messages = _Salvage(pipe.read_ahead(rec.messages(streams=topics)), on_error == "fail")
         static_tf = _StaticTransforms(messages, aligner.topics())
         live, written, task = None, 0, None  # the episode being streamed into lerobot
+        saved: list[int] = []  # frames of each part of `live` saved so far (a gap ends a part: see gap_starts)
+
+        def write(upto: int, text: str) -> None:
+            """Stream frames written..upto of `live` into lerobot, saving an episode at every gap."""
+            nonlocal written
+            grid = live.grid_idx
+            for k in range(written, upto):
+                if k > 0 and grid[k] != grid[k - 1] + 1:
+                    saved.append(writer.save_episode(live.file))
+                writer.add_frame(live.frame(k), text)
+            written = upto
+
         try:
             pipe.start(aligner.episodes(iter(static_tf)))
             for kind, obj in pipe.events():
                 if kind == "frame":
                     if obj is not live:  # an episode's first frame: the dataset's features are known now
-                        live, written, task = obj, 0, None
+                        live, written, task, saved = obj, 0, None, []
                         first = live.frame(0)
                         if writer is None:
                             features = frame_features(first, live.names, cfg)
@@ -526,10 +538,7 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
                         writer.check_features(first, path)
                     task = task or early_task(live, metadata, recipe, tasks)
                     if task is not None:  # else: wait in the spill until the recorded instruction says
-                        ready = live.ready  # one snapshot: the aligner thread keeps adding frames
-                        for k in range(written, ready):
-                            writer.add_frame(live.frame(k), task[0])
-                        written = ready
+                        write(live.ready, task[0])  # one snapshot: the aligner thread keeps adding frames
                     continue
                 ep = obj
                 attach_calibration(ep, recipe, static_tf.by_child)
@@ -537,11 +546,23 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
                 if task is not None and task != final:
                     raise RuntimeError(f"episode {ep.index_in_source}: task {task} decided early, {final} at the end")
                 task_text, task_name = final
-                for k in range(written, live.ready):
-                    writer.add_frame(live.frame(k), task_text)
-                n = writer.save_episode(ep.source)
+                write(live.ready, task_text)
+                saved.append(writer.save_episode(ep.source))
+                if not len(saved) == len(ep.parts()) == len(gap_starts(live.grid_idx)) + 1:  # one rule, two views
+                    raise RuntimeError(f"episode {ep.index_in_source}: {len(saved)} parts written, gaps {ep.gaps}")
+                for gap in ep.gaps:
+                    result.warnings.append(
+                        f"{path}: episode {ep.index_in_source}: no frame from {gap['from_s']:.3f} s to "
+                        f"{gap['to_s']:.3f} s after its start ({gap['missing_frames']} grid frame(s); no sample "
+                        f"in tolerance or a stale hold on {', '.join(gap['topics'])}): split into two episodes "
+                        "there, so that frame_index / fps stays true time")
                 live = None
-                rows.append(_episode_row(path, ep, n, task_text, task_name, tmp, len(rows), write_mcap, recipe))
+                parts = ep.parts()
+                for (a, b), n in zip(parts, saved):
+                    part = ep if len(parts) == 1 else ep.part(a, b, tmp / "spill")
+                    rows.append(_episode_row(path, part, n, task_text, task_name, tmp, len(rows), write_mcap, recipe))
+                if len(parts) > 1:
+                    _episode_row_cleanup(ep)
         except BaseException:
             if writer is not None:
                 with contextlib.suppress(Exception):  # the original error is the one to report
@@ -581,16 +602,23 @@ def _episode_row(path: Path, ep: AlignedEpisode, n: int, task: str, task_name: s
            "camera_info": {f: _camera_info_json(ci) for f, ci in ep.camera_info.items()}}
     if ep.audio:
         row["audio"] = _write_audio(tmp / "audio", seg, ep)
+    if "part" in ep.diagnostics:  # one stretch of a recording episode split at a gap (convert's warning)
+        row["part"] = ep.diagnostics["part"]
     if write_mcap:
         from any2policy.data.writers.mcap_episode import write_episode_mcap
 
         ep.task = task
         ep.task_name = task_name
         write_episode_mcap(tmp / "mcap" / f"seg_{seg:04d}.mcap", ep, mcap_config(recipe))
+    _episode_row_cleanup(ep)
+    return row
+
+
+def _episode_row_cleanup(ep: AlignedEpisode) -> None:
+    """Delete the spill of an episode whose parts were written (each part has its own copy)."""
     for arr in ep.frames.values():
         if hasattr(arr, "close"):
             arr.close(delete=True)
-    return row
 
 
 def _write_audio(folder: Path, seg: int, ep: AlignedEpisode) -> dict:
@@ -847,7 +875,8 @@ def _write_sidecar(root: Path, staging: Path, kept: list[tuple[ShardResult, dict
                      "task": row["task"], "task_name": row["task_name"], "t0_ns": row["t0_ns"],
                      "seed": _maybe_int(ep_md.get("seed")), "success": _maybe_bool(ep_md.get("success")),
                      "split": ep_md.get("split", "train") if isinstance(ep_md, dict) else "train",
-                     "scene_id": row.get("scene_id"), "metadata": md}
+                     "scene_id": row.get("scene_id"), "metadata": md,
+                     **({"part": row["part"]} if "part" in row else {})}
             for feat, a in (row.get("audio") or {}).items():
                 dst = side / "audio" / f"episode_{index:06d}.{feat.split('.')[-1]}.wav"
                 dst.parent.mkdir(parents=True, exist_ok=True)

@@ -1,12 +1,16 @@
 """An episode after time alignment: the hand-off from `sync.py` to every writer.
 
-All per-frame arrays share the time grid ``t_k = t0_ns + k / fps`` (k = 0..T-1). Writers never
-resample; they only encode.
+All per-frame arrays share the time grid: frame k is at ``t0_ns + grid_index[k] / fps``, and
+``grid_index[k] = k`` unless frames were dropped mid-episode (``gaps``). Converting writes the stretches
+between gaps as episodes of their own (``parts``), so a dataset's ``frame_index / fps`` is always true
+time. Writers never resample; they only encode.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import itertools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,10 +49,38 @@ class AlignedEpisode:
     audio: dict[str, AudioMsg] = field(default_factory=dict)  # episode-level audio (spoken instruction)
     metadata: dict = field(default_factory=dict)     # recording metadata (task, seed, success, ...)
     diagnostics: dict = field(default_factory=dict)  # sync diagnostics (see sync.py)
+    # grid point of each frame, frame 0's = 0 (consecutive unless frames were dropped: see `gaps`)
+    grid_index: list[int] = field(default_factory=list)
+    # where frames were dropped mid-episode: {"before_frame", "from_s", "to_s", "missing_frames", "topics"}
+    gaps: list[dict] = field(default_factory=list)
 
     @property
     def num_frames(self) -> int:
         return len(next(iter(self.frames.values()))) if self.frames else 0
+
+    def parts(self) -> list[tuple[int, int]]:
+        """Frame ranges [a, b) between the gaps: what converting writes as separate episodes."""
+        cuts = [0, *(g["before_frame"] for g in self.gaps), self.num_frames]
+        return list(itertools.pairwise(cuts))
+
+    def part(self, a: int, b: int, spill_dir: str | Path | None = None) -> AlignedEpisode:
+        """Frames [a, b) as an episode of their own, starting at frame a's time; spilled features are copied
+        into `spill_dir` (the whole episode's spill is left as is). Recording-level data (metadata, audio,
+        camera info) is shared; the diagnostics say which part of which span it is."""
+        rows = list(range(a, b))
+        frames = {}
+        for feat, arr in self.frames.items():
+            if isinstance(arr, SpillArray):
+                frames[feat] = arr.select(rows, Path(spill_dir or arr.path.parent) / f"{arr.path.stem}.{a}-{b}.raw")
+            else:
+                frames[feat] = arr[a:b]
+        g0 = self.grid_index[a] if self.grid_index else a
+        dt_ns = round(1e9 / self.fps)
+        return dataclasses.replace(
+            self, t0_ns=int(self.t0_ns + g0 * dt_ns), frames=frames,
+            texts={f: v[a:b] for f, v in self.texts.items()},
+            grid_index=[g - g0 for g in self.grid_index[a:b]], gaps=[],
+            diagnostics={**self.diagnostics, "part": {"frames": [a, b], "of": len(self.parts()), "gaps": self.gaps}})
 
     @property
     def timestamps_s(self) -> np.ndarray:

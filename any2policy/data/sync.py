@@ -145,6 +145,13 @@ def to_value(spec: StreamSpec, msg, file: str, t_ns: int) -> _Value:
     return _Value(values, [n.replace("/", "_") for n in names], q)
 
 
+def gap_starts(grid_index: list[int]) -> list[int]:
+    """Frame indices k whose grid point does not follow frame k - 1's: frames were dropped between them
+    (a stream had no sample in tolerance, or a held one went stale). Converting splits the episode there,
+    so its timestamps (`frame_index / fps`) never run over hidden time."""
+    return [k for k in range(1, len(grid_index)) if grid_index[k] != grid_index[k - 1] + 1]
+
+
 def unique_names(parts: list[tuple[str, list[str]]]) -> list[str]:
     """The names of a vector concatenated from several topics, each unique: a name more than one topic gives
     is prefixed by its topic (`/turtle1/cmd_vel` + `vx` -> `turtle1_cmd_vel.vx`), and one still repeated
@@ -298,6 +305,7 @@ class _EpisodeAligner:
         self.t0: int | None = None
         self.k = 0                      # next grid index to fill
         self.grid_idx: list[int] = []   # grid index of every stored frame
+        self.lacking: dict[int, str] = {}  # dropped grid index -> the topic that had no sample for it
         self.store: dict[str, list | SpillArray] = {}
         self.texts: dict[str, list[str]] = {f: [] for f in missing_text}
         self._text_scan: dict[str, int] = {}  # first_text: frames already looked at
@@ -359,6 +367,7 @@ class _EpisodeAligner:
             got = self._sample(s, t)
             if got is None:
                 s.n["dropped"] += 1  # the frame simply does not exist; counted on the stream that lacked data
+                self.lacking.setdefault(self.k, s.spec.topic)  # named in the warning if the episode splits here
                 return
             value, how, dt_s = got
             values.setdefault(s.spec.feature, []).append(value)
@@ -498,7 +507,14 @@ class _EpisodeAligner:
             source=source, index_in_source=self.index, fps=self.recipe.fps,
             t0_ns=int(self.t0 + self.grid_idx[0] * self.dt),
             frames=frames, texts=texts, feature_names=names, audio=audio, metadata=metadata,
+            grid_index=[g - self.grid_idx[0] for g in self.grid_idx],
         )
+        ep.gaps = [{"before_frame": k, "from_s": round(self.grid_idx[k - 1] / self.recipe.fps, 4),
+                    "to_s": round(self.grid_idx[k] / self.recipe.fps, 4),
+                    "missing_frames": self.grid_idx[k] - self.grid_idx[k - 1] - 1,
+                    "topics": sorted({self.lacking[g] for g in range(self.grid_idx[k - 1] + 1, self.grid_idx[k])
+                                      if g in self.lacking} or {"the derived action's grid point"})}
+                   for k in gap_starts(self.grid_idx)]
         ep.diagnostics = self._diagnostics(repairs)
         return ep
 
