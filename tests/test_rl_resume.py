@@ -22,6 +22,12 @@ def _state_cfg(steps: int):
     return cfg
 
 
+def _state_adgd_cfg(steps: int):
+    cfg = _state_cfg(steps)
+    cfg.aux, cfg.optim = "none", "adgd"  # adaptive GD's previous iterate and gradient are checkpointed too
+    return cfg
+
+
 def _pixel_cfg(steps: int):
     cfg = rl_preset("drqv2", "dmc:cheetah-run", steps=steps, eval_every=0, log_every=10, ckpt_every=30, device="cpu")
     cfg.env.max_episode_steps = 25
@@ -47,7 +53,8 @@ def _compare_after(a: list[dict], b: list[dict], k: int, keys: list[str]) -> Non
 @pytest.mark.parametrize("make_cfg,total,stop,keys", [
     (_state_cfg, 160, 100, ["loss/critic", "loss/actor", "alpha", "tsar/loss", "train/return", "eval/return"]),
     (_pixel_cfg, 60, 30, ["loss/critic", "loss/actor", "q", "std"]),
-], ids=["sac_tsar_states", "drqv2_pixels"])
+    (_state_adgd_cfg, 120, 70, ["loss/critic", "loss/actor", "alpha", "train/return"]),
+], ids=["sac_tsar_states", "drqv2_pixels", "sac_adgd_states"])
 @pytest.mark.xdist_group("rl_resume")
 def test_stop_and_resume_equals_uninterrupted(tmp_path, make_cfg, total, stop, keys):
     torch.set_num_threads(1)
@@ -80,3 +87,27 @@ def test_bad_agent_combinations_are_config_errors():
         rl_preset("drqv2", "dmc:cheetah-run", aux="tsar")
     with pytest.raises(ConfigError, match="--agent"):
         rl_preset("ppo", "dmc:cheetah-run")
+
+
+def test_rl_optimisers_are_the_trainers_and_adam_is_plain_adam():
+    """--optim picks each loss's optimiser through the trainer's build_optimizer: the default is exactly
+    torch.optim.Adam at the agent's lr (same state after a step), adgd the adaptive GD; others are refused."""
+    from any2policy.rl.nets import rl_optim
+    from any2policy.train.adgd import AdGD
+    from any2policy.train.optim import build_optimizer
+
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    b.load_state_dict(a.state_dict())
+    ours, plain = build_optimizer(list(a.parameters()), rl_optim("adam", 3e-4)), torch.optim.Adam(b.parameters(), lr=3e-4)
+    x = torch.randn(8, 3)
+    for net, opt in ((a, ours), (b, plain)):
+        for _ in range(3):
+            opt.zero_grad()
+            net(x).pow(2).sum().backward()
+            opt.step()
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+    sac = rl_preset("sac", "dmc:cheetah-run", optim="adgd")
+    assert sac.optim == "adgd" and isinstance(build_optimizer(list(a.parameters()), rl_optim("adgd", 1e-3)), AdGD)
+    with pytest.raises(ConfigError, match="--optim: 'adamw' is not one of adam, adgd, sgd"):
+        rl_preset("sac", "dmc:cheetah-run", optim="adamw")

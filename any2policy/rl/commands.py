@@ -26,6 +26,8 @@ def add_rl_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=1000)
     p.add_argument("--ckpt-every", type=int, default=10_000)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--optim", default="adam", choices=["adam", "adgd", "sgd"],
+                   help="each loss's optimiser at the agent's lr: Adam, adaptive GD (docs/training.md) or plain GD")
 
 
 def run_rl(args: argparse.Namespace) -> int:
@@ -33,7 +35,7 @@ def run_rl(args: argparse.Namespace) -> int:
 
     cfg = rl_preset(args.agent, args.env, aux=args.aux, steps=args.steps, seed=args.seed, eval_every=args.eval_every,
                     eval_episodes=args.eval_episodes, log_every=args.log_every, ckpt_every=args.ckpt_every,
-                    device=args.device)
+                    device=args.device, optim=args.optim)
     if args.seed_steps is not None:
         cfg.collector.seed_steps = args.seed_steps
     if args.batch_size is not None:

@@ -23,7 +23,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from any2policy.common.nn import soft_update
-from any2policy.rl.nets import PixelEncoder, RandomShiftsAug, mlp, orthogonal_init
+from any2policy.rl.nets import PixelEncoder, RandomShiftsAug, mlp, orthogonal_init, rl_optim
+from any2policy.train.config import OptimConfig
+from any2policy.train.optim import build_optimizer
 
 
 @dataclass
@@ -80,11 +82,13 @@ class DrQV2Agent(nn.Module):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.aug = RandomShiftsAug(cfg.pad)
 
-    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        adam = lambda params: torch.optim.Adam(params, lr=self.cfg.lr, foreach=False)
+    def optimizers(self, optim: OptimConfig | None = None) -> dict[str, torch.optim.Optimizer]:
+        """`optim` per loss (`any2policy rl --optim`; default Adam at `cfg.lr`, no decay, as DrQ-v2)."""
+        optim = optim or rl_optim("adam", self.cfg.lr)
+        make = lambda params: build_optimizer(list(params), optim)
         # Adam is per-parameter, so one optimiser over encoder + critic equals DrQ-v2's two at the same lr
-        return {"critic": adam(list(self.encoder.parameters()) + list(self.critic.parameters())),
-                "actor": adam(self.actor.parameters())}
+        return {"critic": make(list(self.encoder.parameters()) + list(self.critic.parameters())),
+                "actor": make(self.actor.parameters())}
 
     def std(self, step: int) -> float:
         frac = min(1.0, step / max(1, self.cfg.std_steps))

@@ -11,6 +11,21 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from any2policy.common.errors import ConfigError
+from any2policy.train.config import OptimConfig
+
+RL_OPTIMIZERS = ("adam", "adgd", "sgd")
+
+
+def rl_optim(name: str, lr: float) -> OptimConfig:
+    """The agents' optimiser settings: constant lr, no decay, no clipping (as the reference agents), so
+    `adam` is exactly `torch.optim.Adam(lr=lr)`. `adgd` uses the published consecutive-gradient rule
+    (same-batch differences need one fixed loss; an RL step has several, on a fresh replay batch)."""
+    if name not in RL_OPTIMIZERS:
+        raise ConfigError(f"--optim: {name!r} is not one of {', '.join(RL_OPTIMIZERS)}")
+    return OptimConfig(name=name, lr=lr, weight_decay=0.0, schedule="constant", warmup_frac=0.0, grad_clip=0.0,
+                       adgd_same_batch=False)
+
 
 def mlp(inp: int, hidden: int, out: int, depth: int = 2, out_ln: bool = False) -> nn.Sequential:
     """``depth`` hidden ReLU layers of width ``hidden``; optional LayerNorm+tanh output (DrQ-v2 trunk)."""

@@ -25,10 +25,11 @@ from any2policy.objectives.tsar import TSARConfig
 from any2policy.rl.collector import CollectorConfig, OnlineCollector
 from any2policy.rl.drqv2 import DrQV2Agent, DrQV2Config
 from any2policy.rl.envs import Env, EnvConfig, make_env
+from any2policy.rl.nets import rl_optim
 from any2policy.rl.replay import ReplayBuffer, ReplayConfig
 from any2policy.rl.sac import SACAgent, SACConfig
 from any2policy.train.checkpoint import CheckpointDir
-from any2policy.train.config import OptimConfig, TrainConfig
+from any2policy.train.config import TrainConfig
 from any2policy.train.trainer import Trainer, seed_everything
 
 log = get_logger(__name__)
@@ -47,6 +48,7 @@ class RLConfig:
     ckpt_every: int = 10_000  # agent steps between checkpoints (replay and simulator state included)
     keep_last: int = 2  # checkpoints kept on disk
     device: str = "auto"  # auto | cpu | cuda
+    optim: str = "adam"  # adam | adgd | sgd: every loss's optimiser, at the agent's lr (rl/nets.py: rl_optim)
     sac: SACConfig = field(default_factory=SACConfig)  # SAC hyper-parameters
     drqv2: DrQV2Config = field(default_factory=DrQV2Config)  # DrQ-v2 hyper-parameters
     tsar: TSARConfig = field(default_factory=TSARConfig)  # TSAR hyper-parameters (used with aux=tsar)
@@ -60,6 +62,7 @@ class RLConfig:
             raise ConfigError(f"--aux: {self.aux!r} is not one of none, tsar")
         if self.aux == "tsar" and self.agent != "sac":
             raise ConfigError("--aux tsar is implemented for --agent sac (state observations)")
+        rl_optim(self.optim, 1.0)  # an unknown --optim is a ConfigError naming the choices
         if (self.agent == "drqv2") != self.env.pixels:
             raise ConfigError(f"--agent {self.agent} needs {'pixel' if self.agent == 'drqv2' else 'state'} "
                               f"observations (env {self.env.name!r}, pixels={self.env.pixels})")
@@ -153,14 +156,13 @@ def make_update(agent: torch.nn.Module) -> Callable:
 
 
 def train_config(cfg: RLConfig) -> TrainConfig:
-    """The trainer's loop settings; optimisers are the agent's own (constant lr, no clipping)."""
+    """The trainer's loop settings; `optim` is what the agent builds each loss's optimiser from (constant lr,
+    no clipping: rl_optim), and what the card shows."""
     every = cfg.collector.update_every
     log_every = math.ceil(cfg.log_every / every) * every  # every row then falls on an update
     return TrainConfig(steps=cfg.steps, batch_size=cfg.collector.batch_size, seed=cfg.seed, log_every=log_every,
                        ckpt_every=cfg.ckpt_every, keep_last=cfg.keep_last, device=cfg.device,
-                       optim=OptimConfig(name="adam", lr=cfg.drqv2.lr if cfg.agent == "drqv2" else cfg.sac.lr,
-                                         weight_decay=0.0, schedule="constant",
-                                         warmup_frac=0.0, grad_clip=0.0))  # shown on the card
+                       optim=rl_optim(cfg.optim, cfg.drqv2.lr if cfg.agent == "drqv2" else cfg.sac.lr))
 
 
 def check_not_finished(out: str | Path, steps: int) -> None:
@@ -200,7 +202,7 @@ def train_rl(cfg: RLConfig, out: str | Path, *, resume: bool = False, card: dict
         "limitations": "Evaluated only in simulation; returns are from few seeds (see metrics.csv).",
         **(card or {})}
     trainer = Trainer(out, tcfg, modules={"agent": agent}, update=make_update(agent), data=collector,
-                      optimizers=agent.optimizers(), run_config=cfg, card=card_fields, callbacks=[stats],
+                      optimizers=agent.optimizers(tcfg.optim), run_config=cfg, card=card_fields, callbacks=[stats],
                       resume=resume)
     trainer.fit()
     env.close()

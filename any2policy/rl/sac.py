@@ -17,6 +17,7 @@ critic, which is TSAR's "state and action representations fed explicitly into po
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -26,7 +27,9 @@ from torch import nn
 
 from any2policy.common.nn import soft_update
 from any2policy.objectives.tsar import ActionEncoder, TSARConfig, TSARObjective
-from any2policy.rl.nets import TanhGaussianActor, TwinQ, mlp
+from any2policy.rl.nets import TanhGaussianActor, TwinQ, mlp, rl_optim
+from any2policy.train.config import OptimConfig
+from any2policy.train.optim import build_optimizer
 
 
 @dataclass
@@ -72,13 +75,15 @@ class SACAgent(nn.Module):
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
         self.target_entropy = -float(action_dim)
 
-    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        """One Adam per loss, stepped in the update's order (foreach=False: reproducible resumes)."""
-        adam = lambda params, lr=self.cfg.lr: torch.optim.Adam(params, lr=lr, foreach=False)
+    def optimizers(self, optim: OptimConfig | None = None) -> dict[str, torch.optim.Optimizer]:
+        """One optimiser per loss, stepped in the update's order: `optim` (`any2policy rl --optim`; default
+        Adam at `cfg.lr`, no decay) built by the trainer's `build_optimizer` (foreach=False: exact resumes)."""
+        optim = optim or rl_optim("adam", self.cfg.lr)
+        make = lambda params, lr=optim.lr: build_optimizer(list(params), dataclasses.replace(optim, lr=lr))
         critic = list(self.critic.parameters()) + list(self.encoder.parameters()) + list(self.action_encoder.parameters())
-        opts = {"critic": adam(critic), "actor": adam(self.actor.parameters()), "alpha": adam([self.log_alpha])}
+        opts = {"critic": make(critic), "actor": make(self.actor.parameters()), "alpha": make([self.log_alpha])}
         if self.tsar is not None:
-            opts["tsar"] = adam(self.tsar.trainable_parameters(), self.tsar.cfg.lr)
+            opts["tsar"] = make(self.tsar.trainable_parameters(), self.tsar.cfg.lr)
         return opts
 
     @torch.no_grad()
