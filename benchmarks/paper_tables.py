@@ -207,8 +207,8 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     when the run is stopped before the end.
 
     Returns the stages and ``{label: ([(training seed, policy folder), ...], pairings)}``. The models of
-    training seed s live in ``OUT/models/seed-s/`` and log to :func:`eval_log`; the controls are trained
-    once, with the recording seed, and logged with it.
+    training seed s live in ``OUT/models/seed-s/`` and log to :func:`eval_log`; so do the controls of seed s
+    (``OUT/controls/`` for the first seed, ``OUT/controls/seed-s/`` after).
     """
     from any2policy.demo import DemoConfig, encoders_spec
     from any2policy.demo import build_stages as demo_stages
@@ -242,14 +242,29 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
         stages.append(Stage(f"eval-{label}@s{s}", f"evaluate {label} (seed {s}) on {pairs}", run_eval, [log],
                             needs=needs, clear=clear))
 
-    # the controls first: cheap, and every margin in the tables is measured against them
-    stages.append(base["controls"])
-    for kind in ("blind", "instruction-blind"):  # trained again (a fresh machine): its old episodes go
-        add_eval(kind, seed, out / "controls" / kind, "text:image", needs="controls")
+    # The controls first: cheap, and every margin in the tables is measured against them. Like every model
+    # they are trained at every training seed (a margin pairs on the training seed, and a control's seed
+    # moves it too); the first seed's keep the folder and stage name earlier records used.
+    seeds = train_seeds(size, seed)
+
+    def train_controls(s: int, folder: Path) -> None:
+        from any2policy.eval.controls import KINDS, ControlConfig, train_control
+
+        for kind in KINDS:
+            if not (folder / kind / "control.json").exists():
+                train_control(ds, folder / kind, ControlConfig(kind=kind, steps=size.control_steps, seed=s),
+                              encoders_spec(demo))
+
+    for s in seeds:
+        folder, name = (out / "controls", "controls") if s == seeds[0] else (out / "controls" / f"seed-{s}", f"controls@s{s}")
+        stages.append(Stage(name, f"train the blind and instruction-blind controls (seed {s})",
+                            lambda s=s, f=folder: train_controls(s, f),
+                            [folder / kind / "control.json" for kind in ("blind", "instruction-blind")]))
+        for kind in ("blind", "instruction-blind"):  # trained again (a fresh machine): its old episodes go
+            add_eval(kind, s, folder / kind, "text:image", needs=name)
 
     # Every row at the first training seed before any second seed (a stopped run has the whole table once);
     # then our further seeds, LeRobot's last: CPU-sized, each of its models still takes ~2-3 h to train here.
-    seeds = train_seeds(size, seed)
     ours = [lab for lab in model_labels() if lab in wanted and not lab.startswith("lerobot-")]
     lerobot = [lab for lab in model_labels() if lab in wanted and lab.startswith("lerobot-")]
     plan = [(seeds[0], lab) for lab in ours + lerobot] + [(s, lab) for s in seeds[1:] for lab in ours] \

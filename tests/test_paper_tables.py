@@ -32,7 +32,7 @@ def test_every_model_is_trained_on_the_same_steps_and_evaluated(pt, tmp_path):
 
 
 def test_every_model_is_trained_at_every_training_seed(pt, tmp_path, monkeypatch):
-    """small/paper train each model at 3 seeds, each into its own folder and log; controls once."""
+    """small/paper train each model at 3 seeds, each into its own folder and log; the controls too."""
     import dataclasses
 
     size = dataclasses.replace(pt.SIZES["tiny"], train_seeds=3)
@@ -40,7 +40,17 @@ def test_every_model_is_trained_at_every_training_seed(pt, tmp_path, monkeypatch
     assert pt.SIZES["small"].train_seeds == pt.SIZES["paper"].train_seeds == 3
     runs = dict(evals["any2policy"][0])
     assert sorted(runs) == [5, 6, 7] and len(set(runs.values())) == 3
-    assert [s for s, _ in evals["blind"][0]] == [5]
+    for kind in ("blind", "instruction-blind"):  # every control at every seed, each into its own folder
+        assert evals[kind][0] == [(5, tmp_path / "controls" / kind), (6, tmp_path / "controls/seed-6" / kind),
+                                  (7, tmp_path / "controls/seed-7" / kind)]
+    assert [st.name for st in stages if st.name.startswith("controls")] == ["controls", "controls@s6", "controls@s7"]
+    from any2policy.eval import controls
+
+    trained = []
+    monkeypatch.setattr(controls, "train_control", lambda ds, folder, cfg, enc: trained.append((folder, cfg.kind, cfg.seed)))
+    next(st for st in stages if st.name == "controls@s6").run()
+    assert trained == [(tmp_path / "controls/seed-6/blind", "blind", 6),
+                       (tmp_path / "controls/seed-6/instruction-blind", "instruction-blind", 6)]
     # every model at the first seed, then our further seeds, LeRobot's (hours a model on CPU) last
     names = [st.name for st in stages if st.name.startswith("train-")]
     n = len(pt.model_labels())
