@@ -382,11 +382,12 @@ class _EpisodeAligner:
                 frame[feat] = vs[0].data
             elif len(vs) == 1:
                 frame[feat] = vs[0].data
-                if vs[0].names:
-                    self.names.setdefault(feat, unique_names([(topics[feat][0], vs[0].names)]))
+                if vs[0].names and feat not in self.names:  # named once, from the first frame
+                    self.names[feat] = unique_names([(topics[feat][0], vs[0].names)])
             else:  # several topics feed one vector feature: concatenate in recipe order
                 frame[feat] = np.concatenate([np.asarray(v.data, np.float64) for v in vs])
-                self.names.setdefault(feat, unique_names(list(zip(topics[feat], (v.names for v in vs)))))
+                if feat not in self.names:
+                    self.names[feat] = unique_names(list(zip(topics[feat], (v.names for v in vs))))
         for feat in self.missing_text:
             frame[feat] = ""
         if self.hook is not None:

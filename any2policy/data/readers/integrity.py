@@ -163,11 +163,16 @@ class _McapState:
 
 def check_mcap(path: str | Path) -> Damage | None:
     """The first damage in an MCAP file (module docstring), or None."""
-    path = Path(path)
+    return _first_damage(Path(path), _walk_mcap)
+
+
+def _first_damage(path: Path, walk) -> Damage | None:
+    """Run `walk(path, size, state)` over the whole file; its first :class:`_Bad` (or any other failure) as
+    the file's Damage, with the last good topic, time and message count the walk had reached."""
     size = path.stat().st_size
-    st = _McapState()
+    st = _McapState()  # for a bag the same bookkeeping: connections as channels
     try:
-        _walk_mcap(path, size, st)
+        walk(path, size, st)
     except _Bad as e:
         return Damage(str(path), e.offset, size, e.reason, st.last_topic, st.last_t, st.messages,
                       e.span, list(e.topics or []), e.data_intact)
@@ -406,18 +411,7 @@ def _u32(fields: dict, key: str, at: int, what: str) -> int:
 
 def check_bag(path: str | Path) -> Damage | None:
     """The first damage in a ROS 1 bag (format 2.0; module docstring), or None."""
-    path = Path(path)
-    size = path.stat().st_size
-    st = _McapState()  # the same bookkeeping: connections as channels
-    try:
-        _walk_bag(path, size, st)
-    except _Bad as e:
-        return Damage(str(path), e.offset, size, e.reason, st.last_topic, st.last_t, st.messages,
-                      e.span, list(e.topics or []), e.data_intact)
-    except Exception as e:  # noqa: BLE001  (a structure no check above foresaw: still damage, never a traceback)
-        return Damage(str(path), None, size, f"could not be read to the end ({type(e).__name__}: {e})",
-                      st.last_topic, st.last_t, st.messages)
-    return None
+    return _first_damage(Path(path), _walk_bag)
 
 
 _BAG_OPS = {0x02: "message", 0x03: "bag header", 0x04: "index", 0x05: "chunk", 0x06: "chunk info", 0x07: "connection"}
