@@ -15,8 +15,10 @@ import csv
 import itertools
 import math
 
+import _toy_training as _toy
 import pytest
 import torch
+from _toy_training import mse_update
 from torch import nn
 from torch.func import functional_call
 
@@ -160,31 +162,12 @@ def test_a_dominant_negative_eigenvalue_is_not_the_sharpness():
 # the trainer
 
 
-class Toy(torch.utils.data.Dataset):
-    def __init__(self, n=40):
-        g = torch.Generator().manual_seed(1)
-        self.x = torch.randn(n, 4, generator=g)
-        self.y = torch.tanh(self.x @ torch.tensor([1.0, -2.0, 0.5, 3.0])) + 0.1
-
-    def __len__(self):
-        return len(self.x)
-
-    def __getitem__(self, i):
-        return {"x": self.x[i], "y": self.y[i]}
+def Toy():
+    return _toy.Toy(squash=True)
 
 
 def make_model():
-    torch.manual_seed(0)
-    # Dropout draws from the global torch RNG every step: the probe and the resume must both leave it alone.
-    return nn.Sequential(nn.Linear(4, 16), nn.Dropout(0.2), nn.Tanh(), nn.Linear(16, 1))
-
-
-def mse_update(model):
-    def update(batch, ctx):
-        loss = (model(batch["x"]).squeeze(-1) - batch["y"]).pow(2).mean()
-        ctx.optimize(loss)
-        return {"loss": loss.detach()}
-    return update
+    return _toy.make_model(nn.Tanh)
 
 
 def cfg(**kw):

@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from torch import nn
+from _toy_training import Toy, make_model, mse_update
 
 from any2policy.common.errors import ConfigError
 from any2policy.train import OfflineData, OptimConfig, TrainConfig, Trainer, TrainingDiverged
@@ -15,33 +15,6 @@ from any2policy.train.checkpoint import read_checkpoint
 from any2policy.train.optim import lr_factor
 
 torch.set_num_threads(1)  # tiny tensors: threads only add contention on the shared 2-core runner
-
-
-class Toy(torch.utils.data.Dataset):
-    def __init__(self, n=40):
-        g = torch.Generator().manual_seed(1)
-        self.x = torch.randn(n, 4, generator=g)
-        self.y = self.x @ torch.tensor([1.0, -2.0, 0.5, 3.0]) + 0.1
-
-    def __len__(self):
-        return len(self.x)
-
-    def __getitem__(self, i):
-        return {"x": self.x[i], "y": self.y[i]}
-
-
-def make_model():
-    torch.manual_seed(0)
-    # Dropout consumes the global torch RNG every step: resume must restore it to match.
-    return nn.Sequential(nn.Linear(4, 16), nn.Dropout(0.2), nn.ReLU(), nn.Linear(16, 1))
-
-
-def mse_update(model):
-    def update(batch, ctx):
-        loss = (model(batch["x"]).squeeze(-1) - batch["y"]).pow(2).mean()
-        ctx.optimize(loss)
-        return {"loss": loss.detach()}
-    return update
 
 
 def cfg(**kw):
