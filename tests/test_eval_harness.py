@@ -289,3 +289,39 @@ def test_the_training_seed_comes_from_the_run_or_the_flag(tmp_path):
     assert [r.train_seed for r in evaluate(EvalConfig(**base, train_seed=6))] == [6]
     assert sorted(r.train_seed for r in read_records([tmp_path / "ev" / "episodes.jsonl"])) == [5, 6]
     assert [r.train_seed for r in evaluate(EvalConfig(**base))] == [0]  # the expert's own: 0
+
+
+def test_the_given_goal_is_where_the_experts_episode_of_the_same_scene_ends_and_grasps(tmp_path):
+    """`eval --goal-given` reads the hindsight labels of the scripted expert's own episode on the scene:
+    on push, the final hand point lies over the asked pad (not its siblings) and the grasp point over the
+    puck; asking for it of a policy with no goal head is refused by name."""
+    from any2policy.envs.suite import SimConfig, make_env
+    from any2policy.envs.tasks import family_tasks
+    from any2policy.eval.harness import check_goal_given
+    from any2policy.eval.rollout import expert_hindsight
+
+    xyz = (9, 10, 11)  # the suite state's end-effector position
+    for task in family_tasks("push-colors")[:2]:
+        env = make_env(task, 20000, SimConfig(cameras=(), depth_cameras=()), split="test", render=False)
+        env.reset()
+        puck = env.mw._get_pos_objects()[:3].copy()
+        goal = expert_hindsight(env, ("hindsight:final", "hindsight:grasp"), xyz + xyz, max_steps=100)
+        assert env.succeeded, task  # the expert's episode it read did push the puck home
+        final, grasp = goal[:3], goal[3:]
+        pads = np.stack([env.goal_point(i) for i in range(3)])
+        assert int(np.argmin(np.linalg.norm(pads[:, :2] - final[:2], axis=1))) == env.task.goal_index, task
+        assert np.linalg.norm(grasp[:2] - puck[:2]) < 0.03, (task, grasp, puck)
+        env.close()
+    with pytest.raises(ConfigError, match="not an Any2Policy run"):
+        check_goal_given("expert")
+    import json
+
+    for sample in ({}, {"goal_key": "init_positions.goal"}):  # no goal head; a goal from a simulator field
+        run = tmp_path / f"run{len(sample)}" / "pretrained_model"
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"type": "any2policy", "policy": {"goal_dim": 3 if sample else 0},
+                                                     "sample": sample}))
+        with pytest.raises(ConfigError, match="no goal head trained on hindsight labels"):
+            check_goal_given(str(run.parent))
+    with pytest.raises(ConfigError, match="hindsight"):
+        expert_hindsight(None, ("init_positions.goal",), xyz, max_steps=10)

@@ -370,6 +370,55 @@ def test_goal_controller_maps_state_and_goal_straight_to_the_actions():
     assert tiny_policy(goal_dim=0, goal_token=True).controller is None  # nothing to read without a goal head
 
 
+def test_controller_fit_own_gives_the_controller_its_own_bc_term_and_the_head_the_residual():
+    """`controller_fit: own`: the controller is fitted to the chunk by itself (the sum's term sends it no
+    gradient), the transformer head is fitted on top of its detached output; the outputs are the sum either way."""
+    from any2policy.objectives.bc import bc_loss
+
+    kw = dict(goal_dim=3, goal_token=True, goal_readout="memory", goal_state_index=(1, 2, 3), modality_sampling="none")
+    joint, own = tiny_policy(**kw), tiny_policy(**kw, controller_fit="own")
+    own.load_state_dict(joint.state_dict())
+    batch = tiny_batch()
+    for p in (joint, own):
+        p.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
+    torch.testing.assert_close(own.eval()(batch), joint.eval()(batch))  # the same sum
+    own.train()
+    loss, metrics = bc_loss(own, batch)
+    assert float(metrics["loss_total"]) == pytest.approx(float(metrics["loss"] + metrics["control_mse"]))
+    own.zero_grad()
+    loss.backward()
+    got = own.controller.fc.weight.grad.clone()
+    assert own.head.fc.weight.grad.abs().sum() > 0
+    # the controller's gradient is that of its own term alone, L_BC(c)
+    own.zero_grad()
+    control = own.forward_with_goal(batch, with_estimate=True)[1].control  # [B, 1, A]
+    (control - own.normalize_action(batch["action"])[:, None]).pow(2).mean().backward()
+    torch.testing.assert_close(got, own.controller.fc.weight.grad)
+    assert "control_mse" not in bc_loss(joint.train(), batch)[1]  # joint: one term, as before
+    with pytest.raises(ConfigError, match="controller_fit"):
+        tiny_policy(goal_dim=3, goal_token=True, controller_fit="alone")
+
+
+def test_given_goal_replaces_the_heads_estimate_for_one_episode():
+    """`Any2PolicyAgent.give_goal`: the goal token and controller read the given goal (dataset units) until
+    the next `reset`; a goal of the wrong size is refused."""
+    from any2policy.policy.control import GivenGoal
+
+    policy = tiny_policy(goal_dim=3, goal_token=True, goal_readout="memory", goal_state_index=(1, 2, 3)).eval()
+    policy.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
+    batch = tiny_batch()
+    given = np.array([1.5, -0.5, 0.5], np.float32)
+    read = []
+    filt = GivenGoal(policy, given)
+    out = policy.predict_action(batch, goal_filter=lambda g: read.append(g) or filt(g))
+    torch.testing.assert_close(filt(torch.zeros(5, 3)), torch.tensor([[0.5, -0.5, 0.0]]).expand(5, 3))
+    fixed = torch.tensor([[0.5, -0.5, 0.0]]).expand(5, 3)
+    torch.testing.assert_close(out, policy.predict_action(batch, goal_filter=lambda g: fixed))
+    assert not torch.allclose(out, policy.predict_action(batch))  # the estimate would have moved the actions
+    with pytest.raises(ConfigError, match="goal_dim 3"):
+        GivenGoal(policy, np.zeros(6))
+
+
 def test_goal_filter_mean_feeds_the_running_mean_of_the_episodes_estimates():
     """`goal_filter: mean`: at step k the goal token reads the mean of the k estimates so far; `reset`
     starts a new episode; an unknown filter is refused by name."""

@@ -48,6 +48,10 @@ def add_arguments(p) -> None:
     p.add_argument("--swap", action="store_true",
                    help="the swap control: also run every family episode with a sibling goal's instruction (same "
                    "scene, success on the asked goal); the report gives the swap gap")
+    p.add_argument("--goal-given", action="store_true",
+                   help="Any2Policy runs with a goal head: give each episode the goal the scripted expert's episode "
+                   "of the same scene gives in hindsight, in place of the head's estimate (how the policy acts once "
+                   "it knows the goal); logged as LABEL+given-goal")
     p.add_argument("--train-seed", type=int, default=None, metavar="SEED",
                    help="training seed logged with every episode (the bootstrap's upper level; default: the run's "
                    "config.yaml train.seed, a control's seed, else 0)")
@@ -64,7 +68,8 @@ def run(args) -> int:
                      workers=args.workers, max_steps=args.max_steps, videos_per_pairing=args.videos,
                      dataset=args.dataset, label=args.label, device=args.device,
                      temporal_ensemble=args.temporal_ensemble, goal_filter=args.goal_filter, mesh_faces=args.mesh_faces, operator=args.operator,
-                     scene_view=args.scene_view, swap=args.swap, train_seed=args.train_seed)
+                     scene_view=args.scene_view, swap=args.swap, goal_given=args.goal_given,
+                     train_seed=args.train_seed)
     mine = evaluate(cfg)
     for line in summary_lines(mine):
         print(line)

@@ -61,6 +61,10 @@ class EvalConfig:
     operator: str = "metaworld"
     # the swap control: also run every family episode with a sibling goal's instruction (`swap_sibling`)
     swap: bool = False
+    # Any2Policy runs with a goal head: every episode's goal token and controller read the goal the scripted
+    # expert's own episode of the same scene gives in hindsight (`rollout.expert_hindsight`), not the head's
+    # estimate: how well the policy acts once it knows the goal. Its episodes log as LABEL+given-goal.
+    goal_given: bool = False
     # training seed of the evaluated model, logged per episode (the bootstrap's upper level); None = the
     # run's own (`loading.resolve_train_seed`: config.yaml train.seed, control.json's seed, else 0)
     train_seed: int | None = None
@@ -71,7 +75,7 @@ class EvalConfig:
 # is not among them: one label may cover several runs on different pairings (paper_tables'
 # modality-specific models).
 OUTCOME_SETTINGS = ("max_steps", "mesh_faces", "scene_view", "operator", "temporal_ensemble", "goal_filter",
-                    "dataset")
+                    "goal_given", "dataset")
 
 
 def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = False) -> None:
@@ -95,6 +99,23 @@ def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = Fals
     if changed:
         raise ConfigError(f"{saved}: the episodes logged as {cfg.label!r} in this folder ran with other settings "
                           f"({'; '.join(changed)}); they would be mixed with these: use another --out or --label")
+
+
+def check_goal_given(policy: str) -> None:
+    """`goal_given` needs an Any2Policy run with a goal head trained on hindsight labels."""
+    from any2policy.encoders.dataset import HINDSIGHT
+    from any2policy.eval.loading import policy_kind, run_folder
+
+    if policy_kind(policy) != "any2policy":
+        raise ConfigError(f"--goal-given: {policy} is not an Any2Policy run (only its goal token can be given a goal)")
+    run = run_folder(policy)
+    config = next((p / "config.json" for p in (run / "pretrained_model", run) if (p / "config.json").is_file()), None)
+    meta = json.loads(config.read_text()) if config is not None else {}
+    sample = meta.get("sample") or {}
+    keys = [sample.get("goal_key"), *sample.get("goal_context", [])] if sample.get("goal_key") else []
+    if not (meta.get("policy") or {}).get("goal_dim") or not keys or any(k not in HINDSIGHT for k in keys):
+        raise ConfigError(f"--goal-given: {policy} has no goal head trained on hindsight labels "
+                          f"({', '.join(HINDSIGHT)}; its goal labels: {keys or 'none'})")
 
 
 def untakeable_pairings(policy: str, pairings: list[str]) -> tuple[list[str], str]:
@@ -237,6 +258,11 @@ def _run_job(job: Job, ctx: dict | None = None) -> EpisodeRecord:
         text, _ = ctx["instructions"](source, Pairing(("text",), pairing.observations), job.seed)
         instruction = {**instruction, "text": text["text"]}
     named = get_task(source).goal_index if job.instruction_task else None
+    if cfg.goal_given:  # the asked goal's, also in a swap episode: what the policy does with a known goal
+        from any2policy.eval.rollout import expert_hindsight
+
+        kinds, names = policy.goal_labels
+        policy.given_goal = expert_hindsight(env, kinds, names, ctx["max_steps"])
     out = run_episode(env, policy, instruction, pairing, ctx["builder"], job.seed, ctx["max_steps"],
                       record_video=bool(job.video), named_goal=named)
     if job.video and out.frames:
@@ -284,6 +310,10 @@ def evaluate(cfg: EvalConfig) -> list[EpisodeRecord]:
     label = cfg.label or resolve_label(cfg.policy)
     if derived and label == "expert" and cfg.operator != "metaworld":
         label = f"expert-{cfg.operator}"  # another operator is another policy: never "done" by the first's episodes
+    if cfg.goal_given:
+        check_goal_given(cfg.policy)
+        if derived:
+            label = f"{label}+given-goal"  # another condition of the same model: its own rows in the report
     cfg.label = label
     tasks = resolve_tasks(cfg)
     cfg.tasks = tasks

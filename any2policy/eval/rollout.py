@@ -152,6 +152,35 @@ def run_episode(env, policy: Policy, instruction: dict[str, Any], pairing: Pairi
     return EpisodeOutcome(success, steps, ret, time.perf_counter() - t0, frames, first, target.value)
 
 
+def expert_hindsight(env, kinds: tuple[str, ...], state_index: tuple[int, ...], max_steps: int,
+                     gripper: int = 3) -> np.ndarray:
+    """The hindsight goal labels `[G]` of the scripted expert's own episode on `env`'s scene (its current
+    seed), read as training reads them from a demonstration (`encoders.dataset.hindsight_frame`: the last
+    frame, or where the gripper command first passes its midpoint): the goal a demonstration of this same
+    scene would carry. `state_index` gives, per goal value, its index in the robot state (the policy's
+    `goal_state_index`: G = len(kinds) x the points' size); `gripper` is the action's gripper index.
+    The evaluation's "goal given" row; the episode that follows resets the environment again."""
+    from any2policy.encoders.dataset import HINDSIGHT, hindsight_frame
+
+    bad = [k for k in kinds if k not in HINDSIGHT]
+    if bad or not kinds or len(state_index) % len(kinds):
+        raise ConfigError(f"a given goal is made of hindsight labels ({', '.join(HINDSIGHT)}) with one state index "
+                          f"per value; got labels {list(kinds)} and state indices {list(state_index)}")
+    per = len(state_index) // len(kinds)
+    obs = env.reset()
+    states, grips = [], []
+    for _ in range(max_steps):
+        action = np.asarray(env.expert_action(obs), np.float32)
+        states.append(np.asarray(obs.state, np.float32))  # frame t: the state the action at t was chosen in
+        grips.append(float(action[gripper]))
+        obs, _, done = env.step(action)
+        if done:
+            break
+    parts = [states[hindsight_frame(k, np.asarray(grips))][list(state_index[i * per:(i + 1) * per])]
+             for i, k in enumerate(kinds)]
+    return np.concatenate(parts).astype(np.float32)
+
+
 def write_video(path, frames: list[np.ndarray], fps: int = 20) -> None:
     """A rollout mp4 (h264, yuv420p) of uint8 [H, W, 3] frames: the same writer as the demo-video assets."""
     from any2policy.data.instructions import write_mp4

@@ -70,6 +70,27 @@ class RunningMean:
         return self._sum / self._n
 
 
+class GivenGoal:
+    """A fixed goal `[G]` in the dataset's units in place of the goal head's estimate (`Agent.give_goal`).
+
+    The evaluation's diagnostic row "with the goal given": what the controller and the action head do once
+    the goal is known, apart from how well the head reads it from the instruction.
+    """
+
+    def __init__(self, policy: Any2Policy, goal: np.ndarray):
+        goal = torch.as_tensor(np.asarray(goal, np.float32)).reshape(1, -1)
+        if goal.shape[1] != policy.cfg.goal_dim:
+            raise ConfigError(f"give_goal: a goal of {goal.shape[1]} values, but the policy's goal head has "
+                              f"goal_dim {policy.cfg.goal_dim}")
+        self._normalised = policy.normalize_goal(goal.to(policy.goal_mean))  # [1, G]
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, estimate: torch.Tensor) -> torch.Tensor:
+        return self._normalised.expand_as(estimate)
+
+
 class Any2PolicyAgent:
     """`reset(instruction)` / `act(observation)` around a trained :class:`Any2Policy` and its encoders.
 
@@ -77,7 +98,8 @@ class Any2PolicyAgent:
     "video_demo": uint8 [T, H, W, 3]}` (any subset; modalities the policy was not trained on are ignored).
     observation: `{"image": uint8 [H, W, 3], "pointcloud": float32 [N, 6], "pointcloud_mask": bool [N],
     "state": float32 [S]}` (any subset the policy reads).
-    With `goal_filter: mean` the goal token reads the running mean of the episode's goal estimates.
+    With `goal_filter: mean` the goal token reads the running mean of the episode's goal estimates;
+    `give_goal(goal)` after `reset` replaces the estimates with a known goal for that episode.
     With action chunking (H > 1) the first action of each predicted chunk is executed (receding horizon),
     or, with `temporal_ensemble` (default: the policy config's `temporal_ensemble_coeff`), the
     :class:`TemporalEnsemble` of every chunk's prediction for this step.
@@ -101,6 +123,7 @@ class Any2PolicyAgent:
         if goal_filter is not None and goal_filter not in GOAL_FILTERS:
             raise ConfigError(f"goal_filter must be one of {GOAL_FILTERS} (got {goal_filter!r})")
         self.goal_filter = RunningMean() if (goal_filter or cfg.goal_filter) == "mean" else None
+        self._given: GivenGoal | None = None  # this episode's known goal (`give_goal`)
 
     def use_observations(self, modalities: tuple[str, ...] | None = None) -> None:
         """Feed only these observation modalities to the policy from now on (None: all it was trained on).
@@ -128,6 +151,14 @@ class Any2PolicyAgent:
             {**self._to_device(self.encoder.encode_instruction(raw)),
              "prev_action": torch.zeros(1, self.policy.cfg.action_dim, device=self.device)})
         self._prev_action = None
+        self._given = None
+
+    def give_goal(self, goal: np.ndarray) -> None:
+        """For this episode, the goal token and the goal controller read `goal` `[G]` (dataset units, in
+        the order of the policy's goal labels: `goal_key`, then each `goal_context`), not the head's estimate."""
+        if self.policy.cfg.goal_dim == 0 or (self.policy.goal_in is None and self.policy.controller is None):
+            raise ConfigError("give_goal: this policy has no goal token or goal controller to give a goal to")
+        self._given = GivenGoal(self.policy, goal)
 
     @torch.inference_mode()
     def act(self, observation: Mapping[str, Any]) -> np.ndarray:
@@ -140,7 +171,8 @@ class Any2PolicyAgent:
         A = self.policy.cfg.action_dim
         batch["prev_action"] = self._prev_action if self._prev_action is not None else torch.zeros(1, A, device=self.device)
         batch["prev_action_valid"] = torch.tensor([self._prev_action is not None], device=self.device)
-        chunk = self.policy.predict_action(batch, instruction=self._instruction, goal_filter=self.goal_filter)  # [1, H, A]
+        goal_filter = self._given if self._given is not None else self.goal_filter
+        chunk = self.policy.predict_action(batch, instruction=self._instruction, goal_filter=goal_filter)  # [1, H, A]
         if self.ensemble is None:
             action = chunk[:, 0]  # [1, A]
         else:
