@@ -10,7 +10,7 @@ import pytest
 import torch
 from _synth_policy import MODALITY_KEYS, synth_batch, tiny_config, without
 
-from any2policy.common.errors import ConfigError
+from any2policy.common.errors import ConfigError, MissingCheckpoint
 from any2policy.policy import INSTRUCTIONS, OBSERVATIONS, Any2Policy
 
 ALIGNMENTS = ("a", "b", "c", "none")
@@ -226,17 +226,16 @@ def test_the_state_reaches_the_rollout_through_its_own_token(tmp_path):
     model.rollout_pos = torch.nn.Parameter(model.rollout_pos[:, [0, 2, 3]])
     torch.testing.assert_close(model(batch), model(moved))
 
-    # A checkpoint from before the token existed (no `state_token` in its config) loads without one.
+    # A checkpoint whose weights its config.json does not describe is refused, naming the keys.
     torch.manual_seed(0)
     old = randomised(Any2Policy(tiny_config(state_token=False)))
     old.save_pretrained(tmp_path / "pm")
     cfg_file = tmp_path / "pm" / "config.json"
     meta = json.loads(cfg_file.read_text())
-    del meta["policy"]["state_token"]
+    meta["policy"]["state_token"] = True
     cfg_file.write_text(json.dumps(meta))
-    loaded, _ = Any2Policy.from_pretrained(tmp_path / "pm")
-    assert loaded.state_in is None
-    torch.testing.assert_close(loaded(batch), old(batch))
+    with pytest.raises(MissingCheckpoint, match="does not match its config.json"):
+        Any2Policy.from_pretrained(tmp_path / "pm")
 
 
 def test_temporal_ensemble_averages_every_chunks_prediction_for_the_current_step():
@@ -298,15 +297,14 @@ def test_feature_statistics_standardise_the_frozen_tokens(tmp_path):
     # mean was 60x their spread.
     z = (batch["obs.image"] - model.feat_image_mean) / model.feat_image_std
     assert float(z.mean(0).abs().mean()) < 0.3 and 0.7 < float(z.std(0).mean()) < 1.1
-    # Saved with the weights; a checkpoint from before the statistics existed loads with identity stats.
+    # Saved with the weights; weights without them are refused, naming the statistics they lack.
     model.save_pretrained(tmp_path / "pm")
     loaded, _ = Any2Policy.from_pretrained(tmp_path / "pm")
     torch.testing.assert_close(loaded(batch), model(batch))
     weights = {k: v for k, v in load_file(str(tmp_path / "pm" / "model.safetensors")).items() if not k.startswith("feat_")}
     save_file(weights, str(tmp_path / "pm" / "model.safetensors"))
-    old, _ = Any2Policy.from_pretrained(tmp_path / "pm")
-    assert float(old.feat_image_std.min()) == 1.0 and float(old.feat_image_mean.abs().max()) == 0.0
-    torch.testing.assert_close(old(batch), base)
+    with pytest.raises(MissingCheckpoint, match="missing.*feat_"):
+        Any2Policy.from_pretrained(tmp_path / "pm")
 
 
 def test_the_grid_token_reads_where_a_feature_is():

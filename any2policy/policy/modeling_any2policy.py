@@ -877,12 +877,13 @@ class Any2Policy(nn.Module):
         if not (directory / "config.json").is_file() or not (directory / "model.safetensors").is_file():
             raise MissingCheckpoint(f"{directory}: no config.json + model.safetensors (an exported pretrained_model/)")
         meta = json.loads((directory / "config.json").read_text())
-        # A model saved before the rollout state token existed was built without one.
-        meta["policy"].setdefault("state_token", False)
         model = cls(from_dict(Any2PolicyConfig, meta["policy"], where=f"{directory}/config.json:policy"))
-        missing, unexpected = model.load_state_dict(load_file(str(directory / "model.safetensors")), strict=False)
-        # A model saved before feature statistics existed has none: identity stats, the same outputs.
-        missing = [k for k in missing if not k.startswith("feat_")]
+        try:
+            missing, unexpected = model.load_state_dict(load_file(str(directory / "model.safetensors")), strict=False)
+        except RuntimeError as e:  # a tensor of another shape than its config.json builds
+            shapes = [line.strip() for line in str(e).splitlines() if "size mismatch" in line]
+            raise MissingCheckpoint(f"{directory}/model.safetensors does not match its config.json: "
+                                    f"{'; '.join(shapes[:3]) or e}") from None
         if missing or unexpected:
             raise MissingCheckpoint(f"{directory}/model.safetensors does not match its config.json: "
                                     f"missing {missing[:5]}, unexpected {unexpected[:5]}")
