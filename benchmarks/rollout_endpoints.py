@@ -17,8 +17,14 @@ how the policy's actions agree with the scripted expert's for the same states al
 (cosine and the ratio of their lengths at control steps 0, 2, 4, ...): a policy that heads the right way
 and then slows down long before the goal shows a falling ratio.
 
-`--oracle-goal` (models with `goal_token`) feeds the episode's true goal to the goal token instead of the
-goal head's estimate: what the actions do when the goal is known, the control ceiling of the model.
+On push it also prints the hand-to-puck distance (fingertip centre to puck centre) at the step the
+gripper command first passes half-way to closed: a grasp the expert makes within ~2 cm, and one that
+starts farther off closes the fingers beside the puck.
+
+`--goal-given` (models with a goal head on hindsight labels) gives every episode the goal the scripted
+expert's own episode of the scene gives in hindsight, as `any2policy eval --goal-given` does: what the
+actions do when the goal is known. `--split train` rolls out on the recorded training scenes (pass their
+seeds, e.g. `--seed 1000000`): a policy that fails there too fails at control, not at generalising.
 """
 
 from __future__ import annotations
@@ -54,6 +60,8 @@ class ExpertTrace:
         self.env = env
         self.policy, self.expert = [], []
         self.hand, self.obj = [], []  # [3] per step after the action: fingertips, object (world, m)
+        self.grip = []  # the gripper command per step, as the env applies it
+        self.before = []  # fingertips - object distance (m) before each step's action
         self.first = ""  # the episode's first target (any2policy.eval.rollout.FirstTarget), set by `tally`
         self.success = False  # set by `tally`
 
@@ -62,6 +70,8 @@ class ExpertTrace:
 
         def step(action):
             self.policy.append(np.clip(np.asarray(action, np.float64), -1.0, 1.0)[:3])  # as the env applies it
+            self.grip.append(float(np.clip(np.asarray(action, np.float64)[3], -1.0, 1.0)))
+            self.before.append(float(np.linalg.norm(self.env.mw.tcp_center - self.env.mw._get_pos_objects()[:3])))
             self.expert.append(np.clip(self.env.expert_action(), -1.0, 1.0)[:3])
             out = self._step(action)
             self.hand.append(np.array(self.env.mw.tcp_center))
@@ -111,59 +121,41 @@ def push_phases(traces: list[ExpertTrace], successes: list[bool]) -> dict[str, i
     return out
 
 
-def goal_keys(run: Path) -> tuple[str, ...]:
-    """The episode vectors a run's goal head was trained on: its `aux.goal_key`, then `aux.goal_context`."""
-    from any2policy.eval.loading import run_folder
-    from any2policy.train.config import AuxConfig, from_dict, load_yaml
-
-    aux = from_dict(AuxConfig, load_yaml(run_folder(run) / "config.yaml").get("aux", {}), where="aux")  # its defaults
-    return (aux.goal_key, *aux.goal_context)
+GRIP_HALF = 0.3  # half-way to the push expert's closed command (0.6; open is 0)
 
 
-def oracle_goal(model, current_env, keys=("init_positions.goal",)) -> None:
-    """Make `model` (an `Any2Policy` with `goal_token`) read the true goal of `current_env()`'s episode
-    instead of its goal head's estimate: the vectors at `keys` (`goal_keys`) of the episode's start
-    positions, as the recording wrote them (`SuiteEnv.init_positions`)."""
-    import torch
-
-    from any2policy.encoders.dataset import episode_vector
-
-    if model.goal_in is None:
-        raise SystemExit("--oracle-goal needs a model trained with policy.goal_token")
-
-    from any2policy.policy.modeling_any2policy import GoalEstimate
-
-    def true_goal(memory, mask, spatial=None, cache=None):
-        row = {"init_positions": current_env().init_positions()}
-        g = torch.as_tensor(np.concatenate([episode_vector(row, k) for k in keys]), dtype=memory.dtype,
-                            device=memory.device)
-        return GoalEstimate(model.normalize_goal(g).expand(memory.shape[0], -1))
-
-    model._goal = true_goal
+def grasp_distances(traces: list[ExpertTrace]) -> list[float]:
+    """Per push episode whose gripper command passes GRIP_HALF: the fingertip-puck distance (m) then."""
+    out = []
+    for t in traces:
+        k = next((i for i, g in enumerate(t.grip) if g > GRIP_HALF), None)
+        if k is not None:
+            out.append(t.before[k])
+    return out
 
 
 def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
-          traces: dict[str, list[ExpertTrace]] | None = None, oracle: tuple[str, ...] = ()) -> dict[str, collections.Counter]:
+          traces: dict[str, list[ExpertTrace]] | None = None, goal_given: bool = False) -> dict[str, collections.Counter]:
     """family -> Counter of `classify` outcomes over `tasks` x `seeds`, rolled out in the harness's
     context `ctx` (`any2policy.eval.loading.build_context`) exactly as `any2policy eval` rolls them.
-    `traces` (family -> list) collects each episode's `ExpertTrace`; `oracle` (goal keys) feeds the goal
-    token the true goal (`oracle_goal`)."""
+    `traces` (family -> list) collects each episode's `ExpertTrace`; `goal_given`: each episode's goal
+    token and controller read the expert's hindsight goal of the scene (`rollout.expert_hindsight`)."""
+    from any2policy.envs.tasks import get_task
     from any2policy.eval.harness import _env_for
     from any2policy.eval.pairings import Pairing
-    from any2policy.eval.rollout import run_episode
+    from any2policy.eval.rollout import expert_hindsight, run_episode
 
     pairing = Pairing.parse(pair)
     out: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
-    current: dict[str, object] = {}
-    if oracle:
-        oracle_goal(ctx["policy"].agent.policy, lambda: current["env"], oracle)
-    from any2policy.envs.tasks import get_task
 
     for task in tasks:
         fam = get_task(task).family_spec.base  # "reach" / "push" / "pick-place"
         for seed in seeds:
-            env = current["env"] = _env_for(ctx, task, seed)
+            env = _env_for(ctx, task, seed)
             instruction, _ = ctx["instructions"](task, pairing, seed)
+            if goal_given:
+                kinds, index = ctx["policy"].goal_labels
+                ctx["policy"].given_goal = expert_hindsight(env, kinds, index, ctx["max_steps"])
             with ExpertTrace(env) as trace:
                 ep = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], seed, ctx["max_steps"])
             trace.first, trace.success = ep.first_target, ep.success
@@ -198,29 +190,40 @@ def main() -> None:
     ap.add_argument("--operator", choices=OPERATORS, default="metaworld",
                     help="the scripted operator the agreement is measured against: the one the data was recorded "
                          "with (default: %(default)s)")
-    ap.add_argument("--oracle-goal", action="store_true",
-                    help="feed the goal token the true goal (models trained with policy.goal_token)")
+    ap.add_argument("--goal-given", action="store_true",
+                    help="give every episode the expert's hindsight goal of its scene (as `any2policy eval --goal-given`)")
+    ap.add_argument("--split", choices=("test", "train"), default="test",
+                    help="test scenes (default), or the recorded training scenes (with their seeds, e.g. --seed 1000000)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     ctx = build_context(EvalConfig(policy=args.policy, out=str(ROOT / "runs" / "rollout_endpoints"),
                                    dataset=str(args.dataset), episodes=args.episodes, seed=args.seed,
                                    operator=args.operator, mesh_faces=args.mesh_faces))
+    from any2policy.envs.suite import make_env
     from any2policy.envs.tasks import get_task
+    from any2policy.eval.harness import check_goal_given
 
+    if args.goal_given:
+        check_goal_given(args.policy)
+    if args.split == "train":
+        ctx["make_env"] = lambda task, seed: make_env(task, seed, ctx["sim"], split="train")
     # the multi-goal families' tasks only: the stock `reach` / `push` of the paper suite have no targets
     tasks = sorted(t for t in dataset_tasks(args.dataset)
                    if get_task(t).family_spec is not None and get_task(t).family_spec.base in args.families.split(","))
     for pair in args.pairs.split(","):
         traces: dict[str, list[ExpertTrace]] = {}
         seeds = range(args.seed, args.seed + args.episodes)
-        oracle = goal_keys(Path(args.policy)) if args.oracle_goal else ()
-        for fam, c in tally(ctx, tasks, pair, seeds, args.near, traces, oracle).items():
+        for fam, c in tally(ctx, tasks, pair, seeds, args.near, traces, args.goal_given).items():
             print(f"{pair:18s} {fam:6s} ({sum(c.values())} episodes): " + ", ".join(f"{k} {c[k]}" for k in OUTCOMES))
             first = collections.Counter(t.first for t in traces[fam])
             print("    first target within 5 cm: " + ", ".join(f"{k} {first[k]}" for k in ("named", "another", "none")))
             if fam == "push":
                 phases = push_phases(traces[fam], [t.success for t in traces[fam]])
                 print("    push phases reached: " + ", ".join(f"{k} {v}" for k, v in phases.items()))
+                d = np.asarray(grasp_distances(traces[fam])) * 100
+                if len(d):
+                    print(f"    hand-puck distance when the gripper passes half-way ({len(d)} episodes): median "
+                          f"{np.median(d):.1f} cm, quartiles {np.percentile(d, 25):.1f}-{np.percentile(d, 75):.1f} cm")
             print("    agreement with the expert (step: episodes, cosine, |policy|/|expert|): " + " | ".join(
                 f"{k}: {n}, {cos:+.2f}, {ratio:.2f}" for k, n, cos, ratio in agreement(traces[fam], range(0, 40, 2))))
 

@@ -56,52 +56,23 @@ def test_the_expert_ends_at_the_named_target_and_a_random_policy_does_not():
     assert dist[named] < 0.05 and dist.argmin() == named
 
 
-def test_goal_keys_are_the_runs_goal_key_then_its_context(tmp_path):
-    (tmp_path / "config.yaml").write_text("aux:\n  goal_key: init_positions.goal\n  goal_context: [init_positions.object]\n")
-    assert _module().goal_keys(tmp_path) == ("init_positions.goal", "init_positions.object")
-    assert _module().goal_keys(tmp_path / "pretrained_model") == ("init_positions.goal", "init_positions.object")
-    (tmp_path / "config.yaml").write_text("aux:\n  goal_weight: 1.0\n")
-    assert _module().goal_keys(tmp_path) == ("hindsight:final", "hindsight:grasp")  # the defaults
+def test_the_experts_push_grasp_is_measured_where_its_gripper_closes():
+    """`grasp_distances`: the fingertip-puck distance at the step the gripper command first passes
+    half-way; the expert closes over the puck, a policy that never closes gives no entry."""
+    from any2policy.common.mujoco_setup import setup_mujoco
 
+    setup_mujoco()
+    from any2policy.eval.harness import EvalConfig
+    from any2policy.eval.loading import build_context
 
-def test_oracle_goal_feeds_the_episode_goal_to_the_goal_token():
-    """`oracle_goal`: the model's goal (and so its goal token) is the current episode's true target,
-    normalised with the model's goal stats; a model without the token is refused."""
-    from types import SimpleNamespace
-
-    import torch
-
-    from any2policy.policy import Any2PolicyConfig
-    from any2policy.policy.modeling_any2policy import Any2Policy
-
-    def tiny(goal_token):
-        torch.manual_seed(0)
-        m = Any2Policy(Any2PolicyConfig(observations=("image", "state"), instructions=("text",),
-                                        feature_dims={"image": 8, "text": 6}, state_dim=4, action_dim=3, d_model=16,
-                                        n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=3,
-                                        goal_token=goal_token, goal_token_teacher=0.0)).eval()
-        m.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.full((3,), 0.5), goal_std=torch.full((3,), 2.0))
-        return m
-
-    g = torch.Generator().manual_seed(1)
-    batch = {"obs.image": torch.randn(2, 81, 8, generator=g), "obs.state": torch.randn(2, 4, generator=g),
-             "ins.text": torch.randn(2, 1, 6, generator=g)}
-    start = {"goal": [0.1, 0.8, 0.15], "object": [0.0, 0.6, 0.02]}
-    model, env = tiny(True), SimpleNamespace(init_positions=lambda: dict(start))
-    own = model(batch)
-    _module().oracle_goal(model, lambda: env)
-    expect = (torch.tensor([0.1, 0.8, 0.15]) - 0.5) / 2.0
-    torch.testing.assert_close(model.goal(batch), expect.expand(2, -1))
-    told = model(batch)
-    assert not torch.allclose(told, own)
-    start["goal"] = [-0.1, 0.7, 0.15]  # another episode, another goal: other actions
-    assert not torch.allclose(model(batch), told)
-    # a head trained on the goal and a context vector gets both, in the run's order
-    wide = Any2Policy(Any2PolicyConfig(observations=("image", "state"), instructions=("text",),
-                                       feature_dims={"image": 8, "text": 6}, state_dim=4, action_dim=3, d_model=16,
-                                       n_head=2, n_layer=1, tokenlearner_hidden=8, dropout=0.0, goal_dim=6,
-                                       goal_token=True)).eval()
-    _module().oracle_goal(wide, lambda: env, ("init_positions.goal", "init_positions.object"))
-    torch.testing.assert_close(wide.goal(batch)[0], torch.tensor([-0.1, 0.7, 0.15, 0.0, 0.6, 0.02]))
-    with pytest.raises(SystemExit, match="goal_token"):
-        _module().oracle_goal(tiny(False), lambda: env)
+    mod = _module()
+    tasks = ["push-blue"]
+    ctx = build_context(EvalConfig(policy="expert", out="unused", tasks=tasks, max_steps=60, seed=10000))
+    traces = {}
+    got = mod.tally(ctx, tasks, "text:image", range(10000, 10002), near=0.08, traces=traces)["push"]
+    assert got["success"] == 2, got
+    d = mod.grasp_distances(traces["push"])
+    assert len(d) == 2 and all(0.0 < x < 0.1 for x in d), d
+    assert all(t.grip[0] <= mod.GRIP_HALF for t in traces["push"])  # it starts open
+    traces["push"][0].grip = [0.0] * len(traces["push"][0].grip)
+    assert len(mod.grasp_distances(traces["push"])) == 1

@@ -280,6 +280,7 @@ def build_context(cfg) -> dict[str, Any]:
         "policy": load_policy(cfg),
         "instructions": InstructionProvider(dataset),
         "builder": ObservationBuilder(dataset_recipe(dataset), camera=sim.cameras[0]),
+        "sim": sim,
         "make_env": lambda task, seed: make_env(task, seed, sim, split="test"),
         "max_steps": max_steps,
         "fps": round(sim.control_hz),
