@@ -7,7 +7,7 @@ import pytest
 from _synth_convert import S, image, joint, merge, text, vec
 
 from any2policy.common.errors import DataError
-from any2policy.data.messages import VectorMsg
+from any2policy.data.messages import ImageMsg, VectorMsg
 from any2policy.data.recipe import Recipe
 from any2policy.data.sync import align_recording, slerp
 
@@ -315,3 +315,38 @@ def test_two_publishers_on_one_joint_state_topic_are_refused_or_picked_by_joints
     assert np.all(ep.frames["observation.state"] == 1.0) and ep.feature_names["observation.state"] == ["l1", "l2"]
     assert any("/state: 50 JointState message(s) without the recipe's joints ['l1', 'l2'] skipped" in w
                for w in aligner.warnings)
+
+
+def test_one_image_gives_one_frame_and_frames_are_not_duplicated_past_a_streams_end():
+    """A nearest stream's last sample is not repeated into the grid points after it, even within the
+    tolerance: one image at 30 fps is one frame, not two of the same picture."""
+    cam = [("/cam", int(0.3 * S), image(1))]
+    cmds = [("/cmd", int(t * S), vec([0])) for t in np.arange(0, 1.0, 0.05)]
+    r = recipe(fps=30, streams={"/cam": {"feature": "observation.images.cam", "sync": "nearest", "tolerance_s": 0.05}})
+    ep, = align_recording(r, "mem", merge(states(), cam, cmds))
+    assert ep.num_frames == 1 and ep.t0_ns == int(0.3 * S)
+    # a camera that stops mid-recording: no frame after its last picture, however long the rest runs
+    cam = [("/cam", int(t * S), image(k)) for k, t in enumerate(np.arange(0, 0.5, 1 / 30))]
+    ep, = align_recording(r, "mem", merge(states(), cam, cmds))
+    last = max(t for _, t, _ in cam)
+    assert ep.t0_ns + (ep.grid_index[-1]) * round(S / 30) <= last
+    assert ep.num_frames == len(cam)
+
+
+def flat(v: int) -> ImageMsg:
+    return ImageMsg(np.full((4, 4, 3), v, np.uint8), "rgb8")
+
+
+def test_a_last_sample_just_before_a_grid_point_is_not_lost_to_rounding():
+    """Two scans 99 ms apart on a 10 fps grid: the second is the nearest sample of the second grid point
+    (1 ms after it), so the episode has two frames, each scan once."""
+    cam = [("/cam", int(0.3 * S), flat(1)), ("/cam", int(0.399 * S), flat(2))]
+    cmds = [("/cmd", int(t * S), vec([0])) for t in np.arange(0, 1.0, 0.05)]
+    r = recipe(streams={"/cam": {"feature": "observation.images.cam", "sync": "nearest", "tolerance_s": 0.05}})
+    ep, = align_recording(r, "mem", merge(states(), cam, cmds))
+    assert ep.num_frames == 2
+    assert ep.frames["observation.images.cam"][:, 0, 0, 0].tolist() == [1, 2]
+    # a sample already used by the frame before is not used again for the extra point
+    cam = [("/cam", int(0.3 * S), flat(1)), ("/cam", int(0.34 * S), flat(2))]
+    ep, = align_recording(r, "mem", merge(states(), cam, cmds))
+    assert ep.num_frames == 1

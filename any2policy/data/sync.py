@@ -13,8 +13,11 @@ Grid: ``t_k = t0 + k / fps`` from ``t0`` = the latest first sample of the per-fr
 earliest last sample of the non-`hold` streams (the span where every stream has data). A grid
 point is filled once every stream is *ready* for it:
 
-* ``nearest``: a sample at/after ``t_k`` has arrived, or ``H > t_k + tolerance`` (nothing closer can come);
-  the closer of the two bracketing samples is used if ``|Δt| <= tolerance``, else the frame is dropped;
+* ``nearest``: a sample at/after ``t_k`` has arrived (or the stream has been silent for ``STALE_S`` past
+  ``t_k``); the closer of the two bracketing samples is used if ``|Δt| <= tolerance``, else the frame is
+  dropped. A stream's last sample is never repeated into the grid points after it (one image is one
+  frame), but the grid point just after the span's end is kept when each stream that ended before it
+  has a sample within tolerance that the frame before did not use (a last sample is not lost to rounding);
 * ``interpolate``: linear between the bracketing samples (quaternions of poses/transforms: slerp),
   each within ``tolerance`` of ``t_k``; an exact hit needs no partner; never extrapolates;
 * ``hold``: the latest sample ``<= t_k`` (never a future one), dropped if older than ``max_age_s``.
@@ -225,6 +228,12 @@ def slerp(q0: np.ndarray, q1: np.ndarray, w: float) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # per-stream state
 # ---------------------------------------------------------------------------------------------
+# A nearest stream with no sample at or after a grid point is waited for this long (in horizon time)
+# before the point is given up on: a stream that merely lags gets its next sample used, one that ended
+# (or stalled) never has its last sample repeated into the points after it.
+STALE_S = 1.0
+
+
 class _Stream:
     """Released samples of one topic inside one episode (sorted, bounded) plus its counters."""
 
@@ -234,6 +243,7 @@ class _Stream:
         self.first_t: int | None = None
         self.last_t: int | None = None
         self.count = 0
+        self.used_t: int | None = None  # time of the sample the latest filled frame took from this stream
         self.signature: tuple | None = None
         self.encoding: str | None = None
         # diagnostics
@@ -344,6 +354,9 @@ class _EpisodeAligner:
         while True:
             t = self.t0 + self.k * self.dt
             if end is not None and t > end:
+                if self._past_end_fillable(t):
+                    self._fill(t)
+                    self.k += 1
                 break
             if not final and not all(self._ready(s, t, horizon) for s in self.grid_streams):
                 break
@@ -352,30 +365,45 @@ class _EpisodeAligner:
             for s in self.grid_streams:
                 s.prune(self.t0 + self.k * self.dt)
 
+    def _past_end_fillable(self, t: int) -> bool:
+        """Whether grid point `t`, just past the span's end, keeps the streams' last samples from being lost
+        to rounding: only nearest streams have ended before it, and each offers a sample within tolerance
+        that the frame before did not take (so no sample appears twice)."""
+        for s in self.grid_streams:
+            if s.spec.sync == "hold" or s.last_t >= t:
+                continue
+            if s.spec.sync != "nearest" or s.last_t == s.used_t or (t - s.last_t) > s.spec.tolerance_s * 1e9:
+                return False
+        return True
+
     def _ready(self, s: _Stream, t: int, horizon: int) -> bool:
         sync = s.spec.sync
         if sync == "hold":
             return horizon > t or (bool(s.samples) and s.samples[-1][0] > t)
+        if sync == "nearest":  # wait for the next sample: the last one is not repeated past the stream's end
+            return s.has_at_or_after(t) or horizon > t + int(max(s.spec.tolerance_s, STALE_S) * 1e9)
         return s.has_at_or_after(t) or horizon > t + int(s.spec.tolerance_s * 1e9)
 
     def _fill(self, t: int) -> None:
         self.grid_points += 1
         values: dict[str, list[_Value]] = {}
         topics: dict[str, list[str]] = {}  # feature -> the topic of each of its values, in recipe order
-        picks: list[tuple[_Stream, str, float]] = []
+        picks: list[tuple[_Stream, str, float, int]] = []
         for s in self.grid_streams:
             got = self._sample(s, t)
             if got is None:
                 s.n["dropped"] += 1  # the frame simply does not exist; counted on the stream that lacked data
                 self.lacking.setdefault(self.k, s.spec.topic)  # named in the warning if the episode splits here
                 return
-            value, how, dt_s = got
+            value, how, dt_s, t_used = got
             values.setdefault(s.spec.feature, []).append(value)
             topics.setdefault(s.spec.feature, []).append(s.spec.topic)
-            picks.append((s, how, dt_s))
-        for s, how, dt_s in picks:
+            picks.append((s, how, dt_s, t_used))
+        for s, how, dt_s, t_used in picks:
             s.n[how] += 1
             s.abs_dt_s.append(dt_s)
+            s.used_t = t_used
+
         frame: dict[str, object] = {}
         for feat, vs in values.items():
             if feat in TEXT_FEATURES:
@@ -437,7 +465,8 @@ class _EpisodeAligner:
         self._text_scan[feature] = min(len(texts), self.ready)
         return None
 
-    def _sample(self, s: _Stream, t: int) -> tuple[_Value, str, float] | None:
+    def _sample(self, s: _Stream, t: int) -> tuple[_Value, str, float, int] | None:
+        """(value, how, |Δt| s, time of the sample taken: the nearer one when interpolated) for grid point t."""
         lo, hi = s.bracket(t)
         spec = s.spec
         if spec.sync == "hold":
@@ -446,16 +475,16 @@ class _EpisodeAligner:
             age = (t - lo[0]) / 1e9
             if spec.max_age_s is not None and age > spec.max_age_s:
                 return None
-            return lo[1], ("exact" if lo[0] == t else "held"), age
+            return lo[1], ("exact" if lo[0] == t else "held"), age, lo[0]
         tol = spec.tolerance_s
         if spec.sync == "nearest":
             best = min((x for x in (lo, hi) if x is not None), key=lambda x: abs(x[0] - t), default=None)
             if best is None or abs(best[0] - t) / 1e9 > tol:
                 return None
-            return best[1], ("exact" if best[0] == t else "nearest"), abs(best[0] - t) / 1e9
+            return best[1], ("exact" if best[0] == t else "nearest"), abs(best[0] - t) / 1e9, best[0]
         # interpolate
         if lo is not None and lo[0] == t:
-            return lo[1], "exact", 0.0
+            return lo[1], "exact", 0.0, t
         if lo is None or hi is None:
             return None  # never extrapolate
         d_lo, d_hi = (t - lo[0]) / 1e9, (hi[0] - t) / 1e9
@@ -469,7 +498,7 @@ class _EpisodeAligner:
         q = lo[1].quat_slice
         if q is not None:
             out[q] = slerp(a[q], b[q], w)
-        return _Value(out, lo[1].names, q), "interpolated", min(d_lo, d_hi)
+        return _Value(out, lo[1].names, q), "interpolated", min(d_lo, d_hi), lo[0] if d_lo <= d_hi else hi[0]
 
     def _store(self, frame: dict) -> None:
         for feat, v in frame.items():
