@@ -89,8 +89,7 @@ ALIGNMENTS = tuple(r for r in ("a", "b", "c") if r != Any2PolicyConfig().alignme
 # the actions as a teacher-forced goal token (docs/results.md, 2026-12-18, ccd1cf1).
 # The privileged goal-head row: the default recipe's goal head, but labelled with the simulator's target
 # position (which no real rig records) instead of the hindsight points from the robot's own log.
-GOAL_HEAD_FLAGS = ("--goal-key", "init_positions.goal", "--goal-context", "")
-GOAL_HEAD_POLICY = ""
+GOAL_HEAD_PRESET = "privileged-goal"  # any2policy/presets/privileged-goal.yaml: the goal from the simulator
 BATCH = 64
 DATA_STAGES = ("record", "convert", "speech", "cache")  # the dataset every model trains on, in order
 
@@ -269,10 +268,16 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     lerobot = [lab for lab in model_labels() if lab in wanted and lab.startswith("lerobot-")]
     plan = [(seeds[0], lab) for lab in ours + lerobot] + [(s, lab) for s in seeds[1:] for lab in ours] \
         + [(s, lab) for s in seeds[1:] for lab in lerobot]
-    def train(folder: Path, s: int, *extra: str, policy_extra: str = "") -> None:
-        cfg = config.with_name(f"policy-{folder.name}.yaml") if policy_extra else config
-        # the library's default recipe (what the demo trains), plus the row's own policy fields
-        atomic_write_text(cfg, ("policy:\n" + policy_extra) if policy_extra else "{}\n")
+    def train(folder: Path, s: int, *extra: str, policy_extra: str = "", preset: str = "") -> None:
+        """The library's default recipe (what the demo trains), plus the row's own policy fields, or a
+        bundled preset (any2policy/presets) in its place."""
+        from any2policy.presets import resolve_config
+
+        if preset:
+            cfg = resolve_config(preset)
+        else:
+            cfg = config.with_name(f"policy-{folder.name}.yaml") if policy_extra else config
+            atomic_write_text(cfg, ("policy:\n" + policy_extra) if policy_extra else "{}\n")
         _train(ds, folder, size.steps, s, cfg, encoders_spec(demo), *extra, procs=demo.train_procs)
 
     for s, label in plan:
@@ -282,7 +287,7 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
             fn = lambda f=folder, s=s: train(f, s)
         elif label == "goal-head":
             folder, pairs = mdir / label, family_pairs
-            fn = lambda f=folder, s=s: train(f, s, *GOAL_HEAD_FLAGS, policy_extra=GOAL_HEAD_POLICY)
+            fn = lambda f=folder, s=s: train(f, s, preset=GOAL_HEAD_PRESET)
         elif label.startswith("modality-specific["):
             pname = label[len("modality-specific["):-1]
             p = Pairing.parse(pname)

@@ -95,20 +95,24 @@ def test_models_train_from_the_demo_config_and_keep_the_state(pt, tmp_path, monk
     full, specific, no_align, goal = calls
     for args in calls:
         assert args[0] == "train" and args[args.index("--steps") + 1] == str(pt.SIZES["tiny"].steps)
-        config = Path(args[args.index("--config") + 1])
         # every model reads the same features: the demo's encoders with the fitted speech encoder
         assert args[args.index("--encoders") + 1] == str(tmp_path / "speech" / "encoders.yaml")
+    config = Path(full[full.index("--config") + 1])
     assert config.read_text() == "{}\n"  # the library's default recipe, which the demo trains too
     assert specific[specific.index("--observations") + 1] == "pointcloud,state"
     assert specific[specific.index("--instructions") + 1] == "audio"
     assert no_align[no_align.index("--alignment") + 1] == "none" and "--observations" not in full
-    # the goal-head row: the default recipe, its goal labelled with the simulator's target instead
-    assert goal[goal.index("--goal-key") + 1] == "init_positions.goal" and goal[goal.index("--goal-context") + 1] == ""
-    assert "--goal-key" not in full
+    # the goal-head row: the bundled preset, the default recipe with its goal labelled by the simulator's target
     from any2policy.policy import Any2PolicyConfig
-    from any2policy.train.config import from_dict, load_yaml
+    from any2policy.presets import resolve_config
+    from any2policy.train.config import AuxConfig, from_dict, load_yaml
 
-    policy = from_dict(Any2PolicyConfig, load_yaml(goal[goal.index("--config") + 1]).get("policy", {}), where="goal-head")
+    preset = load_yaml(goal[goal.index("--config") + 1])
+    assert Path(goal[goal.index("--config") + 1]) == resolve_config("privileged-goal")
+    aux = from_dict(AuxConfig, preset["aux"], where="privileged-goal")
+    assert (aux.goal_key, aux.goal_context) == ("init_positions.goal", [])
+    assert "policy" not in preset and "--goal-key" not in full + goal
+    policy = from_dict(Any2PolicyConfig, preset.get("policy", {}), where="goal-head")
     assert policy.goal_token and policy.goal_token_teacher == Any2PolicyConfig().goal_token_teacher
 
 

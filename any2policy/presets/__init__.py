@@ -3,7 +3,8 @@
 The library defaults (`Any2PolicyConfig`, `AuxConfig`, `TrainConfig`) are the recipe that works best as
 measured on the simulated suite; a preset is a named departure from them, kept as data rather than as
 strings in code. `paper.yaml` is the Any2Policy paper's own layout (its width, depth, history-action
-token and single-step actions, no goal readout), for the paper-table comparisons.
+token and single-step actions, no goal readout), for the paper-table comparisons; `privileged-goal.yaml` is
+the default recipe with the goal labelled by the simulator's target (the paper tables' `goal-head` row).
 """
 
 from __future__ import annotations
