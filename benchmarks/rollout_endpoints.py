@@ -139,11 +139,11 @@ def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
     """family -> Counter of `classify` outcomes over `tasks` x `seeds`, rolled out in the harness's
     context `ctx` (`any2policy.eval.loading.build_context`) exactly as `any2policy eval` rolls them.
     `traces` (family -> list) collects each episode's `ExpertTrace`; `goal_given`: each episode's goal
-    token and controller read the expert's hindsight goal of the scene (`rollout.expert_hindsight`)."""
+    token and controller read the expert's hindsight goal of the scene (`rollout.give_expert_goal`)."""
     from any2policy.envs.tasks import get_task
     from any2policy.eval.harness import _env_for
     from any2policy.eval.pairings import Pairing
-    from any2policy.eval.rollout import expert_hindsight, run_episode
+    from any2policy.eval.rollout import give_expert_goal, run_episode
 
     pairing = Pairing.parse(pair)
     out: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
@@ -154,8 +154,7 @@ def tally(ctx: dict, tasks: list[str], pair: str, seeds: range, near: float,
             env = _env_for(ctx, task, seed)
             instruction, _ = ctx["instructions"](task, pairing, seed)
             if goal_given:
-                kinds, index = ctx["policy"].goal_labels
-                ctx["policy"].given_goal = expert_hindsight(env, kinds, index, ctx["max_steps"])
+                give_expert_goal(ctx["policy"], env, ctx["max_steps"])
             with ExpertTrace(env) as trace:
                 ep = run_episode(env, ctx["policy"], instruction, pairing, ctx["builder"], seed, ctx["max_steps"])
             trace.first, trace.success = ep.first_target, ep.success

@@ -97,6 +97,11 @@ class SampleConfig:
             raise ConfigError(f"goal_relabel must be in [0, 1) and needs a goal_key (got {self.goal_relabel}, "
                               f"goal_key {self.goal_key!r})")
 
+    @property
+    def goal_keys(self) -> tuple[str, ...]:
+        """The parts of the `goal` vector, in order: `goal_key`, then each `goal_context` (() = no goal)."""
+        return (self.goal_key, *self.goal_context) if self.goal_key else ()
+
 
 def episode_rows(root: str | Path) -> dict[int, dict]:
     """episode_index -> its row of meta/any2policy/episodes.json ({} when the dataset has none)."""
@@ -232,7 +237,7 @@ class CachedBCDataset(torch.utils.data.Dataset):
         self.states = {e: per_ep[e]["observation.state"].astype(np.float32) for e in eps} if have["state"] else {}
         self.task_of = {e: int(per_ep[e]["task_index"][0]) for e in eps}
         rows = episode_rows(self.root) if self.cfg.goal_key else {}
-        self.goal_keys = (self.cfg.goal_key, *self.cfg.goal_context) if self.cfg.goal_key else ()
+        self.goal_keys = self.cfg.goal_keys
         self.goal_state_index = self._state_index(meta) if any(k in HINDSIGHT for k in self.goal_keys) else ()
         self.goals = self._goals(eps, rows, meta) if self.cfg.goal_key else {}  # goal_key's vector + goal_context's
         self.siblings = self._siblings(eps, rows) if self.cfg.goal_relabel > 0 else {}

@@ -9,7 +9,6 @@ harness only passes the pairing's instruction modalities to `reset`.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -29,12 +28,9 @@ class Any2PolicyPolicy:
         self.trained_instructions = tuple(self.agent.policy.cfg.instructions)
         self._all_keys = frozenset(self.agent._obs_keys)
         self.given_goal: np.ndarray | None = None  # set per episode by the harness (`eval --goal-given`)
-        path = Path(run) / "pretrained_model" if (Path(run) / "pretrained_model").is_dir() else Path(run)
-        sample = json.loads((path / "config.json").read_text()).get("sample") or {}
         # the goal labels the policy was trained on, in its goal vector's order, and each value's state index
-        # (`rollout.expert_hindsight` reads them)
-        self.goal_labels = ((sample["goal_key"], *sample.get("goal_context", [])) if sample.get("goal_key")
-                            else (), tuple(self.agent.policy.cfg.goal_state_index))
+        # (`rollout.give_expert_goal` reads them)
+        self.goal_labels = (self.agent.sample.goal_keys, tuple(self.agent.policy.cfg.goal_state_index))
 
     def reset(self, instruction: dict[str, Any]) -> None:
         self.agent.reset(instruction)

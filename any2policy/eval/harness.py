@@ -103,19 +103,18 @@ def check_same_settings(saved: Path, cfg: EvalConfig, derived_label: bool = Fals
 
 def check_goal_given(policy: str) -> None:
     """`goal_given` needs an Any2Policy run with a goal head trained on hindsight labels."""
-    from any2policy.encoders.dataset import HINDSIGHT
-    from any2policy.eval.loading import policy_kind, run_folder
+    from any2policy.encoders.dataset import HINDSIGHT, SampleConfig
+    from any2policy.eval.loading import exported_config, policy_kind
 
     if policy_kind(policy) != "any2policy":
         raise ConfigError(f"--goal-given: {policy} is not an Any2Policy run (only its goal token can be given a goal)")
-    run = run_folder(policy)
-    config = next((p / "config.json" for p in (run / "pretrained_model", run) if (p / "config.json").is_file()), None)
+    config = exported_config(policy)
     meta = json.loads(config.read_text()) if config is not None else {}
     sample = meta.get("sample") or {}
-    keys = [sample.get("goal_key"), *sample.get("goal_context", [])] if sample.get("goal_key") else []
+    keys = SampleConfig(goal_key=sample.get("goal_key"), goal_context=sample.get("goal_context", ())).goal_keys
     if not (meta.get("policy") or {}).get("goal_dim") or not keys or any(k not in HINDSIGHT for k in keys):
         raise ConfigError(f"--goal-given: {policy} has no goal head trained on hindsight labels "
-                          f"({', '.join(HINDSIGHT)}; its goal labels: {keys or 'none'})")
+                          f"({', '.join(HINDSIGHT)}; its goal labels: {list(keys) or 'none'})")
 
 
 def untakeable_pairings(policy: str, pairings: list[str]) -> tuple[list[str], str]:
@@ -126,14 +125,13 @@ def untakeable_pairings(policy: str, pairings: list[str]) -> tuple[list[str], st
     text and the cameras only. An Any2Policy run trained with no instruction at all (the instruction-blind
     control) takes any instruction side: it ignores it by construction, which is what it is there to
     measure. The expert, random and the controls take any pairing (they ignore what they do not read)."""
-    from any2policy.eval.loading import policy_kind, run_folder
+    from any2policy.eval.loading import exported_config, policy_kind
 
     kind = policy_kind(policy)
     if kind == "lerobot":
         trained, what = ({"text"}, {"image"}), "LeRobot policies take the task text and the cameras"
     elif kind == "any2policy":
-        run = run_folder(policy)
-        config = next((p / "config.json" for p in (run, run / "pretrained_model") if (p / "config.json").is_file()), None)
+        config = exported_config(policy)
         if config is None:
             return [], ""  # the loader names the missing checkpoint
         pol = json.loads(config.read_text()).get("policy", {})
@@ -259,10 +257,9 @@ def _run_job(job: Job, ctx: dict | None = None) -> EpisodeRecord:
         instruction = {**instruction, "text": text["text"]}
     named = get_task(source).goal_index if job.instruction_task else None
     if cfg.goal_given:  # the asked goal's, also in a swap episode: what the policy does with a known goal
-        from any2policy.eval.rollout import expert_hindsight
+        from any2policy.eval.rollout import give_expert_goal
 
-        kinds, names = policy.goal_labels
-        policy.given_goal = expert_hindsight(env, kinds, names, ctx["max_steps"])
+        give_expert_goal(policy, env, ctx["max_steps"])
     out = run_episode(env, policy, instruction, pairing, ctx["builder"], job.seed, ctx["max_steps"],
                       record_video=bool(job.video), named_goal=named)
     if job.video and out.frames:

@@ -84,6 +84,13 @@ def run_folder(spec: str | Path) -> Path:
     return path.parent if path.name == "pretrained_model" else path
 
 
+def exported_config(spec: str | Path) -> Path | None:
+    """An Any2Policy run's exported `config.json` (in RUN/pretrained_model/, or RUN itself when given the
+    export folder), None when it has none."""
+    run = run_folder(spec)
+    return next((p / "config.json" for p in (run / "pretrained_model", run) if (p / "config.json").is_file()), None)
+
+
 def resolve_dataset(cfg) -> Path | None:
     """The dataset root: --dataset, else the one the policy was trained on, else None."""
     if cfg.dataset:

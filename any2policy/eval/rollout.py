@@ -181,6 +181,13 @@ def expert_hindsight(env, kinds: tuple[str, ...], state_index: tuple[int, ...], 
     return np.concatenate(parts).astype(np.float32)
 
 
+def give_expert_goal(policy, env, max_steps: int) -> None:
+    """`eval --goal-given`: the coming episode of `policy` (an Any2Policy adapter, `goal_labels`) reads the
+    goal the scripted expert's own episode of `env`'s scene gives in hindsight (`expert_hindsight`)."""
+    kinds, index = policy.goal_labels
+    policy.given_goal = expert_hindsight(env, kinds, index, max_steps)
+
+
 def write_video(path, frames: list[np.ndarray], fps: int = 20) -> None:
     """A rollout mp4 (h264, yuv420p) of uint8 [H, W, 3] frames: the same writer as the demo-video assets."""
     from any2policy.data.instructions import write_mp4

@@ -69,8 +69,8 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor],
             per_sample = (estimate.goal - label).pow(2).mean(-1)  # [B]
         goal_loss = per_sample.mean()
         loss = loss + goal_weight * goal_loss
-        metrics.update(goal_mse=goal_loss.detach(), loss_total=loss.detach())
-    if control_loss is not None:
+        metrics["goal_mse"] = goal_loss.detach()
+    if control_loss is not None or goal_weight > 0:  # the total beside the BC term
         metrics["loss_total"] = loss.detach()
     return loss, metrics
 

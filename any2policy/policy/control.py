@@ -84,9 +84,6 @@ class GivenGoal:
                               f"goal_dim {policy.cfg.goal_dim}")
         self._normalised = policy.normalize_goal(goal.to(policy.goal_mean))  # [1, G]
 
-    def reset(self) -> None:
-        pass
-
     def __call__(self, estimate: torch.Tensor) -> torch.Tensor:
         return self._normalised.expand_as(estimate)
 
@@ -113,6 +110,7 @@ class Any2PolicyAgent:
         self.policy = policy.to(device).eval()
         self.device = torch.device(device)
         sample_cfg = sample_cfg or SampleConfig(video_frames=cfg.video_frames, demo_frames=cfg.demo_frames)
+        self.sample = sample_cfg  # how the policy's training samples were built (its goal labels included)
         self.encoder = OnlineEncoder(encoders, sample_cfg)
         self._wanted_obs = {RAW_FOR[m] for m in cfg.observations}
         self.use_observations(None)
@@ -156,7 +154,7 @@ class Any2PolicyAgent:
     def give_goal(self, goal: np.ndarray) -> None:
         """For this episode, the goal token and the goal controller read `goal` `[G]` (dataset units, in
         the order of the policy's goal labels: `goal_key`, then each `goal_context`), not the head's estimate."""
-        if self.policy.cfg.goal_dim == 0 or (self.policy.goal_in is None and self.policy.controller is None):
+        if self.policy.goal_in is None:  # no goal token, so no controller either: nothing reads a goal
             raise ConfigError("give_goal: this policy has no goal token or goal controller to give a goal to")
         self._given = GivenGoal(self.policy, goal)
 
