@@ -50,7 +50,8 @@ def test_ouster_mcap_point_cloud_and_images(real_data, tmp_path):
     x = ds[0]
     assert tuple(x["observation.images.img_node_range"].shape) == (3, 64, 2048)
     pts, mask = x["observation.pointcloud"].numpy(), x["observation.pointcloud_mask"].numpy()
-    assert pts.shape == (1024, 6) and mask.all()
+    assert pts.shape == (1024, 3) and mask.all()  # a lidar scan has no colour: no constant rgb columns
+    assert ds.meta.features["observation.pointcloud"]["names"] == ["points", "xyz"]
     r = np.linalg.norm(pts[:, :3], axis=1)
     assert 0.5 < np.median(r) < 100  # a real lidar scan: metres, not millimetres or garbage
 

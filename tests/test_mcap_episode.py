@@ -221,7 +221,9 @@ def test_real_ouster_scan_as_an_episode(tmp_path, real_data):
     assert [(m.parent_frame_id, m.child_frame_id) for _, m in topics["/tf"]] == \
         [("os1_sensor", "os1_imu"), ("os1_sensor", "os1_lidar")]
     cloud = topics["/observation/pointcloud"][0][1]
-    assert cloud.frame_id == "os1_lidar" and len(cloud.data) == 16 * 1024
+    # a lidar scan has no colour: x, y, z only (12-byte points), not black rgba padding
+    assert cloud.frame_id == "os1_lidar" and cloud.point_stride == 12 and len(cloud.data) == 12 * 1024
+    assert [f.name for f in cloud.fields] == ["x", "y", "z"]
     import cv2
 
     img = cv2.imdecode(np.frombuffer(topics["/observation/images/range"][0][1].data, np.uint8), cv2.IMREAD_COLOR)

@@ -84,6 +84,16 @@ def test_fewer_points_than_n_are_padded_with_zeros_and_masked():
     assert not empty_mask.any() and not empty.any()
 
 
+def test_a_cloud_without_colour_has_no_colour_channels():
+    depth, rgb = scene()
+    cfg = PointCloudConfig(num_points=256, voxel_size=0.0)
+    coloured, m1 = depth_to_points(depth, K, rgb, cfg)
+    plain, m2 = depth_to_points(depth, K, None, cfg)
+    assert coloured.shape == (256, 6) and plain.shape == (256, 3)
+    np.testing.assert_array_equal(plain, coloured[:, :3])  # the same points, only the colour dropped
+    np.testing.assert_array_equal(m1, m2)
+
+
 def test_crop_keeps_only_the_workspace_and_extrinsics_apply_first():
     depth, rgb = scene()
     # camera frame: the box at 0.4 m is the only thing nearer than 0.45 m
@@ -165,10 +175,9 @@ def test_real_ouster_pointcloud2_becomes_a_fixed_size_cloud(real_data):
     returns = np.isfinite(xyz).all(1) & (np.linalg.norm(xyz, axis=1) > 0.1)
     cfg = PointCloudConfig(num_points=1024, voxel_size=0.05, crop_min=(-20, -20, -3), crop_max=(20, 20, 3))
     pts, mask = process_points(xyz[returns], None, cfg)
-    assert pts.shape == (1024, 6) and mask.all()
-    inside = pts[:, :3]
+    assert pts.shape == (1024, 3) and mask.all()  # no colour in this cloud: xyz only
+    inside = pts
     assert (np.abs(inside[:, :2]) <= 20).all() and (np.abs(inside[:, 2]) <= 3).all()
-    assert not pts[:, 3:].any()  # no colour in this cloud
     # FPS spreads the sample over the whole scan, not one dense patch near the sensor
     extent = inside.max(0) - inside.min(0)
     assert extent[0] > 10 and extent[1] > 10

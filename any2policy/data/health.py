@@ -13,7 +13,10 @@
   lerobot's float32 std of a constant 0.1 comes out as 7e-5, not 0.) Their ``std`` in ``meta/stats.json`` is
   set to 1 (what ``policy/modeling_any2policy.py`` does with its own statistics): the dimension
   normalises to 0 in training, and to its raw deviation later. The other stats (mean, min, max,
-  quantiles) stay as computed. Each such dimension is named in a warning.
+  quantiles) stay as computed. Each such dimension is named in a warning;
+* **constant channels** of a per-point feature (the point cloud, whose stats are per channel): colour
+  columns that are zero in every point are padding, not data (the converter writes ``[N, 3]`` clouds
+  when there is no colour, so this flags datasets made elsewhere or merged from both kinds).
 
 Bool features (the point-cloud mask) have no stats entry on purpose (``writers/lerobot.py:
 drop_bool_stats``): lerobot 0.6.1's normaliser casts every statistic of its step to the batch
@@ -33,10 +36,11 @@ ZERO_SPREAD_REL = 1e-6
 
 
 def zero_spread(stats: dict, features: dict) -> dict[str, list[int]]:
-    """Feature -> indices of the dimensions whose std is zero or float noise (float vectors only)."""
+    """Feature -> indices of the dimensions whose std is zero or float noise: the entries of a float vector,
+    or the channels of a per-point float feature (shape ``[N, C]``, stats per channel: the point cloud)."""
     out: dict[str, list[int]] = {}
     for key, feat in features.items():
-        if feat.get("dtype") not in ("float32", "float64") or len(feat.get("shape", ())) != 1:
+        if feat.get("dtype") not in ("float32", "float64") or len(feat.get("shape", ())) not in (1, 2):
             continue
         st = stats.get(key) or {}
         if "std" not in st or "mean" not in st:
@@ -45,7 +49,7 @@ def zero_spread(stats: dict, features: dict) -> dict[str, list[int]]:
         mean = np.asarray(st["mean"], np.float64).ravel()
         spread = (np.asarray(st["max"], np.float64).ravel() - np.asarray(st["min"], np.float64).ravel()
                   if "min" in st and "max" in st else std)
-        if not std.shape == mean.shape == spread.shape:
+        if not std.shape == mean.shape == spread.shape or std.shape[0] != feat["shape"][-1]:
             continue
         tiny = ZERO_SPREAD_REL * np.maximum(1.0, np.abs(mean))
         bad = np.flatnonzero(~np.isfinite(std) | (std <= tiny) | (spread <= tiny))
@@ -78,10 +82,11 @@ def check_training_ready(root: Path) -> list[str]:
         stats = json.loads(stats_path.read_text())
         flat = zero_spread(stats, features)
         for key, idx in flat.items():
-            names = features[key].get("names") or []
-            label = [str(names[i]) if isinstance(names, list) and i < len(names) else str(i) for i in idx]
+            label = [str(n) for n in _dimension_names(features[key], idx)]
             std = np.asarray(stats[key]["std"], np.float64).ravel()
-            warnings.append(f"{key}: {len(idx)} dimension(s) never change ({', '.join(label[:12])}"
+            what = "channel(s) are constant over every point" if len(features[key]["shape"]) == 2 else \
+                "dimension(s) never change"
+            warnings.append(f"{key}: {len(idx)} {what} ({', '.join(label[:12])}"
                             + (", ..." if len(label) > 12 else "") + "): their std in meta/stats.json is set to 1 "
                             "so mean/std normalisation cannot blow up")
             shape = np.shape(stats[key]["std"])
@@ -90,3 +95,13 @@ def check_training_ready(root: Path) -> list[str]:
         if flat:
             atomic_write_text(stats_path, json.dumps(stats, indent=4) + "\n")
     return warnings
+
+
+def _dimension_names(feature: dict, idx: list[int]) -> list[str]:
+    """Names of the flagged entries: a vector's `names`, or a per-point feature's channel letters
+    (``["points", "xyzrgb"]`` -> x, y, z, r, g, b); the index where a feature has no names."""
+    names = feature.get("names") or []
+    if len(feature["shape"]) == 2 and isinstance(names, list) and len(names) == 2 \
+            and len(str(names[1])) == feature["shape"][-1]:
+        names = list(str(names[1]))
+    return [str(names[i]) if isinstance(names, list) and i < len(names) else str(i) for i in idx]

@@ -1,14 +1,15 @@
-"""Point clouds for the policy: depth + intrinsics (or a native cloud) -> a fixed-size ``[N, 6]`` set.
+"""Point clouds for the policy: depth + intrinsics (or a native cloud) -> a fixed-size ``[N, C]`` set.
 
 One path serves the converter (recorded depth or PointCloud2), the feature cache and the simulator at
 evaluation time, so a policy never sees a differently-made cloud at test time:
 
     depth [H, W] m --unproject (K; numpy or Open3D)--> xyz [M, 3] (+ rgb [M, 3])
         --extrinsics (camera -> world, optional)--> --workspace crop--> --voxel grid mean-->
-        --farthest-point sampling (fpsample QuickFPS) to exactly N--> points [N, 6], mask [N]
+        --farthest-point sampling (fpsample QuickFPS) to exactly N--> points [N, C], mask [N]
 
 ``points[:, :3]`` is xyz in metres (camera frame, or world frame when extrinsics are given),
-``points[:, 3:]`` is rgb in 0..1 (zeros when there is no colour). When fewer than N points survive the
+``points[:, 3:6]`` is rgb in 0..1 when the cloud has colour (C = 6); a cloud without colour (a lidar
+scan, depth with no registered RGB) has C = 3, not three constant columns. When fewer than N points survive the
 crop, the rest are zero rows with ``mask`` False (the encoders ignore them).
 
 Farthest-point sampling uses `fpsample` (QuickFPS, ~20 ms for 4096 of 18k points); Open3D's
@@ -209,8 +210,8 @@ def process_points(xyz: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfi
 
     xyz ``[M, 3]`` metres (non-finite rows are dropped), rgb ``[M, 3]`` uint8 or None, extrinsics
     optional 4x4 camera->world applied before the crop; `finite` = the caller guarantees finite xyz
-    (unprojected depth), which skips that check. Returns points ``[N, 6]`` float32 (xyz, rgb/255)
-    and mask ``[N]`` bool (False = zero padding).
+    (unprojected depth), which skips that check. Returns points ``[N, 6]`` float32 (xyz, rgb/255), or
+    ``[N, 3]`` (xyz) when `rgb` is None, and mask ``[N]`` bool (False = zero padding).
     """
     xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     if rgb is not None:
@@ -230,7 +231,9 @@ def process_points(xyz: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfi
     idx = farthest_point_indices(xyz, cfg.num_points, cfg.seed, cfg.fps_bucket_height)
 
     n = cfg.num_points
-    points = np.zeros((n, 6), dtype=np.float32)
+    # Colour channels only when the cloud has colour: constant zero columns would be padding a dataset
+    # health check flags, and a model would spend weights on them.
+    points = np.zeros((n, 3 if rgb is None else 6), dtype=np.float32)
     mask = np.zeros(n, dtype=bool)
     k = len(idx)
     points[:k, :3] = xyz[idx]
@@ -247,7 +250,8 @@ def depth_to_points(depth_m: np.ndarray, K: np.ndarray, rgb: np.ndarray | None =
 
     depth_m ``[H, W]`` (or ``[H, W, 1]``) float32 metres, 0/NaN = no return; K ``[3, 3]`` pinhole
     intrinsics of the (rectified) depth image; rgb ``[H, W, 3]`` uint8 registered to the depth, or None;
-    extrinsics optional 4x4 camera->world. Returns points ``[N, 6]`` float32 and mask ``[N]`` bool.
+    extrinsics optional 4x4 camera->world. Returns points ``[N, 6]`` float32 (``[N, 3]`` without rgb) and
+    mask ``[N]`` bool.
     """
     cfg = cfg or PointCloudConfig()
     depth, K = _check_inputs(depth_m, K, rgb)

@@ -98,6 +98,9 @@ class Recipe:
     episodes: EpisodeSplit = field(default_factory=EpisodeSplit)
     timestamps: str = "repair"         # repair (sort, drop duplicates, report) | reject
     action: ActionFrom | None = None   # derive actions when no command stream
+    # What the action means, in words a dataset's reader needs (units, frame, absolute or delta), e.g.
+    # "hand position change per step (m, world), gripper effort": written into meta/info.json and the card.
+    action_meaning: str | None = None
     pointcloud: PointCloudSpec | None = None
     instructions: Path | None = None   # tasks.yaml, resolved relative to the recipe
     depth_codec: str = "hevc"          # hevc (lerobot depth video, 12-bit log lossless) | image (uint16 mm TIFF in parquet)
@@ -135,7 +138,7 @@ class Recipe:
         if not isinstance(data, dict):
             raise v.err("", "the recipe must be a mapping")
         known = {"name", "fps", "robot_type", "time_base", "max_stamp_skew_s", "episodes", "timestamps",
-                 "streams", "action", "pointcloud", "instructions", "depth_codec", "video_codec", "video_causal"}
+                 "streams", "action", "action_meaning", "pointcloud", "instructions", "depth_codec", "video_codec", "video_causal"}
         v.no_unknown("", data, known)
         streams_raw = v.get(data, "streams", dict, required=True)
         streams = [cls._stream(v, topic, spec) for topic, spec in streams_raw.items()]
@@ -156,6 +159,7 @@ class Recipe:
             episodes=cls._episodes(v, data.get("episodes", {"split": "file"})),
             timestamps=v.choice(data, "timestamps", TIMESTAMP_POLICIES, "repair"),
             action=cls._action(v, data.get("action")),
+            action_meaning=v.get(data, "action_meaning", str),
             pointcloud=cls._pointcloud(v, data.get("pointcloud")),
             instructions=instructions,
             depth_codec=v.choice(data, "depth_codec", DEPTH_CODECS, "hevc"),
@@ -327,6 +331,22 @@ class Recipe:
             if s.per_frame and s.feature not in out:
                 out.append(s.feature)
         return out
+
+    def action_info(self) -> dict | None:
+        """Where `action` comes from and what it means, for its entry in meta/info.json (``features.action.info``):
+        ``{"kind": "command", "source": [topics], "meaning": ...}`` for a recorded command stream, or
+        ``{"kind": "future_state", "source": feature, "shift": k, "meaning": ...}`` for ``action: {from: ...}``.
+        None when the recipe makes no action."""
+        topics = [s.topic for s in self.streams if s.feature == "action"]
+        if topics:
+            return {"kind": "command", "source": topics,
+                    "meaning": self.action_meaning or f"the command recorded on {', '.join(topics)}, as sent"}
+        if self.action is not None:
+            a = self.action
+            return {"kind": "future_state", "source": a.source, "shift": a.shift,
+                    "meaning": self.action_meaning or f"{a.source} {a.shift} frame(s) later (a target to move to, "
+                    f"not a command; the last {a.shift} frame(s) of each episode are dropped)"}
+        return None
 
     def streams_for(self, feature: str) -> list[StreamSpec]:
         return [s for s in self.streams if s.feature == feature]

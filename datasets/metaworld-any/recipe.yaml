@@ -7,6 +7,9 @@ time_base: header
 max_stamp_skew_s: 0.5
 episodes: {split: file, scene_id: episode.scene_id}   # one MCAP per episode; the reset it started from
 timestamps: repair
+# Meta-World's action (metaworld/sawyer_xyz_env.py set_xyz_action, step): written into meta/info.json
+action_meaning: "dx, dy, dz: the hand's mocap target moved by 1 cm per unit (world frame, clipped to [-1, 1]) each
+  control step; gripper: finger actuator command, +1 closes, -1 opens"
 streams:
   /camera/scene/image_raw:   {feature: observation.images.scene, sync: nearest, tolerance_s: 0.025, required: true,
                               camera_info: /camera/scene/camera_info}

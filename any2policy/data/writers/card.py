@@ -28,7 +28,7 @@ SIDECAR = Path("meta") / "any2policy"
 _BUILTIN = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
 
 FEATURE_NOTES = {
-    "observation.pointcloud": "xyz (m) + rgb (0..1); rows with mask False are padding",
+    "observation.pointcloud": "xyz (m) (+ rgb 0..1 when the cloud has colour); rows with mask False are padding",
     "observation.pointcloud_mask": "True = real point",
     "instruction.text": "instruction text per frame",
 }
@@ -61,6 +61,8 @@ def _features_rows(info: dict) -> list[str]:
         dtype = f.get("dtype")
         finfo = f.get("info") or {}
         note = FEATURE_NOTES.get(key, "")
+        if key == "action" and finfo.get("meaning"):  # what the recipe says the action is (Recipe.action_info)
+            note = f"{finfo.get('kind', '')}: {finfo['meaning']}"
         if dtype == "video":
             dtype = "video (depth)" if finfo.get("is_depth_map") else "video"
             note = note or ", ".join(str(x) for x in [finfo.get("video.codec"), finfo.get("video.pix_fmt")] if x)

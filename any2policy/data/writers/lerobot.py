@@ -81,7 +81,7 @@ def frame_features(frame: dict, feature_names: dict[str, list[str]], cfg: LeRobo
         elif key.startswith("observation.images."):
             feats[key] = {"dtype": "video", "shape": shape, "names": IMAGE_NAMES}
         elif key == "observation.pointcloud":
-            feats[key] = {"dtype": "float32", "shape": shape, "names": ["points", "xyzrgb"]}
+            feats[key] = {"dtype": "float32", "shape": shape, "names": ["points", "xyzrgb" if shape[-1] == 6 else "xyz"]}
         elif key == "observation.pointcloud_mask":
             feats[key] = {"dtype": "bool", "shape": shape, "names": None}
         else:

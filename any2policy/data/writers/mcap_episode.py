@@ -9,7 +9,7 @@ line, in the viewer roboticists already use. Topics, one per feature:
 | ``observation.images.<cam>``         | ``/observation/images/<cam>``          | ``foxglove.CompressedImage`` jpeg (or ``CompressedVideo`` h264) |
 | ``observation.images.<cam>_depth``   | ``/observation/images/<cam>_depth``    | ``foxglove.RawImage`` 16UC1 (mm)|
 | camera intrinsics                    | ``/observation/images/<cam>/calibration`` | ``foxglove.CameraCalibration`` |
-| ``observation.pointcloud`` (+ mask)  | ``/observation/pointcloud``            | ``foxglove.PointCloud`` x,y,z f32 + r,g,b,a u8 |
+| ``observation.pointcloud`` (+ mask)  | ``/observation/pointcloud``            | ``foxglove.PointCloud`` x,y,z f32 (+ r,g,b,a u8) |
 | ``observation.state``                | ``/observation/state`` (+ ``/joint_states``) | JSON ``any2policy.Vector`` (+ ``foxglove.JointStates``) |
 | ``action`` and other vectors         | ``/action``                            | JSON ``any2policy.Vector``      |
 | ``instruction.text`` (on change)     | ``/instruction/text``                  | JSON ``any2policy.Text``        |
@@ -190,23 +190,27 @@ def _calibration(camera_info, frame_id: str, t_ns: int):
 
 
 def _pointcloud(points: np.ndarray, mask: np.ndarray | None, frame_id: str, t_ns: int):
-    """``[N, 6]`` xyz + rgb01 (masked rows only) -> foxglove.PointCloud with a 16-byte point stride."""
+    """``[N, 6]`` xyz + rgb01 or ``[N, 3]`` xyz (masked rows only) -> foxglove.PointCloud: x, y, z f32, then
+    r, g, b, a u8 when the cloud has colour (16-byte stride; 12 without colour, so Foxglove colours by axis)."""
     from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 
     pts = points if mask is None else points[np.asarray(mask, bool)]
-    packed = np.zeros(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"),
-                                       ("green", "u1"), ("blue", "u1"), ("alpha", "u1")])
+    coloured = pts.shape[1] >= 6
+    layout = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if coloured:
+        layout += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
+    packed = np.zeros(len(pts), dtype=layout)
     packed["x"], packed["y"], packed["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    if pts.shape[1] >= 6:
+    if coloured:
         rgb = np.clip(np.round(pts[:, 3:6] * 255), 0, 255).astype(np.uint8)
         packed["red"], packed["green"], packed["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    packed["alpha"] = 255
+        packed["alpha"] = 255
     F, U8 = PackedElementField.FLOAT32, PackedElementField.UINT8
     fields = [PackedElementField(name=n, offset=o, type=t) for n, o, t in
               (("x", 0, F), ("y", 4, F), ("z", 8, F), ("red", 12, U8), ("green", 13, U8), ("blue", 14, U8),
-               ("alpha", 15, U8))]
-    return PointCloud(timestamp=_stamp(t_ns), frame_id=frame_id, point_stride=16, fields=fields,
+               ("alpha", 15, U8))[:7 if coloured else 3]]
+    return PointCloud(timestamp=_stamp(t_ns), frame_id=frame_id, point_stride=packed.itemsize, fields=fields,
                       data=packed.tobytes())
 
 
