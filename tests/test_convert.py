@@ -126,6 +126,8 @@ def test_episode_mcap_instruction_assets_and_card(converted):
     assert all(e["audio"] for e in index.values())
     card = (out / "README.md").read_text()
     assert card.startswith("---") and "LeRobot" in card
+    # named after the recipe and loaded from OUT, not from the staging folder it was written in
+    assert "\n# rig\n" in card and 'LeRobotDataset("local/rig"' in card and str(out) in card and ".staging" not in card
 
 
 def test_workers_2_equals_workers_1(recordings, converted, tmp_path):

@@ -34,7 +34,13 @@ def _run_recipe(args: argparse.Namespace) -> int:
     from any2policy.common.errors import ConfigError
     from any2policy.common.io import atomic_write_text
     from any2policy.data.autorecipe import auto_recipe_yaml
+    from any2policy.data.lerobot_v2 import lerobot_version
 
+    version = lerobot_version(args.path)
+    if version is not None:  # a LeRobot dataset folder: its features are already named
+        raise ConfigError(f"{args.path}: a LeRobot {version} dataset needs no recipe"
+                          + (f"; `any2policy convert {args.path} --out OUT` upgrades it to v3"
+                             if version.startswith("v2") else ""))
     text = auto_recipe_yaml(args.path)
     if args.output is None:
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
@@ -47,7 +53,8 @@ def _run_recipe(args: argparse.Namespace) -> int:
 
 def _add_convert(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", type=Path, metavar="INPUT",
-                   help="recordings (file or bag folder) or folders of recordings")
+                   help="recordings (file or bag folder) or folders of recordings, or one LeRobot v2.0 / v2.1 "
+                        "dataset folder (upgraded to v3: its complete episodes)")
     p.add_argument("--out", type=Path, required=True, help="the dataset root to write (LeRobot v3)")
     p.add_argument("--recipe", type=Path, default=None, help="recipe.yaml (default: auto recipe of the first input)")
     p.add_argument("--workers", type=int, default=1, help="recordings converted in parallel")

@@ -124,6 +124,13 @@ class ConvertSummary:
 # ---------------------------------------------------------------------------------------------
 # discovery
 # ---------------------------------------------------------------------------------------------
+def lerobot_version(path: Path) -> str | None:
+    """`codebase_version` of a LeRobot dataset folder (meta/info.json), None for anything else."""
+    from any2policy.data.lerobot_v2 import lerobot_version as version
+
+    return version(path) if Path(path).is_dir() else None
+
+
 def discover(inputs: list[Path]) -> list[Path]:
     """Recordings in `inputs`, in a fixed order (inputs in order, folder contents sorted), no duplicates.
 
@@ -694,6 +701,8 @@ def convert(opts: ConvertOptions) -> ConvertSummary:
     out = Path(opts.out)
     if opts.on_error not in ("skip", "fail"):
         raise ConfigError(f"--on-error {opts.on_error!r}: expected skip or fail")
+    if len(opts.inputs) == 1 and lerobot_version(opts.inputs[0]) is not None:
+        return _upgrade_lerobot(opts)
     recordings = discover(opts.inputs)
     if not recordings:
         raise DataError("no recording found (.mcap, .bag, ROS 2 bag folder, plain folder)",
@@ -824,6 +833,26 @@ def _run_ray(args: list[tuple], indices: list[int], workers: int, bar):
             ray.shutdown()
 
 
+def _upgrade_lerobot(opts: ConvertOptions) -> ConvertSummary:
+    """`convert` of a LeRobot dataset folder: v2.0 / v2.1 are upgraded to v3 (:mod:`.lerobot_v2`); a v3
+    dataset needs nothing."""
+    from any2policy.data.lerobot_v2 import V2_VERSIONS, upgrade_v2
+
+    src, out = Path(opts.inputs[0]), Path(opts.out)
+    version = lerobot_version(src)
+    if version not in V2_VERSIONS:
+        raise DataError(f"already a LeRobot {version} dataset: nothing to convert (train on it, or `any2policy "
+                        "inspect` it)" if str(version).startswith("v3") else
+                        f"LeRobot {version} dataset: only v2.0, v2.1 (upgraded) and v3 datasets are read", file=src)
+    if opts.recipe is not None:
+        log.warning("%s: a LeRobot dataset needs no recipe; --recipe is not used", src)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: --out is a file, not a folder")
+    if out.exists() and not opts.resume and any(out.iterdir()):
+        raise ConfigError(f"{out}: output folder exists and is not empty; use --resume or another --out")
+    return upgrade_v2(src, out, write_assets=opts.write_assets)
+
+
 def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: Path,
                  opts: ConvertOptions, warnings: list[str] | None = None) -> list[ShardResult]:
     """Aggregate shards (in order) into OUT; writes the sidecar, MCAPs, instruction assets, card.
@@ -858,7 +887,7 @@ def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: 
     if warnings is not None:
         warnings.extend(health)
     if opts.write_assets:  # inside the merged dataset: published together, or not at all
-        _write_assets(staging / "merged" / "ds", recipe)
+        _write_assets(staging / "merged" / "ds", recipe, out)
     _publish(staging / "merged" / "ds", out)
     return [r for r, _ in kept]
 
@@ -941,8 +970,9 @@ def _recover_publish(out: Path) -> None:
     shutil.rmtree(previous, ignore_errors=True)
 
 
-def _write_assets(out: Path, recipe: Recipe) -> None:
-    """Instruction assets (tasks.yaml texts / speech / goal images / demo videos) and the dataset card."""
+def _write_assets(out: Path, recipe: Recipe, final: Path) -> None:
+    """Instruction assets (tasks.yaml texts / speech / goal images / demo videos) and the dataset card, in the
+    staged dataset `out` that will be published at `final` (the card names the final place, not the staging)."""
     import pandas as pd
 
     from any2policy.data.instructions import build_instruction_assets, load_tasks_yaml
@@ -955,7 +985,7 @@ def _write_assets(out: Path, recipe: Recipe) -> None:
              "task": e["task"], "split": e["split"]} for i, e in sorted(episodes.items(), key=lambda x: int(x[0]))]
     spec = load_tasks_yaml(recipe.instructions) if recipe.instructions else None
     build_instruction_assets(out, spec, rows)
-    write_dataset_card(out)
+    write_dataset_card(out, {"name": recipe.name, "repo_id": recipe.repo_id, "root_hint": str(final)})
 
 
 def _maybe_int(v):

@@ -101,6 +101,8 @@ def _dimension_names(feature: dict, idx: list[int]) -> list[str]:
     """Names of the flagged entries: a vector's `names`, or a per-point feature's channel letters
     (``["points", "xyzrgb"]`` -> x, y, z, r, g, b); the index where a feature has no names."""
     names = feature.get("names") or []
+    if isinstance(names, dict):  # lerobot's {"motors": [...]} form
+        names = next(iter(names.values()), [])
     if len(feature["shape"]) == 2 and isinstance(names, list) and len(names) == 2 \
             and len(str(names[1])) == feature["shape"][-1]:
         names = list(str(names[1]))

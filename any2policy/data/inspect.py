@@ -8,8 +8,11 @@
     /os1_cloud_node/points       sensor_msgs/PointCloud2    ros1          2     10.14    0.052    0.099
     ...
 
-A LeRobot v3 dataset folder (one with `meta/info.json`) gets a summary instead: episodes, frames, splits
-and every feature, with a warning on videos whose decoded frames may depend on later frames.
+A LeRobot dataset folder (one with `meta/info.json`) gets a summary instead: episodes, frames, splits
+and every feature (a camera's codec from the v3 / v2.1 ``info`` or the v2.0 ``video_info``), with a
+warning on videos whose decoded frames may depend on later frames. A v2.0 / v2.1 dataset is also checked
+episode by episode (:func:`.lerobot_v2.check_v2`: each parquet and each camera's mp4 present, decodable
+and long enough), and what `convert` would leave out is listed.
 
 Counts, rates and spans come from the file's index when it has one (MCAP summary + message indexes,
 ROS 1 bag index) and from a scan otherwise; nothing is decoded. A topic recorded on two channels
@@ -28,6 +31,7 @@ from collections import Counter
 from datetime import UTC, datetime
 from pathlib import Path
 
+from any2policy.data.lerobot_v2 import V2_VERSIONS, check_v2, video_codec
 from any2policy.data.readers import open_recording
 from any2policy.data.readers.base import StreamInfo
 from any2policy.data.writers.lerobot import video_leak
@@ -60,8 +64,9 @@ def _table(rows: list[list[str]], right: set[int] = frozenset()) -> list[str]:
             for r in rows]
 
 
-def dataset_text(root: Path) -> str:
-    """The summary `any2policy inspect DATASET` prints for a LeRobot v3 dataset folder."""
+def dataset_text(root: Path, check: bool = True) -> str:
+    """The summary `any2policy inspect DATASET` prints for a LeRobot dataset folder (`check`: decode a frame
+    of every episode's videos of a v2 dataset)."""
     root = Path(root)
     info = json.loads((root / "meta" / "info.json").read_text())
     lines = [f"dataset   {root}  (LeRobot {info.get('codebase_version', '?')}, robot {info.get('robot_type') or '-'})",
@@ -78,8 +83,8 @@ def dataset_text(root: Path) -> str:
         vinfo = feat.get("info") or {}
         note = ""
         if feat.get("dtype") == "video":
-            note = str(vinfo.get("video.codec", "?")) + (", depth (12-bit log-quantised)" if vinfo.get("is_depth_map") else "")
-            why = video_leak(feat)
+            note = str(video_codec(feat) or "?") + (", depth (12-bit log-quantised)" if vinfo.get("is_depth_map") else "")
+            why = video_leak({**feat, "info": {**(feat.get("video_info") or {}), **vinfo}})
             note += f", LEAKS LATER FRAMES: {why}" if why else ", causal"
             if why:
                 leaks.append(name)
@@ -89,7 +94,23 @@ def dataset_text(root: Path) -> str:
         lines.append(f"warning   {len(leaks)} video feature(s) decode frames that depend on later frames, so a policy "
                      "can read the demonstrated future from them (docs/convert.md, \"Causal video\"); "
                      "re-convert with `video_causal: true` (the default)")
+    if info.get("codebase_version") in V2_VERSIONS:
+        lines += _v2_lines(root, check)
     return "\n".join(lines)
+
+
+def _v2_lines(root: Path, decode: bool) -> list[str]:
+    found = check_v2(root, decode=decode)
+    n, ok = len(found.episodes), len(found.complete)
+    lines = [f"episodes  {ok} of {n} complete (every parquet and camera video present"
+             + (", decodable" if decode else ", not decoded: --no-check") + " and as long as the episode)"]
+    for p in found.problems[:20]:
+        lines.append(f"problem   {p}")
+    if len(found.problems) > 20:
+        lines.append(f"problem   ... and {len(found.problems) - 20} more")
+    lines.append(f"upgrade   `any2policy convert {root} --out OUT` writes a LeRobot v3 dataset of the {ok} complete "
+                 "episode(s)" + (", leaving the others out by name" if ok < n else ""))
+    return lines
 
 
 def inspect_text(path: Path, check: bool = True) -> str:
@@ -98,7 +119,7 @@ def inspect_text(path: Path, check: bool = True) -> str:
     `check`: also check the file's bytes (module docstring)."""
     path = Path(path)
     if (path / "meta" / "info.json").is_file():
-        return dataset_text(path)
+        return dataset_text(path, check)
     with open_recording(path) as rec:
         found = rec.check() if check else None
         read_damage = getattr(rec, "damaged", None)  # met while opening: the index is not used
