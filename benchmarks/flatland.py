@@ -1,7 +1,8 @@
 """Flatland (docs/training.md): AdamW vs GD at its best fixed step vs adaptive GD (AdGD), with step × sharpness.
 
     .venv/bin/python benchmarks/flatland.py [--out /tmp/flatland] [--seeds 0,1,2] [--steps 1000] [--plot PNG]
-        [--bc-dataset DIR [--bc-steps 300] [--bc-batch-size 32] [--bc-config YAML] [--bc-gd-grid 0.01,0.03,0.1,0.3]]
+        [--bc-dataset DIR [--bc-encoders SPEC] [--bc-steps 300] [--bc-batch-size 32] [--bc-config YAML]
+         [--bc-gd-grid 0.01,0.03,0.1,0.3] [--bc-eval-episodes N --bc-eval-tasks T1,T2]] [--no-synthetic]
 
 Synthetic regression (always): a 10 -> 64 -> 64 -> 1 tanh MLP fits a random tanh teacher (width 32, label
 noise σ = 0.1) from 256 points, full batch (so GD is gradient descent, the setting of the abstract), no
@@ -19,8 +20,10 @@ steps with η·S ≥ 2 (the edge of stability), and the share of steps on which 
 
 BC (only with --bc-dataset): the same four methods through `any2policy train` on a converted dataset, with
 `--sharpness-every`; final training BC loss (mean of the last 10 rows), held-out BC loss (benchmarks/bc_tsar.py's
-test-split MSE) and the η·S trace. Rollout success is not measured here: run `any2policy eval` on
-OUT/bc/<method>_s<seed>/pretrained_model.
+test-split MSE) and the η·S trace. With --bc-eval-episodes N, each reported model (GD at its best step)
+is also rolled out in MuJoCo through `any2policy eval` (text -> image, N test scenes per task from seed
+10000, the tasks of --bc-eval-tasks): its success rate is reported beside the losses. Runs are resumed
+from OUT, so invocations over disjoint seeds can run side by side and a last one over all seeds reports.
 """
 
 from __future__ import annotations
@@ -252,20 +255,44 @@ def bc_run(args: argparse.Namespace, method: str, lr: float, seed: int) -> dict[
             "--lr", str(lr), "--sharpness-every", str(args.bc_every), "--batch-size", str(args.bc_batch_size)]
     if args.bc_config:
         argv += ["--config", args.bc_config]
+    if args.bc_encoders:
+        argv += ["--encoders", args.bc_encoders]
     parser, _ = build_command_parser("train")
     a = parser.parse_args(argv)
     cfg = build_config(a)
     # the methods as in the synthetic part: no decay, no clip, constant step; minibatch AdGD keeps same-batch Δg
     cfg.train.optim.weight_decay, cfg.train.optim.grad_clip, cfg.train.optim.schedule = 0.0, 0.0, "constant"
     cfg.train.optim.warmup_frac = 0.0
-    train_bc(cfg, a.out, resume=run.exists())
+    try:
+        train_bc(cfg, a.out, resume=run.exists())
+    except TrainingDiverged:  # a too-large GD step of the grid (the trainer's guard stopped it)
+        return {"lr": lr, "train": math.inf, "test": math.inf, "diverged": 1.0, "run": str(run)}
     rows = rows_of(run)
     res = {"lr": lr, "train": statistics.mean(float(r["loss"]) for r in rows[-10:]),
            "test": held_out_loss(run, args.bc_dataset)}
     res["diverged"] = float(not math.isfinite(res["train"]))
     if not res["diverged"]:
         res.update(trace(rows, method))
+    res["run"] = str(run)
     return res
+
+
+def rollout_success(args: argparse.Namespace, run: Path) -> float:
+    """Share of successful episodes of RUN's policy in MuJoCo (`any2policy eval`, logged in RUN/eval)."""
+    import json
+    import os
+    import subprocess
+
+    log = run / "eval" / "episodes.jsonl"
+    if not log.is_file():  # evaluated once; a rerun reads the log
+        cmd = [sys.executable, "-m", "any2policy.cli", "eval", "--policy", str(run), "--pairs", "text:image",
+               "--episodes", str(args.bc_eval_episodes), "--seed", "10000", "--out", str(run / "eval"),
+               "--dataset", args.bc_dataset, "--no-report", "--videos", "0", "--workers", "1", "-q",
+               *(["--tasks", args.bc_eval_tasks] if args.bc_eval_tasks else [])]
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa")}
+        subprocess.run(cmd, check=True, env=env)
+    recs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    return sum(bool(r["success"]) for r in recs) / len(recs)
 
 
 def bc(args: argparse.Namespace, seeds: list[int]) -> None:
@@ -278,8 +305,15 @@ def bc(args: argparse.Namespace, seeds: list[int]) -> None:
             results[m].append(bc_run(args, m, lr, seed))
     keys = [("train", "final train BC loss"), ("test", "held-out BC loss"), ("S_end", "S at end"),
             ("eS_median", "median η·S"), ("eS_ge2", "share of probes η·S ≥ 2")]
-    report(f"BC on {args.bc_dataset}: {args.bc_steps} steps, probe every {args.bc_every}, seeds {seeds} "
-           f"(rollout success not measured here)", results, keys)
+    if args.bc_eval_episodes:
+        for rows in results.values():
+            for r in rows:
+                r["success"] = rollout_success(args, Path(r["run"])) if not r["diverged"] else 0.0
+        keys.append(("success", "rollout success"))
+    tasks = args.bc_eval_tasks or "every task"
+    report(f"BC on {args.bc_dataset}: {args.bc_steps} steps, probe every {args.bc_every}, seeds {seeds}"
+           + (f"; rollouts: text -> image, {args.bc_eval_episodes} scenes of {tasks} from seed 10000"
+              if args.bc_eval_episodes else " (rollout success not measured: --bc-eval-episodes)"), results, keys)
 
 
 def main() -> None:
@@ -295,13 +329,18 @@ def main() -> None:
     p.add_argument("--bc-batch-size", type=int, default=32)
     p.add_argument("--bc-every", type=int, default=50, help="steps between probes (a multiple of 10) for BC")
     p.add_argument("--bc-gd-grid", type=lambda s: [float(v) for v in s.split(",")], default=[0.01, 0.03, 0.1, 0.3])
+    p.add_argument("--bc-encoders", help="encoder spec of the dataset's cache (default: the library's builtin)")
+    p.add_argument("--bc-eval-episodes", type=int, default=0, help="test scenes per task for rollouts (0 = none)")
+    p.add_argument("--bc-eval-tasks", help="comma-separated tasks for the rollouts (default: every task)")
+    p.add_argument("--no-synthetic", action="store_true", help="skip the synthetic regression (BC only)")
     args = p.parse_args()
     torch.set_num_threads(1)
     # a too-large GD step in the grid diverges by design: one "diverged" per run, not 20 guard warnings
     logging.getLogger("any2policy.train.trainer").setLevel(logging.ERROR)
     seeds = [int(s) for s in args.seeds.split(",")]
     t0 = time.perf_counter()
-    synthetic(args, seeds)
+    if not args.no_synthetic:
+        synthetic(args, seeds)
     if args.bc_dataset:
         bc(args, seeds)
     print(f"\nwall time {time.perf_counter() - t0:.0f} s")
