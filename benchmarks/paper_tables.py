@@ -245,9 +245,10 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
     # they are trained at every training seed (a margin pairs on the training seed, and a control's seed
     # moves it too); the first seed's keep the folder and stage name earlier records used.
     seeds = train_seeds(size, seed)
+    from any2policy.eval.controls import KINDS
 
     def train_controls(s: int, folder: Path) -> None:
-        from any2policy.eval.controls import KINDS, ControlConfig, train_control
+        from any2policy.eval.controls import ControlConfig, train_control
 
         for kind in KINDS:
             if not (folder / kind / "control.json").exists():
@@ -258,8 +259,8 @@ def build_stages(size: Size, out: Path, workers: int, seed: int,
         folder, name = (out / "controls", "controls") if s == seeds[0] else (out / "controls" / f"seed-{s}", f"controls@s{s}")
         stages.append(Stage(name, f"train the blind and instruction-blind controls (seed {s})",
                             lambda s=s, f=folder: train_controls(s, f),
-                            [folder / kind / "control.json" for kind in ("blind", "instruction-blind")]))
-        for kind in ("blind", "instruction-blind"):  # trained again (a fresh machine): its old episodes go
+                            [folder / kind / "control.json" for kind in KINDS]))
+        for kind in KINDS:  # trained again (a fresh machine): its old episodes go
             add_eval(kind, s, folder / kind, "text:image", needs=name)
 
     # Every row at the first training seed before any second seed (a stopped run has the whole table once);
