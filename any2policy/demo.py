@@ -8,7 +8,7 @@
 Each stage runs the public command a user would type (so the demo exercises the real CLI), in its
 own process, and writes `OUT/stages/<stage>.json` when it finished. A rerun skips finished stages and
 passes `--resume` to the ones that can continue half-done work, so an interrupted demo picks up where
-it stopped. Budget on 2 CPU cores: <= 30 minutes in total (measured times per stage: `docs/results.md`).
+it stopped. Budget on 2 CPU cores: <= 30 minutes in total (measured times per stage: `docs/results.md`, "make demo").
 """
 
 from __future__ import annotations

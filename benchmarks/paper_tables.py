@@ -58,14 +58,14 @@ class Size:
     control_steps: int  # steps of each control MLP
     act_steps: int  # lerobot-train steps for ACT (same sample budget as ours at its batch size)
     # Training seeds per model. One seed is not a measurement here: the demo's recipe scored 43, 82 and
-    # 58 of 216 at training seeds 0, 1, 2 (docs/results.md, 2026-12-17, a0b1354), more than any A/B it
+    # 58 of 216 at training seeds 0, 1, 2 (docs/notebook.md, 2026-12-17, a0b1354), more than any A/B it
     # decided.
     train_seeds: int = 3
     # Further `lerobot-train` flags per LeRobot policy type (they win over the defaults below).
     lerobot_flags: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
-# LeRobot's models at a size two CPU cores train in the run's 3000 steps (~2-3 s a step, docs/results.md
+# LeRobot's models at a size two CPU cores train in the run's 3000 steps (~2-3 s a step, docs/notebook.md,
 # 2026-12-18, a347bc2). Library defaults are 52 M (ACT: ~40 s a step here, ~20 h a seed) and 260 M parameters
 # (Diffusion). ACT's chunk of 100 actions is also 3x longer than an episode of this suite (~30 steps at
 # 20 fps); 8 is the chunk our policy predicts. The `paper` size keeps LeRobot's defaults (a GPU's job).
@@ -86,7 +86,7 @@ SIZES = {
 ALIGNMENTS = tuple(r for r in ("a", "b", "c") if r != Any2PolicyConfig().alignment)
 # The goal-head row: Any2Policy plus a head trained on the simulator's target position (labels a real rig
 # rarely has, so its own row), goals relabelled across each family scene, and the head's estimate fed to
-# the actions as a teacher-forced goal token (docs/results.md, 2026-12-18, ccd1cf1).
+# the actions as a teacher-forced goal token (docs/notebook.md, 2026-12-18, ccd1cf1).
 # The privileged goal-head row: the default recipe's goal head, but labelled with the simulator's target
 # position (which no real rig records) instead of the hindsight points from the robot's own log.
 GOAL_HEAD_PRESET = "privileged-goal"  # any2policy/presets/privileged-goal.yaml: the goal from the simulator

@@ -3,7 +3,7 @@
 Why: the paper's audio tower (ImageBind) is aligned to its text tower, so a spoken instruction and its
 transcript give nearby tokens and a policy trained on either can read both. The seeded log-mel conv of
 the builtin backend keeps the *sound* of a clip but not its words: with 4 training clips per task and
-a held-out voice at test, speech scored half of what text did (docs/results.md, 2026-12-17, 7e3428d to
+a held-out voice at test, speech scored half of what text did (docs/notebook.md, 2026-12-17, 7e3428d to
 bf9213e), and no offline recogniser worked on this audio (pocketsphinx: nonsense). No audio-text
 checkpoint can be downloaded here, so we make the alignment ourselves, the way ImageBind does, on data we
 can generate:

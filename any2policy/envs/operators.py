@@ -4,7 +4,7 @@ Meta-World's push expert (``SawyerPushV3Policy``) hovers 20 cm above the puck un
 2 cm of it in xy, then drops straight down: its action flips from "up to 20 cm" to "down" across a 2 cm
 line. A demonstration crosses that line once, but a policy imitating it lands a few centimetres off,
 low, where the expert's own answer is "all the way back up": the labels around the states a learner
-visits contradict the demos (docs/results.md, 2026-12-18, ac99628: the demo model's push actions point
+visits contradict the demos (docs/notebook.md, 2026-12-18, ac99628: the demo model's push actions point
 away from the expert's by step 4, cosine -0.1 to -0.7, in 18 of 18 test episodes).
 
 :func:`funnel_push` approaches the same grasp along a funnel instead: the hand's target height above the

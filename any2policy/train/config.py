@@ -137,7 +137,7 @@ class AuxConfig:
     goal_gripper: str = "gripper"  # action name whose command marks hindsight:grasp
     # Probability that a multi-goal sample is asked for a sibling goal of the same scene: its instruction
     # and goal label swapped, its action left out of BC (SampleConfig.goal_relabel). The goal term can
-    # then fall only by reading the instruction: docs/results.md, 2026-12-18 (83c7e40).
+    # then fall only by reading the instruction: docs/notebook.md, 2026-12-18 (83c7e40).
     goal_relabel: float = 0.5
     # Goal parts appended to the goal label (SampleConfig.goal_context): where the gripper acted (the puck).
     goal_context: list[str] = field(default_factory=lambda: ["hindsight:grasp"])
