@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/flatland.py [--out /tmp/flatland] [--seeds 0,1,2] [--steps 1000] [--plot PNG]
         [--bc-dataset DIR [--bc-encoders SPEC] [--bc-steps 300] [--bc-batch-size 32] [--bc-config YAML]
-         [--bc-gd-grid 0.01,0.03,0.1,0.3] [--bc-eval-episodes N --bc-eval-tasks T1,T2]] [--no-synthetic]
+         [--bc-gd-grid 0.01,0.03,0.1,0.3] [--bc-eval-episodes N --bc-eval-tasks T1,T2] [--bc-plot PNG]] [--no-synthetic]
 
 Synthetic regression (always): a 10 -> 64 -> 64 -> 1 tanh MLP fits a random tanh teacher (width 32, label
 noise σ = 0.1) from 256 points, full batch (so GD is gradient descent, the setting of the abstract), no
@@ -185,7 +185,7 @@ def report(title: str, results: dict[str, list[dict[str, float]]], keys: list[tu
               f"η·S at the first probe: {first})")
 
 
-def plot(path: Path, runs: dict[str, str]) -> None:
+def plot(path: Path, runs: dict[str, str], loss_title: str = "training loss (full batch)") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -201,7 +201,7 @@ def plot(path: Path, runs: dict[str, str]) -> None:
         axes[1].semilogy([int(r["step"]) for r in probes], [float(r["sharpness"]) for r in probes], **style)
         axes[2].semilogy([int(r["step"]) for r in probes], [float(r["lr_x_sharpness"]) for r in probes], **style)
     axes[2].axhline(2.0, color="k", ls="--", lw=0.8)
-    for ax, t in zip(axes, ("training loss (full batch)", "sharpness S", "step × S (dashed: 2)")):
+    for ax, t in zip(axes, (loss_title, "sharpness S", "step × S (dashed: 2)")):
         ax.set_title(t, fontsize=9)
         ax.set_xlabel("step", fontsize=8)
         ax.grid(alpha=0.3)
@@ -310,6 +310,10 @@ def bc(args: argparse.Namespace, seeds: list[int]) -> None:
             for r in rows:
                 r["success"] = rollout_success(args, Path(r["run"])) if not r["diverged"] else 0.0
         keys.append(("success", "rollout success"))
+    if args.bc_plot:
+        plot(Path(args.bc_plot), {m: rows[0]["run"] for m, rows in results.items() if not rows[0]["diverged"]},
+             loss_title="BC training loss (minibatch)")
+        print(f"\nBC plot (seed {seeds[0]}): {args.bc_plot}")
     tasks = args.bc_eval_tasks or "every task"
     report(f"BC on {args.bc_dataset}: {args.bc_steps} steps, probe every {args.bc_every}, seeds {seeds}"
            + (f"; rollouts: text -> image, {args.bc_eval_episodes} scenes of {tasks} from seed 10000"
@@ -332,6 +336,7 @@ def main() -> None:
     p.add_argument("--bc-encoders", help="encoder spec of the dataset's cache (default: the library's builtin)")
     p.add_argument("--bc-eval-episodes", type=int, default=0, help="test scenes per task for rollouts (0 = none)")
     p.add_argument("--bc-eval-tasks", help="comma-separated tasks for the rollouts (default: every task)")
+    p.add_argument("--bc-plot", help="PNG of BC loss, S and η·S against step for the first seed")
     p.add_argument("--no-synthetic", action="store_true", help="skip the synthetic regression (BC only)")
     args = p.parse_args()
     torch.set_num_threads(1)
