@@ -38,13 +38,13 @@ def main() -> None:
     setup_mujoco()
     from any2policy.rl import identifiability as ident
     from any2policy.rl.collector import sample_skills
-    from any2policy.rl.envs import EnvConfig, make_env
+    from any2policy.rl.envs import EnvConfig, make_rl_env
     from any2policy.rl.skills import SkillAgent, SkillAgentConfig, SkillsConfig, train_skills
 
     rows = []
     for env_name in args.envs:
         env_cfg = EnvConfig(name=env_name, full_state=True, max_episode_steps=200)
-        env = make_env(env_cfg)
+        env = make_rl_env(env_cfg)
         # random policy + untrained φ, seeded: its R² must not depend on what ran before it
         torch.manual_seed(args.seed)
         agent = SkillAgent(env.obs_shape[0], env.action_dim, SkillAgentConfig(hidden=args.hidden, skill_dim=args.skill_dim))

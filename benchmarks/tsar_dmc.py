@@ -85,12 +85,12 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     setup_mujoco()
-    from any2policy.rl.envs import make_env
+    from any2policy.rl.envs import make_rl_env
     from any2policy.rl.online import rl_preset, train_rl
 
     results = []
     for task in args.tasks:
-        env = make_env(task)
+        env = make_rl_env(task)
         for aux in ("none", "tsar"):
             returns, walls = [], []
             for seed in args.seeds:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from any2policy.common.errors import ConfigError
-from any2policy.rl.envs import EnvConfig, make_env
+from any2policy.rl.envs import EnvConfig, make_rl_env
 from any2policy.rl.replay import ReplayBuffer, ReplayConfig
 
 
@@ -17,14 +17,14 @@ from any2policy.rl.replay import ReplayBuffer, ReplayConfig
     ("toy:pointmass", {}, (4,)),
 ])
 def test_env_state_roundtrip_continues_bit_for_bit(name, kw, obs_shape):
-    env = make_env(name, **kw)
+    env = make_rl_env(name, **kw)
     assert env.reset(3).shape == obs_shape
     acts = np.random.default_rng(0).uniform(-1, 1, size=(30, env.action_dim))
     for a in acts[:10]:
         env.step(a)
     saved = env.get_state()
     first = [env.step(a) for a in acts[10:]]
-    fresh = make_env(name, **kw)  # a new process-like instance, reset to something else first
+    fresh = make_rl_env(name, **kw)  # a new process-like instance, reset to something else first
     fresh.reset(99)
     fresh.set_state(saved)
     again = [fresh.step(a) for a in acts[10:]]
@@ -34,14 +34,14 @@ def test_env_state_roundtrip_continues_bit_for_bit(name, kw, obs_shape):
 
 
 def test_full_state_puts_positions_first():
-    ant = make_env("gym:Ant-v5", full_state=True)
+    ant = make_rl_env("gym:Ant-v5", full_state=True)
     obs = ant.reset(0)
     np.testing.assert_allclose(obs[:2], ant.true_state()[:2], atol=1e-6)  # x, y
-    assert ant.coverage_dims == (0, 1) and make_env("gym:HalfCheetah-v5", full_state=True).coverage_dims == (0,)
+    assert ant.coverage_dims == (0, 1) and make_rl_env("gym:HalfCheetah-v5", full_state=True).coverage_dims == (0,)
 
 
 def test_dmc_pixels_stack_and_repeat():
-    env = make_env("dmc:cheetah-run", pixels=True, max_episode_steps=3)
+    env = make_rl_env("dmc:cheetah-run", pixels=True, max_episode_steps=3)
     obs = env.reset(0)
     assert obs.shape == (9, 84, 84) and obs.dtype == np.uint8
     np.testing.assert_array_equal(obs[:3], obs[6:])  # first frame repeated to fill the stack
@@ -55,7 +55,7 @@ def test_bad_env_names_are_config_errors():
     with pytest.raises(ConfigError, match="dmc:<domain>"):
         EnvConfig(name="cheetah")
     with pytest.raises(ConfigError, match="unknown dm_control task"):
-        make_env("dmc:cheetah-fly")
+        make_rl_env("dmc:cheetah-fly")
     with pytest.raises(ConfigError, match="pixel"):
         EnvConfig(name="gym:Ant-v5", pixels=True)
 
@@ -134,7 +134,7 @@ def test_a_wrapped_ring_restored_into_a_larger_one_keeps_every_transition_in_its
 def test_a_dm_control_terminal_state_is_a_termination_not_a_truncation():
     """dm_control ends most tasks by the time limit (discount 1: bootstrapped), some in a terminal state
     with discount 0 (lqr): that one is a termination."""
-    env = make_env("dmc:cheetah-run", max_episode_steps=10)
+    env = make_rl_env("dmc:cheetah-run", max_episode_steps=10)
     env.reset(seed=0)
     inner = env._env
     real = inner.step

@@ -40,11 +40,11 @@ from any2policy.common.log import get_logger, progress
 from any2policy.data.episode import AlignedEpisode
 from any2policy.data.messages import TransformMsg
 from any2policy.data.recipe import Recipe
+from any2policy.data.writers.card import SIDECAR  # meta/any2policy: the converter's sidecar
 
 log = get_logger(__name__)
 
 STAGING = ".staging"
-SIDECAR = Path("meta") / "any2policy"
 # Entries of OUT that a conversion owns (replaced when the merge is published).
 PUBLISHED = ("meta", "data", "videos", "images", "mcap", "README.md")
 
@@ -249,7 +249,7 @@ def task_for(metadata, spoken: str, recipe: Recipe, tasks: dict[str, list[str]])
 _TASK_TEXTS: dict[tuple, dict[str, list[str]]] = {}
 
 
-def load_task_texts(recipe: Recipe) -> dict[str, list[str]]:
+def recipe_task_texts(recipe: Recipe) -> dict[str, list[str]]:
     """Task name -> paraphrases from the recipe's tasks.yaml (the modalities' loader), {} without one.
 
     Parsed once per process and file version (path, size, mtime): every shard asks for it, and the
@@ -503,7 +503,7 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
     from any2policy.data.sync import Aligner, gap_starts
     from any2policy.data.writers.lerobot import LeRobotWriter, LeRobotWriterConfig, frame_features
 
-    tasks = load_task_texts(recipe)
+    tasks = recipe_task_texts(recipe)
     cfg = LeRobotWriterConfig(repo_id=recipe.repo_id, fps=recipe.fps, robot_type=recipe.robot_type,
                               depth_codec=recipe.depth_codec, video_codec=recipe.video_codec,
                               video_causal=recipe.video_causal)
@@ -803,7 +803,7 @@ def preload(recipe: Recipe | None = None) -> None:
             importlib.import_module(name)
     if recipe is not None:
         with contextlib.suppress(Any2PolicyError):  # a bad tasks.yaml is reported by each shard
-            load_task_texts(recipe)
+            recipe_task_texts(recipe)
 
 
 def _run_ray(args: list[tuple], indices: list[int], workers: int, bar):
@@ -850,7 +850,10 @@ def _upgrade_lerobot(opts: ConvertOptions) -> ConvertSummary:
         raise ConfigError(f"{out}: --out is a file, not a folder")
     if out.exists() and not opts.resume and any(out.iterdir()):
         raise ConfigError(f"{out}: output folder exists and is not empty; use --resume or another --out")
-    return upgrade_v2(src, out, write_assets=opts.write_assets)
+    up = upgrade_v2(src, out, write_assets=opts.write_assets)
+    result = ShardResult(source=str(src), shard=out.name, episodes=up.episodes, frames=up.frames, warnings=up.left_out)
+    return ConvertSummary(out, [result], episodes=up.episodes, frames=up.frames, seconds=up.seconds,
+                          warnings=[f"{src}: LeRobot {version} dataset upgraded to v3.0 (lerobot's converter)", *up.health])
 
 
 def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: Path,

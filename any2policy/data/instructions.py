@@ -74,7 +74,7 @@ class HeldOutSpec:
 
 
 @dataclass
-class TaskSpec:
+class TaskAssetsSpec:
     """The instruction assets of one task (a key of ``tasks:``)."""
 
     name: str                                       # task name, e.g. "drawer-open"
@@ -90,7 +90,7 @@ class TasksSpec:
     """A parsed ``tasks.yaml``."""
 
     voices: list[str]                               # default espeak-ng voices for every text
-    tasks: dict[str, TaskSpec]
+    tasks: dict[str, TaskAssetsSpec]
     path: Path | None = None                        # where it was read from (for messages)
 
 
@@ -143,7 +143,7 @@ def parse_tasks(data: Any, path: Path | str | None = None) -> TasksSpec:
     tasks_raw = data.get("tasks") or {}
     if not isinstance(tasks_raw, dict):
         raise _fail(path, "tasks", f"must be a mapping of task name -> assets, got {type(tasks_raw).__name__}")
-    tasks: dict[str, TaskSpec] = {}
+    tasks: dict[str, TaskAssetsSpec] = {}
     for name, raw in tasks_raw.items():
         k = f"tasks.{name}"
         raw = _mapping(raw, path, k, {"texts", "voices", "goal_images", "demo_videos", "held_out"})
@@ -185,7 +185,7 @@ def parse_tasks(data: Any, path: Path | str | None = None) -> TasksSpec:
             for v in held.voices:
                 if v not in (task_voices or voices):
                     raise _fail(path, f"{k}.held_out.voices", f"{v!r} is not one of the task's voices")
-        tasks[str(name)] = TaskSpec(str(name), texts, task_voices, goal, demo, held)
+        tasks[str(name)] = TaskAssetsSpec(str(name), texts, task_voices, goal, demo, held)
     return TasksSpec(voices, tasks, Path(path) if path else None)
 
 

@@ -285,15 +285,26 @@ def _v21_copy(check: V2Check, dst: Path) -> list[dict]:
     return rows
 
 
-def upgrade_v2(root: Path, out: Path, write_assets: bool = True):
-    """Upgrade the LeRobot v2.x dataset at `root` to a v3 dataset at `out` (module docstring). Returns a
-    :class:`~any2policy.data.convert.ConvertSummary`; the episodes left out are its warnings."""
+@dataclass
+class V2Upgrade:
+    """What :func:`upgrade_v2` wrote: episodes and frames kept, the episodes left out (one line each), and
+    the dataset-health warnings of the result."""
+
+    check: V2Check
+    episodes: int
+    frames: int
+    left_out: list[str]
+    health: list[str]
+    seconds: float
+
+
+def upgrade_v2(root: Path, out: Path, write_assets: bool = True) -> V2Upgrade:
+    """Upgrade the LeRobot v2.x dataset at `root` to a v3 dataset at `out` (module docstring)."""
     from lerobot.scripts.convert_dataset_v21_to_v30 import convert_dataset
 
-    from any2policy.data.convert import SIDECAR, ConvertSummary, ShardResult
     from any2policy.data.health import check_training_ready
     from any2policy.data.instructions import build_instruction_assets
-    from any2policy.data.writers.card import write_dataset_card
+    from any2policy.data.writers.card import SIDECAR, write_dataset_card
 
     t0, root, out = time.time(), Path(root), Path(out)
     check = check_v2(root)
@@ -323,8 +334,4 @@ def upgrade_v2(root: Path, out: Path, write_assets: bool = True):
             write_dataset_card(tmp, {"name": out.name, "repo_id": f"local/{out.name}", "root_hint": str(out),
                                      "provenance": f"Upgraded by any2policy from the LeRobot {check.version} dataset "
                                                    f"`{root}` ({len(rows)} of its {len(check.episodes)} episodes)"})
-    frames = sum(r["frames"] for r in rows)
-    result = ShardResult(source=str(root), shard=out.name, episodes=len(rows), frames=frames, warnings=left_out)
-    return ConvertSummary(out, [result], episodes=len(rows), frames=frames, seconds=time.time() - t0,
-                          warnings=[f"{root}: LeRobot {check.version} dataset upgraded to v3.0 (lerobot's converter)"]
-                          + health)
+    return V2Upgrade(check, len(rows), sum(r["frames"] for r in rows), left_out, health, time.time() - t0)

@@ -316,7 +316,7 @@ class PointMassEnv(Env):
         pass
 
 
-def make_env(cfg: EnvConfig | str, **overrides) -> Env:
+def make_rl_env(cfg: EnvConfig | str, **overrides) -> Env:
     """Build a runner from an :class:`EnvConfig` (or its name plus field overrides)."""
     if isinstance(cfg, str):
         cfg = EnvConfig(name=cfg, **overrides)

@@ -24,7 +24,7 @@ from any2policy.common.log import get_logger
 from any2policy.objectives.tsar import TSARConfig
 from any2policy.rl.collector import CollectorConfig, OnlineCollector
 from any2policy.rl.drqv2 import DrQV2Agent, DrQV2Config
-from any2policy.rl.envs import Env, EnvConfig, make_env
+from any2policy.rl.envs import Env, EnvConfig, make_rl_env
 from any2policy.rl.nets import rl_optim
 from any2policy.rl.replay import ReplayBuffer, ReplayConfig
 from any2policy.rl.sac import SACAgent, SACConfig
@@ -107,7 +107,7 @@ def make_policy(agent: torch.nn.Module, device: torch.device, deterministic: boo
     return policy
 
 
-def evaluate(env: Env, policy: Callable, episodes: int, seed0: int = 10**9) -> float:
+def mean_return(env: Env, policy: Callable, episodes: int, seed0: int = 10**9) -> float:
     """Mean undiscounted return of ``episodes`` deterministic episodes on fixed seeds."""
     total = 0.0
     for i in range(episodes):
@@ -140,7 +140,7 @@ class EpisodeStats:
         if self.eval_every and (step % self.eval_every == 0 or step == trainer.cfg.steps):
             if self._eval_env is None:
                 self._eval_env = self.make_eval_env()
-            out["eval/return"] = evaluate(self._eval_env, self.policy, self.eval_episodes)
+            out["eval/return"] = mean_return(self._eval_env, self.policy, self.eval_episodes)
             log.info("step %d: eval return %.1f", step, out["eval/return"])
         return out
 
@@ -181,14 +181,14 @@ def train_rl(cfg: RLConfig, out: str | Path, *, resume: bool = False, card: dict
     if cfg.eval_every:  # evaluations land on metric rows, or they would not be logged
         cfg.eval_every = math.ceil(cfg.eval_every / tcfg.log_every) * tcfg.log_every
     seed_everything(cfg.seed)
-    env = make_env(cfg.env)
+    env = make_rl_env(cfg.env)
     agent = build_agent(cfg, env)
     capacity = min(cfg.replay.capacity, cfg.steps + cfg.steps // max(1, env.max_episode_steps) + 2)
     replay = ReplayBuffer(env.obs_shape, np.uint8 if cfg.env.pixels else np.float32, env.action_dim,
                           ReplayConfig(capacity, cfg.replay.n_step, cfg.replay.gamma))
     policy = _policy_on_agent_device(agent)
     collector = OnlineCollector(env, replay, policy, cfg.collector, seed=cfg.seed)
-    stats = EpisodeStats(collector, lambda: make_env(cfg.env), _policy_on_agent_device(agent, deterministic=True),
+    stats = EpisodeStats(collector, lambda: make_rl_env(cfg.env), _policy_on_agent_device(agent, deterministic=True),
                          cfg.eval_every, cfg.eval_episodes)
     card_fields = {
         "title": f"{cfg.agent.upper()}{' + TSAR' if cfg.aux == 'tsar' else ''} on {cfg.env.name}",

@@ -36,7 +36,7 @@ from any2policy.common.nn import soft_update
 from any2policy.objectives import csf
 from any2policy.rl import identifiability as ident
 from any2policy.rl.collector import CollectorConfig, OnlineCollector, sample_skills
-from any2policy.rl.envs import Env, EnvConfig, make_env
+from any2policy.rl.envs import Env, EnvConfig, make_rl_env
 from any2policy.rl.nets import TanhGaussianActor, TwinQ, mlp
 from any2policy.rl.online import check_not_finished
 from any2policy.rl.replay import ReplayBuffer, ReplayConfig
@@ -156,7 +156,7 @@ class IdentifiabilityEval:
 
     def evaluate(self) -> dict[str, Any]:
         if self._env is None:
-            self._env = make_env(self.cfg.env)
+            self._env = make_rl_env(self.cfg.env)
         device = next(self.agent.parameters()).device
 
         def policy(o: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -210,7 +210,7 @@ def train_skills(cfg: SkillsConfig, out: str | Path, *, resume: bool = False) ->
     if cfg.eval_every:  # evaluations land on metric rows, or they would not be logged
         cfg.eval_every = math.ceil(cfg.eval_every / tcfg.log_every) * tcfg.log_every
     seed_everything(cfg.seed)
-    env = make_env(cfg.env)
+    env = make_rl_env(cfg.env)
     if len(env.obs_shape) != 1:
         raise ConfigError(f"env {cfg.env.name!r}: skill discovery runs on state observations")
     agent = SkillAgent(env.obs_shape[0], env.action_dim, cfg.agent)
