@@ -52,8 +52,20 @@ def _stats(arr: np.ndarray, image: bool = False) -> dict:
             "std": arr.std(0).tolist(), "count": [len(arr)]}
 
 
-def write_v2_dataset(src: Path, dst: Path, version: str = "v2.1", episodes: tuple[int, ...] = (4, 5, 3)) -> Path:
-    """A v2.x dataset at `dst` holding the real episodes `episodes` of `src` (renumbered 0..)."""
+def _png(img: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def write_v2_dataset(src: Path, dst: Path, version: str = "v2.1", episodes: tuple[int, ...] = (4, 5, 3),
+                     images_in_parquet: bool = False) -> Path:
+    """A v2.x dataset at `dst` holding the real episodes `episodes` of `src` (renumbered 0..); the camera as
+    mp4 videos, or (`images_in_parquet`) as an `image` feature of PNGs inside the parquet files."""
     info3 = json.loads((src / "meta/info.json").read_text())
     data, frames = real_episodes(src, episodes)
     feats = {k: dict(v) for k, v in info3["features"].items()}
@@ -61,6 +73,8 @@ def write_v2_dataset(src: Path, dst: Path, version: str = "v2.1", episodes: tupl
                   "video.codec": "h264", "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "has_audio": False}
     cam = {"dtype": "video", "shape": [*SIZE, 3], "names": ["height", "width", "channel"]}
     cam["info" if version == "v2.1" else "video_info"] = video_meta
+    if images_in_parquet:
+        cam = {"dtype": "image", "shape": [*SIZE, 3], "names": ["height", "width", "channel"]}
     feats[CAMERA] = cam
     ep_rows, stats_rows, offset = [], [], 0
     for j, e in enumerate(episodes):
@@ -69,19 +83,23 @@ def write_v2_dataset(src: Path, dst: Path, version: str = "v2.1", episodes: tupl
         df["index"] = np.arange(offset, offset + len(df))
         path = dst / f"data/chunk-000/episode_{j:06d}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
+        if images_in_parquet:
+            df[CAMERA] = [{"bytes": _png(img), "path": None} for img in frames[e]]
         df.to_parquet(path, index=False)
-        _encode(dst / f"videos/chunk-000/{CAMERA}/episode_{j:06d}.mp4", frames[e], 30)
+        if not images_in_parquet:
+            _encode(dst / f"videos/chunk-000/{CAMERA}/episode_{j:06d}.mp4", frames[e], 30)
         ep_rows.append({"episode_index": j, "tasks": ["pick and place"], "length": len(df)})
         st = {k: _stats(np.stack(df[k].to_numpy()) if df[k].dtype == object else df[k].to_numpy())
-              for k in df.columns}
+              for k in df.columns if k != CAMERA}
         st[CAMERA] = _stats(frames[e], image=True)
         stats_rows.append({"episode_index": j, "stats": st})
         offset += len(df)
     info = {"codebase_version": version, "robot_type": info3["robot_type"], "total_episodes": len(episodes),
-            "total_frames": offset, "total_tasks": 1, "total_videos": len(episodes), "total_chunks": 1,
+            "total_frames": offset, "total_tasks": 1, "total_videos": 0 if images_in_parquet else len(episodes), "total_chunks": 1,
             "chunks_size": 1000, "fps": 30, "splits": {"train": f"0:{len(episodes)}"},
             "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+            "video_path": None if images_in_parquet else
+            "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
             "features": feats}
     meta = dst / "meta"
     meta.mkdir(parents=True, exist_ok=True)

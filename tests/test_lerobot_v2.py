@@ -83,6 +83,18 @@ def test_a_v20_dataset_gets_its_per_episode_stats_computed_and_upgrades(v2_sets,
     assert np.shape(state["mean"]) == (6,)
 
 
+def test_a_v20_dataset_with_images_in_its_parquet_upgrades(real_data, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    src = write_v2_dataset(real_data / "so101_lerobot_v30", tmp_path / "v20img", "v2.0", (4, 5), images_in_parquet=True)
+    s = convert(ConvertOptions(inputs=[src], out=tmp_path / "v3", write_assets=False))
+    assert s.exit_code == 0 and s.episodes == 2 and s.frames == 90 + 162, s.text()
+    ds = LeRobotDataset("local/v3", root=tmp_path / "v3")
+    img = ds[95]["observation.images.wrist"]
+    assert tuple(img.shape) == (3, *SIZE) and 0.05 < float(img.mean()) < 0.95
+    assert np.shape(ds.meta.stats[CAMERA]["mean"]) == (3, 1, 1)
+
+
 def test_inspect_names_missing_and_undecodable_videos_and_the_codec_of_either_layout(v2_sets, tmp_path):
     src = _copy(v2_sets["v2.0"], tmp_path)
     (src / f"videos/chunk-000/{CAMERA}/episode_000000.mp4").unlink()

@@ -200,17 +200,34 @@ def _sample_video_frames(path: Path, length: int) -> np.ndarray:
     return np.stack(out)
 
 
+def _sample_parquet_images(column, length: int) -> np.ndarray:
+    """The same sample of an `image` feature stored in the parquet (``{"bytes": PNG/JPEG, "path": ...}``)."""
+    import io
+
+    from lerobot.datasets.compute_stats import auto_downsample_height_width, sample_indices
+    from PIL import Image
+
+    out = []
+    for k in sample_indices(length):
+        cell = column.iloc[k]
+        img = np.asarray(Image.open(io.BytesIO(cell["bytes"])).convert("RGB"))
+        out.append(auto_downsample_height_width(img.transpose(2, 0, 1)))
+    return np.stack(out)
+
+
 def episode_stats(df, features: dict, videos: dict[str, Path]) -> dict:
     """Per-episode stats in lerobot's v2.1 layout (``{feature: {min, max, mean, std, count, q..}}``): numeric
-    columns from the parquet, cameras from the frames lerobot samples (per channel, in 0..1)."""
+    columns from the parquet, cameras (mp4 videos, or images in the parquet) from the frames lerobot samples
+    (per channel, in 0..1)."""
     from lerobot.datasets.compute_stats import get_feature_stats
 
     stats = {}
     for key, feat in features.items():
         if feat.get("dtype") in ("string", "language"):
             continue
-        if feat.get("dtype") == "video":
-            frames = _sample_video_frames(videos[key], len(df))
+        if feat.get("dtype") in ("video", "image"):
+            frames = _sample_video_frames(videos[key], len(df)) if feat["dtype"] == "video" else \
+                _sample_parquet_images(df[key], len(df))
             st = get_feature_stats(frames, axis=(0, 2, 3), keepdims=True)
             stats[key] = {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in st.items()}
         elif key in df.columns:
