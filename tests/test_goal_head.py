@@ -370,35 +370,6 @@ def test_goal_controller_maps_state_and_goal_straight_to_the_actions():
     assert tiny_policy(goal_dim=0, goal_token=True).controller is None  # nothing to read without a goal head
 
 
-def test_controller_fit_own_gives_the_controller_its_own_bc_term_and_the_head_the_residual():
-    """`controller_fit: own`: the controller is fitted to the chunk by itself (the sum's term sends it no
-    gradient), the transformer head is fitted on top of its detached output; the outputs are the sum either way."""
-    from any2policy.objectives.bc import bc_loss
-
-    kw = dict(goal_dim=3, goal_token=True, goal_readout="memory", goal_state_index=(1, 2, 3), modality_sampling="none")
-    joint, own = tiny_policy(**kw), tiny_policy(**kw, controller_fit="own")
-    own.load_state_dict(joint.state_dict())
-    batch = tiny_batch()
-    for p in (joint, own):
-        p.set_stats(torch.zeros(3), torch.ones(3), goal_mean=torch.zeros(3), goal_std=torch.ones(3))
-    torch.testing.assert_close(own.eval()(batch), joint.eval()(batch))  # the same sum
-    own.train()
-    loss, metrics = bc_loss(own, batch)
-    assert float(metrics["loss_total"]) == pytest.approx(float(metrics["loss"] + metrics["control_mse"]))
-    own.zero_grad()
-    loss.backward()
-    got = own.controller.fc.weight.grad.clone()
-    assert own.head.fc.weight.grad.abs().sum() > 0
-    # the controller's gradient is that of its own term alone, L_BC(c)
-    own.zero_grad()
-    control = own.forward_with_goal(batch, with_estimate=True)[1].control  # [B, 1, A]
-    (control - own.normalize_action(batch["action"])[:, None]).pow(2).mean().backward()
-    torch.testing.assert_close(got, own.controller.fc.weight.grad)
-    assert "control_mse" not in bc_loss(joint.train(), batch)[1]  # joint: one term, as before
-    with pytest.raises(ConfigError, match="controller_fit"):
-        tiny_policy(goal_dim=3, goal_token=True, controller_fit="alone")
-
-
 def test_given_goal_replaces_the_heads_estimate_for_one_episode():
     """`Any2PolicyAgent.give_goal`: the goal token and controller read the given goal (dataset units) until
     the next `reset`; a goal of the wrong size is refused."""

@@ -11,11 +11,6 @@ With a goal head (`policy.goal_dim`, train `aux.goal_weight` λ_g) and a `goal` 
 
 Samples flagged `goal_relabelled` (asked for a sibling goal; SampleConfig `goal_relabel`) count in the
 goal term only: their demonstrated action went to the goal they were not asked for.
-
-With `policy.controller_fit: own` the goal controller c(s, g) is fitted by a BC term of its own, and the
-sum's term trains only the transformer head h (the controller's output enters it detached):
-
-    L = L_BC(h + sg[c]) + L_BC(c) (+ the goal term)
 """
 
 from __future__ import annotations
@@ -47,16 +42,11 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor],
     if "goal_relabelled" in batch:  # their action answers another instruction
         real = real & ~batch["goal_relabelled"].bool().reshape(-1, 1)
     loss = _chunk_mse(err, real)
-    own = policy.cfg.controller_fit == "own" and estimate is not None and estimate.control is not None
-    control_loss = _chunk_mse((estimate.control - target).pow(2).mean(-1), real) if own else None
     with torch.no_grad():
         # L1 of the action executed next, normalised units, over the samples the loss counts (not relabelled ones)
         w = real[:, 0].to(pred.dtype)
         first = ((pred[:, 0] - target[:, 0]).abs().mean(-1) * w).sum() / w.sum().clamp_min(1)
     metrics = {"loss": loss.detach(), "l1_next_action": first}
-    if control_loss is not None:
-        metrics["control_mse"] = control_loss.detach()
-        loss = loss + control_loss
     if goal_weight > 0:
         if estimate is None or "goal" not in batch:
             raise ValueError("aux.goal_weight > 0 needs a policy with a goal head and `goal` labels in the batch")
@@ -70,8 +60,7 @@ def bc_loss(policy: Any2Policy, batch: Mapping[str, torch.Tensor],
         goal_loss = per_sample.mean()
         loss = loss + goal_weight * goal_loss
         metrics["goal_mse"] = goal_loss.detach()
-    if control_loss is not None or goal_weight > 0:  # the total beside the BC term
-        metrics["loss_total"] = loss.detach()
+        metrics["loss_total"] = loss.detach()  # the total beside the BC term
     return loss, metrics
 
 

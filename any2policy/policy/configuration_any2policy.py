@@ -21,7 +21,6 @@ INSTRUCTIONS = ("text", "audio", "image_goal", "video_demo")
 ENCODER_OF = {"image": "image", "video": "image", "pointcloud": "pointcloud", "text": "text", "audio": "audio",
               "image_goal": "image", "video_demo": "image"}
 ALIGNMENTS = ("a", "b", "c", "none")
-CONTROLLER_FITS = ("joint", "own")  # controller_fit: how the goal controller is trained
 GOAL_FILTERS = ("step", "mean")  # goal_filter: what the goal token reads over an episode at inference
 
 
@@ -89,11 +88,6 @@ class Any2PolicyConfig:
     # ends at, a policy with the goal token alone went straight to the pad, past the puck (0/12), while an
     # MLP on the same inputs and nothing else pushed the puck in 17 of 24 new scenes.
     goal_controller: bool = True
-    # How the goal controller is fitted. "joint": the sum (transformer head + controller) fits the demonstrated
-    # chunk, so the controller learns only what the head leaves over, and on new scenes the head (which
-    # also reads the image) still decides the carry. "own": the controller fits the chunk by itself (its own
-    # BC term, `objectives.bc`), and the head learns the residual on top of the controller's detached output.
-    controller_fit: str = "joint"
     # The goal head's prediction (detached: BC never moves it) joins the rollout sequence as one more
     # token, so the action head can read where the asked target is from the head trained to find it
     # (with `aux.goal_relabel`, by reading the instruction). Needs the goal head (goal_dim > 0).
@@ -142,8 +136,6 @@ class Any2PolicyConfig:
             enc = ENCODER_OF.get(m)
             if enc is not None and int(self.feature_dims.get(enc, 0)) < 1:
                 raise ConfigError(f"policy.feature_dims: no token width for encoder {enc!r} (needed by {m})")
-        if self.controller_fit not in CONTROLLER_FITS:
-            raise ConfigError(f"policy.controller_fit must be one of {CONTROLLER_FITS} (got {self.controller_fit!r})")
         if self.goal_filter not in GOAL_FILTERS:
             raise ConfigError(f"policy.goal_filter must be one of {GOAL_FILTERS} (got {self.goal_filter!r})")
         if self.temporal_ensemble_coeff is not None and float(self.temporal_ensemble_coeff) < 0:

@@ -494,7 +494,6 @@ class GoalEstimate:
     goal: torch.Tensor
     per_modality: torch.Tensor | None = None
     present: torch.Tensor | None = None
-    control: torch.Tensor | None = None  # the goal controller's own chunk [B, H, A] (normalised), when it has one
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -782,9 +781,7 @@ class Any2Policy(nn.Module):
             state = self.normalize_input("state", batch["obs.state"]) if "obs.state" in batch else \
                 goal_input.new_zeros(B, self.cfg.state_dim)
             control = self.controller(torch.cat([state, goal_input], -1)).view_as(actions)  # [B, H, A]
-            # controller_fit "own": the BC term of the sum trains only the head (the controller has its own)
-            actions = actions + (control.detach() if self.cfg.controller_fit == "own" else control)
-            estimate.control = control
+            actions = actions + control
         return (actions, estimate) if with_estimate else (actions, goal)
 
     def _goal_token_input(self, goal: torch.Tensor, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
