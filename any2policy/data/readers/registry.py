@@ -2,11 +2,20 @@
 
 Files are recognised by their magic bytes (extensions are only a hint), folders by what they hold:
 ``metadata.yaml`` makes a ROS 2 bag, the layout of ``docs/formats.md`` a plain episode folder.
+
+Another format plugs in with one call (docs/extending.md, "A new recording format"):
+
+    register_reader("csv", detect=lambda p: p.suffix == ".csv", open=CsvRecording)
+
+after which `inspect`, `recipe` and `convert` read it like the built-in formats. Built-in formats are
+tried first; registered ones in the order they were registered.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from any2policy.common.errors import DataError
@@ -18,9 +27,36 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 ROSBAG1_MAGIC = b"#ROSBAG V2.0\n"
 
 
+@dataclass(frozen=True)
+class ReaderEntry:
+    """A recording format added with :func:`register_reader`."""
+
+    kind: str
+    detect: Callable[[Path], bool]  # is this file or folder one of mine? (cheap: a suffix, magic bytes)
+    open: Callable[[Path], Recording]  # the Recording for it
+
+
+READERS: dict[str, ReaderEntry] = {}
+BUILTIN_KINDS = ("mcap", "rosbag1", "rosbag2", "folder")
+
+
+def register_reader(kind: str, detect: Callable[[Path], bool], open: Callable[[Path], Recording]) -> None:
+    """Teach `open_recording` (and with it inspect / recipe / convert) one more recording format."""
+    if kind in BUILTIN_KINDS:
+        raise ValueError(f"reader kind {kind!r} is built in")
+    READERS[kind] = ReaderEntry(kind, detect, open)
+
+
 def kind_of(path: Path) -> str | None:
-    """"mcap" | "rosbag1" | "rosbag2" | "folder" | None (not a recording)."""
+    """"mcap" | "rosbag1" | "rosbag2" | "folder" | a registered kind | None (not a recording)."""
     path = Path(path)
+    kind = _builtin_kind(path)
+    if kind is None and path.exists():
+        kind = next((r.kind for r in READERS.values() if r.detect(path)), None)
+    return kind
+
+
+def _builtin_kind(path: Path) -> str | None:
     if path.is_file():
         with open(path, "rb") as f:
             head = f.read(16)
@@ -75,6 +111,8 @@ def open_recording(path: str | Path) -> Recording:
         from any2policy.data.readers.folder_reader import FolderRecording
 
         return FolderRecording(path)
+    if kind in READERS:
+        return READERS[kind].open(path)
     what = "file" if path.is_file() else "folder"
     raise DataError(f"not a recording: this {what} is neither an MCAP file, a ROS 1 bag, a ROS 2 bag folder "
                     "(metadata.yaml) nor an episode folder (docs/formats.md)", file=str(path))
