@@ -138,3 +138,8 @@ def test_recipe_and_convert_of_a_dataset_say_what_to_do(v2_sets, real_data, tmp_
     assert "a LeRobot v2.1 dataset needs no recipe; `any2policy convert" in capsys.readouterr().err
     with pytest.raises(DataError, match="already a LeRobot v3.0 dataset: nothing to convert"):
         convert(ConvertOptions(inputs=[real_data / "so101_lerobot_v30"], out=tmp_path / "x"))
+    odd = tmp_path / "odd"
+    (odd / "meta").mkdir(parents=True)
+    (odd / "meta/info.json").write_text("{}")
+    with pytest.raises(DataError, match="codebase_version 'unknown'"):
+        convert(ConvertOptions(inputs=[odd], out=tmp_path / "y"))

@@ -843,7 +843,8 @@ def _upgrade_lerobot(opts: ConvertOptions) -> ConvertSummary:
     if version not in V2_VERSIONS:
         raise DataError(f"already a LeRobot {version} dataset: nothing to convert (train on it, or `any2policy "
                         "inspect` it)" if str(version).startswith("v3") else
-                        f"LeRobot {version} dataset: only v2.0, v2.1 (upgraded) and v3 datasets are read", file=src)
+                        f"a LeRobot dataset of codebase_version {version!r} (meta/info.json): only v2.0, v2.1 (upgraded) "
+                        "and v3 datasets are read", file=src)
     if opts.recipe is not None:
         log.warning("%s: a LeRobot dataset needs no recipe; --recipe is not used", src)
     if out.exists() and not out.is_dir():

@@ -42,14 +42,16 @@ FRAME_SLACK = 1  # a video may be one frame shorter than its episode (encoder ro
 
 
 def lerobot_version(root: Path) -> str | None:
-    """`codebase_version` of the LeRobot dataset at `root` (a folder with meta/info.json), else None."""
+    """`codebase_version` of the LeRobot dataset at `root` (a folder with meta/info.json; "unknown" when the
+    file does not say or cannot be read), else None."""
     info = Path(root) / "meta" / "info.json"
     if not info.is_file():
         return None
     try:
-        return str(json.loads(info.read_text()).get("codebase_version"))
+        version = json.loads(info.read_text()).get("codebase_version")
     except (OSError, json.JSONDecodeError, AttributeError):
-        return None
+        version = None
+    return str(version) if version else "unknown"
 
 
 def video_codec(feature: dict) -> str | None:
