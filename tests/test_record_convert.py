@@ -56,6 +56,13 @@ def test_recorded_episode_becomes_a_multimodal_lerobot_dataset(converted):
     row = next(iter(episodes.values())) if isinstance(episodes, dict) else episodes[0]
     assert row["success"] is True and row["split"] == "train"
     assert (root / "meta" / "any2policy" / "instructions.json").exists()
+    # the recipe it was converted with sits beside it, where evaluation reads the point-cloud settings
+    from any2policy.data.recipe import Recipe
+    from any2policy.eval.loading import dataset_recipe
+
+    kept = dataset_recipe(root)
+    assert kept.source == str(root / "meta" / "any2policy" / "recipe.yaml")
+    assert kept.fingerprint() == Recipe.load(SUITE_DIR / "recipe.yaml").fingerprint()
 
 
 def test_shared_scene_episodes_decode_to_the_same_first_frame(tmp_path):

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from any2policy.common.errors import Any2PolicyError, ConfigError, DataError, TruncatedRecording
-from any2policy.common.io import atomic_dir, atomic_write_json, clean_stale_tmp
+from any2policy.common.io import atomic_dir, atomic_write_json, atomic_write_text, clean_stale_tmp
 from any2policy.common.log import get_logger, progress
 from any2policy.data.episode import AlignedEpisode
 from any2policy.data.messages import TransformMsg
@@ -885,6 +885,7 @@ def merge_shards(staging: Path, shards: list[ShardResult], recipe: Recipe, out: 
         root = tmp / "ds"
         merge_datasets([staging / r.shard / "ds" for r, _ in kept], recipe.repo_id, root, workers=opts.workers)
         _write_sidecar(root, staging, kept, opts)
+        atomic_write_text(root / SIDECAR / "recipe.yaml", recipe.to_yaml())
         health = check_training_ready(root)
     for w in health:
         log.warning("%s: %s", out, w)

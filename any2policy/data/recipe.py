@@ -108,6 +108,7 @@ class Recipe:
     video_causal: bool = True          # encode so no decoded frame depends on a later one (writers/lerobot.py)
     source: str = "<recipe>"           # where it was read from
     warnings: list[str] = field(default_factory=list)  # an auto recipe's: damage, topics it left out
+    raw: dict = field(default_factory=dict, repr=False)  # the mapping it was parsed from (instructions absolute)
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -166,6 +167,7 @@ class Recipe:
             video_codec=v.choice(data, "video_codec", ("libsvtav1", "h264", "hevc"), "libsvtav1"),
             video_causal=v.get(data, "video_causal", bool, default=True),
             source=source,
+            raw={**data, **({"instructions": str(instructions)} if instructions is not None else {})},
         )
         recipe._add_pointcloud_topic()
         recipe._check_features(v)
@@ -319,6 +321,12 @@ class Recipe:
         if self.episodes.mode == "marker" and any(s.topic == self.episodes.marker for s in self.streams):
             raise v.err("episodes.split.marker", "the marker topic must not also feed a feature")
 
+    def to_yaml(self) -> str:
+        """The recipe as YAML that `Recipe.load` reads back to the same recipe (the converter keeps it beside
+        the dataset, `meta/any2policy/recipe.yaml`, where evaluation finds the point-cloud settings)."""
+        head = f"# the recipe this dataset was converted with ({self.source})\n"
+        return head + yaml.safe_dump(self.raw, sort_keys=False)
+
     # ---- queries --------------------------------------------------------------------------
     @property
     def repo_id(self) -> str:
@@ -365,6 +373,7 @@ class Recipe:
         d = asdict(self)
         d.pop("source")
         d.pop("warnings")
+        d.pop("raw")  # the parsed fields above are what changes the output
         d["instructions"] = str(d["instructions"]) if d["instructions"] else None
         # the task card's content, not only its path: shards bake its first paraphrase in as the task text
         card = Path(self.instructions) if self.instructions else None
