@@ -232,7 +232,9 @@ class StepContext:
                 p.grad.copy_(flat[offset:offset + n].view_as(p))
                 offset += n
         clip = t.grad_clip.get(name, t.cfg.optim.grad_clip)
-        norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else float("inf"))
+        # without clipping only the norm is needed (clip_grad_norm_ would still multiply every gradient by 1)
+        norm = torch.nn.utils.clip_grad_norm_(params, clip) if clip > 0 else \
+            torch.nn.utils.get_total_norm([p.grad for p in params])
         bad = bad or not bool(torch.isfinite(norm))
         self.grad_norms[name] = float(norm)
         if bad:
