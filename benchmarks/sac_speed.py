@@ -1,7 +1,7 @@
 """Seconds per agent step of our SAC (`any2policy rl`) against a minimal plain-PyTorch SAC of the same sizes.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/sac_speed.py [--env gym:HalfCheetah-v5] [--warmup 500]
-        [--steps 1500] [--tsar-env dmc:cheetah-run --tsar-steps 100]
+        [--steps 1500] [--repeats 3] [--tsar-env dmc:cheetah-run --tsar-steps 100]
 
 Both loops run in this process, one after the other, on one torch thread, with the same sizes: batch 256,
 actor and twin critic MLPs of 2 x 256, Adam 3e-4, one update per agent step after `--warmup` random steps,
@@ -148,15 +148,22 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1500, help="agent steps in all (updates: steps - warmup)")
     p.add_argument("--tsar-env", default="dmc:cheetah-run")
     p.add_argument("--tsar-steps", type=int, default=0, help="update-phase steps of the TSAR comparison (0 = skip)")
+    p.add_argument("--repeats", type=int, default=3, help="alternating runs of each loop; medians are compared")
     args = p.parse_args()
     torch.set_num_threads(1)
-    plain = plain_sac(args.env.split(":", 1)[1], args.warmup, args.steps)
-    mine = ours(args.env, args.warmup, args.steps)
+    # Alternate the two loops and compare medians: on a shared machine the speed drifts between minutes,
+    # and one run of each measured back to back can land on either side of a drift.
+    plain, mine = [], []
+    for _ in range(args.repeats):
+        plain.append(plain_sac(args.env.split(":", 1)[1], args.warmup, args.steps))
+        mine.append(ours(args.env, args.warmup, args.steps))
+    med = lambda xs: sorted(xs)[len(xs) // 2]
+    runs = lambda xs: ", ".join(f"{1e3 * x:.1f}" for x in xs)
     print(f"{args.env}, batch 256, 2 x 256 MLPs, {args.steps - args.warmup} updates after {args.warmup} random steps, "
-          f"one thread:")
-    print(f"  plain-PyTorch SAC loop: {1e3 * plain:.1f} ms per agent step")
-    print(f"  any2policy rl (SAC):    {1e3 * mine:.1f} ms per agent step")
-    print(f"  ours / plain = {mine / plain:.2f} (bar: <= 1.2)")
+          f"one thread, {args.repeats} alternating runs each:")
+    print(f"  plain-PyTorch SAC loop: median {1e3 * med(plain):.1f} ms per agent step (runs {runs(plain)})")
+    print(f"  any2policy rl (SAC):    median {1e3 * med(mine):.1f} ms per agent step (runs {runs(mine)})")
+    print(f"  ours / plain = {med(mine) / med(plain):.2f} (bar: <= 1.2)")
     if args.tsar_steps:
         end = args.warmup + args.tsar_steps
         sac = ours(args.tsar_env, args.warmup, end)
