@@ -10,7 +10,7 @@ from _synth_modalities import read_ouster
 
 from any2policy.common.errors import ConfigError, DataError
 from any2policy.data.bev import BevConfig, cell_centres, cell_of, lift_to_bev, points_to_bev
-from any2policy.data.pointcloud import PointCloudConfig, unproject
+from any2policy.data.pointcloud import PointCloudConfig, transform_points, unproject
 
 H = W = 128
 K = np.array([[100.0, 0, 64], [0, 100.0, 64], [0, 0, 1]])
@@ -76,9 +76,9 @@ def test_a_known_camera_puts_the_box_in_its_cells_with_its_height_colour_and_pat
 def test_the_depth_and_the_point_cloud_paths_give_the_same_map():
     depth, rgb = table_scene()
     xyz, col = unproject(depth, K, rgb, PointCloudConfig(depth_min=CFG.depth_min, depth_max=CFG.depth_max))
-    # the same float32 transform as the depth path: the box's walls lie on cell edges, where float64 and
-    # float32 rounding put a point on different sides
-    world = xyz @ CAM[:3, :3].T.astype(np.float32) + CAM[:3, 3].astype(np.float32)
+    # the same transform as the depth path: the box's walls lie on cell edges, where another rounding
+    # puts a point on the other side
+    world = transform_points(xyz, CAM)
     a = lift_to_bev(depth, K, CAM, CFG, rgb=rgb)
     b = points_to_bev(world, CFG, feats=col / 255.0)
     np.testing.assert_allclose(a, b, atol=1e-5)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from any2policy.common.errors import ConfigError, DataError
-from any2policy.data.pointcloud import _pixel_rays
+from any2policy.data.pointcloud import pixel_points, transform_points
 
 
 @dataclass(frozen=True)
@@ -99,15 +99,6 @@ def points_to_bev(xyz: np.ndarray, cfg: BevConfig, feats: np.ndarray | None = No
     return np.concatenate(chans, 1).reshape(*cfg.shape, -1).astype(np.float32)
 
 
-def _to_map(xyz: np.ndarray, extrinsics: np.ndarray | None) -> np.ndarray:
-    if extrinsics is None:
-        return xyz
-    T = np.asarray(extrinsics, np.float64)
-    if T.shape != (4, 4):
-        raise DataError(f"bev: extrinsics must be a 4x4 camera->map matrix, got shape {T.shape}")
-    return (xyz @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)).astype(np.float32)
-
-
 def lift_to_bev(depth_m: np.ndarray, K: np.ndarray, extrinsics: np.ndarray | None, cfg: BevConfig,
                 grid: np.ndarray | None = None, rgb: np.ndarray | None = None) -> np.ndarray:
     """One depth frame lifted into the map (module docstring).
@@ -122,12 +113,8 @@ def lift_to_bev(depth_m: np.ndarray, K: np.ndarray, extrinsics: np.ndarray | Non
     if depth.ndim != 2:
         raise DataError(f"bev: depth must be [H, W], got {tuple(np.shape(depth_m))}")
     h, w = depth.shape
-    K = np.asarray(K, np.float64).reshape(3, 3)
-    ru, rv = _pixel_rays(h, w, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
-    z = depth.reshape(-1)
-    valid = np.flatnonzero((z > cfg.depth_min) & (z <= cfg.depth_max))
-    zv = z[valid]
-    xyz = _to_map(np.stack([ru[valid] * zv, rv[valid] * zv, zv], 1), extrinsics)
+    valid, xyz = pixel_points(depth, np.asarray(K, np.float64).reshape(3, 3), cfg.depth_min, cfg.depth_max)
+    xyz = transform_points(xyz, extrinsics)
     cell, inside = cell_of(xyz, cfg)
     pix, cell, zmap = valid[inside], cell[inside], xyz[inside, 2]
     count, height = _occupancy_height(cell, zmap, cfg)

@@ -87,18 +87,25 @@ def _check_inputs(depth_m: np.ndarray, K: np.ndarray, rgb: np.ndarray | None) ->
     return depth.astype(np.float32, copy=False), K
 
 
-def _unproject_numpy(depth: np.ndarray, K: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfig):
+def pixel_points(depth: np.ndarray, K: np.ndarray, depth_min: float, depth_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """The valid pixels of a depth frame ``[H, W]`` (flat indices ``[M]``, depth in (depth_min, depth_max]) and
+    their camera-frame points ``[M, 3]`` float32 (the numpy unprojection; the bird's-eye map uses it too)."""
     h, w = depth.shape
     ru, rv = _pixel_rays(h, w, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     z = depth.reshape(-1)
     # NaN compares False, so NaN/0/out-of-range pixels all drop here.
-    valid = np.flatnonzero((z > cfg.depth_min) & (z <= cfg.depth_max))
+    valid = np.flatnonzero((z > depth_min) & (z <= depth_max))
     # np.take and writes into one [M, 3] buffer: ~2x faster than boolean/fancy indexing + np.stack
     zv = np.take(z, valid)
     xyz = np.empty((len(valid), 3), np.float32)
     np.multiply(np.take(ru, valid), zv, out=xyz[:, 0])
     np.multiply(np.take(rv, valid), zv, out=xyz[:, 1])
     xyz[:, 2] = zv
+    return valid, xyz
+
+
+def _unproject_numpy(depth: np.ndarray, K: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfig):
+    valid, xyz = pixel_points(depth, K, cfg.depth_min, cfg.depth_max)
     col = None if rgb is None else np.take(np.asarray(rgb, dtype=np.uint8).reshape(-1, 3), valid, axis=0)
     return xyz, col
 
@@ -183,7 +190,8 @@ def farthest_point_indices(xyz: np.ndarray, n: int, seed: int = 0, bucket_height
     return idx if len(first) == len(idx) else idx[np.sort(first)]
 
 
-def _transform(xyz: np.ndarray, extrinsics: np.ndarray | None) -> np.ndarray:
+def transform_points(xyz: np.ndarray, extrinsics: np.ndarray | None) -> np.ndarray:
+    """``xyz [M, 3]`` moved by a 4x4 camera -> world (or map) matrix, in float64, returned as float32."""
     if extrinsics is None:
         return xyz
     T = np.asarray(extrinsics, dtype=np.float64)
@@ -223,7 +231,7 @@ def process_points(xyz: np.ndarray, rgb: np.ndarray | None, cfg: PointCloudConfi
         ok = np.isfinite(xyz).all(axis=1)
         if not ok.all():
             xyz, rgb = xyz[ok], None if rgb is None else rgb[ok]
-    xyz = _transform(xyz, extrinsics)
+    xyz = transform_points(xyz, extrinsics)
     if cfg.crop_min is not None:
         inside = _inside(xyz, np.asarray(cfg.crop_min, np.float32), np.asarray(cfg.crop_max, np.float32))
         xyz, rgb = xyz[inside], None if rgb is None else rgb[inside]
