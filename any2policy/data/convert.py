@@ -38,6 +38,7 @@ from any2policy.common.errors import Any2PolicyError, ConfigError, DataError, Tr
 from any2policy.common.io import atomic_dir, atomic_write_json, atomic_write_text, clean_stale_tmp
 from any2policy.common.log import get_logger, progress
 from any2policy.data.episode import AlignedEpisode
+from any2policy.data.lerobot_v2 import V2_VERSIONS, lerobot_version, upgrade_v2
 from any2policy.data.messages import TransformMsg
 from any2policy.data.recipe import Recipe
 from any2policy.data.writers.card import SIDECAR  # meta/any2policy: the converter's sidecar
@@ -124,13 +125,6 @@ class ConvertSummary:
 # ---------------------------------------------------------------------------------------------
 # discovery
 # ---------------------------------------------------------------------------------------------
-def lerobot_version(path: Path) -> str | None:
-    """`codebase_version` of a LeRobot dataset folder (meta/info.json), None for anything else."""
-    from any2policy.data.lerobot_v2 import lerobot_version as version
-
-    return version(path) if Path(path).is_dir() else None
-
-
 def discover(inputs: list[Path]) -> list[Path]:
     """Recordings in `inputs`, in a fixed order (inputs in order, folder contents sorted), no duplicates.
 
@@ -709,12 +703,7 @@ def convert(opts: ConvertOptions) -> ConvertSummary:
                         file=", ".join(map(str, opts.inputs)))
     recipe = load_recipe(opts, recordings)
     staging = out / STAGING
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"{out}: --out is a file, not a folder")
-    if out.is_dir():
-        _recover_publish(out)
-    if out.exists() and not opts.resume and any(out.iterdir()):
-        raise ConfigError(f"{out}: output folder exists and is not empty; use --resume or another --out")
+    check_out_folder(out, opts.resume, recover=True)
     staging.mkdir(parents=True, exist_ok=True)
     clean_stale_tmp(staging)
 
@@ -833,11 +822,19 @@ def _run_ray(args: list[tuple], indices: list[int], workers: int, bar):
             ray.shutdown()
 
 
+def check_out_folder(out: Path, resume: bool, recover: bool = False) -> None:
+    """--out must be a folder, empty unless resuming; `recover` first finishes a publish a kill interrupted."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: --out is a file, not a folder")
+    if recover and out.is_dir():
+        _recover_publish(out)
+    if out.exists() and not resume and any(out.iterdir()):
+        raise ConfigError(f"{out}: output folder exists and is not empty; use --resume or another --out")
+
+
 def _upgrade_lerobot(opts: ConvertOptions) -> ConvertSummary:
     """`convert` of a LeRobot dataset folder: v2.0 / v2.1 are upgraded to v3 (:mod:`.lerobot_v2`); a v3
     dataset needs nothing."""
-    from any2policy.data.lerobot_v2 import V2_VERSIONS, upgrade_v2
-
     src, out = Path(opts.inputs[0]), Path(opts.out)
     version = lerobot_version(src)
     if version not in V2_VERSIONS:
@@ -847,10 +844,7 @@ def _upgrade_lerobot(opts: ConvertOptions) -> ConvertSummary:
                         "and v3 datasets are read", file=src)
     if opts.recipe is not None:
         log.warning("%s: a LeRobot dataset needs no recipe; --recipe is not used", src)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"{out}: --out is a file, not a folder")
-    if out.exists() and not opts.resume and any(out.iterdir()):
-        raise ConfigError(f"{out}: output folder exists and is not empty; use --resume or another --out")
+    check_out_folder(out, opts.resume)
     up = upgrade_v2(src, out, write_assets=opts.write_assets)
     result = ShardResult(source=str(src), shard=out.name, episodes=up.episodes, frames=up.frames, warnings=up.left_out)
     return ConvertSummary(out, [result], episodes=up.episodes, frames=up.frames, seconds=up.seconds,

@@ -84,7 +84,7 @@ def dataset_text(root: Path, check: bool = True) -> str:
         note = ""
         if feat.get("dtype") == "video":
             note = str(video_codec(feat) or "?") + (", depth (12-bit log-quantised)" if vinfo.get("is_depth_map") else "")
-            why = video_leak({**feat, "info": {**(feat.get("video_info") or {}), **vinfo}})
+            why = video_leak(feat)
             note += f", LEAKS LATER FRAMES: {why}" if why else ", causal"
             if why:
                 leaks.append(name)

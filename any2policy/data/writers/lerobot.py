@@ -140,8 +140,9 @@ def video_leak(feature: dict) -> str | None:
     `feature` is a `meta/info.json` feature entry. Lossless depth video decodes exactly; an RGB video is
     causal when it carries `rgb_encoder_config`'s options (stored by lerobot in `info.video.extra_options`).
     Datasets converted before those options existed, or by other tools with codec defaults, have none.
+    LeRobot v2.0 kept these keys in `video_info`; both layouts are read.
     """
-    info = feature.get("info") or {}
+    info = {**(feature.get("video_info") or {}), **(feature.get("info") or {})}
     if feature.get("dtype") != "video" or info.get("is_depth_map"):
         return None
     codec, extra = info.get("video.codec"), info.get("video.extra_options") or {}
