@@ -972,18 +972,10 @@ def _recover_publish(out: Path) -> None:
 def _write_assets(out: Path, recipe: Recipe, final: Path) -> None:
     """Instruction assets (tasks.yaml texts / speech / goal images / demo videos) and the dataset card, in the
     staged dataset `out` that will be published at `final` (the card names the final place, not the staging)."""
-    import pandas as pd
-
-    from any2policy.data.instructions import build_instruction_assets, load_tasks_yaml
+    from any2policy.data.instructions import build_dataset_assets, load_tasks_yaml
     from any2policy.data.writers.card import write_dataset_card
 
-    episodes = json.loads((out / SIDECAR / "episodes.json").read_text())
-    tasks = pd.read_parquet(out / "meta" / "tasks.parquet")
-    task_index = {t: int(i) for t, i in zip(tasks.index, tasks["task_index"])}
-    rows = [{"episode_index": int(i), "task_index": task_index[e["task"]], "task_name": e["task_name"],
-             "task": e["task"], "split": e["split"]} for i, e in sorted(episodes.items(), key=lambda x: int(x[0]))]
-    spec = load_tasks_yaml(recipe.instructions) if recipe.instructions else None
-    build_instruction_assets(out, spec, rows)
+    build_dataset_assets(out, load_tasks_yaml(recipe.instructions) if recipe.instructions else None)
     write_dataset_card(out, {"name": recipe.name, "repo_id": recipe.repo_id, "root_hint": str(final)})
 
 

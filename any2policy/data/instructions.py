@@ -374,6 +374,20 @@ def _default_camera(src: FrameSource, wanted: str | None) -> str:
     return (scene or cams)[0]
 
 
+def build_dataset_assets(root: Path, tasks: TasksSpec | str | Path | None = None) -> dict:
+    """:func:`build_instruction_assets` for a converted dataset, one row per episode of its sidecar
+    (``meta/any2policy/episodes.json``: task, task_name, split) and ``meta/tasks.parquet`` (task_index)."""
+    import pandas as pd
+
+    root = Path(root)
+    episodes = json.loads((root / "meta" / "any2policy" / "episodes.json").read_text())
+    table = pd.read_parquet(root / "meta" / "tasks.parquet")
+    task_index = {t: int(i) for t, i in zip(table.index, table["task_index"])}
+    rows = [{"episode_index": int(i), "task_index": task_index[e["task"]], "task_name": e.get("task_name"),
+             "task": e["task"], "split": e.get("split", "train")} for i, e in sorted(episodes.items(), key=lambda x: int(x[0]))]
+    return build_instruction_assets(root, tasks, rows)
+
+
 def build_instruction_assets(root: Path, tasks: TasksSpec | str | Path | None, episodes: list[dict],
                              rate_wpm: int = 160) -> dict:
     """Write every task's instruction assets under `root` and return the ``instructions.json`` index.

@@ -322,7 +322,7 @@ def upgrade_v2(root: Path, out: Path, write_assets: bool = True) -> V2Upgrade:
     from lerobot.scripts.convert_dataset_v21_to_v30 import convert_dataset
 
     from any2policy.data.health import check_training_ready
-    from any2policy.data.instructions import build_instruction_assets
+    from any2policy.data.instructions import build_dataset_assets
     from any2policy.data.writers.card import SIDECAR, write_dataset_card
 
     t0, root, out = time.time(), Path(root), Path(out)
@@ -344,12 +344,7 @@ def upgrade_v2(root: Path, out: Path, write_assets: bool = True) -> V2Upgrade:
         atomic_write_json(tmp / SIDECAR / "episodes.json", {str(j): r for j, r in enumerate(rows)})
         health = check_training_ready(tmp)
         if write_assets:
-            import pandas as pd
-
-            tasks = pd.read_parquet(tmp / "meta" / "tasks.parquet")
-            index = {t: int(i) for t, i in zip(tasks.index, tasks["task_index"])}
-            build_instruction_assets(tmp, None, [{"episode_index": j, "task_index": index[r["task"]], "task": r["task"],
-                                                  "task_name": None, "split": "train"} for j, r in enumerate(rows)])
+            build_dataset_assets(tmp)  # text and speech per task (a v2 dataset has no tasks.yaml)
             write_dataset_card(tmp, {"name": out.name, "repo_id": f"local/{out.name}", "root_hint": str(out),
                                      "provenance": f"Upgraded by any2policy from the LeRobot {check.version} dataset "
                                                    f"`{root}` ({len(rows)} of its {len(check.episodes)} episodes)"})
