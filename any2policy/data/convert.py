@@ -535,8 +535,8 @@ def _convert_recording(path: Path, recipe: Recipe, staging: Path, name: str, on_
                         first = live.frame(0)
                         if writer is None:
                             features = frame_features(first, live.names, cfg)
-                            if "action" in features and recipe.action_info() is not None:
-                                features["action"]["info"] = recipe.action_info()
+                            if "action" in features and (meaning := recipe.action_info()) is not None:
+                                features["action"]["info"] = meaning
                             writer = LeRobotWriter(tmp / "ds", cfg, features)
                         writer.check_features(first, path)
                     task = task or early_task(live, metadata, recipe, tasks)
